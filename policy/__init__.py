@@ -1,0 +1,1 @@
+"""BIND policy models and torch ops."""
