@@ -115,7 +115,7 @@ def _check(
     if t.dim() != len(pattern):
         raise fail(f"{t.dim()} dims instead of {len(pattern)}")
     new = {}
-    for size, p in zip(t.shape, pattern):
+    for size, p in zip(t.shape, pattern, strict=True):
         if isinstance(p, int):
             if size != p:
                 raise fail(f"dim of size {size} should be {p}")
@@ -238,7 +238,7 @@ def _project_torch(points, K, T_w2c, H, W):
 
 def _gather_torch(points, feats, K, T_w2c, H, W):
     B, V, _ = points.shape
-    N, C = feats.shape[1], feats.shape[2]
+    N = feats.shape[1]
     u, v, front, inside = _project_torch(points, K, T_w2c, H, W)
     # Clamp far-away coordinates (same zero sample) so grid_sample never sees huge values.
     gx = torch.clamp(2.0 * u / W - 1.0, -4.0, 4.0)
@@ -462,7 +462,7 @@ class CandidateScorer(torch.nn.Module):
         self.deterministic = bool(deterministic)
         layers: list[torch.nn.Module] = []
         widths = [self.n_views * self.feat_dim + pe_dim, *self.hidden]
-        for a, b in zip(widths[:-1], widths[1:]):
+        for a, b in zip(widths[:-1], widths[1:], strict=True):
             layers += [torch.nn.Linear(a, b), torch.nn.GELU()]
         layers.append(torch.nn.Linear(widths[-1], self.out_dim))
         self.mlp = torch.nn.Sequential(*layers)
