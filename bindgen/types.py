@@ -8,12 +8,11 @@ Camera conventions are in `bindgen.camera`.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
-
 
 # --------------------------------------------------------------------------------------------
 # Scene / task definition
@@ -262,7 +261,8 @@ class Rollout:
         intrinsics: (B, T, ncam, 3, 3) [px] per camera.
         extrinsics: (B, T, ncam, 4, 4) world-to-camera (OpenCV) per camera.
         images: camera name -> (B, T, H, W, 3) uint8, or empty when not rendered.
-        diverged: (B,) bool, NaN/Inf state or contact/constraint overflow during the episode.
+        diverged: (B,) bool, NaN/Inf in the state during the episode (None: not checked).
+        overflow: (B,) bool, contact or constraint capacity overflow during the episode.
     """
 
     tcp_pos: np.ndarray
@@ -279,6 +279,7 @@ class Rollout:
     extrinsics: np.ndarray
     images: dict[str, np.ndarray] = field(default_factory=dict)
     diverged: np.ndarray | None = None
+    overflow: np.ndarray | None = None
 
     def __len__(self) -> int:
         return self.tcp_pos.shape[0]
@@ -318,6 +319,10 @@ class Outcome:
     stages: dict[str, np.ndarray]
     progress: np.ndarray
     success: np.ndarray
+
+    def take(self, rows: np.ndarray | slice) -> Outcome:
+        """The outcomes of a subset of rows."""
+        return Outcome({k: v[rows] for k, v in self.stages.items()}, self.progress[rows], self.success[rows])
 
 
 REJECT_REASONS = ("ik_unreachable", "diverged", "contact_overflow", "task_failed")

@@ -1,0 +1,283 @@
+"""Per-episode randomization: object positions, scene cameras and expert timing.
+
+Every row of `sample_episodes` is a pure function of (seed, episode index, distribution): each
+episode draws from its own generator, seeded by `np.random.SeedSequence([seed, index, stream])`,
+with one stream per factor. So the same (seed, index) gives the same object placement whatever
+camera distribution is chosen, and the same camera whatever the object split; the batch size,
+batch order and device play no part.
+
+Object splits (the paper's OOD-position study): `full` is uniform over the task's object region;
+`left` is its half with y > mirror_y; `right` is the mirror image of `left` (episode i of `right`
+is episode i of `left` reflected about y = mirror_y, yaw reflected too).
+
+Camera distributions for the scene camera, around the task's nominal rig:
+`fixed` (the single training camera), `wide` (the widest training distribution), `grid` (14 x 14
+= 196 held-out viewpoints; episode i takes cell i mod 196), `heldout` (random cameras from outside
+the `wide` ranges), or any `CameraDistribution` (e.g. `CameraDistribution.WIDE.scaled(0.5)` for a
+curriculum).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+
+from bindgen.camera import look_at_quat
+from bindgen.errors import ConfigError, choice
+from bindgen.types import EpisodeParams, SceneTask
+
+OBJECT_SPLITS = ("full", "left", "right")
+
+# One independent random stream per randomized factor (see module docstring).
+_STREAM_OBJECT, _STREAM_CAMERA, _STREAM_EXPERT = 1, 2, 3
+
+GRID_SIZE = 14
+"""The held-out viewpoint grid is GRID_SIZE x GRID_SIZE (azimuth x elevation)."""
+
+
+def _rng(seed: int, index: int, stream: int) -> np.random.Generator:
+    return np.random.default_rng(np.random.SeedSequence([int(seed), int(index), stream]))
+
+
+# --------------------------------------------------------------------------------------------
+# Cameras
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class CameraDistribution:
+    """Uniform ranges of the scene camera's pose, as offsets from the task's nominal rig.
+
+    Attributes:
+        azimuth_deg: (lo, hi) offset of the azimuth around the look-at point [deg].
+        elevation_deg: (lo, hi) absolute elevation above the table plane [deg]; None keeps nominal.
+        distance_scale: (lo, hi) factor on the nominal distance.
+        roll_deg: (lo, hi) roll about the optical axis [deg].
+        fovy_deg: (lo, hi) absolute vertical field of view [deg]; None keeps nominal.
+        look_at_jitter: Half-width of a uniform offset of the look-at point in x, y, z [m].
+    """
+
+    azimuth_deg: tuple[float, float] = (0.0, 0.0)
+    elevation_deg: tuple[float, float] | None = None
+    distance_scale: tuple[float, float] = (1.0, 1.0)
+    roll_deg: tuple[float, float] = (0.0, 0.0)
+    fovy_deg: tuple[float, float] | None = None
+    look_at_jitter: float = 0.0
+
+    def __post_init__(self):
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, tuple) and not v[0] <= v[1]:
+                raise ConfigError(f"CameraDistribution.{f.name} must be (lo, hi) with lo <= hi, got {v}")
+        if self.elevation_deg is not None and not (0.0 < self.elevation_deg[0] and self.elevation_deg[1] < 90.0):
+            raise ConfigError(f"CameraDistribution.elevation_deg must lie in (0, 90), got {self.elevation_deg}")
+        if self.fovy_deg is not None and not (5.0 <= self.fovy_deg[0] and self.fovy_deg[1] <= 120.0):
+            raise ConfigError(f"CameraDistribution.fovy_deg must lie in [5, 120], got {self.fovy_deg}")
+        if self.distance_scale[0] <= 0:
+            raise ConfigError(f"CameraDistribution.distance_scale must be positive, got {self.distance_scale}")
+
+    def scaled(self, alpha: float, *, task: SceneTask | None = None) -> CameraDistribution:
+        """Interpolates every range from the fixed camera (alpha = 0) to this distribution (alpha = 1).
+
+        Args:
+            alpha: Interpolation factor in [0, 1].
+            task: Needed when this distribution gives absolute elevation or fovy ranges (their
+                alpha = 0 end is the task's nominal value).
+        """
+        if not 0.0 <= alpha <= 1.0:
+            raise ConfigError(f"curriculum alpha must be in [0, 1], got {alpha}")
+
+        def lerp(rng, center):
+            return (center + alpha * (rng[0] - center), center + alpha * (rng[1] - center))
+
+        rig = task.cameras if task is not None else None
+        if (self.elevation_deg is not None or self.fovy_deg is not None) and rig is None:
+            raise ConfigError("CameraDistribution.scaled needs task= for absolute elevation/fovy ranges")
+        return CameraDistribution(
+            azimuth_deg=lerp(self.azimuth_deg, 0.0),
+            elevation_deg=None if self.elevation_deg is None else lerp(self.elevation_deg, rig.elevation_deg),
+            distance_scale=lerp(self.distance_scale, 1.0),
+            roll_deg=lerp(self.roll_deg, 0.0),
+            fovy_deg=None if self.fovy_deg is None else lerp(self.fovy_deg, rig.fovy_deg),
+            look_at_jitter=alpha * self.look_at_jitter,
+        )
+
+
+FIXED = CameraDistribution()
+WIDE = CameraDistribution(
+    azimuth_deg=(-60.0, 60.0),
+    elevation_deg=(25.0, 70.0),
+    distance_scale=(0.85, 1.2),
+    roll_deg=(-8.0, 8.0),
+    fovy_deg=(38.0, 52.0),
+    look_at_jitter=0.03,
+)
+GRID_AZIMUTH_DEG = (-75.0, 75.0)
+GRID_ELEVATION_DEG = (15.0, 80.0)
+"""Extent of the held-out 14 x 14 grid (azimuth offsets and absolute elevations, inclusive)."""
+
+CAMERA_DISTRIBUTIONS = ("fixed", "wide", "grid", "heldout")
+
+
+def grid_viewpoints() -> tuple[np.ndarray, np.ndarray]:
+    """The held-out grid: (azimuth offsets (196,) [deg], elevations (196,) [deg]), row-major with
+    elevation as the row (cell = row * 14 + col)."""
+    az = np.linspace(*GRID_AZIMUTH_DEG, GRID_SIZE)
+    el = np.linspace(*GRID_ELEVATION_DEG, GRID_SIZE)
+    el_g, az_g = np.meshgrid(el, az, indexing="ij")
+    return az_g.reshape(-1), el_g.reshape(-1)
+
+
+def _spherical_camera(task: SceneTask, azimuth_off, elevation, distance, roll, look_at):
+    rig = task.cameras
+    az = np.deg2rad(rig.azimuth_deg + azimuth_off)
+    el = np.deg2rad(elevation)
+    offset = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], -1) * distance[..., None]
+    pos = look_at + offset
+    return pos, look_at_quat(pos, look_at, roll)
+
+
+def sample_cameras(task: SceneTask, seed: int, index: np.ndarray, cameras: str | CameraDistribution):
+    """Scene-camera poses for episodes `index`.
+
+    Returns:
+        (cam_pos (B, 3) [m], cam_quat (B, 4) wxyz MuJoCo, cam_fovy (B,) [deg]).
+    """
+    rig = task.cameras
+    index = np.asarray(index, dtype=np.int64)
+    B = len(index)
+    look_at = np.broadcast_to(np.asarray(rig.look_at, dtype=np.float64), (B, 3)).copy()
+    if isinstance(cameras, str):
+        choice("camera distribution", cameras, CAMERA_DISTRIBUTIONS)
+        if cameras == "grid":
+            az_all, el_all = grid_viewpoints()
+            cell = index % (GRID_SIZE * GRID_SIZE)
+            dist = np.full(B, rig.distance)
+            pos, quat = _spherical_camera(task, az_all[cell], el_all[cell], dist, np.zeros(B), look_at)
+            return pos, quat, np.full(B, rig.fovy_deg)
+        if cameras == "heldout":
+            return _sample_heldout(task, seed, index, look_at)
+        cameras = {"fixed": FIXED, "wide": WIDE}[cameras]
+    d = cameras
+    u = np.stack([_rng(seed, i, _STREAM_CAMERA).random(8) for i in index]) if B else np.zeros((0, 8))
+
+    def uni(rng, col):
+        return rng[0] + (rng[1] - rng[0]) * u[:, col]
+
+    az = uni(d.azimuth_deg, 0)
+    el = uni(d.elevation_deg, 1) if d.elevation_deg is not None else np.full(B, rig.elevation_deg)
+    dist = rig.distance * uni(d.distance_scale, 2)
+    roll = uni(d.roll_deg, 3)
+    fovy = uni(d.fovy_deg, 4) if d.fovy_deg is not None else np.full(B, rig.fovy_deg)
+    look_at = look_at + d.look_at_jitter * (2.0 * u[:, 5:8] - 1.0)
+    pos, quat = _spherical_camera(task, az, el, dist, roll, look_at)
+    return pos, quat, fovy
+
+
+def _sample_heldout(task: SceneTask, seed: int, index: np.ndarray, look_at: np.ndarray):
+    """Random cameras outside the `wide` ranges: azimuth offset beyond +-60 deg (up to +-85) or
+    elevation outside [25, 70] deg (15-25 or 70-82), nominal distance and fovy."""
+    rig = task.cameras
+    B = len(index)
+    u = np.stack([_rng(seed, i, _STREAM_CAMERA).random(4) for i in index]) if B else np.zeros((0, 4))
+    side = np.where(u[:, 0] < 0.5, -1.0, 1.0)
+    mode = u[:, 1] < 0.5  # True: out-of-range azimuth, in-range elevation; False: the converse
+    az_out = side * (WIDE.azimuth_deg[1] + 25.0 * u[:, 2])
+    az_in = WIDE.azimuth_deg[0] + (WIDE.azimuth_deg[1] - WIDE.azimuth_deg[0]) * u[:, 2]
+    el_in = WIDE.elevation_deg[0] + (WIDE.elevation_deg[1] - WIDE.elevation_deg[0]) * u[:, 3]
+    el_out = np.where(u[:, 3] < 0.5, 15.0 + 20.0 * u[:, 3], 70.0 + 24.0 * (u[:, 3] - 0.5))
+    az = np.where(mode, az_out, az_in)
+    el = np.where(mode, el_in, el_out)
+    pos, quat = _spherical_camera(task, az, el, np.full(B, rig.distance), np.zeros(B), look_at)
+    return pos, quat, np.full(B, rig.fovy_deg)
+
+
+# --------------------------------------------------------------------------------------------
+# Objects and expert timing
+# --------------------------------------------------------------------------------------------
+
+
+def min_object_target_distance(task: SceneTask) -> float:
+    """Smallest allowed xy distance between object and target centers [m] (no initial overlap)."""
+    return task.target_radius + np.sqrt(2.0) * task.object_half_size + 0.02
+
+
+def _target_for(task: SceneTask, u: np.ndarray) -> np.ndarray:
+    r = task.target_region
+    return np.array([r.x[0] + (r.x[1] - r.x[0]) * u[0], r.y[0] + (r.y[1] - r.y[0]) * u[1]])
+
+
+def sample_objects(task: SceneTask, seed: int, index: np.ndarray, split: str):
+    """Object and target placements for episodes `index`.
+
+    Returns:
+        (object_pos (B, 3) [m], object_yaw (B,) [rad], target_pos (B, 3) [m]).
+    """
+    choice("object split", split, OBJECT_SPLITS)
+    region, mirror = task.object_region, task.mirror_y
+    min_d = min_object_target_distance(task)
+    obj = np.zeros((len(index), 3))
+    yaw = np.zeros(len(index))
+    tgt = np.zeros((len(index), 3))
+    for row, i in enumerate(np.asarray(index, dtype=np.int64)):
+        rng = _rng(seed, i, _STREAM_OBJECT)
+        t_xy = _target_for(task, rng.random(2))
+        # The target is drawn first and mirrored with the object, so `right` mirrors `left` exactly.
+        for _attempt in range(1000):
+            u = rng.random(3)
+            x = region.x[0] + (region.x[1] - region.x[0]) * u[0]
+            if split == "full":
+                y = region.y[0] + (region.y[1] - region.y[0]) * u[1]
+            else:  # left half, mirrored afterwards for `right`
+                y = mirror + (region.y[1] - mirror) * u[1]
+            if np.hypot(x - t_xy[0], y - t_xy[1]) >= min_d:
+                break
+        else:  # pragma: no cover - the task's regions leave no room
+            raise ConfigError(f"scene {task.name!r}: no object position {min_d:.3f} m away from the target")
+        a = -np.pi + 2.0 * np.pi * u[2]
+        if split == "right":
+            y, a = 2.0 * mirror - y, -a
+            t_xy = np.array([t_xy[0], 2.0 * mirror - t_xy[1]])
+        obj[row] = (x, y, task.object_half_size)
+        yaw[row] = a
+        tgt[row] = (t_xy[0], t_xy[1], 0.0)
+    return obj, yaw, tgt
+
+
+def sample_expert(seed: int, index: np.ndarray):
+    """Expert variations: (approach_height (B,) [m], speed (B,))."""
+    u = np.stack([_rng(seed, i, _STREAM_EXPERT).random(2) for i in index]) if len(index) else np.zeros((0, 2))
+    return 0.08 + 0.06 * u[:, 0], 0.9 + 0.25 * u[:, 1]
+
+
+def sample_episodes(
+    task: SceneTask,
+    seed: int,
+    index: np.ndarray | range,
+    *,
+    split: str = "full",
+    cameras: str | CameraDistribution = "fixed",
+) -> EpisodeParams:
+    """Samples the randomized parameters of episodes `index` (see module docstring).
+
+    Args:
+        task: The scene.
+        seed: Dataset seed.
+        index: Episode indices, any order.
+        split: Object split, one of OBJECT_SPLITS.
+        cameras: One of CAMERA_DISTRIBUTIONS or a CameraDistribution.
+    """
+    if not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ConfigError(f"seed must be a non-negative integer, got {seed!r}")
+    index = np.asarray(index, dtype=np.int64).reshape(-1)
+    if (index < 0).any():
+        raise ConfigError(f"episode indices must be non-negative, got {index[index < 0][:3].tolist()}")
+    obj, yaw, tgt = sample_objects(task, seed, index, split)
+    cam_pos, cam_quat, fovy = sample_cameras(task, seed, index, cameras)
+    height, speed = sample_expert(seed, index)
+    return EpisodeParams(
+        seed=int(seed), index=index, object_pos=obj, object_yaw=yaw, target_pos=tgt, cam_pos=cam_pos,
+        cam_quat=cam_quat, cam_fovy=fovy, approach_height=height, speed=speed,
+    )

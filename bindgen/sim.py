@@ -1,0 +1,497 @@
+"""Batched simulation, recording and rendering of a scene in mujoco-warp.
+
+`BatchSim` holds `nworld` copies of a scene on one Warp device (CUDA when present, else Warp's
+CPU device). Everything is allocated once in `__init__`; a batch of episodes is *loaded* by
+writing its inputs (initial state, per-world camera and target placement, the per-tick control
+table) into the existing buffers, then *run* by replaying captured graphs:
+
+  reset graph:  reset_data -> set initial qpos -> forward (kinematics for frame 0)
+  frame graph:  record frame f (state, cameras, contact flags) -> render -> pack images
+                -> record_every x [apply ctrl(tick) -> substeps x step -> contact flags -> tick += 1]
+
+The frame graph is replayed once per recorded frame; kernels read the tick counter from device
+memory, so no host round trip happens during an episode. Per-world model fields (scene camera
+pose and field of view, target body position) are batched through `put_model(batch_sizes=...)`
+and assigned in place, never replaced (the graphs hold their pointers).
+
+Divergence (NaN/Inf in qpos/qvel) and contact/constraint overflow are flagged per world; the
+generator rejects those episodes.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+import warp as wp
+
+from bindgen.camera import intrinsics_from_fovy
+from bindgen.errors import ConfigError
+from bindgen.mjsim import SceneIndex, initial_qpos, load_model
+from bindgen.rotation import mat_to_quat, mat_to_rot6d
+from bindgen.types import EEFPlan, EpisodeParams, Rollout, SceneTask
+
+log = logging.getLogger(__name__)
+
+# Overflow bits that invalidate physics (mujoco_warp OverflowType): nefc, njmax_nnz, broadphase,
+# narrowphase, ccd. Solver iteration limits are not errors.
+_OVERFLOW_FATAL = (1 << 0) | (1 << 1) | (1 << 2) | (1 << 3) | (1 << 4)
+
+CONTACT_DIST_TOL = 1e-4
+"""A contact counts as touching when its distance is below this [m] (penetration is negative)."""
+
+
+def default_device() -> str:
+    """'cuda' when Warp sees a CUDA device, else 'cpu'."""
+    wp.init()
+    return "cuda" if wp.is_cuda_available() else "cpu"
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Configuration of a `BatchSim`.
+
+    Attributes:
+        nworld: Number of parallel worlds (episodes per batch).
+        device: Warp device ('cpu', 'cuda', 'cuda:1', ...); None picks `default_device()`.
+        res: Rendered image size (width, height) [px] of every recorded camera.
+        render: Render RGB images of every recorded camera at every frame.
+        depth: Also render depth (not recorded in datasets yet; kept on device).
+        store_images: Keep the images of every frame on the device (needed to return them);
+            False renders every frame into one slot (throughput benchmarks).
+        nconmax: Contacts allocated per world.
+        njmax: Constraint rows allocated per world.
+        deterministic: mujoco-warp's deterministic mode (stable contact and constraint ordering,
+            invariant atomics): bitwise run-to-run reproducible on CUDA, at some cost.
+    """
+
+    nworld: int
+    device: str | None = None
+    res: tuple[int, int] = (128, 128)
+    render: bool = True
+    depth: bool = False
+    store_images: bool = True
+    nconmax: int = 48
+    njmax: int = 192
+    deterministic: bool = False
+
+    def __post_init__(self):
+        if not isinstance(self.nworld, (int, np.integer)) or self.nworld < 1:
+            raise ConfigError(f"nworld must be a positive integer, got {self.nworld!r}")
+        w, h = self.res
+        if not (8 <= w <= 2048 and 8 <= h <= 2048):
+            raise ConfigError(f"res must be (width, height) with each in [8, 2048], got {self.res!r}")
+        if self.nconmax < 1 or self.njmax < 1:
+            raise ConfigError(f"nconmax and njmax must be positive, got {self.nconmax}, {self.njmax}")
+
+
+# --------------------------------------------------------------------------------------------
+# Kernels
+# --------------------------------------------------------------------------------------------
+
+
+@wp.kernel
+def _set_initial_qpos(
+    # In:
+    qpos_init_in: wp.array2d[float],
+    # Data out:
+    qpos_out: wp.array2d[float],
+):
+    worldid, i = wp.tid()
+    qpos_out[worldid, i] = qpos_init_in[worldid, i]
+
+
+@wp.kernel
+def _apply_ctrl(
+    # Data in:
+    tick_in: wp.array[int],
+    # In:
+    ctrl_table_in: wp.array3d[float],
+    # Data out:
+    ctrl_out: wp.array2d[float],
+):
+    worldid, actid = wp.tid()
+    tick = wp.min(tick_in[0], ctrl_table_in.shape[0] - 1)
+    ctrl_out[worldid, actid] = ctrl_table_in[tick, worldid, actid]
+
+
+@wp.kernel
+def _advance_tick(
+    # Data out:
+    tick_out: wp.array[int],
+):
+    tick_out[0] = tick_out[0] + 1
+
+
+@wp.kernel
+def _flag_contacts(
+    # Data in:
+    nacon_in: wp.array[int],
+    contact_dist_in: wp.array[float],
+    contact_geom_in: wp.array[wp.vec2i],
+    contact_worldid_in: wp.array[int],
+    # In:
+    pair_lut_in: wp.array2d[int],
+    npair: int,
+    dist_tol: float,
+    # Out:
+    flags_out: wp.array2d[int],
+):
+    conid = wp.tid()
+    if conid >= nacon_in[0]:
+        return
+    if contact_dist_in[conid] > dist_tol:
+        return
+    g = contact_geom_in[conid]
+    if g[0] < 0 or g[1] < 0:
+        return
+    bits = pair_lut_in[g[0], g[1]]
+    if bits == 0:
+        return
+    worldid = contact_worldid_in[conid]
+    for k in range(npair):
+        if bits & (1 << k):
+            flags_out[worldid, k] = 1  # benign race: every writer stores 1
+
+
+@wp.kernel
+def _record_frame(
+    # Data in:
+    tick_in: wp.array[int],
+    qpos_in: wp.array2d[float],
+    qvel_in: wp.array2d[float],
+    xpos_in: wp.array2d[wp.vec3],
+    xquat_in: wp.array2d[wp.quat],
+    site_xpos_in: wp.array2d[wp.vec3],
+    site_xmat_in: wp.array2d[wp.mat33],
+    cam_xpos_in: wp.array2d[wp.vec3],
+    cam_xmat_in: wp.array2d[wp.mat33],
+    overflow_in: wp.array[int],
+    # In:
+    record_every: int,
+    tcp_site: int,
+    object_body: int,
+    object_dofadr: int,
+    arm_qposadr_in: wp.array[int],
+    finger_qposadr_in: wp.array[int],
+    cam_ids_in: wp.array[int],
+    overflow_mask: int,
+    # Data out (flags are consumed and cleared):
+    flags_out: wp.array2d[int],
+    # Out:
+    tcp_pos_out: wp.array2d[wp.vec3],
+    tcp_mat_out: wp.array2d[wp.mat33],
+    gripper_out: wp.array2d[float],
+    arm_qpos_out: wp.array3d[float],
+    object_pos_out: wp.array2d[wp.vec3],
+    object_quat_out: wp.array2d[wp.quat],
+    object_linvel_out: wp.array2d[wp.vec3],
+    contacts_out: wp.array3d[wp.int8],
+    extrinsics_out: wp.array2d[wp.mat44],
+    bad_out: wp.array[int],
+):
+    worldid = wp.tid()
+    frame = tick_in[0] / record_every
+    if frame >= tcp_pos_out.shape[1]:
+        return
+
+    tcp_pos_out[worldid, frame] = site_xpos_in[worldid, tcp_site]
+    tcp_mat_out[worldid, frame] = site_xmat_in[worldid, tcp_site]
+    opening = 0.0
+    for i in range(finger_qposadr_in.shape[0]):
+        opening += qpos_in[worldid, finger_qposadr_in[i]]
+    gripper_out[worldid, frame] = opening
+    for i in range(arm_qposadr_in.shape[0]):
+        arm_qpos_out[worldid, frame, i] = qpos_in[worldid, arm_qposadr_in[i]]
+    object_pos_out[worldid, frame] = xpos_in[worldid, object_body]
+    object_quat_out[worldid, frame] = xquat_in[worldid, object_body]
+    object_linvel_out[worldid, frame] = wp.vec3(
+        qvel_in[worldid, object_dofadr], qvel_in[worldid, object_dofadr + 1], qvel_in[worldid, object_dofadr + 2]
+    )
+    for k in range(flags_out.shape[1]):
+        contacts_out[worldid, frame, k] = wp.int8(flags_out[worldid, k])
+        flags_out[worldid, k] = 0
+
+    # World-to-camera extrinsics in the OpenCV convention (bindgen.camera): R_cw = diag(1,-1,-1) R^T.
+    for c in range(cam_ids_in.shape[0]):
+        cid = cam_ids_in[c]
+        r = wp.transpose(cam_xmat_in[worldid, cid])
+        p = cam_xpos_in[worldid, cid]
+        t = -(r @ p)
+        extrinsics_out[worldid, frame * cam_ids_in.shape[0] + c] = wp.mat44(
+            r[0, 0], r[0, 1], r[0, 2], t[0],
+            -r[1, 0], -r[1, 1], -r[1, 2], -t[1],
+            -r[2, 0], -r[2, 1], -r[2, 2], -t[2],
+            0.0, 0.0, 0.0, 1.0,
+        )  # fmt: skip
+
+    bad = 0
+    for i in range(qpos_in.shape[1]):
+        if not wp.isfinite(qpos_in[worldid, i]):
+            bad = 1
+    for i in range(qvel_in.shape[1]):
+        if not wp.isfinite(qvel_in[worldid, i]):
+            bad = 1
+    if overflow_in[worldid] & overflow_mask:
+        bad = bad | 2
+    bad_out[worldid] = bad_out[worldid] | bad
+
+
+@wp.kernel
+def _pack_images(
+    # Data in:
+    tick_in: wp.array[int],
+    # In:
+    rgb_data_in: wp.array2d[wp.uint32],
+    rgb_adr_in: wp.array[int],
+    record_every: int,
+    nworld: int,
+    store_all: int,
+    # Out:
+    images_out: wp.array4d[wp.uint8],
+):
+    cam, worldid, pix = wp.tid()
+    slot = 0
+    if store_all:
+        slot = tick_in[0] / record_every
+        if slot >= images_out.shape[1]:
+            return
+    val = rgb_data_in[worldid, rgb_adr_in[cam] + pix]
+    row = cam * nworld + worldid
+    images_out[row, slot, pix, 0] = wp.uint8((val >> wp.uint32(16)) & wp.uint32(0xFF))
+    images_out[row, slot, pix, 1] = wp.uint8((val >> wp.uint32(8)) & wp.uint32(0xFF))
+    images_out[row, slot, pix, 2] = wp.uint8(val & wp.uint32(0xFF))
+
+
+# --------------------------------------------------------------------------------------------
+# Host side
+# --------------------------------------------------------------------------------------------
+
+
+def camera_intrinsics(mjm: mujoco.MjModel, idx: SceneIndex, params: EpisodeParams, res) -> np.ndarray:
+    """K of every recorded camera (B, ncam, 3, 3) [px]; the scene camera's fovy varies per episode."""
+    w, h = res
+    fovy = np.tile(mjm.cam_fovy[idx.cams], (len(params), 1)).astype(np.float64)
+    fovy[:, 0] = params.cam_fovy
+    return intrinsics_from_fovy(fovy, w, h)
+
+
+def plan_action(plan: EEFPlan, record_every: int, n_frames: int) -> np.ndarray:
+    """Per-frame commanded action (B, T, 10): TCP pos, rot6d, gripper command at ticks f * record_every."""
+    from bindgen.rotation import quat_to_mat
+
+    ticks = np.arange(n_frames) * record_every
+    rot6d = mat_to_rot6d(quat_to_mat(plan.quat[:, ticks]))
+    return np.concatenate([plan.pos[:, ticks], rot6d, plan.gripper[:, ticks, None]], -1).astype(np.float32)
+
+
+class BatchSim:
+    """`nworld` worlds of one scene in mujoco-warp with captured step, record and render graphs."""
+
+    def __init__(self, task: SceneTask, cfg: SimConfig):
+        import mujoco_warp as mjw
+
+        self.task = task
+        self.cfg = cfg
+        self.device = wp.get_device(cfg.device or default_device())
+        self.mjm = load_model(task)
+        mjm = self.mjm
+        self.idx = SceneIndex(task, mjm)
+        if mjm.cam_mode[self.idx.scene_cam] != mujoco.mjtCamLight.mjCAMLIGHT_FIXED or \
+                mjm.cam_bodyid[self.idx.scene_cam] != 0:
+            raise ConfigError(f"scene camera {task.cameras.scene_camera!r} must be a fixed camera on the world body")
+        self.nworld = nw = int(cfg.nworld)
+        self.n_frames = task.n_frames
+        self.substeps = int(round(task.control_dt / mjm.opt.timestep))
+        if not np.isclose(self.substeps * mjm.opt.timestep, task.control_dt):
+            raise ConfigError(f"control_dt {task.control_dt} is not a multiple of the timestep {mjm.opt.timestep}")
+        ncam = len(self.idx.cams)
+        npair = len(task.contact_pairs)
+        W, H = cfg.res
+
+        with wp.ScopedDevice(self.device):
+            self.m = mjw.put_model(mjm, batch_sizes={"cam_pos": nw, "cam_quat": nw, "cam_fovy": nw, "body_pos": nw})
+            self.m.opt.warn_overflow = 0  # we read d.overflow per world instead of printing
+            if cfg.deterministic:
+                self.m.opt.deterministic = 7  # DeterminismType.ALL
+            mjd = mujoco.MjData(mjm)
+            mujoco.mj_forward(mjm, mjd)
+            self.d = mjw.put_data(mjm, mjd, nworld=nw, nconmax=cfg.nconmax, njmax=cfg.njmax)
+            self.rc = None
+            if cfg.render:
+                self.rc = mjw.create_render_context(
+                    mjm, nw, cam_res=(W, H), render_rgb=True, render_depth=cfg.depth,
+                    cam_active=[int(c) for c in self.idx.cams], use_precomputed_rays=False,
+                )
+                # mujoco-warp orders active cameras by id; map our camera order onto its slots.
+                order = np.argsort(np.argsort(self.idx.cams))
+                self._rgb_adr = wp.array(self.rc.rgb_adr.numpy()[order].astype(np.int32), dtype=int)
+            # Inputs written per batch (never replaced):
+            self.qpos_init = wp.zeros((nw, mjm.nq), dtype=float)
+            self.ctrl_table = wp.zeros((task.episode_ticks, nw, mjm.nu), dtype=float)
+            self.tick = wp.zeros(1, dtype=int)
+            self.flags = wp.zeros((nw, max(npair, 1)), dtype=int)
+            self.pair_lut = wp.array(self.idx.pair_lut.astype(np.int32), dtype=int)
+            self.arm_qposadr = wp.array(self.idx.arm_qadr.astype(np.int32), dtype=int)
+            self.finger_qposadr = wp.array(self.idx.finger_qadr.astype(np.int32), dtype=int)
+            self.cam_ids = wp.array(self.idx.cams.astype(np.int32), dtype=int)
+            # Outputs (nworld, T, ...):
+            T = self.n_frames
+            self.out = dict(
+                tcp_pos=wp.zeros((nw, T), dtype=wp.vec3),
+                tcp_mat=wp.zeros((nw, T), dtype=wp.mat33),
+                gripper=wp.zeros((nw, T), dtype=float),
+                qpos=wp.zeros((nw, T, len(task.arm_joints)), dtype=float),
+                object_pos=wp.zeros((nw, T), dtype=wp.vec3),
+                object_quat=wp.zeros((nw, T), dtype=wp.quat),
+                object_linvel=wp.zeros((nw, T), dtype=wp.vec3),
+                contacts=wp.zeros((nw, T, max(npair, 1)), dtype=wp.int8),
+                extrinsics=wp.zeros((nw, T * ncam), dtype=wp.mat44),
+                bad=wp.zeros(nw, dtype=int),
+            )
+            nslot = T if cfg.store_images else 1
+            self.images = wp.zeros((ncam * nw, nslot, H * W, 3), dtype=wp.uint8) if cfg.render else None
+
+            # Warm up (compiles and loads every kernel), then capture.
+            self._reset_ops()
+            self._frame_ops()
+            self.reset_graph = self._capture(self._reset_ops)
+            self.frame_graph = self._capture(self._frame_ops)
+        self.params: EpisodeParams | None = None
+        self.n_active = 0
+
+    # ---------------------------------------------------------------- captured sequences
+
+    def _capture(self, fn):
+        with wp.ScopedCapture(device=self.device) as cap:
+            fn()
+        return cap.graph
+
+    def _reset_ops(self):
+        import mujoco_warp as mjw
+
+        m, d = self.m, self.d
+        mjw.reset_data(m, d)
+        wp.launch(_set_initial_qpos, dim=(self.nworld, self.mjm.nq), inputs=[self.qpos_init], outputs=[d.qpos])
+        mjw.forward(m, d)
+        self.tick.zero_()
+        self.flags.zero_()
+        self.out["bad"].zero_()
+
+    def _frame_ops(self):
+        import mujoco_warp as mjw
+
+        m, d, o, task, idx = self.m, self.d, self.out, self.task, self.idx
+        wp.launch(
+            _record_frame,
+            dim=self.nworld,
+            inputs=[self.tick, d.qpos, d.qvel, d.xpos, d.xquat, d.site_xpos, d.site_xmat, d.cam_xpos, d.cam_xmat,
+                    d.overflow, task.record_every, idx.tcp_site, idx.obj_body, idx.obj_vadr,
+                    self.arm_qposadr, self.finger_qposadr, self.cam_ids, _OVERFLOW_FATAL],
+            outputs=[self.flags, o["tcp_pos"], o["tcp_mat"], o["gripper"], o["qpos"], o["object_pos"],
+                     o["object_quat"], o["object_linvel"], o["contacts"], o["extrinsics"], o["bad"]],
+        )
+        if self.rc is not None:
+            mjw.refit_bvh(m, d, self.rc)
+            mjw.render(m, d, self.rc)
+            W, H = self.cfg.res
+            wp.launch(
+                _pack_images,
+                dim=(len(idx.cams), self.nworld, W * H),
+                inputs=[self.tick, self.rc.rgb_data, self._rgb_adr, task.record_every, self.nworld,
+                        int(self.cfg.store_images)],
+                outputs=[self.images],
+            )
+        npair = len(task.contact_pairs)
+        for _ in range(task.record_every):
+            wp.launch(_apply_ctrl, dim=(self.nworld, self.mjm.nu), inputs=[self.tick, self.ctrl_table],
+                      outputs=[d.ctrl])
+            for _ in range(self.substeps):
+                mjw.step(m, d)
+                if npair:
+                    wp.launch(
+                        _flag_contacts,
+                        dim=d.naconmax,
+                        inputs=[d.nacon, d.contact.dist, d.contact.geom, d.contact.worldid, self.pair_lut, npair,
+                                CONTACT_DIST_TOL],
+                        outputs=[self.flags],
+                    )
+            wp.launch(_advance_tick, dim=1, outputs=[self.tick])
+
+    # ---------------------------------------------------------------- batches
+
+    def load(self, params: EpisodeParams, ctrl: np.ndarray) -> None:
+        """Writes a batch of B <= nworld episodes into the simulator's buffers.
+
+        Args:
+            params: The episodes' randomization.
+            ctrl: (B, episode_ticks, nu) actuator commands per control tick.
+        """
+        B = len(params)
+        N, nu = self.task.episode_ticks, self.mjm.nu
+        if not 1 <= B <= self.nworld:
+            raise ConfigError(f"batch of {B} episodes does not fit nworld={self.nworld}")
+        if ctrl.shape != (B, N, nu):
+            raise ConfigError(f"ctrl must have shape {(B, N, nu)}, got {ctrl.shape}")
+        pad = np.r_[np.arange(B), np.zeros(self.nworld - B, dtype=np.int64)]  # idle worlds replay row 0
+        full = params.take(pad)
+        self.qpos_init.assign(initial_qpos(self.task, self.mjm, full))
+        self.ctrl_table.assign(np.ascontiguousarray(np.swapaxes(ctrl[pad], 0, 1)))
+        sc = self.idx.scene_cam
+        cam_pos = self.m.cam_pos.numpy()
+        cam_quat = self.m.cam_quat.numpy()
+        cam_fovy = self.m.cam_fovy.numpy()
+        body_pos = self.m.body_pos.numpy()
+        cam_pos[:, sc] = full.cam_pos
+        cam_quat[:, sc] = full.cam_quat
+        cam_fovy[:, sc] = full.cam_fovy
+        body_pos[:, self.idx.target_body] = full.target_pos
+        self.m.cam_pos.assign(cam_pos)
+        self.m.cam_quat.assign(cam_quat)
+        self.m.cam_fovy.assign(cam_fovy)
+        self.m.body_pos.assign(body_pos)
+        self.params = params
+        self.n_active = B
+
+    def simulate(self) -> None:
+        """Runs the loaded batch to the end of the episode (asynchronous on CUDA)."""
+        if self.params is None:
+            raise ConfigError("BatchSim.simulate called before load")
+        with wp.ScopedDevice(self.device):
+            wp.capture_launch(self.reset_graph)
+            for _ in range(self.n_frames):
+                wp.capture_launch(self.frame_graph)
+
+    def rollout(self, plan: EEFPlan | None = None, with_images: bool = True) -> Rollout:
+        """Copies the finished batch to the host as a `Rollout` of the B active episodes."""
+        B, T = self.n_active, self.n_frames
+        o = {k: v.numpy()[:B] for k, v in self.out.items()}
+        ncam = len(self.idx.cams)
+        tcp_mat = o["tcp_mat"].reshape(B, T, 3, 3)
+        images = {}
+        if with_images and self.images is not None and self.cfg.store_images:
+            W, H = self.cfg.res
+            im = self.images.numpy().reshape(ncam, self.nworld, T, H, W, 3)
+            images = {name: im[c, :B] for c, name in enumerate(self.task.cameras.names)}
+        K = camera_intrinsics(self.mjm, self.idx, self.params, self.cfg.res)
+        action = (plan_action(plan, self.task.record_every, T) if plan is not None
+                  else np.zeros((B, T, 10), np.float32))
+        return Rollout(
+            tcp_pos=o["tcp_pos"].reshape(B, T, 3).astype(np.float64),
+            tcp_quat=mat_to_quat(tcp_mat),
+            gripper=o["gripper"].astype(np.float64),
+            qpos=o["qpos"].astype(np.float64),
+            object_pos=o["object_pos"].reshape(B, T, 3).astype(np.float64),
+            object_quat=o["object_quat"].reshape(B, T, 4).astype(np.float64),  # mujoco-warp stores wxyz
+            object_linvel=o["object_linvel"].reshape(B, T, 3).astype(np.float64),
+            target_pos=np.asarray(self.params.target_pos, dtype=np.float64),
+            contacts=o["contacts"][..., : len(self.task.contact_pairs)].astype(bool),
+            action=action,
+            intrinsics=np.broadcast_to(K[:, None], (B, T, ncam, 3, 3)).astype(np.float32),
+            extrinsics=o["extrinsics"].reshape(B, T, ncam, 4, 4).astype(np.float32),
+            images=images,
+            diverged=(o["bad"] & 1).astype(bool),
+            overflow=(o["bad"] & 2).astype(bool),
+        )
