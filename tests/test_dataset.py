@@ -1,0 +1,622 @@
+"""LeRobot v3.0 dataset writer/reader: schema, round trip, stats, roll-over, errors.
+
+LeRobot itself cannot be installed beside our torch, so the schema is checked here against what
+its loader reads (huggingface/lerobot `src/lerobot/datasets/`: `utils.py` get_hf_features_from_features,
+`io_utils.py` load_info / load_tasks / load_episodes, `dataset_metadata.py`, `compute_stats.py`).
+`test_lerobot_loader` runs the real `LeRobotDataset` where lerobot is importable (skipped here).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import mujoco
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from bindgen.camera import extrinsics_from_mujoco, intrinsics_from_fovy, look_at_quat
+from bindgen.dataset import (
+    CODEBASE_VERSION,
+    DEFAULT_FEATURES,
+    QUANTILE_KEYS,
+    QUANTILES,
+    STAT_KEYS,
+    DatasetError,
+    DatasetWriter,
+    check_output,
+    extrinsics_key,
+    image_key,
+    intrinsics_key,
+    load_dataset,
+)
+from bindgen.errors import BindgenError, OutputExistsError, ShapeError, UnknownChoiceError
+from bindgen.rotation import quat_to_mat
+from bindgen.types import STAGES, CameraRig, EpisodeParams, Outcome, Region, Rollout, SceneTask
+
+# Tolerances: float32 storage of float64 inputs; float64 stats recomputed by numpy.
+F32_RTOL = 1e-6
+STATS_ATOL = 1e-9
+
+# The fields of LeRobot's `DatasetInfo` (utils.py); its `from_dict` warns about any other key.
+LEROBOT_INFO_KEYS = {"codebase_version", "fps", "features", "total_episodes", "total_frames", "total_tasks",
+                     "chunks_size", "data_files_size_in_mb", "video_files_size_in_mb", "data_path", "video_path",
+                     "robot_type", "splits"}
+
+
+def make_task(cameras=("scene", "wrist"), n_arm=6, control_dt=0.02, record_every=5) -> SceneTask:
+    """A SceneTask with the fields the writer reads (the MJCF is never opened)."""
+    return SceneTask(
+        name="synthetic", mjcf=Path("/nonexistent.xml"), instruction="put the cube on the plate",
+        object_body="cube", object_joint="cube_free", object_half_size=0.02, target_body="plate",
+        target_radius=0.06, target_top_z=0.01, tcp_site="tcp",
+        arm_joints=tuple(f"joint{i + 1}" for i in range(n_arm)),
+        arm_actuators=tuple(f"act{i + 1}" for i in range(n_arm)), gripper_joints=("finger_l", "finger_r"),
+        gripper_actuator="gripper", gripper_open=0.04, gripper_closed=0.0, home_qpos=(0.0,) * n_arm,
+        object_region=Region((0.3, 0.5), (-0.2, 0.2)), target_region=Region((0.4, 0.4), (0.25, 0.25)),
+        mirror_y=0.0, contact_pairs={}, control_dt=control_dt, record_every=record_every, episode_ticks=100,
+        cameras=CameraRig(scene_camera=cameras[0], wrist_camera=cameras[1] if len(cameras) > 1 else None,
+                          look_at=(0.4, 0.0, 0.0), azimuth_deg=0.0, elevation_deg=45.0, distance=1.0, fovy_deg=45.0),
+        expert=lambda task, params: None, evaluate=lambda task, rollout: None,
+    )
+
+
+def random_quat(rng, shape):
+    q = rng.normal(size=shape + (4,))
+    return q / np.linalg.norm(q, axis=-1, keepdims=True)
+
+
+def make_batch(task: SceneTask, index, t=6, hw=(12, 16), seed=7, images=True):
+    """A synthetic accepted batch (rollout, params, outcome); row b depends only on (seed, index[b])."""
+    index = np.asarray(index, dtype=np.int64)
+    rows = [np.random.default_rng([seed, int(i)]) for i in index]
+    cams = task.cameras.names
+    n_arm = len(task.arm_joints)
+
+    def stack(fn):
+        return np.stack([fn(r) for r in rows]) if rows else np.zeros((0,))
+
+    eye = stack(lambda r: r.uniform([0.8, -0.5, 0.4], [1.2, 0.5, 0.9], size=(t, len(cams), 3)))
+    quat = look_at_quat(eye, np.array([0.4, 0.0, 0.0]))
+    ext = extrinsics_from_mujoco(eye, quat_to_mat(quat))
+    fovy = stack(lambda r: r.uniform(30.0, 60.0, size=(1, len(cams)))) * np.ones((1, t, 1))
+    h, w = hw
+    rollout = Rollout(
+        tcp_pos=stack(lambda r: r.normal(size=(t, 3))),
+        tcp_quat=stack(lambda r: random_quat(r, (t,))),
+        gripper=stack(lambda r: r.uniform(0, 0.08, size=t)),
+        qpos=stack(lambda r: r.normal(size=(t, n_arm))),
+        object_pos=stack(lambda r: r.normal(size=(t, 3))),
+        object_quat=stack(lambda r: random_quat(r, (t,))),
+        object_linvel=stack(lambda r: r.normal(size=(t, 3))),
+        target_pos=stack(lambda r: r.normal(size=3)),
+        contacts=np.zeros((len(index), t, 0), dtype=bool),
+        action=stack(lambda r: r.normal(size=(t, 10))),
+        intrinsics=intrinsics_from_fovy(fovy, w, h),
+        extrinsics=ext,
+        images={c: stack(lambda r: r.integers(0, 256, size=(t, h, w, 3), dtype=np.uint8)) for c in cams}
+        if images else {},
+    )
+    params = EpisodeParams(
+        seed=seed, index=index, object_pos=stack(lambda r: r.normal(size=3)), object_yaw=stack(lambda r: r.normal()),
+        target_pos=stack(lambda r: r.normal(size=3)), cam_pos=stack(lambda r: r.normal(size=3)),
+        cam_quat=stack(lambda r: random_quat(r, ())), cam_fovy=stack(lambda r: r.uniform(30, 60)),
+        approach_height=stack(lambda r: r.uniform(0.05, 0.1)), speed=stack(lambda r: r.uniform(0.8, 1.2)))
+    stages = {s: stack(lambda r: r.random() < 0.5) for s in STAGES}
+    outcome = Outcome(stages=stages, progress=stack(lambda r: r.uniform(0, 100)),
+                      success=stack(lambda r: r.random() < 0.5))
+    return rollout, params, outcome
+
+
+def write(root, task, batches, **kw):
+    with DatasetWriter(root, task, **kw) as w:
+        for b in batches:
+            w.add(*b)
+        w.set_summary({"written": sum(len(b[0]) for b in batches), "rejected": {"task_failed": 3}})
+    return root
+
+
+def concat_rollouts(batches):
+    rs = [b[0] for b in batches]
+    out = {}
+    for name in ("tcp_pos", "tcp_quat", "gripper", "qpos", "object_pos", "object_quat", "action", "intrinsics",
+                 "extrinsics"):
+        out[name] = np.concatenate([getattr(r, name) for r in rs])
+    out["images"] = {c: np.concatenate([r.images[c] for r in rs]) for c in rs[0].images}
+    return out
+
+
+@pytest.fixture
+def task():
+    return make_task()
+
+
+@pytest.fixture
+def batches(task):
+    # Two batches with gaps in the episode indices (rejected episodes).
+    return [make_batch(task, [0, 2, 3]), make_batch(task, [5, 9])]
+
+
+# --------------------------------------------------------------------------------------------
+# Round trip
+# --------------------------------------------------------------------------------------------
+
+
+def mujoco_rot6d(quat: np.ndarray) -> np.ndarray:
+    """Reference 6-D rotation from MuJoCo's own quaternion -> matrix (mju_quat2Mat)."""
+    out = np.empty(quat.shape[:-1] + (6,))
+    for idx in np.ndindex(quat.shape[:-1]):
+        m = np.empty(9)
+        mujoco.mju_quat2Mat(m, quat[idx] / np.linalg.norm(quat[idx]))
+        m = m.reshape(3, 3)
+        out[idx] = np.concatenate([m[:, 0], m[:, 1]])
+    return out
+
+
+def test_round_trip_arrays_equal(tmp_path, task, batches):
+    root = write(tmp_path / "ds", task, batches)
+    store = load_dataset(root)
+    ref = concat_rollouts(batches)
+    n_ep = 5
+    assert len(store) == n_ep and store.num_frames == n_ep * 6
+    assert store.tasks == [task.instruction]
+    assert store.camera_names == ["scene", "wrist"]
+    expect_state = np.concatenate([ref["tcp_pos"], mujoco_rot6d(ref["tcp_quat"]), ref["gripper"][..., None]], -1)
+    for e in range(n_ep):
+        ep = store.episode(e)
+        np.testing.assert_allclose(ep["observation.state"], expect_state[e], rtol=F32_RTOL, atol=1e-6)
+        np.testing.assert_array_equal(ep["observation.eef_quat"], ref["tcp_quat"][e].astype(np.float32))
+        np.testing.assert_array_equal(ep["observation.joints"], ref["qpos"][e].astype(np.float32))
+        np.testing.assert_array_equal(ep["observation.environment_state"],
+                                      np.concatenate([ref["object_pos"][e], ref["object_quat"][e]], -1)
+                                      .astype(np.float32))
+        np.testing.assert_array_equal(ep["action"], ref["action"][e].astype(np.float32))
+        for c, cam in enumerate(task.cameras.names):
+            np.testing.assert_array_equal(ep[intrinsics_key(cam)], ref["intrinsics"][e, :, c].astype(np.float32))
+            np.testing.assert_array_equal(ep[extrinsics_key(cam)], ref["extrinsics"][e, :, c].astype(np.float32))
+            assert ep[image_key(cam)].dtype == np.uint8
+            np.testing.assert_array_equal(ep[image_key(cam)], ref["images"][cam][e])  # PNG is bit-exact
+        np.testing.assert_array_equal(ep["frame_index"], np.arange(6))
+        np.testing.assert_array_equal(ep["episode_index"], np.full(6, e))
+        np.testing.assert_array_equal(ep["index"], np.arange(6 * e, 6 * e + 6))
+        np.testing.assert_array_equal(ep["task_index"], np.zeros(6))
+        np.testing.assert_allclose(ep["timestamp"], np.arange(6) / task.fps, rtol=1e-6)
+        assert ep["timestamp"].dtype == np.float32
+    # The wrist camera's extrinsics differ between frames (they are per frame, not per episode).
+    wrist = store.get(extrinsics_key("wrist"), 0)
+    assert not np.allclose(wrist[0], wrist[1])
+    # Which (seed, index) each episode came from.
+    np.testing.assert_array_equal(store.episodes["bindgen/episode_seed_index"], [0, 2, 3, 5, 9])
+    np.testing.assert_array_equal(store.episodes["bindgen/seed"], [7] * 5)
+    params = EpisodeParams.concat([b[1] for b in batches])
+    outcome_success = np.concatenate([b[2].success for b in batches])
+    np.testing.assert_array_equal(store.episodes["bindgen/object_pos"], params.object_pos)
+    np.testing.assert_array_equal(store.episodes["bindgen/cam_quat"], params.cam_quat)
+    np.testing.assert_array_equal(store.episodes["bindgen/cam_fovy"], params.cam_fovy)
+    np.testing.assert_array_equal(store.episodes["bindgen/success"], outcome_success)
+    for s in STAGES:
+        np.testing.assert_array_equal(store.episodes[f"bindgen/stage/{s}"],
+                                      np.concatenate([b[2].stages[s] for b in batches]))
+    assert store.bindgen["summary"] == {"written": 5, "rejected": {"task_failed": 3}}
+    assert store.bindgen["seed"] == 7 and store.bindgen["cameras"] == ["scene", "wrist"]
+
+
+def test_frame_access_and_chunks(tmp_path, task, batches):
+    store = load_dataset(write(tmp_path / "ds", task, batches))
+    ref = concat_rollouts(batches)
+    # Single frame, arbitrary frames, and action chunks clamped at the episode end like LeRobot.
+    np.testing.assert_array_equal(store.get(image_key("wrist"), 3, 4), ref["images"]["wrist"][3, 4])
+    np.testing.assert_array_equal(store.images("scene", 1, [5, 0, 2]), ref["images"]["scene"][1, [5, 0, 2]])
+    actions, pad = store.chunk("action", 2, 3, 5)
+    np.testing.assert_array_equal(actions, ref["action"][2, [3, 4, 5, 5, 5]].astype(np.float32))
+    np.testing.assert_array_equal(pad, [False, False, False, True, True])
+    with pytest.raises(IndexError, match="out of range"):
+        store.get("action", 5)
+    with pytest.raises(IndexError, match="out of range"):
+        store.get("action", 0, [6])
+    with pytest.raises(KeyError, match="unknown feature"):
+        store.get("observation.nope", 0)
+    eager = load_dataset(store.root, images="eager")
+    np.testing.assert_array_equal(eager.images("wrist", 4), ref["images"]["wrist"][4])
+    none = load_dataset(store.root, images="none")
+    assert image_key("scene") not in none.episode(0)
+    with pytest.raises(DatasetError, match="images='none'"):
+        none.images("scene", 0)
+
+
+def test_jpeg_round_trip_is_close(tmp_path, task):
+    # Smooth images (JPEG's domain); random noise would not survive any lossy codec.
+    rollout, params, outcome = make_batch(task, [0, 1], hw=(32, 48))
+    yy, xx = np.mgrid[0:32, 0:48]
+    for c in task.cameras.names:
+        img = np.stack([xx * 5, yy * 7, xx + yy * 2], -1).clip(0, 255).astype(np.uint8)
+        rollout.images[c][:] = img
+    store = load_dataset(write(tmp_path / "ds", task, [(rollout, params, outcome)], image_format="jpeg"))
+    got = store.images("scene", 1).astype(np.float64)
+    assert np.abs(got - rollout.images["scene"][1]).mean() < 2.0  # quality 95
+    with pytest.raises(UnknownChoiceError, match="valid choices: jpeg, png"):
+        DatasetWriter(tmp_path / "x", task, image_format="webp")
+    assert not (tmp_path / "x").exists()
+
+
+def test_without_images(tmp_path, task):
+    batch = make_batch(task, [0, 1], images=False)
+    store = load_dataset(write(tmp_path / "ds", task, [batch]))
+    assert store.image_keys == []
+    np.testing.assert_array_equal(store.get("action", 1), batch[0].action[1].astype(np.float32))
+
+
+# --------------------------------------------------------------------------------------------
+# Stats
+# --------------------------------------------------------------------------------------------
+
+
+def test_stats_match_numpy(tmp_path, task, batches):
+    store = load_dataset(write(tmp_path / "ds", task, batches))
+    ref = concat_rollouts(batches)
+    n_ep, t = 5, 6
+    for key in ("observation.state", "action", intrinsics_key("scene"), extrinsics_key("wrist"), "timestamp",
+                "frame_index", "index"):
+        allf = store.data[key].astype(np.float64)
+        s = store.stats[key]
+        assert set(s) == set(STAT_KEYS)
+        shape = store.features[key]["shape"]
+        for k in ("min", "max", "mean", "std") + QUANTILE_KEYS:
+            assert s[k].shape == tuple(shape), (key, k)
+        np.testing.assert_allclose(s["min"], allf.min(0).reshape(shape), atol=STATS_ATOL)
+        np.testing.assert_allclose(s["max"], allf.max(0).reshape(shape), atol=STATS_ATOL)
+        np.testing.assert_allclose(s["mean"], allf.mean(0).reshape(shape), rtol=1e-9, atol=STATS_ATOL)
+        np.testing.assert_allclose(s["std"], allf.std(0).reshape(shape), rtol=1e-9, atol=STATS_ATOL)
+        assert s["count"].tolist() == [n_ep * t]
+        # Episode quantiles are exact; dataset quantiles are their count-weighted mean (LeRobot's rule).
+        per_ep = allf.reshape((n_ep, t) + allf.shape[1:])
+        exact = np.quantile(per_ep, QUANTILES, axis=1)  # (5, n_ep, ...)
+        for qi, qk in enumerate(QUANTILE_KEYS):
+            np.testing.assert_allclose(store.episode_stats[key][qk], exact[qi].reshape((n_ep,) + tuple(shape)),
+                                       atol=STATS_ATOL)
+            np.testing.assert_allclose(s[qk], exact[qi].mean(0).reshape(shape), atol=STATS_ATOL)
+    state = np.concatenate([ref["tcp_pos"], mujoco_rot6d(ref["tcp_quat"]), ref["gripper"][..., None]], -1)
+    np.testing.assert_allclose(store.stats["observation.state"]["mean"], state.reshape(-1, 10).mean(0), atol=1e-6)
+    for cam in task.cameras.names:
+        px = ref["images"][cam].reshape(-1, 3).astype(np.float64) / 255.0
+        s = store.stats[image_key(cam)]
+        for k in ("min", "max", "mean", "std") + QUANTILE_KEYS:
+            assert s[k].shape == (3, 1, 1)
+        np.testing.assert_allclose(s["mean"].ravel(), px.mean(0), rtol=1e-9)
+        np.testing.assert_allclose(s["std"].ravel(), px.std(0), rtol=1e-9)
+        np.testing.assert_allclose(s["min"].ravel(), px.min(0))
+        np.testing.assert_allclose(s["max"].ravel(), px.max(0))
+        per_ep = ref["images"][cam].reshape(n_ep, -1, 3).astype(np.float64) / 255.0
+        q = np.quantile(per_ep, QUANTILES, axis=1)  # (5, n_ep, 3)
+        for qi, qk in enumerate(QUANTILE_KEYS):
+            np.testing.assert_allclose(store.episode_stats[image_key(cam)][qk].reshape(n_ep, 3), q[qi], atol=1e-12)
+        assert s["count"].tolist() == [n_ep * t]  # images counted per frame, as LeRobot counts sampled frames
+
+
+# --------------------------------------------------------------------------------------------
+# Schema as LeRobot's loader reads it
+# --------------------------------------------------------------------------------------------
+
+
+def test_lerobot_schema(tmp_path, task, batches):
+    root = write(tmp_path / "ds", task, batches, config={"scene": "synthetic", "n": 5})
+    info = json.loads((root / "meta/info.json").read_text())
+    assert set(info) == LEROBOT_INFO_KEYS
+    assert info["codebase_version"] == CODEBASE_VERSION == "v3.0"
+    assert info["fps"] == 10 and isinstance(info["fps"], int)  # 1 / (0.02 s * 5)
+    assert info["total_episodes"] == 5 and info["total_frames"] == 30 and info["total_tasks"] == 1
+    assert info["splits"] == {"train": "0:5"}
+    assert info["data_path"] == "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+    assert info["video_path"] is None
+    assert (info["chunks_size"], info["data_files_size_in_mb"], info["video_files_size_in_mb"]) == (1000, 100, 200)
+    feats = info["features"]
+    for cam in ("scene", "wrist"):
+        assert feats[image_key(cam)] == {"dtype": "image", "shape": [12, 16, 3],
+                                         "names": ["height", "width", "channels"]}
+        assert feats[intrinsics_key(cam)]["dtype"] == "float32" and feats[intrinsics_key(cam)]["shape"] == [3, 3]
+        assert feats[extrinsics_key(cam)]["shape"] == [4, 4]
+    assert feats["observation.state"]["shape"] == [10] and len(feats["observation.state"]["names"]) == 10
+    assert feats["observation.eef_quat"]["shape"] == [4]
+    assert feats["observation.joints"] == {"dtype": "float32", "shape": [6], "names": list(task.arm_joints)}
+    assert feats["observation.environment_state"]["shape"] == [7]
+    assert feats["action"]["shape"] == [10] and feats["action"]["dtype"] == "float32"
+    for k, v in DEFAULT_FEATURES.items():
+        assert feats[k] == {"dtype": v["dtype"], "shape": [1], "names": None}
+    assert all("/" not in k for k in feats)  # LeRobot's _validate_feature_names
+
+    # Data file: exactly the features' columns, with the arrow types of LeRobot's HF features.
+    data = pq.ParquetFile(root / "data/chunk-000/file-000.parquet")
+    schema = data.schema_arrow
+    assert schema.names == list(feats)
+    image_struct = pa.struct([("bytes", pa.binary()), ("path", pa.string())])  # datasets.Image()
+    for k, ft in feats.items():
+        typ = schema.field(k).type
+        if ft["dtype"] == "image":
+            assert typ == image_struct
+        elif ft["shape"] == [1]:
+            assert typ == pa.from_numpy_dtype(np.dtype(ft["dtype"]))  # datasets.Value
+        elif len(ft["shape"]) == 1:
+            assert typ == pa.list_(pa.float32(), ft["shape"][0])  # datasets.Sequence(length=n)
+        else:
+            assert typ == pa.list_(pa.list_(pa.float32()))  # datasets.Array2D storage
+    hf = json.loads(schema.metadata[b"huggingface"])["info"]["features"]
+    assert hf[image_key("scene")] == {"_type": "Image"}
+    assert hf["timestamp"] == {"dtype": "float32", "_type": "Value"}
+    assert hf["action"] == {"feature": {"dtype": "float32", "_type": "Value"}, "length": 10, "_type": "Sequence"}
+    assert hf[intrinsics_key("wrist")] == {"shape": [3, 3], "dtype": "float32", "_type": "Array2D"}
+    assert data.metadata.num_row_groups == 5  # one row group per episode
+    first = data.read_row_group(0, columns=[image_key("scene")]).column(0)[0].as_py()
+    assert first["path"] == "frame-000000.png" and first["bytes"][:8] == b"\x89PNG\r\n\x1a\n"
+
+    # Episodes metadata.
+    ep = pq.read_table(root / "meta/episodes/chunk-000/file-000.parquet")
+    required = {"episode_index": pa.int64(), "tasks": pa.list_(pa.string()), "length": pa.int64(),
+                "data/chunk_index": pa.int64(), "data/file_index": pa.int64(), "dataset_from_index": pa.int64(),
+                "dataset_to_index": pa.int64(), "meta/episodes/chunk_index": pa.int64(),
+                "meta/episodes/file_index": pa.int64()}
+    for name, typ in required.items():
+        assert ep.schema.field(name).type == typ, name
+    rows = ep.to_pylist()
+    assert [r["episode_index"] for r in rows] == list(range(5))
+    assert [r["tasks"] for r in rows] == [[task.instruction]] * 5
+    assert [(r["dataset_from_index"], r["dataset_to_index"]) for r in rows] == [(6 * i, 6 * i + 6) for i in range(5)]
+    for k in feats:
+        for s in STAT_KEYS:
+            assert f"stats/{k}/{s}" in ep.column_names
+    assert rows[0]["stats/observation.images.scene/mean"].__len__() == 3  # (3, 1, 1) nested lists
+    assert rows[0]["stats/action/count"] == [6]
+    assert rows[3]["bindgen/episode_seed_index"] == 5
+
+    # Tasks: pandas restores the task string as the index (LeRobot: tasks.iloc[i].name, tasks.loc[task]).
+    tasks = pq.read_table(root / "meta/tasks.parquet")
+    pandas_meta = json.loads(tasks.schema.metadata[b"pandas"])
+    assert pandas_meta["index_columns"] == ["__index_level_0__"]
+    assert tasks.column("__index_level_0__").to_pylist() == [task.instruction]
+    assert tasks.column("task_index").to_pylist() == [0]
+
+    stats = json.loads((root / "meta/stats.json").read_text())
+    assert set(stats) == set(feats)
+    assert all(set(v) == set(STAT_KEYS) for v in stats.values())
+    bindgen = json.loads((root / "meta/bindgen.json").read_text())
+    assert bindgen["config"] == {"scene": "synthetic", "n": 5}
+    # Nothing but the LeRobot layout and our metadata file.
+    files = sorted(str(p.relative_to(root)) for p in root.rglob("*") if p.is_file())
+    assert files == ["data/chunk-000/file-000.parquet", "meta/bindgen.json", "meta/episodes/chunk-000/file-000.parquet",
+                     "meta/info.json", "meta/stats.json", "meta/tasks.parquet"]
+
+
+def test_non_integer_fps_is_recorded_as_float(tmp_path):
+    task = make_task(control_dt=0.03, record_every=1)  # 33.33 fps
+    root = write(tmp_path / "ds", task, [make_batch(task, [0])])
+    info = json.loads((root / "meta/info.json").read_text())
+    assert info["fps"] == pytest.approx(1 / 0.03)
+    ts = load_dataset(root).get("timestamp", 0)
+    np.testing.assert_allclose(ts, np.arange(6) * 0.03, rtol=1e-6)
+
+
+def test_data_files_roll_over_by_size(tmp_path, task):
+    # 64x64 random images do not compress: ~25 KiB per frame, 20 frames per episode -> ~0.5 MiB per
+    # episode, so a 1 MiB limit gives 2 episodes per file and chunks_size=2 gives 2 files per chunk.
+    batches = [make_batch(task, np.arange(i * 4, i * 4 + 4), t=20, hw=(64, 64)) for i in range(2)]
+    root = write(tmp_path / "ds", task, batches, data_files_size_in_mb=1, chunks_size=2)
+    files = sorted(str(p.relative_to(root)) for p in (root / "data").rglob("*.parquet"))
+    assert files == ["data/chunk-000/file-000.parquet", "data/chunk-000/file-001.parquet",
+                     "data/chunk-001/file-000.parquet", "data/chunk-001/file-001.parquet"]
+    for f in files:
+        assert (root / f).stat().st_size < 1.2 * 1024**2
+    store = load_dataset(root)
+    assert list(zip(store.episodes["data/chunk_index"], store.episodes["data/file_index"], strict=True)) == [
+        (0, 0), (0, 0), (0, 1), (0, 1), (1, 0), (1, 0), (1, 1), (1, 1)]
+    ref = concat_rollouts(batches)
+    for e in (0, 3, 4, 7):
+        np.testing.assert_array_equal(store.images("wrist", e), ref["images"]["wrist"][e])
+        np.testing.assert_array_equal(store.get("action", e), ref["action"][e].astype(np.float32))
+    # Each data file's rows are the consecutive global indices of its episodes.
+    for f in files:
+        idx = pq.read_table(root / f, columns=["index"]).column(0).to_numpy()
+        np.testing.assert_array_equal(idx, np.arange(idx[0], idx[0] + len(idx)))
+
+
+# --------------------------------------------------------------------------------------------
+# Determinism and the process pool
+# --------------------------------------------------------------------------------------------
+
+
+def tree_bytes(root: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def test_output_independent_of_workers_and_batching(tmp_path, task):
+    b1 = [make_batch(task, [0, 1, 4, 6, 7])]
+    b2 = [make_batch(task, [0, 1]), make_batch(task, [4]), make_batch(task, [6, 7])]
+    a = write(tmp_path / "a", task, b1, workers=0)
+    b = write(tmp_path / "b", task, b2, workers=2, max_pending=1)
+    ta, tb = tree_bytes(a), tree_bytes(b)
+    assert ta.keys() == tb.keys()
+    for k in ta:
+        assert ta[k] == tb[k], k
+
+
+# --------------------------------------------------------------------------------------------
+# Bad input, overwrite, and nothing half-written
+# --------------------------------------------------------------------------------------------
+
+
+def leftovers(parent: Path) -> list[str]:
+    return sorted(p.name for p in parent.iterdir())
+
+
+def test_existing_output_without_overwrite(tmp_path, task, batches):
+    root = write(tmp_path / "ds", task, batches)
+    before = tree_bytes(root)
+    with pytest.raises(OutputExistsError, match=f"{root}.*overwrite=true"):
+        check_output(root, overwrite=False)
+    with pytest.raises(OutputExistsError, match="overwrite=true"):
+        DatasetWriter(root, task)
+    assert tree_bytes(root) == before and leftovers(tmp_path) == ["ds"]
+    # overwrite=true replaces it, and only once the new dataset is complete.
+    new = [make_batch(task, [0], seed=8)]
+    with DatasetWriter(root, task, overwrite=True) as w:
+        w.add(*new[0])
+        assert tree_bytes(root) == before  # still the old one while writing
+    store = load_dataset(root)
+    assert len(store) == 1 and store.episodes["bindgen/seed"].tolist() == [8]
+    assert leftovers(tmp_path) == ["ds"]
+
+
+def test_overwrite_refuses_a_directory_that_is_not_a_dataset(tmp_path, task):
+    (tmp_path / "home").mkdir()
+    (tmp_path / "home" / "notes.txt").write_text("keep me")
+    with pytest.raises(BindgenError, match="not a dataset"):
+        check_output(tmp_path / "home", overwrite=True)
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(BindgenError, match="not a directory"):
+        check_output(tmp_path / "file", overwrite=True)
+    assert (tmp_path / "home" / "notes.txt").read_text() == "keep me"
+
+
+def test_unwritable_parent(tmp_path, task):
+    (tmp_path / "afile").write_text("x")
+    with pytest.raises(BindgenError, match=f"cannot write output .*{tmp_path / 'afile'} is not a directory"):
+        check_output(tmp_path / "afile" / "ds", overwrite=False)
+    if os.geteuid() != 0:  # root can write into a read-only directory
+        ro = tmp_path / "ro"
+        ro.mkdir(mode=0o500)
+        with pytest.raises(BindgenError, match="not writable"):
+            check_output(ro / "ds", overwrite=False)
+    if os.access("/proc", os.F_OK):
+        with pytest.raises(BindgenError, match="not writable"):
+            check_output("/proc/bindgen-test/ds", overwrite=False)
+
+
+def test_missing_parents_are_created_and_removed_on_abort(tmp_path, task, batches):
+    root = tmp_path / "a" / "b" / "ds"
+    with pytest.raises(KeyboardInterrupt):
+        with DatasetWriter(root, task, workers=1) as w:
+            w.add(*batches[0])
+            assert w.temp_dir.parent == root.parent and w.temp_dir.exists()
+            raise KeyboardInterrupt
+    assert leftovers(tmp_path) == []
+    write(root, task, batches)
+    assert load_dataset(root).num_frames == 30
+
+
+def test_error_mid_write_leaves_nothing(tmp_path, task, batches):
+    bad = make_batch(task, [11])
+    bad[0].qpos = bad[0].qpos[..., :5]
+    with pytest.raises(ShapeError, match=r"rollout.qpos must have shape \(1, 6, 6\).*6 arm joints.*got \(1, 6, 5\)"):
+        with DatasetWriter(tmp_path / "ds", task) as w:
+            w.add(*batches[0])
+            w.add(*bad)
+    assert leftovers(tmp_path) == []
+
+
+@pytest.mark.parametrize("case", ["missing_camera", "unknown_camera", "image_dtype", "image_size_changes",
+                                  "index_not_increasing", "params_length", "nan_state", "seed_changes"])
+def test_bad_batches(tmp_path, task, case):
+    good = make_batch(task, [0, 1])
+    w = DatasetWriter(tmp_path / "ds", task)
+    try:
+        if case == "missing_camera":
+            r, p, o = make_batch(task, [2, 3])
+            del r.images["wrist"]
+            err, msg = ShapeError, r"every camera \['scene', 'wrist'\] or none"
+        elif case == "unknown_camera":
+            r, p, o = make_batch(task, [2, 3])
+            r.images["top"] = r.images["scene"]
+            err, msg = ShapeError, r"unknown cameras \['top'\]"
+        elif case == "image_dtype":
+            r, p, o = make_batch(task, [2, 3])
+            r.images["scene"] = r.images["scene"].astype(np.float32)
+            err, msg = ShapeError, r"images\['scene'\] must be uint8"
+        elif case == "image_size_changes":
+            w.add(*good)
+            r, p, o = make_batch(task, [2, 3], hw=(8, 8))
+            err, msg = ShapeError, r"must be \(12, 16\) \(H, W\) as in the first batch, got \(8, 8\)"
+        elif case == "index_not_increasing":
+            w.add(*good)
+            r, p, o = make_batch(task, [1, 2])
+            err, msg = BindgenError, r"episode indices must increase .* got \[1, 2\] after 1"
+        elif case == "params_length":
+            r, _, o = make_batch(task, [2, 3])
+            p = make_batch(task, [2])[1]
+            err, msg = ShapeError, "params has 1 episodes, rollout has 2"
+        elif case == "nan_state":
+            r, p, o = make_batch(task, [2, 3])
+            r.tcp_pos[1, 2, 0] = np.nan
+            err, msg = ShapeError, "rollout.tcp_pos has NaN"
+        else:
+            w.add(*good)
+            r, p, o = make_batch(task, [2, 3], seed=9)
+            err, msg = BindgenError, "one seed; got seed 9 after 7"
+        with pytest.raises(err, match=msg):
+            w.add(r, p, o)
+    finally:
+        w.abort()
+    assert leftovers(tmp_path) == []
+
+
+def test_closing_without_episodes_is_an_error(tmp_path, task):
+    with pytest.raises(BindgenError, match="no episodes were added"):
+        with DatasetWriter(tmp_path / "ds", task):
+            pass
+    assert leftovers(tmp_path) == []
+
+
+# --------------------------------------------------------------------------------------------
+# Validation on load
+# --------------------------------------------------------------------------------------------
+
+
+def test_load_validation(tmp_path, task, batches):
+    with pytest.raises(DatasetError, match="does not exist"):
+        load_dataset(tmp_path / "nope")
+    root = write(tmp_path / "ds", task, batches)
+    info_path = root / "meta/info.json"
+    info = json.loads(info_path.read_text())
+    info_path.write_text(json.dumps({**info, "codebase_version": "v2.1"}))
+    with pytest.raises(DatasetError, match="codebase_version 'v2.1'.*'v3.0'"):
+        load_dataset(root)
+    info_path.write_text(json.dumps({**info, "total_frames": 31}))
+    with pytest.raises(DatasetError, match="total_frames=31"):
+        load_dataset(root)
+    info_path.write_text(json.dumps(info))
+    (root / "data/chunk-000/file-000.parquet").rename(root / "moved.parquet")
+    with pytest.raises(DatasetError, match="file-000.parquet is missing"):
+        load_dataset(root)
+    (root / "moved.parquet").rename(root / "data/chunk-000/file-000.parquet")
+    assert len(load_dataset(root)) == 5
+    info_path.unlink()
+    with pytest.raises(DatasetError, match="info.json is missing"):
+        load_dataset(root)
+    with pytest.raises(UnknownChoiceError, match="valid choices: eager, lazy, none"):
+        load_dataset(root, images="some")
+
+
+# --------------------------------------------------------------------------------------------
+# The real LeRobot loader (where it can be installed; not in our env)
+# --------------------------------------------------------------------------------------------
+
+
+def test_lerobot_loader(tmp_path, task, batches):
+    pytest.importorskip("lerobot")
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    root = write(tmp_path / "ds", task, batches)
+    ref = concat_rollouts(batches)
+    fps = json.loads((root / "meta/info.json").read_text())["fps"]
+    ds = LeRobotDataset("bindgen/synthetic", root=root, delta_timestamps={"action": [i / fps for i in range(4)]})
+    assert ds.num_episodes == 5 and ds.num_frames == 30 and ds.fps == fps
+    item = ds[6 * 2 + 4]  # episode 2, frame 4
+    assert item["task"] == task.instruction
+    assert int(item["episode_index"]) == 2 and int(item["frame_index"]) == 4
+    img = item[image_key("wrist")].numpy()  # (3, H, W) float in [0, 1]
+    np.testing.assert_allclose(img, ref["images"]["wrist"][2, 4].transpose(2, 0, 1) / 255.0, atol=1e-6)
+    np.testing.assert_array_equal(item[extrinsics_key("wrist")].numpy(),
+                                  ref["extrinsics"][2, 4, 1].astype(np.float32))
+    np.testing.assert_array_equal(item["action"].numpy(), ref["action"][2, [4, 5, 5, 5]].astype(np.float32))
+    np.testing.assert_array_equal(item["action_is_pad"].numpy(), [False, False, True, True])
+    assert ds.meta.stats["observation.state"]["mean"].shape == (10,)
