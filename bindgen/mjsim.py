@@ -206,9 +206,9 @@ def rollout_mujoco(task: SceneTask, params: EpisodeParams, ctrl: np.ndarray, pla
                target_pos=nan(B, 3), extrinsics=nan(B, T, ncam, 4, 4), intrinsics=nan(B, T, ncam, 3, 3))
     contacts = np.zeros((B, T, idx.n_pairs), dtype=bool)
     diverged = np.zeros(B, dtype=bool)
+    overflow = np.zeros(B, dtype=bool)
     bits = 1 << np.arange(idx.n_pairs)
-    warn_ids = [mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_CONTACTFULL,
-                mujoco.mjtWarning.mjWARN_CNSTRFULL]
+    full_warnings = [mujoco.mjtWarning.mjWARN_CONTACTFULL, mujoco.mjtWarning.mjWARN_CNSTRFULL]
 
     def record(b, f, mask):
         site_mat = data.site_xmat[idx.tcp_site].reshape(3, 3)
@@ -243,8 +243,10 @@ def rollout_mujoco(task: SceneTask, params: EpisodeParams, ctrl: np.ndarray, pla
             if (i + 1) % R == 0:
                 record(b, (i + 1) // R, mask)
                 mask = 0
-        bad = any(data.warning[w].number > 0 for w in warn_ids)
-        diverged[b] = bad or not (np.isfinite(data.qpos).all() and np.isfinite(data.qvel).all())
+        # MuJoCo resets the state on a bad acceleration (mjWARN_BADQACC): count it as divergence.
+        unstable = data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number > 0
+        diverged[b] = unstable or not np.isfinite(out["object_pos"][b]).all() or not np.isfinite(data.qvel).all()
+        overflow[b] = any(data.warning[w].number > 0 for w in full_warnings)
 
     frames = np.arange(T) * R
     if plan is not None:
@@ -252,4 +254,4 @@ def rollout_mujoco(task: SceneTask, params: EpisodeParams, ctrl: np.ndarray, pla
                                  plan.gripper[:, frames, None]], axis=-1)
     else:
         action = np.stack([_action_from_ctrl(task, model, idx, ctrl[b, frames]) for b in range(B)])
-    return Rollout(contacts=contacts, action=action, diverged=diverged, **out)
+    return Rollout(contacts=contacts, action=action, diverged=diverged, overflow=overflow, **out)

@@ -79,8 +79,8 @@ def pick_place_outcome(task: SceneTask, rollout: Rollout,
         tolerances: Predicate thresholds.
 
     Returns:
-        Outcome with every stage of `STAGES`, progress in [0, 100] and success. Diverged
-        episodes (rollout.diverged) score 0 and fail.
+        Outcome with every stage of `STAGES`, progress in [0, 100] and success. Diverged or
+        overflowed episodes (rollout.diverged, rollout.overflow) score 0 and fail.
     """
     obj = np.asarray(rollout.object_pos, dtype=np.float64)
     if obj.ndim != 3 or obj.shape[-1] != 3:
@@ -109,8 +109,9 @@ def pick_place_outcome(task: SceneTask, rollout: Rollout,
     conds = {"touched": touch, "grasped": grasp, "lifted": lifted, "over_target": over, "placed": on_target,
              "centered": centered}
     ok = np.ones((B,), dtype=bool)
-    if rollout.diverged is not None:
-        ok = ~np.asarray(rollout.diverged, dtype=bool)
+    for flag in (rollout.diverged, rollout.overflow):
+        if flag is not None:
+            ok &= ~np.asarray(flag, dtype=bool)
     stages: dict[str, np.ndarray] = {}
     progress = np.zeros(B)
     prev = np.ones((B, T), dtype=bool)

@@ -32,7 +32,7 @@ TASK = SceneTask(
     gripper_open=0.08,
     gripper_closed=0.0,
     # TCP at (0.45, 0, 0.25) m pointing down, fingers closing along world y.
-    home_qpos=(0.0, 0.4196, 1.7604, 0.0, 0.9615, 0.0),
+    home_qpos=(0.0, 0.419649, 1.7604127, 0.0, 0.961531, 0.0),
     object_region=Region(x=(0.40, 0.60), y=(-0.20, 0.20)),
     target_region=Region(x=(0.28, 0.28), y=(0.0, 0.0)),
     mirror_y=0.0,
