@@ -46,6 +46,7 @@ import multiprocessing
 import os
 import shutil
 import tempfile
+import weakref
 from collections.abc import Mapping, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor
 from dataclasses import dataclass, field
@@ -517,6 +518,8 @@ class DatasetWriter:
         umask = os.umask(0)
         os.umask(umask)
         os.chmod(self._tmp, 0o777 & ~umask)  # mkdtemp makes it 0700; the dataset gets the usual mode
+        # A writer dropped without close()/abort() (or at interpreter exit) still removes its temp dir.
+        self._cleanup = weakref.finalize(self, shutil.rmtree, str(self._tmp), True)
         self._pool: ProcessPoolExecutor | None = None
         if workers > 0:
             self._pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"))
@@ -606,7 +609,7 @@ class DatasetWriter:
         except Exception:  # noqa: BLE001 - best effort: the file is deleted next
             pass
         self._cursor.writer = None
-        shutil.rmtree(self._tmp, ignore_errors=True)
+        self._cleanup()
         for d in reversed(self._created):
             try:
                 d.rmdir()
@@ -882,6 +885,7 @@ class DatasetWriter:
             shutil.rmtree(trash, ignore_errors=True)
         else:
             os.rename(self._tmp, root)
+        self._cleanup.detach()
         self._created = []
 
 

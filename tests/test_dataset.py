@@ -559,6 +559,18 @@ def test_bad_batches(tmp_path, task, case):
     assert leftovers(tmp_path) == []
 
 
+def test_dropped_writer_removes_its_temp_dir(tmp_path, task, batches):
+    import gc
+
+    w = DatasetWriter(tmp_path / "ds", task)
+    w.add(*batches[0])
+    tmp = w.temp_dir
+    assert tmp.is_dir()
+    del w
+    gc.collect()
+    assert not tmp.exists() and leftovers(tmp_path) == []
+
+
 def test_closing_without_episodes_is_an_error(tmp_path, task):
     with pytest.raises(BindgenError, match="no episodes were added"):
         with DatasetWriter(tmp_path / "ds", task):
