@@ -27,6 +27,7 @@ from __future__ import annotations
 import os
 import tempfile
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -43,11 +44,6 @@ POLICY = "world/policy"
 
 # Viridis anchors (matplotlib's colormap at 0, 0.25, 0.5, 0.75, 1), RGB.
 _VIRIDIS = np.array([[68, 1, 84], [59, 82, 139], [33, 145, 140], [94, 201, 98], [253, 231, 37]], dtype=np.float64)
-
-
-def episode_entity(seed_index: int) -> str:
-    """Entity path of an episode's subtree."""
-    return f"{WORLD}/episode_{int(seed_index):06d}"
 
 
 def _rerun():
@@ -107,57 +103,132 @@ def probability_colors(probs: np.ndarray) -> np.ndarray:
     return np.concatenate([rgb, alpha[:, None]], -1).round().astype(np.uint8)
 
 
-def log_episode(rec: rr.RecordingStream, task: SceneTask, rollout: Rollout, row: int, *,
-                seed_index: int | None = None, outcome: Outcome | None = None, jpeg_quality: int | None = None) -> str:
-    """Logs one episode (row `row` of a batch) into `rec`; returns its entity path.
+@dataclass(frozen=True)
+class EpisodeArrays:
+    """One episode in the form the logger needs (from a Rollout row or a saved dataset).
+
+    Attributes:
+        tcp_pos: (T, 3) [m].
+        gripper: (T,) [m] opening.
+        object_pos: (T, 3) [m].
+        object_quat: (T, 4) wxyz.
+        target_pos: (3,) [m].
+        intrinsics: (T, ncam, 3, 3) [px].
+        extrinsics: (T, ncam, 4, 4) world-to-camera (OpenCV).
+        cameras: ncam camera names.
+        images: camera name -> (T, H, W, 3) uint8 (cameras without images are logged as poses only).
+        fps: Frames per second.
+        object_half_size: [m].
+        target_radius: [m].
+        target_top_z: [m].
+        text: Optional text logged with the episode (e.g. its outcome).
+    """
+
+    tcp_pos: np.ndarray
+    gripper: np.ndarray
+    object_pos: np.ndarray
+    object_quat: np.ndarray
+    target_pos: np.ndarray
+    intrinsics: np.ndarray
+    extrinsics: np.ndarray
+    cameras: tuple[str, ...]
+    images: dict[str, np.ndarray]
+    fps: float
+    object_half_size: float
+    target_radius: float
+    target_top_z: float
+    text: str | None = None
+
+
+def episode_from_rollout(task: SceneTask, rollout: Rollout, row: int, outcome: Outcome | None = None) -> EpisodeArrays:
+    """The `EpisodeArrays` of row `row` of a batch."""
+    text = None
+    if outcome is not None:
+        text = f"progress {float(outcome.progress[row]):.0f}, success {bool(outcome.success[row])}"
+    return EpisodeArrays(
+        tcp_pos=rollout.tcp_pos[row], gripper=rollout.gripper[row], object_pos=rollout.object_pos[row],
+        object_quat=rollout.object_quat[row], target_pos=rollout.target_pos[row],
+        intrinsics=rollout.intrinsics[row], extrinsics=rollout.extrinsics[row], cameras=tuple(task.cameras.names),
+        images={c: rollout.images[c][row] for c in task.cameras.names if c in rollout.images}, fps=float(task.fps),
+        object_half_size=float(task.object_half_size), target_radius=float(task.target_radius),
+        target_top_z=float(task.target_top_z), text=text)
+
+
+def log_episode(rec: rr.RecordingStream, ep: EpisodeArrays, name: int | str, *,
+                jpeg_quality: int | None = None) -> str:
+    """Logs one episode into `rec` under `world/episode_<name>`; returns that entity path.
 
     Args:
         rec: Recording stream (see `open_recording`).
-        task: The scene task (cameras, fps, object and target sizes).
-        rollout: The batch.
-        row: Episode row in the batch.
-        seed_index: Episode index used in the entity path (default: `row`).
-        outcome: If given, the episode's progress and success are logged as text.
+        ep: The episode.
+        name: Episode index (formatted %06d) or name used in the entity paths.
         jpeg_quality: Log images JPEG-compressed at this quality (None: raw, lossless).
     """
     rr = _rerun()
-    ent = episode_entity(row if seed_index is None else seed_index)
-    cams = task.cameras.names
-    t = rollout.tcp_pos.shape[1]
-    tcp = np.asarray(rollout.tcp_pos[row], dtype=np.float64)
-    h = float(task.object_half_size)
+    label = f"{int(name):06d}" if isinstance(name, (int, np.integer)) else str(name)
+    ent = f"{WORLD}/episode_{label}"
+    tcp = np.asarray(ep.tcp_pos, dtype=np.float64)
+    t = tcp.shape[0]
+    h = float(ep.object_half_size)
     rec.log(f"{ent}/tcp/trajectory", rr.LineStrips3D([tcp], colors=[[255, 140, 0]], radii=0.002), static=True)
     rec.log(f"{ent}/object/box", rr.Boxes3D(half_sizes=[[h, h, h]], colors=[[200, 40, 40]],
                                             fill_mode="solid"), static=True)
-    target = np.asarray(rollout.target_pos[row], dtype=np.float64)
-    rec.log(f"{ent}/target", rr.Cylinders3D(lengths=[0.004], radii=[task.target_radius],
-                                            centers=[[target[0], target[1], task.target_top_z - 0.002]],
+    target = np.asarray(ep.target_pos, dtype=np.float64)
+    rec.log(f"{ent}/target", rr.Cylinders3D(lengths=[0.004], radii=[ep.target_radius],
+                                            centers=[[target[0], target[1], ep.target_top_z - 0.002]],
                                             colors=[[60, 120, 220]]), static=True)
-    if outcome is not None:
-        text = f"progress {float(outcome.progress[row]):.0f}, success {bool(outcome.success[row])}"
-        rec.log(f"{ent}/outcome", rr.TextDocument(text), static=True)
-    c2w = camera_to_world(rollout.extrinsics[row])  # (T, ncam, 4, 4)
-    images = {c: rollout.images[c][row] for c in cams if c in rollout.images}
+    if ep.text:
+        rec.log(f"{ent}/outcome", rr.TextDocument(ep.text), static=True)
+    c2w = camera_to_world(ep.extrinsics)  # (T, ncam, 4, 4)
     for f in range(t):
         rec.set_time("step", sequence=f)
-        rec.set_time("time", duration=f / task.fps)
+        rec.set_time("time", duration=f / ep.fps)
         rec.log(f"{ent}/tcp", rr.Points3D([tcp[f]], radii=0.008, colors=[[255, 140, 0]]))
-        rec.log(f"{ent}/object", rr.Transform3D(translation=rollout.object_pos[row, f],
-                                                quaternion=rr.Quaternion(xyzw=_xyzw(rollout.object_quat[row, f]))))
-        rec.log(f"plots/episode_{int(row if seed_index is None else seed_index):06d}/gripper",
-                rr.Scalars(float(rollout.gripper[row, f])))
-        for c, cam in enumerate(cams):
+        rec.log(f"{ent}/object", rr.Transform3D(translation=ep.object_pos[f],
+                                                quaternion=rr.Quaternion(xyzw=_xyzw(ep.object_quat[f]))))
+        rec.log(f"plots/episode_{label}/gripper", rr.Scalars(float(ep.gripper[f])))
+        for c, cam in enumerate(ep.cameras):
             cam_ent = f"{ent}/cameras/{cam}"
             rec.log(cam_ent, rr.Transform3D(translation=c2w[f, c, :3, 3], mat3x3=c2w[f, c, :3, :3]))
-            if cam in images:
-                img = images[cam][f]
+            if cam in ep.images:
+                img = np.asarray(ep.images[cam][f], dtype=np.uint8)
                 hh, ww = img.shape[:2]
-                rec.log(f"{cam_ent}/image", rr.Pinhole(image_from_camera=rollout.intrinsics[row, f, c],
-                                                       resolution=[ww, hh], camera_xyz=rr.ViewCoordinates.RDF,
-                                                       image_plane_distance=0.1))
+                rec.log(f"{cam_ent}/image", rr.Pinhole(image_from_camera=ep.intrinsics[f, c], resolution=[ww, hh],
+                                                       camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=0.1))
                 im = rr.Image(img)
                 rec.log(f"{cam_ent}/image", im.compress(jpeg_quality) if jpeg_quality else im)
     return ent
+
+
+def _write_rrd(path: str | Path, application_id: str, fill) -> Path:
+    """Runs `fill(rec)` on a recording saved to a temp file next to `path`, renamed when complete."""
+    path = as_path(path).absolute()
+    if path.suffix != ".rrd":
+        raise BindgenError(f"rerun output must be a .rrd file, got {str(path)!r}")
+    if not path.parent.is_dir():
+        raise BindgenError(f"cannot write {path}: {path.parent} is not a directory")
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".rrd", dir=path.parent)
+    os.close(fd)
+    try:
+        rec = open_recording(tmp, application_id=application_id)
+        try:
+            fill(rec)
+        finally:
+            rec.flush()
+            rec.disconnect()
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes it 0600
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def _check_max_episodes(max_episodes: int) -> None:
+    if isinstance(max_episodes, bool) or not isinstance(max_episodes, int) or max_episodes < 1:
+        raise BindgenError(f"max_episodes must be a positive integer, got {max_episodes!r}")
 
 
 def log_episodes(path: str | Path, task: SceneTask, rollout: Rollout, params: EpisodeParams | None = None,
@@ -178,34 +249,66 @@ def log_episodes(path: str | Path, task: SceneTask, rollout: Rollout, params: Ep
     Returns:
         The .rrd path.
     """
-    path = as_path(path).absolute()
-    if path.suffix != ".rrd":
-        raise BindgenError(f"rerun output must be a .rrd file, got {str(path)!r}")
-    if not isinstance(max_episodes, int) or max_episodes < 1:
-        raise BindgenError(f"max_episodes must be a positive integer, got {max_episodes!r}")
+    _check_max_episodes(max_episodes)
     if params is not None and len(params) != len(rollout):
         raise ShapeError(f"params has {len(params)} episodes, rollout has {len(rollout)}")
-    if not path.parent.is_dir():
-        raise BindgenError(f"cannot write {path}: {path.parent} is not a directory")
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".rrd", dir=path.parent)
-    os.close(fd)
-    try:
-        rec = open_recording(tmp, application_id=f"bindgen_{task.name}")
-        try:
-            for b in range(min(len(rollout), max_episodes)):
-                idx = int(params.index[b]) if params is not None else b
-                log_episode(rec, task, rollout, b, seed_index=idx, outcome=outcome, jpeg_quality=jpeg_quality)
-        finally:
-            rec.flush()
-            rec.disconnect()
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes it 0600
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+
+    def fill(rec):
+        for b in range(min(len(rollout), max_episodes)):
+            name = int(params.index[b]) if params is not None else b
+            log_episode(rec, episode_from_rollout(task, rollout, b, outcome), name, jpeg_quality=jpeg_quality)
+
+    return _write_rrd(path, f"bindgen_{task.name}", fill)
+
+
+def log_dataset(root: str | Path, path: str | Path, max_episodes: int = 4, *, episodes: Sequence[int] | None = None,
+                jpeg_quality: int | None = None) -> Path:
+    """Writes episodes of a saved dataset (see `bindgen.dataset`) to a .rrd file.
+
+    Args:
+        root: Dataset directory.
+        path: Output .rrd file.
+        max_episodes: Most episodes to log (the first ones, unless `episodes` is given).
+        episodes: Dataset episode indices to log.
+        jpeg_quality: JPEG-compress images (None: raw).
+    """
+    from bindgen.dataset import extrinsics_key, image_key, intrinsics_key, load_dataset
+
+    _check_max_episodes(max_episodes)
+    store = load_dataset(root)
+    sel = list(range(len(store))) if episodes is None else [int(e) for e in episodes]
+    for e in sel:
+        if not 0 <= e < len(store):
+            raise BindgenError(f"episode {e} out of range [0, {len(store)}) of {store.root}")
+    sel = sel[:max_episodes]
+    geo = store.bindgen.get("geometry", {})
+    cams = tuple(store.camera_names)
+    seed_index = store.episodes.get("bindgen/episode_seed_index")
+    target = store.episodes.get("bindgen/target_pos")
+
+    def fill(rec):
+        for e in sel:
+            d = store.episode(e, images=False)
+            state, env = d["observation.state"], d["observation.environment_state"]
+            ep = EpisodeArrays(
+                tcp_pos=state[:, :3], gripper=state[:, 9], object_pos=env[:, :3], object_quat=env[:, 3:],
+                target_pos=target[e] if target is not None else np.zeros(3),
+                intrinsics=np.stack([d[intrinsics_key(c)] for c in cams], 1),
+                extrinsics=np.stack([d[extrinsics_key(c)] for c in cams], 1), cameras=cams,
+                images={c: store.images(c, e) for c in cams if image_key(c) in store.features},
+                fps=float(store.fps), object_half_size=float(geo.get("object_half_size", 0.02)),
+                target_radius=float(geo.get("target_radius", 0.05)), target_top_z=float(geo.get("target_top_z", 0.0)),
+                text=_dataset_text(store, e))
+            log_episode(rec, ep, int(seed_index[e]) if seed_index is not None else e, jpeg_quality=jpeg_quality)
+
+    return _write_rrd(path, f"bindgen_{store.bindgen.get('scene', 'dataset')}", fill)
+
+
+def _dataset_text(store, e: int) -> str | None:
+    meta = store.episodes
+    if "bindgen/progress" not in meta:
+        return None
+    return f"progress {float(meta['bindgen/progress'][e]):.0f}, success {bool(meta['bindgen/success'][e])}"
 
 
 def log_candidates(points: np.ndarray, probs: np.ndarray, step: int, *, entity: str = f"{POLICY}/candidates",

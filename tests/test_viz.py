@@ -11,12 +11,13 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
-from test_dataset import make_batch, make_task  # noqa: E402
+from test_dataset import make_batch, make_task, write  # noqa: E402
 
 from bindgen.errors import BindgenError, ShapeError  # noqa: E402
 from bindgen.viz import (  # noqa: E402
     camera_to_world,
     log_candidates,
+    log_dataset,
     log_episodes,
     log_trajectory,
     open_recording,
@@ -112,6 +113,32 @@ def test_log_episodes_verifies_and_holds_the_episode(tmp_path):
     q = rollout.object_quat[b]
     np.testing.assert_allclose(np.array([x[0] for x in quats]), np.concatenate([q[:, 1:], q[:, :1]], -1),
                                atol=F32_ATOL)  # rerun quaternions are xyzw
+
+
+def test_log_dataset_from_disk(tmp_path):
+    task = make_task()
+    batches = [make_batch(task, [2, 5], t=4), make_batch(task, [6], t=4)]
+    root = write(tmp_path / "ds", task, batches)
+    path = log_dataset(root, tmp_path / "view.rrd", max_episodes=2)
+    verify(path)
+    ents = set(rrd_entity_paths(path))
+    assert {"world/episode_000002/cameras/wrist/image", "world/episode_000005/object/box"} <= ents
+    assert not any("episode_000006" in e for e in ents)
+    chunks = read_chunks(path)
+    rollout = batches[0][0]
+    _, trans = column(chunks["world/episode_000005/cameras/wrist"], "Transform3D:translation")
+    ref = np.linalg.inv(rollout.extrinsics[1, :, 1].astype(np.float32).astype(np.float64))
+    np.testing.assert_allclose(np.array([t[0] for t in trans]), ref[:, :3, 3], atol=F32_ATOL)
+    _, buffers = column(chunks["world/episode_000005/cameras/scene/image"], "Image:buffer")
+    np.testing.assert_array_equal(np.asarray(buffers[3][0], dtype=np.uint8).reshape(12, 16, 3),
+                                  rollout.images["scene"][1, 3])
+    _, strips = column(chunks["world/episode_000002/tcp/trajectory"], "LineStrips3D:strips")
+    np.testing.assert_allclose(np.asarray(strips[0][0]), rollout.tcp_pos[0], atol=F32_ATOL)
+    _, half = column(chunks["world/episode_000002/object/box"], "Boxes3D:half_sizes")
+    np.testing.assert_allclose(half[0][0], [task.object_half_size] * 3, atol=F32_ATOL)
+    with pytest.raises(BindgenError, match=r"episode 3 out of range \[0, 3\)"):
+        log_dataset(root, tmp_path / "bad.rrd", episodes=[3])
+    assert not (tmp_path / "bad.rrd").exists()
 
 
 def test_camera_to_world_matches_matrix_inverse():
