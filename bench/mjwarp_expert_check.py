@@ -28,6 +28,7 @@ def rollout_mjwarp(task, params, ctrl, device: str, nconmax: int, njmax: int):
     import mujoco_warp as mjw
     import warp as wp
 
+    wp.config.quiet = True
     from bindgen.camera import extrinsics_from_mujoco, intrinsics_from_fovy
     from bindgen.mjsim import SceneIndex, initial_qpos, load_model, set_episode
     from bindgen.rotation import mat_to_quat

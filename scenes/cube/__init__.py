@@ -5,7 +5,7 @@ Layout (world = robot base frame, table top at z = 0): the cube starts anywhere 
 mirror line y = 0, 12 cm from the nearest cube position, so cube and plate never overlap (the
 sampler's minimum xy distance, target_radius + sqrt(2) * half size + 0.02 = 0.108 m, always
 holds). The nominal scene camera faces the robot from the front (azimuth 0 = camera on +x),
-45 degrees up, 1 m from the workspace center.
+45 degrees up, 0.9 m from the workspace center.
 """
 
 from pathlib import Path
@@ -45,10 +45,10 @@ TASK = SceneTask(
     cameras=CameraRig(
         scene_camera="scene",
         wrist_camera="wrist",
-        look_at=(0.42, 0.0, 0.05),
+        look_at=(0.40, 0.0, 0.10),
         azimuth_deg=0.0,
         elevation_deg=45.0,
-        distance=1.0,
+        distance=0.9,
         fovy_deg=45.0,
     ),
     control_dt=0.02,

@@ -58,7 +58,7 @@
            specular="0 0 0" castshadow="false"/>
 
     <geom name="floor" class="env" type="plane" pos="0 0 -0.75" size="0 0 0.05" material="floor_mat"/>
-    <geom name="table" class="env" type="box" pos="0.30 0 -0.025" size="0.55 0.55 0.025" rgba="0.72 0.68 0.6 1"/>
+    <geom name="table" class="env" type="box" pos="0.30 0 -0.025" size="0.55 0.55 0.025" rgba="0.5 0.47 0.43 1"/>
 
     <!-- Target: its body position is set per episode (model.body_pos). -->
     <body name="plate" pos="0.28 0 0">
@@ -72,7 +72,7 @@
     </body>
 
     <!-- Scene camera: its pose and fovy are set per episode (cam_pos, cam_quat, cam_fovy). -->
-    <camera name="scene" mode="fixed" pos="1.127 0 0.757" xyaxes="0 1 0 -0.707 0 0.707" fovy="45"/>
+    <camera name="scene" mode="fixed" pos="1.0364 0 0.7364" xyaxes="0 1 0 -0.707 0 0.707" fovy="45"/>
 
     <body name="base" childclass="arm">
       <geom name="base_geom" class="dark" type="cylinder" pos="0 0 0.03" size="0.075 0.03"/>
@@ -99,7 +99,7 @@
                   <geom name="palm" class="gripper" type="box" pos="0 0 0.07" size="0.025 0.056 0.01" mass="0.2"/>
                   <site name="tcp" pos="0 0 0.115" size="0.005" rgba="1 1 0 0"/>
                   <!-- Looks from the palm's side (hand -x) past the fingertips (hand +z). -->
-                  <camera name="wrist" mode="fixed" pos="-0.05 0 0.055" xyaxes="0 1 0 0.894 0 -0.447" fovy="75"/>
+                  <camera name="wrist" mode="fixed" pos="-0.06 0 0.085" xyaxes="0 1 0 0.886 0 -0.463" fovy="75"/>
                   <body name="finger_left" pos="0 0 0.08" gravcomp="1">
                     <joint name="finger_left" class="gripper" axis="0 1 0"/>
                     <geom name="finger_left_geom" class="gripper" type="box" pos="0 0.005 0.025" size="0.01 0.005 0.025"
