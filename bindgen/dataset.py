@@ -95,6 +95,7 @@ STAT_KEYS = ("min", "max", "mean", "std", "count") + QUANTILE_KEYS
 
 IMAGE_FORMATS = ("png", "jpeg")
 IMAGE_LOADING = ("lazy", "eager", "none")
+START_METHODS = ("spawn", "forkserver", "fork")
 
 STATE_NAMES = ["x", "y", "z", "r00", "r10", "r20", "r01", "r11", "r21", "gripper"]
 ACTION_NAMES = STATE_NAMES[:9] + ["gripper_cmd"]
@@ -462,7 +463,8 @@ class DatasetWriter:
     def __init__(self, root: str | Path, task: SceneTask, *, image_format: str = "png", overwrite: bool = False,
                  workers: int = 0, config: Mapping[str, Any] | None = None, png_compress_level: int = 1,
                  jpeg_quality: int = 95, chunks_size: int = DEFAULT_CHUNK_SIZE,
-                 data_files_size_in_mb: float = DEFAULT_DATA_FILE_SIZE_IN_MB, max_pending: int | None = None):
+                 data_files_size_in_mb: float = DEFAULT_DATA_FILE_SIZE_IN_MB, max_pending: int | None = None,
+                 start_method: str = "spawn"):
         """Creates the writer and its temporary directory.
 
         Args:
@@ -477,12 +479,17 @@ class DatasetWriter:
             chunks_size: Max files per chunk directory (LeRobot default 1000).
             data_files_size_in_mb: A data file rolls over to the next one past this size [MiB].
             max_pending: Max episodes waiting for encoding before `add` blocks (default 4 x workers
-                + 2), bounding memory.
+                + 2), bounding memory (each holds its images). To keep simulating while a large
+                batch encodes, call `add` from one writer thread (the writer is not thread-safe).
+            start_method: multiprocessing start method of the pool. "spawn" (default) is safe with
+                CUDA and threads in the parent but, like "forkserver", re-imports the `__main__`
+                module in the workers: scripts need the `if __name__ == "__main__":` guard.
         """
         self.task = task
         self.root = check_output(root, overwrite)
         self.overwrite = bool(overwrite)
         self.image_format = choice("image_format", image_format, IMAGE_FORMATS)
+        choice("start_method", start_method, START_METHODS)
         for name, val, lo, hi in (("workers", workers, 0, 1024), ("png_compress_level", png_compress_level, 0, 9),
                                   ("jpeg_quality", jpeg_quality, 1, 95), ("chunks_size", chunks_size, 1, 10**9)):
             if isinstance(val, bool) or not isinstance(val, int) or not lo <= val <= hi:
@@ -522,7 +529,7 @@ class DatasetWriter:
         self._cleanup = weakref.finalize(self, shutil.rmtree, str(self._tmp), True)
         self._pool: ProcessPoolExecutor | None = None
         if workers > 0:
-            self._pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"))
+            self._pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context(start_method))
 
     # -- context manager ------------------------------------------------------------------
 

@@ -434,10 +434,12 @@ def test_output_independent_of_workers_and_batching(tmp_path, task):
     b2 = [make_batch(task, [0, 1]), make_batch(task, [4]), make_batch(task, [6, 7])]
     a = write(tmp_path / "a", task, b1, workers=0)
     b = write(tmp_path / "b", task, b2, workers=2, max_pending=1)
-    ta, tb = tree_bytes(a), tree_bytes(b)
-    assert ta.keys() == tb.keys()
-    for k in ta:
-        assert ta[k] == tb[k], k
+    c = write(tmp_path / "c", task, b2, workers=1, start_method="fork")
+    ta = tree_bytes(a)
+    for other in (tree_bytes(b), tree_bytes(c)):
+        assert ta.keys() == other.keys()
+        for k in ta:
+            assert ta[k] == other[k], k
 
 
 # --------------------------------------------------------------------------------------------
