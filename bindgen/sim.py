@@ -34,6 +34,7 @@ from bindgen.rotation import mat_to_quat, mat_to_rot6d
 from bindgen.types import EEFPlan, EpisodeParams, Rollout, SceneTask
 
 log = logging.getLogger(__name__)
+wp.config.quiet = True  # no per-module load lines; errors still raise
 
 # Overflow bits that invalidate physics (mujoco_warp OverflowType): nefc, njmax_nnz, broadphase,
 # narrowphase, ccd. Solver iteration limits are not errors.
@@ -73,8 +74,8 @@ class SimConfig:
     render: bool = True
     depth: bool = False
     store_images: bool = True
-    nconmax: int = 48
-    njmax: int = 192
+    nconmax: int = 32
+    njmax: int = 128
     deterministic: bool = False
 
     def __post_init__(self):
@@ -199,7 +200,7 @@ def _record_frame(
 
     tcp_pos_out[worldid, frame] = site_xpos_in[worldid, tcp_site]
     tcp_mat_out[worldid, frame] = site_xmat_in[worldid, tcp_site]
-    opening = 0.0
+    opening = wp.float32(0.0)
     for i in range(finger_qposadr_in.shape[0]):
         opening += qpos_in[worldid, finger_qposadr_in[i]]
     gripper_out[worldid, frame] = opening
@@ -227,7 +228,7 @@ def _record_frame(
             0.0, 0.0, 0.0, 1.0,
         )  # fmt: skip
 
-    bad = 0
+    bad = wp.int32(0)
     for i in range(qpos_in.shape[1]):
         if not wp.isfinite(qpos_in[worldid, i]):
             bad = 1
@@ -253,7 +254,7 @@ def _pack_images(
     images_out: wp.array4d[wp.uint8],
 ):
     cam, worldid, pix = wp.tid()
-    slot = 0
+    slot = wp.int32(0)
     if store_all:
         slot = tick_in[0] / record_every
         if slot >= images_out.shape[1]:

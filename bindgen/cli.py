@@ -1,0 +1,239 @@
+"""Command line: `bindgen COMMAND key=value ...` (what the justfile recipes call).
+
+Every command takes `key=value` words only. Unknown keys, malformed words and bad values end with
+one line on stderr naming the value and the valid choices, and exit status 2; nothing is written.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import sys
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+from bindgen.errors import BindgenError, ConfigError
+
+
+@dataclass(frozen=True)
+class Option:
+    """One key of a command: a parser from the string value and a default (None: unset)."""
+
+    parse: Callable[[str], object]
+    default: object
+    help: str
+
+
+def positive_int(what: str) -> Callable[[str], int]:
+    def parse(s: str) -> int:
+        try:
+            v = int(s)
+        except ValueError:
+            raise ConfigError(f"{what} must be a positive integer, got {s!r}") from None
+        if v < 1:
+            raise ConfigError(f"{what} must be a positive integer, got {s!r}")
+        return v
+
+    return parse
+
+
+def nonneg_int(what: str) -> Callable[[str], int]:
+    def parse(s: str) -> int:
+        try:
+            v = int(s)
+        except ValueError:
+            raise ConfigError(f"{what} must be a non-negative integer, got {s!r}") from None
+        if v < 0:
+            raise ConfigError(f"{what} must be a non-negative integer, got {s!r}")
+        return v
+
+    return parse
+
+
+def boolean(what: str) -> Callable[[str], bool]:
+    def parse(s: str) -> bool:
+        t = s.strip().lower()
+        if t in ("1", "true", "yes", "on"):
+            return True
+        if t in ("0", "false", "no", "off"):
+            return False
+        raise ConfigError(f"{what} must be true or false, got {s!r}")
+
+    return parse
+
+
+def one_of(what: str, choices: tuple[str, ...]) -> Callable[[str], str]:
+    from bindgen.errors import choice
+
+    return lambda s: choice(what, s, choices)
+
+
+def resolution(s: str) -> tuple[int, int]:
+    """'128' -> (128, 128); '160x120' -> (160, 120) (width x height)."""
+    try:
+        parts = [int(p) for p in s.lower().split("x")]
+    except ValueError:
+        raise ConfigError(f"res must be N or WxH in pixels (e.g. 128 or 160x120), got {s!r}") from None
+    if len(parts) == 1:
+        parts = parts * 2
+    if len(parts) != 2 or not all(8 <= p <= 2048 for p in parts):
+        raise ConfigError(f"res must be N or WxH with each in [8, 2048], got {s!r}")
+    return parts[0], parts[1]
+
+
+def device_name(s: str) -> str | None:
+    if s == "auto":
+        return None
+    if s == "cpu" or s == "cuda" or (s.startswith("cuda:") and s[5:].isdigit()):
+        return s
+    raise ConfigError(f"device must be one of auto, cpu, cuda, cuda:N; got {s!r}")
+
+
+def parse_kv(command: str, words: list[str], options: dict[str, Option]) -> dict[str, object]:
+    """Parses `key=value` words against `options`; returns every option (defaults filled)."""
+    values: dict[str, object] = {k: o.default for k, o in options.items()}
+    seen = set()
+    for w in words:
+        if "=" not in w:
+            raise ConfigError(f"{command}: expected key=value, got {w!r}; valid keys: {', '.join(options)}")
+        k, v = w.split("=", 1)
+        if k not in options:
+            raise ConfigError(f"{command}: unknown key {k!r}; valid keys: {', '.join(options)}")
+        if k in seen:
+            raise ConfigError(f"{command}: key {k!r} given twice")
+        seen.add(k)
+        values[k] = options[k].parse(v)
+    return values
+
+
+def _scene_name(s: str) -> str:
+    from scenes import get_scene
+
+    get_scene(s)  # raises UnknownChoiceError listing the scenes
+    return s
+
+
+def _cameras(s: str):
+    from bindgen.randomize import CAMERA_DISTRIBUTIONS
+
+    return one_of("cameras", CAMERA_DISTRIBUTIONS)(s)
+
+
+def _split(s: str):
+    from bindgen.randomize import OBJECT_SPLITS
+
+    return one_of("split", OBJECT_SPLITS)(s)
+
+
+GENERATE_OPTIONS = {
+    "scene": Option(_scene_name, "cube", "registered scene"),
+    "n": Option(positive_int("n"), 50, "number of successful demos to write"),
+    "seed": Option(nonneg_int("seed"), 0, "dataset seed"),
+    "nworld": Option(positive_int("nworld"), None, "parallel worlds (default: 64 on CPU, 1024 on GPU)"),
+    "out": Option(str, None, "output dataset directory (default: data/SCENE)"),
+    "split": Option(_split, "full", "object positions: full, left, right"),
+    "cameras": Option(_cameras, "fixed", "scene camera: fixed, wide, grid, heldout"),
+    "res": Option(resolution, (128, 128), "image size N or WxH"),
+    "device": Option(device_name, None, "auto, cpu, cuda, cuda:N"),
+    "rerun": Option(str, None, "also log the first episodes to this .rrd file"),
+    "overwrite": Option(boolean("overwrite"), False, "replace an existing output"),
+    "ik_workers": Option(nonneg_int("ik_workers"), 1, "IK worker processes (0: in-process)"),
+    "deterministic": Option(boolean("deterministic"), False, "mujoco-warp deterministic mode"),
+}
+
+
+def cmd_generate(words: list[str]) -> int:
+    from bindgen.generate import GenerateConfig, generate
+
+    v = parse_kv("generate", words, GENERATE_OPTIONS)
+    out = Path(v["out"] or f"data/{v['scene']}")
+    cfg = GenerateConfig(
+        scene=v["scene"], n=v["n"], seed=v["seed"], nworld=v["nworld"], split=v["split"], cameras=v["cameras"],
+        res=v["res"], device=v["device"], ik_workers=v["ik_workers"], deterministic=v["deterministic"],
+    )
+    summary = generate(cfg, out, overwrite=v["overwrite"], rerun=v["rerun"])
+    d = summary.as_dict()
+    rej = ", ".join(f"{k} {n}" for k, n in d["rejected"].items())
+    print(f"wrote {d['written']} demos to {out} ({d['simulated']} simulated; rejected: {rej})")
+    print(f"{d['seconds']:.1f} s: {d['demos_per_s']:.2f} demos/s, {d['images_per_s']:.0f} images/s "
+          f"(simulation {summary.sim_seconds:.1f} s, IK {summary.ik_seconds:.1f} s)")
+    if v["rerun"]:
+        print(f"rerun log: {v['rerun']} (open with: rerun {v['rerun']})")
+    print(json.dumps({"summary": d}))
+    return 0
+
+
+VIEW_OPTIONS = {
+    "path": Option(str, None, "dataset directory or .rrd file"),
+    "rrd": Option(str, None, "where to write the .rrd when viewing a dataset (default: PATH/episodes.rrd)"),
+    "episodes": Option(positive_int("episodes"), 4, "episodes to log from a dataset"),
+    "spawn": Option(boolean("spawn"), True, "open the rerun viewer"),
+}
+
+
+def cmd_view(words: list[str]) -> int:
+    import subprocess
+
+    v = parse_kv("view", words, VIEW_OPTIONS)
+    if v["path"] is None:
+        raise ConfigError("view: path=... is required (a dataset directory or a .rrd file)")
+    path = Path(v["path"])
+    if not path.exists():
+        raise ConfigError(f"view: {str(path)!r} does not exist")
+    rrd = path
+    if path.is_dir():
+        from bindgen.viz import log_dataset
+
+        rrd = Path(v["rrd"] or path / "episodes.rrd")
+        log_dataset(path, rrd, max_episodes=v["episodes"])
+        print(f"logged {v['episodes']} episodes to {rrd}")
+    if v["spawn"]:
+        subprocess.run([sys.executable, "-m", "rerun", str(rrd)], check=False)
+    return 0
+
+
+COMMANDS: dict[str, Callable[[list[str]], int]] = {"generate": cmd_generate, "view": cmd_view}
+
+
+def register(name: str, fn: Callable[[list[str]], int]) -> None:
+    """Adds a command (the policy package registers train, eval and study)."""
+    COMMANDS[name] = fn
+
+
+def _load_plugins():
+    try:
+        import policy.cli  # noqa: F401  (registers train/eval/study)
+    except ModuleNotFoundError as e:  # policy package not installed or no CLI yet
+        if e.name not in ("policy", "policy.cli"):
+            raise
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    _load_plugins()
+    if not argv or argv[0] in ("-h", "--help", "help"):
+        print(f"usage: bindgen COMMAND key=value ...\ncommands: {', '.join(COMMANDS)}")
+        return 0 if argv else 2
+    cmd, words = argv[0], argv[1:]
+    if cmd not in COMMANDS:
+        print(f"error: unknown command {cmd!r}; valid commands: {', '.join(COMMANDS)}", file=sys.stderr)
+        return 2
+    if words and words[0] in ("-h", "--help", "help"):
+        opts = {"generate": GENERATE_OPTIONS, "view": VIEW_OPTIONS}.get(cmd, {})
+        for k, o in opts.items():
+            print(f"  {k}={o.default!r}: {o.help}")
+        return 0
+    try:
+        return COMMANDS[cmd](words)
+    except BindgenError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted; nothing was written", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,285 @@
+"""The generator: batches of randomized, scripted, simulated and rendered demonstrations.
+
+Per batch of `nworld` episode indices (consecutive, starting at 0):
+  sample_episodes -> expert plan (EEF) -> IK (joint commands) -> BatchSim (physics, recording,
+  rendering) -> task predicates -> accept or reject (with a reason) -> sink (dataset writer, ...)
+
+Accepted episodes are the successful ones, in index order; generation stops once `n` have been
+accepted. Since every episode is a pure function of (seed, index), the written set is the same
+whatever nworld or device. IK for the next batch runs in worker processes while the current batch
+simulates.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import time
+from collections import Counter
+from collections.abc import Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from bindgen.errors import ConfigError, choice
+from bindgen.randomize import CAMERA_DISTRIBUTIONS, OBJECT_SPLITS, CameraDistribution, sample_episodes
+from bindgen.types import REJECT_REASONS, EEFPlan, EpisodeParams, IKResult, Outcome, Rollout, SceneTask
+
+log = logging.getLogger(__name__)
+
+IK_SOLVERS = ("mink",)
+
+
+@dataclass(frozen=True)
+class GenerateConfig:
+    """What to generate.
+
+    Attributes:
+        scene: Registered scene name.
+        n: Number of accepted (successful) demonstrations to produce.
+        seed: Dataset seed; episode i is a pure function of (seed, i).
+        nworld: Worlds simulated in parallel; None picks a default for the device.
+        split: Object split, one of OBJECT_SPLITS.
+        cameras: Scene-camera distribution, one of CAMERA_DISTRIBUTIONS or a CameraDistribution.
+        res: Image size (width, height) [px].
+        device: Warp device; None = CUDA when present, else CPU.
+        ik: IK solver, one of IK_SOLVERS.
+        ik_workers: Processes for per-episode IK (0 = in this process).
+        deterministic: mujoco-warp deterministic mode (bitwise reproducible on CUDA).
+        max_episodes: Give up after simulating this many episodes (default 4 n + nworld).
+        first_index: Index of the first episode (streaming shards use disjoint ranges).
+    """
+
+    scene: str = "cube"
+    n: int = 50
+    seed: int = 0
+    nworld: int | None = None
+    split: str = "full"
+    cameras: str | CameraDistribution = "fixed"
+    res: tuple[int, int] = (128, 128)
+    device: str | None = None
+    ik: str = "mink"
+    ik_workers: int = 1
+    deterministic: bool = False
+    max_episodes: int | None = None
+    first_index: int = 0
+
+    def __post_init__(self):
+        if not isinstance(self.n, (int, np.integer)) or isinstance(self.n, bool) or self.n < 1:
+            raise ConfigError(f"n must be a positive integer, got {self.n!r}")
+        if not isinstance(self.seed, (int, np.integer)) or self.seed < 0:
+            raise ConfigError(f"seed must be a non-negative integer, got {self.seed!r}")
+        if self.nworld is not None and (not isinstance(self.nworld, (int, np.integer)) or self.nworld < 1):
+            raise ConfigError(f"nworld must be a positive integer, got {self.nworld!r}")
+        choice("split", self.split, OBJECT_SPLITS)
+        if not isinstance(self.cameras, CameraDistribution):
+            choice("cameras", self.cameras, CAMERA_DISTRIBUTIONS)
+        choice("ik", self.ik, IK_SOLVERS)
+        if self.ik_workers < 0:
+            raise ConfigError(f"ik_workers must be >= 0, got {self.ik_workers}")
+
+    def resolved_nworld(self, device: str) -> int:
+        if self.nworld is not None:
+            return int(self.nworld)
+        # CPU: one batch covers n=50 at the expert's success rate; GPU: fill the card.
+        return min(64, self.n + 8) if device == "cpu" else 1024
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        if isinstance(self.cameras, CameraDistribution):
+            d["cameras"] = asdict(self.cameras)
+        return d
+
+
+@dataclass
+class Batch:
+    """One simulated batch: everything about its episodes, accepted or not."""
+
+    params: EpisodeParams
+    plan: EEFPlan
+    ik: IKResult
+    rollout: Rollout
+    outcome: Outcome
+    reason: np.ndarray  # (B,) object: None when accepted, else one of REJECT_REASONS
+
+    @property
+    def accepted(self) -> np.ndarray:
+        return np.array([r is None for r in self.reason])
+
+
+@dataclass
+class Summary:
+    """Counts and rates of a generation run."""
+
+    written: int = 0
+    simulated: int = 0
+    rejected: Counter = field(default_factory=Counter)
+    seconds: float = 0.0
+    sim_seconds: float = 0.0
+    ik_seconds: float = 0.0
+    images: int = 0
+    out: str | None = None
+
+    def as_dict(self) -> dict:
+        return {
+            "written": self.written, "simulated": self.simulated,
+            "rejected": {r: int(self.rejected.get(r, 0)) for r in REJECT_REASONS},
+            "seconds": round(self.seconds, 3), "demos_per_s": round(self.written / max(self.seconds, 1e-9), 3),
+            "images_per_s": round(self.images / max(self.seconds, 1e-9), 1), "out": self.out,
+        }
+
+
+def make_ik(name: str, task: SceneTask, workers: int):
+    choice("ik", name, IK_SOLVERS)
+    from bindgen.ik import MinkIK
+
+    return MinkIK(task, workers=workers)
+
+
+def reject_reasons(ik: IKResult, rollout: Rollout, outcome: Outcome) -> np.ndarray:
+    """The first reason each episode is rejected (None when accepted), in REJECT_REASONS order."""
+    B = len(outcome.success)
+    reason = np.full(B, None, dtype=object)
+    checks = [
+        ("ik_unreachable", ~ik.reachable),
+        ("diverged", rollout.diverged if rollout.diverged is not None else np.zeros(B, bool)),
+        ("contact_overflow", rollout.overflow if rollout.overflow is not None else np.zeros(B, bool)),
+        ("task_failed", ~outcome.success),
+    ]
+    for name, bad in checks:
+        reason[(reason == None) & bad] = name  # noqa: E711 (elementwise)
+    return reason
+
+
+class Generator:
+    """Produces batches of simulated episodes for one configuration (see module docstring)."""
+
+    def __init__(self, cfg: GenerateConfig, *, render: bool = True, store_images: bool = True):
+        from bindgen.mjsim import plan_to_ctrl
+        from bindgen.sim import BatchSim, SimConfig, default_device
+        from scenes import get_scene
+
+        self.cfg = cfg
+        self.task = get_scene(cfg.scene)
+        self.device = cfg.device or default_device()
+        self.nworld = cfg.resolved_nworld("cpu" if self.device == "cpu" else "cuda")
+        self._plan_to_ctrl = plan_to_ctrl
+        self.ik = make_ik(cfg.ik, self.task, cfg.ik_workers)
+        self._pool = ThreadPoolExecutor(max_workers=1)  # drives IK for the next batch meanwhile
+        self._next_index = cfg.first_index
+        self._pending = self._submit_plan()  # IK of batch 0 overlaps the simulator's compile
+        self.sim = BatchSim(self.task, SimConfig(nworld=self.nworld, device=self.device, res=cfg.res, render=render,
+                                                 store_images=store_images, deterministic=cfg.deterministic))
+        self.timing = Counter()
+
+    def _submit_plan(self) -> Future:
+        index = np.arange(self._next_index, self._next_index + self.nworld)
+        self._next_index += self.nworld
+        return self._pool.submit(self._plan, index)
+
+    def _plan(self, index: np.ndarray):
+        t0 = time.perf_counter()
+        cfg, task = self.cfg, self.task
+        params = sample_episodes(task, cfg.seed, index, split=cfg.split, cameras=cfg.cameras)
+        plan = task.expert(task, params)
+        q0 = np.tile(np.asarray(task.home_qpos), (len(params), 1))
+        ik = self.ik.solve(plan, q0)
+        ctrl = self._plan_to_ctrl(task, plan, ik)
+        return params, plan, ik, ctrl, time.perf_counter() - t0
+
+    def batches(self) -> Iterator[Batch]:
+        """Endless iterator over simulated batches (episode indices increase)."""
+        while True:
+            params, plan, ik, ctrl, t_ik = self._pending.result()
+            self.timing["ik"] += t_ik
+            self._pending = self._submit_plan()
+            t0 = time.perf_counter()
+            self.sim.load(params, ctrl)
+            self.sim.simulate()
+            rollout = self.sim.rollout(plan)
+            self.timing["sim"] += time.perf_counter() - t0
+            outcome = self.task.evaluate(self.task, rollout)
+            yield Batch(params, plan, ik, rollout, outcome, reject_reasons(ik, rollout, outcome))
+
+    def close(self):
+        self._pending.cancel()
+        self._pool.shutdown(wait=False, cancel_futures=True)
+        close = getattr(self.ik, "close", None)
+        if close:
+            close()
+
+
+def generate(cfg: GenerateConfig, out, *, overwrite: bool = False, rerun: str | None = None,
+             progress: bool = True, image_workers: int | None = None, extra_meta: dict | None = None) -> Summary:
+    """Generates `cfg.n` accepted demonstrations into a LeRobot v3 dataset at `out`.
+
+    Nothing is left at `out` unless the run completes (the writer renames a temp directory).
+    """
+    from bindgen.dataset import DatasetWriter, check_output
+
+    check_output(out, overwrite)
+    if rerun is not None:
+        _check_rrd_path(rerun)
+    t_start = time.perf_counter()
+    summary = Summary(out=str(out))
+    gen = Generator(cfg)
+    if image_workers is None:  # PNG encoding in parallel only where cores are plentiful (GPU hosts)
+        image_workers = 0 if gen.device == "cpu" else max(0, min(8, (os.cpu_count() or 1) - 2))
+    max_episodes = cfg.max_episodes or 4 * cfg.n + gen.nworld
+    logged = []
+    bar = _progress(cfg.n, progress)
+    try:
+        with DatasetWriter(out, gen.task, overwrite=overwrite, workers=image_workers,
+                           config={"config": cfg.to_dict(), **(extra_meta or {})}) as writer:
+            for batch in gen.batches():
+                acc = np.flatnonzero(batch.accepted)[: cfg.n - summary.written]
+                B = len(batch.reason)
+                summary.simulated += B
+                summary.rejected.update(r for r in batch.reason if r is not None)
+                summary.images += B * gen.task.n_frames * len(gen.task.cameras.names)
+                if len(acc):
+                    writer.add(batch.rollout.take(acc), batch.params.take(acc),
+                               batch.outcome.take(acc))
+                    if rerun is not None and not logged:
+                        logged.append((batch.rollout.take(acc[:4]), batch.params.take(acc[:4]),
+                                       batch.outcome.take(acc[:4])))
+                summary.written += len(acc)
+                bar.update(len(acc))
+                bar.set_postfix(simulated=summary.simulated, rejected=sum(summary.rejected.values()))
+                if summary.written >= cfg.n:
+                    break
+                if summary.simulated >= max_episodes:
+                    raise ConfigError(
+                        f"only {summary.written} of n={cfg.n} demos succeeded after {summary.simulated} episodes "
+                        f"(rejections: {dict(summary.rejected)}); nothing was written")
+            summary.seconds = time.perf_counter() - t_start
+            writer.set_summary(summary.as_dict())
+    finally:
+        bar.close()
+        gen.close()
+    summary.seconds = time.perf_counter() - t_start
+    summary.sim_seconds, summary.ik_seconds = gen.timing["sim"], gen.timing["ik"]
+    if rerun is not None and logged:
+        from bindgen.viz import log_episodes
+
+        rollout, params, outcome = logged[0]
+        log_episodes(rerun, gen.task, rollout, params, outcome)
+    return summary
+
+
+def _check_rrd_path(path) -> None:
+    from pathlib import Path
+
+    p = Path(path)
+    if p.suffix != ".rrd":
+        raise ConfigError(f"rerun must be a path ending in .rrd, got {str(path)!r}")
+    parent = p.parent if str(p.parent) else Path(".")
+    if parent.exists() and not os.access(parent, os.W_OK):
+        raise ConfigError(f"rerun: cannot write {str(path)!r} (directory {str(parent)!r} is not writable)")
+
+
+def _progress(total: int, enabled: bool):
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, desc="demos", unit="demo", disable=not enabled, dynamic_ncols=True)

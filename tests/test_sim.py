@@ -1,0 +1,146 @@
+"""The batched mujoco-warp simulator against plain MuJoCo, its determinism, and the render/camera link.
+
+All on Warp's CPU device at a small image size; one simulator per configuration is shared by the tests
+of this module (compiling and capturing is the expensive part).
+"""
+
+import numpy as np
+import pytest
+
+from bindgen.camera import project
+from bindgen.expert import PHASES
+from bindgen.generate import GenerateConfig, Generator
+from bindgen.ik import MinkIK
+from bindgen.mjsim import plan_to_ctrl, rollout_mujoco
+from bindgen.randomize import sample_episodes
+from bindgen.sim import BatchSim, SimConfig
+from scenes import get_scene
+
+TASK = get_scene("cube")
+RES = (64, 64)
+
+# mujoco-warp computes in float32 and MuJoCo in float64; over the first second (500 steps, the
+# arm moving toward the pre-grasp pose, the cube resting on the table) they agree to well under a
+# millimetre; contact-rich phases are chaotic and are not compared pointwise.
+WARP_VS_MUJOCO_POS_TOL = 1e-3  # [m]
+WARP_VS_MUJOCO_QPOS_TOL = 5e-3  # [rad]
+COMPARE_FRAMES = 10  # frames at 10 Hz = 1 s
+
+
+def _episodes(index, cameras="wide"):
+    params = sample_episodes(TASK, 11, index, cameras=cameras)
+    plan = TASK.expert(TASK, params)
+    ik = MinkIK(TASK).solve(plan, np.tile(TASK.home_qpos, (len(params), 1)))
+    return params, plan, plan_to_ctrl(TASK, plan, ik)
+
+
+@pytest.fixture(scope="module")
+def sim4():
+    return BatchSim(TASK, SimConfig(nworld=4, device="cpu", res=RES))
+
+
+@pytest.fixture(scope="module")
+def batch4(sim4):
+    params, plan, ctrl = _episodes(range(4))
+    sim4.load(params, ctrl)
+    sim4.simulate()
+    return params, plan, ctrl, sim4.rollout(plan)
+
+
+def test_matches_plain_mujoco_over_first_second(batch4):
+    params, plan, ctrl, r = batch4
+    ref = rollout_mujoco(TASK, params, ctrl, plan, width=RES[0], height=RES[1])
+    f = slice(0, COMPARE_FRAMES)
+    for name, tol in [("tcp_pos", WARP_VS_MUJOCO_POS_TOL), ("object_pos", WARP_VS_MUJOCO_POS_TOL),
+                      ("qpos", WARP_VS_MUJOCO_QPOS_TOL), ("gripper", WARP_VS_MUJOCO_POS_TOL)]:
+        err = np.abs(getattr(r, name)[:, f] - getattr(ref, name)[:, f]).max()
+        assert err < tol, f"{name}: max |warp - mujoco| = {err:.2e} over {COMPARE_FRAMES} frames"
+    # Camera records agree on every frame (the wrist camera moves with the arm).
+    np.testing.assert_allclose(r.intrinsics, ref.intrinsics, rtol=1e-6)
+    np.testing.assert_allclose(r.extrinsics[:, f], ref.extrinsics[:, f], atol=2e-3)
+    np.testing.assert_allclose(r.action, ref.action, atol=1e-6)  # float32 vs float64
+    # The whole episode succeeds in both simulators (the expert is the same).
+    assert TASK.evaluate(TASK, r).success.all() and TASK.evaluate(TASK, ref).success.all()
+    assert not r.diverged.any() and not r.overflow.any()
+
+
+def test_same_episode_whatever_nworld_and_order(batch4):
+    params, plan, ctrl, r4 = batch4
+    sim6 = BatchSim(TASK, SimConfig(nworld=6, device="cpu", res=RES))
+    order = np.array([2, 0, 3])  # a subset, reordered, in a larger padded batch
+    sim6.load(params.take(order), ctrl[order])
+    sim6.simulate()
+    r6 = sim6.rollout(TASK.expert(TASK, params.take(order)))
+    for name in ("tcp_pos", "qpos", "object_pos", "object_quat", "gripper", "contacts", "extrinsics", "action"):
+        np.testing.assert_array_equal(getattr(r6, name), getattr(r4, name)[order], err_msg=name)
+    for cam in TASK.cameras.names:
+        np.testing.assert_array_equal(r6.images[cam], r4.images[cam][order], err_msg=cam)
+
+
+def test_per_world_cameras_differ_and_match_params(batch4):
+    params, _, _, r = batch4
+    T = r.extrinsics[:, 0, 0]  # scene camera, frame 0
+    cam_center = -np.einsum("bji,bj->bi", T[:, :3, :3], T[:, :3, 3])
+    np.testing.assert_allclose(cam_center, params.cam_pos, atol=1e-5)
+    assert len(np.unique(np.round(cam_center, 4), axis=0)) == len(params)
+    np.testing.assert_allclose(r.intrinsics[:, 0, 0, 1, 1], 0.5 * RES[1] / np.tan(np.radians(params.cam_fovy) / 2),
+                               rtol=1e-5)
+    scene = r.images[TASK.cameras.scene_camera][:, 0]
+    for a in range(len(params)):
+        for b in range(a):
+            assert np.abs(scene[a].astype(int) - scene[b].astype(int)).mean() > 2.0
+
+
+def _is_red(px):
+    r, g, b = (int(c) for c in px)
+    return r > 80 and r > 2.0 * g and r > 2.0 * b
+
+
+def test_projection_hits_the_rendered_object(batch4):
+    """BIND's core assumption: K and the extrinsics map a 3D point onto the pixel that shows it."""
+    params, _, _, r = batch4
+    hits, total = 0, 0
+    cam = 0  # the scene camera sees the cube at frame 0 (the arm is above the table, clear of it)
+    for b in range(len(params)):
+        uv, depth = project(r.object_pos[b, 0], r.intrinsics[b, 0, cam].astype(float),
+                            r.extrinsics[b, 0, cam].astype(float))
+        assert depth > 0
+        u, v = int(uv[0]), int(uv[1])
+        assert 0 <= u < RES[0] and 0 <= v < RES[1]
+        total += 1
+        hits += _is_red(r.images["scene"][b, 0, v, u])
+        # A pixel well away from the cube's projection is not cube-colored.
+        far = (u + 12) % RES[0], (v + 12) % RES[1]
+        assert not _is_red(r.images["scene"][b, 0, far[1], far[0]])
+    assert hits == total
+    # The wrist camera moves: while the hand hovers above the cube, the cube projects into the wrist
+    # view and is seen there.
+    descend = PHASES.index("descend")
+    phase_frames = np.flatnonzero(TASK.expert(TASK, params).phase[0, :: TASK.record_every] == descend)
+    f = int(phase_frames[0]) if len(phase_frames) else 20
+    seen = 0
+    for b in range(len(params)):
+        uv, depth = project(r.object_pos[b, f], r.intrinsics[b, f, 1].astype(float),
+                            r.extrinsics[b, f, 1].astype(float))
+        u, v = int(uv[0]), int(uv[1])
+        if depth > 0 and 0 <= u < RES[0] and 0 <= v < RES[1]:
+            seen += _is_red(r.images["wrist"][b, f, v, u])
+    assert seen == len(params)
+
+
+def test_generator_batches_are_independent_of_nworld():
+    """The accepted set depends on (seed, index) only: nworld=3 and nworld=5 agree episode by episode."""
+    out = {}
+    for nw in (3, 5):
+        gen = Generator(GenerateConfig(n=5, seed=2, nworld=nw, device="cpu", res=(16, 16), ik_workers=1),
+                        store_images=False)
+        rows = {}
+        for batch in gen.batches():
+            for i, idx in enumerate(batch.params.index):
+                rows[int(idx)] = batch.rollout.tcp_pos[i]
+            if len(rows) >= 6:
+                break
+        gen.close()
+        out[nw] = rows
+    for idx in range(6):
+        np.testing.assert_array_equal(out[3][idx], out[5][idx], err_msg=f"episode {idx}")
