@@ -1,1 +1,56 @@
-"""BIND policy models and torch ops."""
+"""Policies: BIND and the ACT / Motion Tracks baselines on a shared backbone.
+
+    policy = make_policy("bind", {"grid": 32, "n_heights": 32}, stats=compute_stats(...))
+    loss, logs = policy(batch)
+    chunk = policy.predict_action_chunk(obs)
+
+The policy modules (torch) are imported when a policy is made, so `import policy` and its configs
+stay light.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+from bindgen.errors import UnknownChoiceError
+from policy.config import CONFIGS, PolicyConfig, config_from_dict
+
+POLICIES: dict[str, str] = {
+    "bind": "policy.bind:BindPolicy",
+    "act": "policy.act:ACTPolicy",
+    "motion_tracks": "policy.motion_tracks:MotionTracksPolicy",
+}
+"""Registry: policy name -> "module:class". Configs: `policy.config.CONFIGS` (same names)."""
+
+assert set(POLICIES) == set(CONFIGS)
+
+
+def policy_class(name: str) -> type:
+    """The policy class registered as `name`."""
+    if name not in POLICIES:
+        raise UnknownChoiceError("policy", name, POLICIES)
+    module, cls = POLICIES[name].split(":")
+    return getattr(importlib.import_module(module), cls)
+
+
+def make_policy(name: str, config: PolicyConfig | dict[str, Any] | None = None, stats: dict | None = None):
+    """Builds policy `name` from its config (a config object, a dict of fields, or None for defaults).
+
+    Args:
+        name: One of `POLICIES`.
+        config: The policy's config (see `policy.config`).
+        stats: Optional dataset stats (`policy.processing.compute_stats`) for the normalization.
+
+    Raises:
+        UnknownChoiceError: unknown policy name (the message lists the choices).
+        ConfigError: bad config field.
+    """
+    cls = policy_class(name)
+    pol = cls(config_from_dict(name, config))
+    if stats is not None:
+        pol.processor.set_stats(stats)
+    return pol
+
+
+__all__ = ["POLICIES", "make_policy", "policy_class"]

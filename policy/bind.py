@@ -1,0 +1,201 @@
+"""BIND: action prediction as classification over candidate EEF positions bound to image features.
+
+Forward pass (paper, Sec. 3):
+
+1. The shared backbone encodes every view into pixel-aligned feature maps F_k (B, N, C, h, w).
+2. Candidate volume (`policy.ops.candidate_volume`): each view's P x P pixel grid is unprojected
+   along its rays to D heights z in `z_range` -> V = N * D * P * P world points (+ a validity mask:
+   in front of the camera, inside the height range).
+3. Binding + scoring (`policy.ops.CandidateScorer`): every candidate is projected into every view,
+   each F_k is bilinearly sampled there, the samples are concatenated with a 16-d sin/cos encoding
+   of the candidate's height and passed through a small MLP -> phi (V, phi_dim); the logit of
+   candidate v at chunk step t is <q_t, phi_v>.
+4. Translation: cross-entropy of the logits against the nearest valid candidate of the ground-truth
+   position (`policy.ops.nearest_candidate`), padded steps ignored; argmax at inference.
+5. Rotation and gripper: phi at the chunk's T chosen candidates (ground truth while training, the
+   argmax at inference) is flattened (T * phi_dim) and an MLP outputs T * (rotation bins) +
+   T * (gripper bins) logits (+ T * 3 sub-candidate offsets when `offset` is on).
+
+Queries q_t (`BindConfig.query_cond`): a learned embedding per chunk step, plus (unless "none") an
+MLP of the conditioning inputs (gripper opening, normalized state and/or global token) whose last
+layer starts at zero. The default "gripper" gives the head the grasp phase while staying invariant
+to object position and camera viewpoint (which the paper's OOD studies rely on).
+
+Rotation bins: Euler angles of R R_ref^T (see `policy.processing.RotationBins`); by default only yaw
+about world z is binned (72 bins of 5 deg over the full turn), roll/pitch fixed at the top-down
+reference. Gripper: `gripper_bins` evenly spaced commands over `gripper_values` (2 = closed/open).
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from policy import ops
+from policy.base import Policy, masked_mean, mlp
+from policy.config import BindConfig
+from policy.processing import GripperBins, RotationBins, rot6d_to_mat, rotation_angle
+
+
+def _gather(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """x (B, V, ...) indexed by idx (B, T) -> (B, T, ...)."""
+    flat = x.reshape(x.shape[0], x.shape[1], -1)
+    out = flat.gather(1, idx[..., None].expand(-1, -1, flat.shape[-1]))
+    return out.reshape(idx.shape + x.shape[2:])
+
+
+class BindPolicy(Policy):
+    """The BIND action head on the shared backbone."""
+
+    name = "bind"
+    config: BindConfig
+
+    uses_maps = True
+
+    def __init__(self, config: BindConfig):
+        self.uses_token = config.query_cond.startswith("global")
+        super().__init__(config)
+        T, P = config.chunk, config.phi_dim
+        self.scorer = ops.CandidateScorer(
+            n_views=config.n_views, feat_dim=self.backbone.feature_dim, hidden=config.scorer_hidden, out_dim=P,
+            pe_dim=config.pe_dim, z_lo=config.z_range[0], z_hi=config.z_range[1], backend=config.backend)
+        self.query_embed = nn.Parameter(torch.randn(T, P) / P ** 0.5)
+        cond = {"none": 0, "gripper": 1, "state": config.state_dim, "global": self.backbone.token_dim,
+                "global_state": self.backbone.token_dim + config.state_dim}[config.query_cond]
+        self.query_mlp = mlp(cond, (config.query_hidden,), T * P, zero_last=True) if cond else None
+        self.rot_bins = RotationBins(config.rot_bins, config.rot_range_deg, config.rot_reference)
+        self.grip_bins = GripperBins(config.gripper_bins, config.gripper_values)
+        self._n_rot, self._n_grip = self.rot_bins.n_logits, config.gripper_bins
+        # Volume / nearest-candidate ops follow the scorer's backend ("warp" and "fused" use the Warp kernels).
+        self._ops_backend = "torch" if config.backend == "torch" else "warp"
+        n_out = T * (self._n_rot + self._n_grip + (3 if config.offset else 0))
+        self.head = mlp(T * P, config.head_hidden, n_out)
+
+    # ---------------------------------------------------------------------------------------
+    # Pieces
+    # ---------------------------------------------------------------------------------------
+
+    def volume(self, K: torch.Tensor, T_w2c: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Candidate volume of the batch's cameras: points (B, V, 3) [m], z (B, V) [m], valid (B, V)."""
+        c = self.config
+        return ops.candidate_volume(K, T_w2c, c.image_size, c.grid, c.n_heights, c.z_range[0], c.z_range[1],
+                                    cam_margin=c.cam_margin, backend=self._ops_backend)
+
+    def queries(self, token: torch.Tensor | None, state: torch.Tensor) -> torch.Tensor:
+        """(B, T, phi_dim) per-step queries (see module docstring); token is None unless query_cond uses it."""
+        B = state.shape[0]
+        q = self.query_embed.expand(B, -1, -1)
+        if self.query_mlp is None:
+            return q
+        cond = self.config.query_cond
+        parts = []
+        if cond.startswith("global"):
+            parts.append(token)
+        if cond in ("state", "global_state"):
+            parts.append(self.processor.normalize("state", state.float()))
+        if cond == "gripper":
+            parts.append(self.processor.normalize("state", state[:, 9:10].float(), dims=slice(9, 10)))
+        return q + self.query_mlp(torch.cat(parts, -1)).unflatten(-1, q.shape[1:])
+
+    def _heads(self, phi: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """phi (B, T, phi_dim) at the chosen candidates -> rotation logits (B, T, n_rot), gripper logits
+        (B, T, n_grip), offsets (B, T, 3) [m] or None."""
+        T = self.config.chunk
+        out = self.head(phi.flatten(1)).float()
+        nr, ng = T * self._n_rot, T * self._n_grip
+        rot = out[:, :nr].unflatten(-1, (T, self._n_rot))
+        grip = out[:, nr:nr + ng].unflatten(-1, (T, self._n_grip))
+        off = out[:, nr + ng:].unflatten(-1, (T, 3)) * self.config.offset_scale if self.config.offset else None
+        return rot, grip, off
+
+    def _score(self, batch: dict[str, torch.Tensor]):
+        K, T_w2c = self.cameras(batch)
+        feats, token = self.encode(batch)
+        feats = feats.float()  # the ops take one float dtype (autocast may give bf16 maps)
+        points, z, valid = self.volume(K, T_w2c)
+        q = self.queries(token, batch["state"]).float()
+        # Invalid candidates get ops.INVALID_LOGIT (finite), so they are never chosen nor take mass.
+        logits = self.scorer(points, z, valid, feats, K, T_w2c, self.config.image_size, q).float()
+        return feats, K, T_w2c, points, z, valid, logits
+
+    def _phi_at(self, idx, points, z, feats, K, T_w2c) -> tuple[torch.Tensor, torch.Tensor]:
+        """The candidates idx (B, T): their points (B, T, 3) and phi (B, T, phi_dim)."""
+        p_sel, z_sel = _gather(points, idx), _gather(z, idx)
+        return p_sel, self.scorer.features_at(p_sel, z_sel, feats, K, T_w2c, self.config.image_size)
+
+    # ---------------------------------------------------------------------------------------
+    # Training / inference
+    # ---------------------------------------------------------------------------------------
+
+    def forward(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        self.check_batch(batch, train=True)
+        c = self.config
+        action = batch["action"].float()
+        mask = ~batch["action_is_pad"]
+        feats, K, T_w2c, points, z, valid, logits = self._score(batch)
+        B, T, V = logits.shape
+
+        # (B, T) nearest valid candidate; -1 where a sample has no valid candidate (those steps are masked).
+        target = ops.nearest_candidate(points, action[..., :3], valid, backend=self._ops_backend)
+        mask = mask & (target >= 0)
+        target = target.clamp_min(0)
+        ce = F.cross_entropy(logits.reshape(B * T, V), target.reshape(-1), reduction="none").view(B, T)
+        loss_trans = masked_mean(ce, mask)
+
+        # Teacher forcing: rotation/gripper (and offsets) from phi at the ground-truth candidates.
+        p_tgt, phi = self._phi_at(target, points, z, feats, K, T_w2c)
+        rot_logits, grip_logits, off = self._heads(phi)
+        rot_tgt = self.rot_bins.encode(action[..., 3:9])  # (B, T, 3)
+        loss_rot = logits.new_zeros(())
+        for axis, lg in self.rot_bins.split_logits(rot_logits):
+            ce_r = F.cross_entropy(lg.reshape(B * T, -1), rot_tgt[..., axis].reshape(-1), reduction="none")
+            loss_rot = loss_rot + masked_mean(ce_r.view(B, T), mask)
+        grip_tgt = self.grip_bins.encode(action[..., 9])
+        ce_g = F.cross_entropy(grip_logits.reshape(B * T, -1), grip_tgt.reshape(-1), reduction="none").view(B, T)
+        loss_grip = masked_mean(ce_g, mask)
+        loss = loss_trans + c.rot_weight * loss_rot + c.gripper_weight * loss_grip
+        logs = {"loss_trans": loss_trans.detach(), "loss_rot": loss_rot.detach(), "loss_grip": loss_grip.detach()}
+        if off is not None:
+            loss_off = masked_mean((off - (action[..., :3] - p_tgt)).abs().sum(-1) / c.offset_scale, mask)
+            loss = loss + c.offset_weight * loss_off
+            logs["loss_offset"] = loss_off.detach()
+
+        with torch.no_grad():
+            pred = _gather(points, logits.argmax(-1))
+            logs["pos_err"] = masked_mean((pred - action[..., :3]).norm(dim=-1), mask)
+            logs["quant_err"] = masked_mean((p_tgt - action[..., :3]).norm(dim=-1), mask)
+            if off is not None:
+                logs["quant_err_offset"] = masked_mean((p_tgt + off - action[..., :3]).norm(dim=-1), mask)
+            logs["rot_acc"] = masked_mean((self.rot_bins.argmax(rot_logits) == rot_tgt).all(-1).float(), mask)
+            rot_q = rotation_angle(rot6d_to_mat(self.rot_bins.decode(rot_tgt)), rot6d_to_mat(action[..., 3:9]))
+            logs["rot_quant_err"] = masked_mean(rot_q, mask)
+            logs["grip_acc"] = masked_mean((grip_logits.argmax(-1) == grip_tgt).float(), mask)
+            logs["valid_frac"] = valid.float().mean()
+        logs["loss"] = loss.detach()
+        return loss, logs
+
+    @torch.no_grad()
+    def predict_action_chunk(self, obs: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """Argmax candidates -> positions; rotation/gripper from phi there.
+
+        Returns:
+            pos (B, T, 3) [m], rot6d (B, T, 6), gripper (B, T) [command], plus for visualization the
+            candidates (B, V, 3) [m], probs (B, T, V) (invalid candidates get probability ~0) and
+            index (B, T) of the chosen candidates.
+        """
+        self.check_batch(obs, train=False)
+        feats, K, T_w2c, points, z, valid, logits = self._score(obs)
+        idx = logits.argmax(-1)
+        pos, phi = self._phi_at(idx, points, z, feats, K, T_w2c)
+        rot_logits, grip_logits, off = self._heads(phi)
+        if off is not None:
+            pos = pos + off
+        return {
+            "pos": pos,
+            "rot6d": self.rot_bins.decode(self.rot_bins.argmax(rot_logits)),
+            "gripper": self.grip_bins.decode(grip_logits.argmax(-1)),
+            "candidates": points,
+            "probs": logits.softmax(-1),
+            "index": idx,
+        }

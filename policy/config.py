@@ -1,0 +1,388 @@
+"""Typed, validated configurations of the policies and their shared backbone.
+
+Every dataclass checks itself in `__post_init__` and raises `bindgen.errors.ConfigError` naming the
+field, the bad value and what is valid, so a bad command line fails before any tensor is built.
+Configs round-trip through plain dicts (`config_to_dict` / `config_from_dict`) for checkpoints.
+
+Defaults target 128 x 128 images of the cube scene: two views ("scene", "wrist"), workspace heights
+z in [0, 0.45] m, a chunk of T = 8 actions at 10 Hz.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+from bindgen.errors import ConfigError, UnknownChoiceError
+
+BACKBONES = ("cnn", "vit")
+NORMALIZATIONS = ("mean_std", "min_max")
+BIND_BACKENDS = ("torch", "warp", "fused")
+QUERY_CONDITIONS = ("none", "gripper", "state", "global", "global_state")
+
+# Top-down tool orientation of the cube scene's home pose: tool x along world -x, tool y (finger
+# axis) along world +y, tool z (approach) pointing down.
+TOP_DOWN_ROT6D = (-1.0, 0.0, 0.0, 0.0, 1.0, 0.0)
+
+
+def _fail(cls: str, name: str, value: Any, valid: str) -> ConfigError:
+    return ConfigError(f"{cls}.{name} = {value!r} is invalid: {valid}")
+
+
+def _check_int(cls: str, name: str, value: Any, lo: int = 1) -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or value < lo:
+        raise _fail(cls, name, value, f"expected an integer >= {lo}")
+
+
+def _check_pos(cls: str, name: str, value: Any) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0 or not math.isfinite(value):
+        raise _fail(cls, name, value, "expected a finite number > 0")
+
+
+def _check_nonneg(cls: str, name: str, value: Any) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not value >= 0 or not math.isfinite(value):
+        raise _fail(cls, name, value, "expected a finite number >= 0")
+
+
+def _check_widths(cls: str, name: str, value: Any, allow_empty: bool = False) -> None:
+    ok = isinstance(value, tuple) and (allow_empty or len(value) > 0)
+    ok = ok and all(isinstance(w, int) and not isinstance(w, bool) and w >= 1 for w in value)
+    if not ok:
+        raise _fail(cls, name, value, "expected a tuple of integers >= 1" + ("" if allow_empty else " (non-empty)"))
+
+
+def _check_range(cls: str, name: str, value: Any, strict: bool = True) -> None:
+    ok = isinstance(value, tuple) and len(value) == 2
+    ok = ok and all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in value)
+    if not ok or not (value[0] < value[1] if strict else value[0] <= value[1]):
+        raise _fail(cls, name, value, f"expected (lo, hi) with lo {'<' if strict else '<='} hi")
+
+
+def _check_choice(cls: str, name: str, value: Any, choices: tuple[str, ...]) -> None:
+    if value not in choices:
+        raise UnknownChoiceError(f"{cls}.{name}", value, choices)
+
+
+def _tuplify(obj: Any, *names: str) -> None:
+    """Lists from YAML/JSON/CLI -> tuples (frozen-friendly, hashable), nested one level."""
+    for n in names:
+        v = getattr(obj, n)
+        if isinstance(v, list):
+            v = tuple(tuple(x) if isinstance(x, list) else x for x in v)
+            object.__setattr__(obj, n, v)
+
+
+@dataclass
+class BackboneConfig:
+    """Image encoder producing per-view pixel-aligned feature maps and a global token.
+
+    Attributes:
+        name: "cnn" (small CNN from scratch, default) or "vit" (timm ViT, e.g. DINOv2/DINOv3).
+        feature_dim: Channels C of the pixel-aligned feature maps.
+        stride: Feature map stride: maps are (H / stride, W / stride). CNN: a power of two reachable
+            by its stages (2 ** k, 1 <= k <= len(widths)); ViT: any divisor of H and W.
+        token_dim: Size D of the global token.
+        widths: CNN channels of the stages at strides 2, 4, 8, ... (one stride-2 stage each).
+        norm_groups: GroupNorm groups in the CNN (must divide every width).
+        vit_model: timm model name, e.g. "vit_small_patch16_dinov3.lvd1689m" (the paper's family,
+            ViT-S/16+ is "vit_small_plus_patch16_dinov3.lvd1689m") or "vit_small_patch14_dinov2.lvd142m".
+        pretrained: ViT only: load timm's pretrained weights (downloads from the hub when not cached).
+        pretrained_path: ViT only: local checkpoint file to load instead (timm remaps known formats).
+        vit_input_size: ViT only: images are resized to this square size [px] before the ViT (it must be
+            a multiple of the patch size); None = the image height rounded to a multiple of the patch.
+    """
+
+    name: str = "cnn"
+    feature_dim: int = 32
+    stride: int = 4
+    token_dim: int = 256
+    widths: tuple[int, ...] = (32, 64, 128, 256)
+    norm_groups: int = 8
+    vit_model: str = "vit_small_patch16_dinov3.lvd1689m"
+    pretrained: bool = False
+    pretrained_path: str | None = None
+    vit_input_size: int | None = None
+
+    def __post_init__(self):
+        c = "BackboneConfig"
+        _tuplify(self, "widths")
+        _check_choice(c, "name", self.name, BACKBONES)
+        _check_int(c, "feature_dim", self.feature_dim)
+        _check_int(c, "stride", self.stride)
+        _check_int(c, "token_dim", self.token_dim)
+        _check_widths(c, "widths", self.widths)
+        _check_int(c, "norm_groups", self.norm_groups)
+        if self.name == "cnn":
+            strides = tuple(2 ** (k + 1) for k in range(len(self.widths)))
+            if self.stride not in strides:
+                raise _fail(c, "stride", self.stride, f"the CNN with widths {self.widths} supports strides {strides}")
+            bad = [w for w in self.widths + (self.feature_dim,) if w % self.norm_groups]
+            if bad:
+                raise _fail(c, "norm_groups", self.norm_groups, f"must divide every width and feature_dim, not {bad}")
+        if not isinstance(self.vit_model, str) or not self.vit_model:
+            raise _fail(c, "vit_model", self.vit_model, "expected a timm model name")
+        if self.pretrained_path is not None and not isinstance(self.pretrained_path, str):
+            raise _fail(c, "pretrained_path", self.pretrained_path, "expected a file path string or None")
+        if self.pretrained and self.pretrained_path:
+            raise _fail(c, "pretrained", self.pretrained, "give either pretrained=True or pretrained_path, not both")
+        if self.vit_input_size is not None:
+            _check_int(c, "vit_input_size", self.vit_input_size)
+
+
+@dataclass
+class PolicyConfig:
+    """Fields shared by every policy.
+
+    Attributes:
+        backbone: The image encoder.
+        views: Camera names, in the order of the batch's N axis (task.cameras.names).
+        image_size: (H, W) [px] of the images the policy is fed.
+        chunk: Number T of future actions predicted per observation.
+        state_dim: Proprio state size (TCP pos 3, rot6d 6, gripper opening 1).
+        gripper_values: (lo, hi) gripper commands [actuator units] (the scene's closed/open commands).
+        normalization: How state/action are normalized from dataset stats: "mean_std" or "min_max".
+    """
+
+    backbone: BackboneConfig = field(default_factory=BackboneConfig)
+    views: tuple[str, ...] = ("scene", "wrist")
+    image_size: tuple[int, int] = (128, 128)
+    chunk: int = 8
+    state_dim: int = 10
+    gripper_values: tuple[float, float] = (0.0, 0.08)
+    normalization: str = "mean_std"
+
+    def __post_init__(self):
+        c = type(self).__name__
+        _tuplify(self, "views", "image_size", "gripper_values")
+        if isinstance(self.backbone, dict):
+            self.backbone = BackboneConfig(**self.backbone)
+        if not isinstance(self.backbone, BackboneConfig):
+            raise _fail(c, "backbone", self.backbone, "expected a BackboneConfig")
+        if not (isinstance(self.views, tuple) and self.views and all(isinstance(v, str) and v for v in self.views)):
+            raise _fail(c, "views", self.views, "expected a non-empty tuple of camera names")
+        if len(set(self.views)) != len(self.views):
+            raise _fail(c, "views", self.views, "camera names must be distinct")
+        if not (isinstance(self.image_size, tuple) and len(self.image_size) == 2):
+            raise _fail(c, "image_size", self.image_size, "expected (H, W)")
+        for s in self.image_size:
+            _check_int(c, "image_size", s, lo=8)
+        H, W = self.image_size
+        st = self.backbone.stride
+        if H % st or W % st:
+            raise _fail(c, "image_size", self.image_size, f"H and W must be multiples of backbone.stride = {st}")
+        _check_int(c, "chunk", self.chunk)
+        _check_int(c, "state_dim", self.state_dim)
+        if self.state_dim != 10:
+            raise _fail(c, "state_dim", self.state_dim, "the batch format has a 10-d state (pos 3, rot6d 6, gripper 1)")
+        _check_range(c, "gripper_values", self.gripper_values)
+        _check_choice(c, "normalization", self.normalization, NORMALIZATIONS)
+
+    @property
+    def n_views(self) -> int:
+        return len(self.views)
+
+
+@dataclass
+class BindConfig(PolicyConfig):
+    """BIND: classification over a candidate volume bound to image features by projection.
+
+    Attributes:
+        grid: P, the low-res P x P pixel grid of each view that is unprojected into candidate rays.
+        n_heights: D, the candidate heights per ray, evenly spaced over `z_range`.
+        z_range: (lo, hi) world heights [m] of the candidate volume.
+        cam_margin: Candidates closer than this to a camera's image plane (depth [m]) are invalid.
+        pe_dim: Size of the sin/cos height encoding (16 in the paper).
+        scorer_hidden: Hidden widths of the per-candidate MLP.
+        phi_dim: Size of the per-candidate feature phi (the MLP's output, dotted with the queries).
+        query_cond: What the per-timestep queries q_t are conditioned on, on top of a learned
+            embedding per timestep: "none" (paper: fixed learned vectors), "gripper" (the measured
+            gripper opening: phase information that is invariant to object position and viewpoint),
+            "state" (the full normalized proprio state), "global" (the backbone's global token) or
+            "global_state" (both).
+        query_hidden: Hidden width of the query-conditioning MLP.
+        rot_bins: Bins of the rotation relative to `rot_reference` as Euler angles (roll, pitch, yaw)
+            with R = Rz(yaw) Ry(pitch) Rx(roll) R_ref (world-frame axes). An axis with 1 bin is fixed
+            at the middle of its range and gets no logits.
+        rot_range_deg: (lo, hi) [deg] of each axis; bin centers are evenly spaced including both ends,
+            except for a full turn (hi - lo = 360), which wraps around (centers lo + i * 360 / n).
+        rot_reference: R_ref as a 6-D rotation (first two columns of the matrix).
+        gripper_bins: Bins of the gripper command, evenly spaced over `gripper_values` (2 = closed/open).
+        head_hidden: Hidden widths of the rotation/gripper MLP (input: phi at the chunk's T candidates,
+            flattened; output: T * (rotation bins) + T * (gripper bins) logits [+ T * 3 offsets]).
+        offset: Also regress a sub-candidate 3-D offset from the chosen candidate to the position.
+        offset_scale: Offsets are predicted in units of this length [m] (about the candidate spacing).
+        rot_weight: Weight of the rotation cross-entropy in the loss.
+        gripper_weight: Weight of the gripper cross-entropy in the loss.
+        offset_weight: Weight of the offset L1 loss.
+        backend: Gather/score backend of `policy.ops.CandidateScorer`: "torch", "warp" or "fused".
+    """
+
+    grid: int = 32
+    n_heights: int = 32
+    z_range: tuple[float, float] = (0.0, 0.45)
+    cam_margin: float = 0.05
+    pe_dim: int = 16
+    scorer_hidden: tuple[int, ...] = (64, 64)
+    phi_dim: int = 32
+    query_cond: str = "gripper"
+    query_hidden: int = 128
+    rot_bins: tuple[int, int, int] = (1, 1, 72)
+    rot_range_deg: tuple[tuple[float, float], ...] = ((-15.0, 15.0), (-15.0, 15.0), (-180.0, 180.0))
+    rot_reference: tuple[float, ...] = TOP_DOWN_ROT6D
+    gripper_bins: int = 2
+    head_hidden: tuple[int, ...] = (256, 256)
+    offset: bool = False
+    offset_scale: float = 0.02
+    rot_weight: float = 1.0
+    gripper_weight: float = 1.0
+    offset_weight: float = 1.0
+    backend: str = "torch"
+
+    def __post_init__(self):
+        super().__post_init__()
+        c = "BindConfig"
+        _tuplify(self, "z_range", "scorer_hidden", "rot_bins", "rot_range_deg", "rot_reference", "head_hidden")
+        _check_int(c, "grid", self.grid, lo=2)
+        _check_int(c, "n_heights", self.n_heights)
+        _check_range(c, "z_range", self.z_range, strict=self.n_heights > 1)
+        _check_nonneg(c, "cam_margin", self.cam_margin)
+        _check_int(c, "pe_dim", self.pe_dim, lo=2)
+        if self.pe_dim % 2:
+            raise _fail(c, "pe_dim", self.pe_dim, "expected an even number (sin/cos pairs)")
+        _check_widths(c, "scorer_hidden", self.scorer_hidden)
+        _check_int(c, "phi_dim", self.phi_dim)
+        _check_choice(c, "query_cond", self.query_cond, QUERY_CONDITIONS)
+        _check_int(c, "query_hidden", self.query_hidden)
+        if not (isinstance(self.rot_bins, tuple) and len(self.rot_bins) == 3):
+            raise _fail(c, "rot_bins", self.rot_bins, "expected 3 bin counts (roll, pitch, yaw)")
+        for b in self.rot_bins:
+            _check_int(c, "rot_bins", b)
+        if not (isinstance(self.rot_range_deg, tuple) and len(self.rot_range_deg) == 3):
+            raise _fail(c, "rot_range_deg", self.rot_range_deg, "expected 3 (lo, hi) ranges (roll, pitch, yaw)")
+        for r in self.rot_range_deg:
+            _check_range(c, "rot_range_deg", r, strict=False)
+            if r[1] - r[0] > 360.0:
+                raise _fail(c, "rot_range_deg", r, "a range spans at most 360 deg")
+        ref = self.rot_reference
+        if not (isinstance(ref, tuple) and len(ref) == 6 and all(isinstance(v, (int, float)) for v in ref)):
+            raise _fail(c, "rot_reference", ref, "expected a 6-D rotation (6 numbers)")
+        a, b = ref[:3], ref[3:]
+        na, nb = math.sqrt(sum(x * x for x in a)), math.sqrt(sum(x * x for x in b))
+        if na < 1e-6 or nb < 1e-6 or abs(sum(x * y for x, y in zip(a, b, strict=True))) / (na * nb) > 0.999:
+            raise _fail(c, "rot_reference", ref, "its two 3-vectors must be non-zero and not parallel")
+        _check_int(c, "gripper_bins", self.gripper_bins, lo=2)
+        _check_widths(c, "head_hidden", self.head_hidden, allow_empty=True)
+        if not isinstance(self.offset, bool):
+            raise _fail(c, "offset", self.offset, "expected True or False")
+        _check_pos(c, "offset_scale", self.offset_scale)
+        for n in ("rot_weight", "gripper_weight", "offset_weight"):
+            _check_nonneg(c, n, getattr(self, n))
+        _check_choice(c, "backend", self.backend, BIND_BACKENDS)
+
+    @property
+    def n_candidates(self) -> int:
+        """V = N views * D heights * P * P."""
+        return self.n_views * self.n_heights * self.grid * self.grid
+
+
+@dataclass
+class ACTConfig(PolicyConfig):
+    """ACT-style global regression: global token (+ state) -> MLP -> the chunk's normalized actions.
+
+    Attributes:
+        hidden: Hidden widths of the regression MLP.
+        use_state: Feed the normalized proprio state next to the global token.
+        dropout: Dropout between the MLP's hidden layers.
+        loss: "l1" (ACT) or "mse".
+    """
+
+    hidden: tuple[int, ...] = (512, 512)
+    use_state: bool = True
+    dropout: float = 0.1
+    loss: str = "l1"
+
+    def __post_init__(self):
+        super().__post_init__()
+        c = type(self).__name__
+        _tuplify(self, "hidden")
+        _check_widths(c, "hidden", self.hidden, allow_empty=True)
+        if not isinstance(self.use_state, bool):
+            raise _fail(c, "use_state", self.use_state, "expected True or False")
+        if not (isinstance(self.dropout, (int, float)) and 0.0 <= self.dropout < 1.0):
+            raise _fail(c, "dropout", self.dropout, "expected a number in [0, 1)")
+        _check_choice(c, "loss", self.loss, ("l1", "mse"))
+
+
+@dataclass
+class MotionTracksConfig(ACTConfig):
+    """Motion Tracks (CLS -> UVZ): image-space tracks in one view plus ray height, lifted to xyz.
+
+    Attributes:
+        track_view: Name of the view whose image-space (u, v) is predicted (the scene camera).
+        z_range: (lo, hi) [m] used to normalize the ray height to [-1, 1].
+    """
+
+    track_view: str = "scene"
+    z_range: tuple[float, float] = (0.0, 0.45)
+
+    def __post_init__(self):
+        super().__post_init__()
+        _tuplify(self, "z_range")
+        _check_choice("MotionTracksConfig", "track_view", self.track_view, self.views)
+        _check_range("MotionTracksConfig", "z_range", self.z_range)
+
+    @property
+    def track_index(self) -> int:
+        return self.views.index(self.track_view)
+
+
+CONFIGS: dict[str, type[PolicyConfig]] = {"bind": BindConfig, "act": ACTConfig, "motion_tracks": MotionTracksConfig}
+"""Policy name -> its config class."""
+
+
+def config_to_dict(config: PolicyConfig) -> dict[str, Any]:
+    """A config as plain nested dicts/lists (JSON-safe), for checkpoints and metrics files."""
+    return dataclasses.asdict(config)
+
+
+def config_from_dict(name: str, data: dict[str, Any] | PolicyConfig | None) -> PolicyConfig:
+    """The config of policy `name` from a dict (unknown keys are an error), a config or None (defaults)."""
+    if name not in CONFIGS:
+        raise UnknownChoiceError("policy", name, CONFIGS)
+    cls = CONFIGS[name]
+    if data is None:
+        return cls()
+    if isinstance(data, PolicyConfig):
+        if type(data) is not cls:
+            raise ConfigError(f"policy {name!r} needs a {cls.__name__}, got a {type(data).__name__}")
+        return data
+    if not isinstance(data, dict):
+        raise ConfigError(f"policy {name!r} config must be a dict or {cls.__name__}, got {type(data).__name__}")
+    valid = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - valid)
+    if unknown:
+        raise ConfigError(f"unknown {cls.__name__} field(s) {unknown}; valid fields: {', '.join(sorted(valid))}")
+    data = dict(data)
+    if isinstance(data.get("backbone"), dict):
+        bvalid = {f.name for f in dataclasses.fields(BackboneConfig)}
+        bunknown = sorted(set(data["backbone"]) - bvalid)
+        if bunknown:
+            raise ConfigError(f"unknown BackboneConfig field(s) {bunknown}; valid fields: {', '.join(sorted(bvalid))}")
+        data["backbone"] = BackboneConfig(**data["backbone"])
+    return cls(**data)
+
+
+def with_task(config: PolicyConfig, task) -> PolicyConfig:
+    """`config` with the task's camera names (view order) and gripper open/closed commands.
+
+    Args:
+        config: Any policy config.
+        task: A `bindgen.types.SceneTask`.
+    """
+    lo, hi = sorted((float(task.gripper_closed), float(task.gripper_open)))
+    updates: dict[str, Any] = {"views": tuple(task.cameras.names), "gripper_values": (lo, hi)}
+    if isinstance(config, MotionTracksConfig) and config.track_view not in updates["views"]:
+        updates["track_view"] = updates["views"][0]
+    return dataclasses.replace(config, **updates)

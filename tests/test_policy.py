@@ -1,0 +1,623 @@
+"""Policy models: configs, registry, processing, backbones, BIND / ACT / Motion Tracks (CPU, tiny sizes)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+import torch
+from policy_fixtures import make_batch, obs_of, scene_camera, wrist_camera
+
+from bindgen.camera import project  # noqa: E402
+from bindgen.errors import ConfigError, ShapeError, UnknownChoiceError  # noqa: E402
+from bindgen.rotation import mat_to_rot6d, quat_to_mat, rot6d_to_mat  # noqa: E402
+from policy import (  # noqa: E402
+    POLICIES,
+    make_policy,
+    ops,  # noqa: E402
+)
+from policy.backbone import CNNBackbone, ViTBackbone  # noqa: E402
+from policy.config import (  # noqa: E402
+    ACTConfig,
+    BackboneConfig,
+    BindConfig,
+    MotionTracksConfig,
+    config_from_dict,
+    config_to_dict,
+    with_task,
+)
+from policy.motion_tracks import lift_uvz, project_points  # noqa: E402
+from policy.processing import (  # noqa: E402
+    GripperBins,
+    Processor,
+    RotationBins,
+    compute_stats,
+    euler_zyx_to_mat,
+    mat_to_euler_zyx,
+)
+from policy.processing import rot6d_to_mat as rot6d_to_mat_t  # noqa: E402
+
+TINY_BACKBONE = dict(name="cnn", feature_dim=8, widths=(8, 16, 16), norm_groups=4, token_dim=16, stride=4)
+TINY = {
+    "bind": dict(grid=4, n_heights=4, scorer_hidden=(16,), phi_dim=8, head_hidden=(16,), query_hidden=16),
+    "act": dict(hidden=(32,)),
+    "motion_tracks": dict(hidden=(32,)),
+}
+H = W = 32
+T = 3
+
+
+def tiny(name: str, **kw):
+    cfg = dict(backbone=TINY_BACKBONE, image_size=(H, W), chunk=T, **TINY[name])
+    cfg.update(kw)
+    return cfg
+
+
+@pytest.fixture(scope="module")
+def batch():
+    return make_batch(2, T, H, W, seed=0)
+
+
+@pytest.fixture(scope="module")
+def stats(batch):
+    return compute_stats(batch["state"], batch["action"])
+
+
+# ------------------------------------------------------------------------------------------------
+# Configs and registry
+# ------------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "cls, kwargs, field",
+    [
+        (BindConfig, dict(grid=0), "grid"),
+        (BindConfig, dict(z_range=(0.4, 0.1)), "z_range"),
+        (BindConfig, dict(rot_bins=(1, 1)), "rot_bins"),
+        (BindConfig, dict(rot_reference=(1, 0, 0, 2, 0, 0)), "rot_reference"),
+        (BindConfig, dict(backend="cuda"), "backend"),
+        (BindConfig, dict(query_cond="everything"), "query_cond"),
+        (BindConfig, dict(pe_dim=15), "pe_dim"),
+        (BindConfig, dict(gripper_bins=1), "gripper_bins"),
+        (BindConfig, dict(image_size=(130, 128)), "image_size"),
+        (ACTConfig, dict(dropout=1.5), "dropout"),
+        (ACTConfig, dict(loss="huber"), "loss"),
+        (ACTConfig, dict(views=("scene", "scene")), "views"),
+        (MotionTracksConfig, dict(track_view="top"), "track_view"),
+        (BackboneConfig, dict(name="resnet"), "name"),
+        (BackboneConfig, dict(stride=3), "stride"),
+        (BackboneConfig, dict(norm_groups=5), "norm_groups"),
+        (BackboneConfig, dict(feature_dim=-1), "feature_dim"),
+    ],
+)
+def test_bad_config_names_the_field(cls, kwargs, field):
+    with pytest.raises(ConfigError) as e:
+        cls(**kwargs)
+    msg = str(e.value)
+    assert field in msg, msg
+    assert repr(next(iter(kwargs.values())))[:6] in msg or "unknown" in msg, msg
+
+
+def test_unknown_choice_lists_valid_options():
+    with pytest.raises(UnknownChoiceError) as e:
+        BindConfig(backend="cuda")
+    assert "torch" in str(e.value) and "fused" in str(e.value)
+
+
+def test_make_policy_unknown_name_lists_choices():
+    with pytest.raises(UnknownChoiceError) as e:
+        make_policy("diffusion")
+    msg = str(e.value)
+    assert "'diffusion'" in msg
+    for name in POLICIES:
+        assert name in msg
+
+
+def test_config_dict_round_trip_and_unknown_fields():
+    cfg = BindConfig(grid=8, n_heights=6, backbone=BackboneConfig(feature_dim=16, widths=(16, 32)))
+    d = config_to_dict(cfg)
+    assert isinstance(d["backbone"], dict) and isinstance(d["rot_range_deg"], tuple)
+    back = config_from_dict("bind", d)
+    assert back == cfg
+    # JSON-like lists come back as tuples.
+    d2 = dict(d, scorer_hidden=[32, 32], rot_range_deg=[[-10, 10], [-10, 10], [-180, 180]])
+    assert config_from_dict("bind", d2).scorer_hidden == (32, 32)
+    with pytest.raises(ConfigError, match="gird"):
+        config_from_dict("bind", {"gird": 8})
+    with pytest.raises(ConfigError, match="featuredim"):
+        config_from_dict("act", {"backbone": {"featuredim": 8}})
+    with pytest.raises(ConfigError, match="BindConfig"):
+        config_from_dict("bind", ACTConfig())
+
+
+def test_with_task_takes_cameras_and_gripper_commands():
+    from scenes import get_scene
+
+    task = get_scene("cube")
+    cfg = with_task(MotionTracksConfig(), task)
+    assert cfg.views == task.cameras.names
+    assert cfg.gripper_values == (min(task.gripper_open, task.gripper_closed), max(task.gripper_open,
+                                                                                  task.gripper_closed))
+    assert cfg.track_view == task.cameras.scene_camera
+
+
+# ------------------------------------------------------------------------------------------------
+# Processing
+# ------------------------------------------------------------------------------------------------
+
+
+def test_torch_rotations_match_bindgen_rotation():
+    rng = np.random.default_rng(0)
+    q = rng.normal(size=(64, 4))
+    m = quat_to_mat(q)
+    r6 = mat_to_rot6d(m) + rng.normal(scale=0.05, size=(64, 6))  # not orthonormal: Gram-Schmidt must match
+    ref = rot6d_to_mat(r6)
+    got = rot6d_to_mat_t(torch.tensor(r6)).numpy()
+    np.testing.assert_allclose(got, ref, atol=1e-12)
+    ang = torch.tensor(rng.uniform([-3, -1.5, -3], [3, 1.5, 3], size=(64, 3)))
+    np.testing.assert_allclose(mat_to_euler_zyx(euler_zyx_to_mat(ang)).numpy(), ang.numpy(), atol=1e-9)
+    # Rz(yaw) by hand
+    yaw = torch.tensor([0.3], dtype=torch.float64)
+    Rz = euler_zyx_to_mat(torch.stack([torch.zeros(1, dtype=torch.float64), torch.zeros(1, dtype=torch.float64),
+                                       yaw], -1))[0]
+    np.testing.assert_allclose(Rz.numpy(), [[math.cos(0.3), -math.sin(0.3), 0], [math.sin(0.3), math.cos(0.3), 0],
+                                            [0, 0, 1]], atol=1e-12)
+
+
+def test_rotation_bins_round_trip_within_half_bin():
+    cfg = BindConfig()
+    bins = RotationBins(cfg.rot_bins, cfg.rot_range_deg, cfg.rot_reference)
+    assert bins.n_logits == 72 and bins.active == (2,)
+    yaw = torch.linspace(-math.pi, math.pi, 1001)
+    ref = rot6d_to_mat_t(torch.tensor(cfg.rot_reference))
+    zeros = torch.zeros_like(yaw)
+    R = euler_zyx_to_mat(torch.stack([zeros, zeros, yaw], -1)) @ ref
+    r6 = torch.cat([R[..., :, 0], R[..., :, 1]], -1)
+    idx = bins.encode(r6)
+    assert (idx[:, :2] == 0).all()
+    dec = rot6d_to_mat_t(bins.decode(idx))
+    err = torch.rad2deg(torch.arccos((((dec * R).sum((-2, -1)) - 1) / 2).clamp(-1, 1)))
+    assert err.max() <= 2.5 + 1e-3  # 72 bins over a full turn: 5 deg wide
+    # Bin centers decode exactly and wrap: yaw = -pi and +pi are the same bin.
+    assert idx[0, 2] == idx[-1, 2] == 0
+    centers = torch.stack([torch.zeros(72, dtype=torch.long), torch.zeros(72, dtype=torch.long), torch.arange(72)], -1)
+    assert (bins.encode(bins.decode(centers)) == centers).all()
+
+
+def test_rotation_bins_non_wrapping_ranges_clamp_and_include_ends():
+    bins = RotationBins((5, 3, 7), ((-20, 20), (-10, 10), (-45, 45)), (1, 0, 0, 0, 1, 0))
+    ang = torch.deg2rad(torch.tensor([[-20.0, 10.0, 45.0], [20.0, -10.0, -45.0], [0.0, 0.0, 0.0], [60.0, 0.0, -80.0]]))
+    idx = bins.encode(torch.cat([euler_zyx_to_mat(ang)[..., :, 0], euler_zyx_to_mat(ang)[..., :, 1]], -1))
+    assert idx.tolist() == [[0, 2, 6], [4, 0, 0], [2, 1, 3], [4, 1, 0]]
+    logits = torch.zeros(2, bins.n_logits)
+    logits[0, 1] = logits[0, 5 + 2] = logits[0, 8 + 4] = 1.0
+    assert bins.argmax(logits)[0].tolist() == [1, 2, 4]
+
+
+def test_gripper_bins():
+    g = GripperBins(2, (0.0, 0.08))
+    x = torch.tensor([0.0, 0.08, 0.03, 0.05, -1.0])
+    assert g.encode(x).tolist() == [0, 1, 0, 1, 0]
+    assert g.decode(torch.tensor([0, 1])).tolist() == pytest.approx([0.0, 0.08])
+
+
+@pytest.mark.parametrize("mode", ["mean_std", "min_max"])
+def test_processor_normalization_and_checkpoint(batch, stats, mode):
+    p = Processor(mode=mode)
+    with pytest.raises(ConfigError, match="stats"):
+        p.normalize("action", batch["action"])
+    p.set_stats(stats)
+    a = batch["action"]
+    n = p.normalize("action", a)
+    np.testing.assert_allclose(p.unnormalize("action", n).numpy(), a.numpy(), atol=1e-6)
+    flat = n.reshape(-1, 10)
+    varying = torch.tensor(stats["action"]["std"]) > 1e-2
+    if mode == "mean_std":
+        np.testing.assert_allclose(flat.mean(0).numpy(), 0.0, atol=1e-5)
+        np.testing.assert_allclose(flat.std(0, unbiased=False)[varying].numpy(), 1.0, atol=1e-4)
+    else:
+        np.testing.assert_allclose(flat.amin(0)[varying].numpy(), -1.0, atol=1e-5)
+        np.testing.assert_allclose(flat.amax(0)[varying].numpy(), 1.0, atol=1e-5)
+    assert torch.isfinite(n).all()  # constant dims (std 0) are floored, not divided by 0
+    # Sliced dims match the full normalization.
+    np.testing.assert_allclose(p.normalize("action", a[..., 3:], dims=slice(3, 10)).numpy(), n[..., 3:].numpy())
+    # The stats travel in the state_dict.
+    q = Processor(mode=mode)
+    assert not q.has_stats
+    q.load_state_dict(p.state_dict())
+    assert q.has_stats
+    np.testing.assert_allclose(q.normalize("action", a).numpy(), n.numpy())
+
+
+def test_processor_images():
+    p = Processor()
+    img = torch.zeros(1, 2, 4, 6, 3, dtype=torch.uint8)
+    img[0, 1, 2, 3] = torch.tensor([255, 0, 128], dtype=torch.uint8)
+    x = p.images(img, (4, 6))
+    assert x.shape == (1, 2, 3, 4, 6)
+    assert x[0, 1, :, 2, 3].tolist() == pytest.approx([(1 - 0.485) / 0.229, (0 - 0.456) / 0.224,
+                                                       (128 / 255 - 0.406) / 0.225], abs=1e-5)
+    with pytest.raises(ShapeError, match="configured"):
+        p.images(img, (8, 8))
+
+
+def test_compute_stats_ignores_padding():
+    state = torch.zeros(2, 10)
+    action = torch.zeros(2, 3, 10)
+    action[:, :, 0] = torch.tensor([[1.0, 2.0, 3.0], [4.0, 5.0, 1000.0]])
+    pad = torch.tensor([[False, False, False], [False, False, True]])
+    s = compute_stats(state, action, pad)
+    assert s["action"]["max"][0] == 5.0 and s["action"]["mean"][0] == pytest.approx(3.0)
+
+
+# ------------------------------------------------------------------------------------------------
+# Backbones
+# ------------------------------------------------------------------------------------------------
+
+
+def test_cnn_feature_maps_are_pixel_aligned():
+    """Feature pixel (i, j) is centered on image point ((i + .5) s, (j + .5) s) (bindgen.camera convention).
+
+    With identity activations/norms and uniform positive weights the CNN is a linear, shift-equivariant
+    filter bank away from the borders; the centroid of the input-gradient of one feature pixel is where
+    that pixel "looks". Kernel-3 stride-2 downsampling would put it 1.5 px off at stride 4.
+    """
+    cfg = BackboneConfig(feature_dim=8, widths=(8, 8, 8), norm_groups=4, stride=4, token_dim=8)
+    net = CNNBackbone(cfg, n_views=1).double()
+    for m in list(net.modules()):
+        for child_name, child in list(m.named_children()):
+            if isinstance(child, (torch.nn.GELU, torch.nn.GroupNorm)):
+                setattr(m, child_name, torch.nn.Identity())
+    with torch.no_grad():
+        for m in net.modules():
+            if isinstance(m, torch.nn.Conv2d):
+                m.weight.fill_(1.0 / m.weight[0].numel())
+                if m.bias is not None:
+                    m.bias.zero_()
+    x = torch.zeros(1, 1, 3, 128, 128, dtype=torch.float64, requires_grad=True)
+    feats, _ = net(x)
+    assert feats.shape == (1, 1, 8, 32, 32)
+    coords = torch.arange(128, dtype=torch.float64) + 0.5  # pixel centers
+    for i, j in [(16, 16), (15, 17), (17, 14)]:
+        g, = torch.autograd.grad(feats[0, 0, :, j, i].sum(), x, retain_graph=True)
+        w = g[0, 0].sum(0)
+        assert (w >= 0).all() and w[0].abs().sum() == 0 and w[:, 0].abs().sum() == 0  # no border effects
+        cu = (w.sum(0) * coords).sum() / w.sum()
+        cv = (w.sum(1) * coords).sum() / w.sum()
+        assert cu.item() == pytest.approx((i + 0.5) * 4, abs=1e-9)
+        assert cv.item() == pytest.approx((j + 0.5) * 4, abs=1e-9)
+
+
+class _FakeTimmViT(torch.nn.Module):
+    """Minimal timm-like ViT: patchify conv, 1 class + 2 register tokens, one transformer layer."""
+
+    def __init__(self, patch=8, dim=24):
+        super().__init__()
+        self.patch_embed = torch.nn.Module()
+        self.patch_embed.patch_size = (patch, patch)
+        self.patch_embed.proj = torch.nn.Conv2d(3, dim, patch, stride=patch)
+        self.prefix = torch.nn.Parameter(torch.randn(1, 3, dim))
+        self.block = torch.nn.TransformerEncoderLayer(dim, 2, 48, batch_first=True)
+        self.num_prefix_tokens, self.embed_dim = 3, dim
+
+    def forward_features(self, x):
+        t = self.patch_embed.proj(x).flatten(2).transpose(1, 2)
+        return self.block(torch.cat([self.prefix.expand(len(x), -1, -1), t], 1))
+
+
+def test_vit_backbone_maps_and_gradients():
+    cfg = BackboneConfig(name="vit", feature_dim=8, stride=4, token_dim=12, vit_input_size=32)
+    net = ViTBackbone(cfg, n_views=2, image_size=(H, W), model=_FakeTimmViT())
+    x = torch.randn(3, 2, 3, H, W)
+    feats, tok = net(x)
+    assert feats.shape == (3, 2, 8, H // 4, W // 4) and tok.shape == (3, 12)
+    (feats.square().mean() + tok.square().mean()).backward()
+    assert net.vit.patch_embed.proj.weight.grad.abs().sum() > 0  # the encoder trains end to end
+    assert net.view_embed.grad.abs().sum() > 0
+    # A patch's pixels only affect its own token: the map of an image changed in one patch changes
+    # most where that patch is (alignment of the 4 x 4 token grid with the 8 x 8 map).
+    with torch.no_grad():
+        net.vit.block = torch.nn.Identity()
+        x2 = x.clone()
+        x2[0, 0, :, 16:24, 8:16] += 5.0  # patch row 2, column 1
+        d = (net(x2)[0] - net(x)[0])[0, 0].abs().sum(0)
+        j, i = divmod(int(d.argmax()), d.shape[1])
+        assert 4 <= j <= 5 and 2 <= i <= 3
+
+
+def test_vit_errors_name_the_problem(tmp_path):
+    missing = tmp_path / "dinov3_vits16.pth"
+    with pytest.raises(ConfigError, match="dinov3_vits16.pth"):
+        ViTBackbone(BackboneConfig(name="vit", pretrained_path=str(missing)), 2, (H, W))
+    try:
+        import timm  # noqa: F401
+    except ImportError:
+        with pytest.raises(ConfigError, match="timm"):
+            ViTBackbone(BackboneConfig(name="vit"), 2, (H, W))
+        missing.write_bytes(b"")
+        with pytest.raises(ConfigError, match="timm"):
+            ViTBackbone(BackboneConfig(name="vit", pretrained_path=str(missing)), 2, (H, W))
+
+
+# ------------------------------------------------------------------------------------------------
+# All policies: shapes, finite loss, end-to-end gradients
+# ------------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("name, extra", [
+    ("bind", {}),
+    ("bind", dict(query_cond="global_state", offset=True, rot_bins=(3, 3, 12))),
+    ("bind", dict(query_cond="none")),
+    ("act", {}),
+    ("act", dict(use_state=False, loss="mse")),
+    ("motion_tracks", {}),
+])
+def test_policy_shapes_loss_and_backbone_grads(batch, stats, name, extra):
+    torch.manual_seed(0)
+    pol = make_policy(name, tiny(name, **extra), stats=stats)
+    pol.train()
+    loss, logs = pol(batch)
+    assert loss.dim() == 0 and torch.isfinite(loss) and loss > 0
+    for k, v in logs.items():
+        assert isinstance(v, torch.Tensor) and v.dim() == 0 and not v.requires_grad and torch.isfinite(v), k
+    assert logs["loss"] == loss.detach()
+    loss.backward()
+    bb = dict(pol.backbone.named_parameters())
+    no_grad = [n for n, p in bb.items() if p.grad is None]
+    assert not no_grad, no_grad
+    assert pol.backbone.stem[0].weight.grad.abs().sum() > 0
+    assert pol.backbone.view_embed.grad.abs().sum() > 0
+    pol.eval()
+    out = pol.predict_action_chunk(obs_of(batch))
+    assert out["pos"].shape == (2, T, 3) and out["rot6d"].shape == (2, T, 6) and out["gripper"].shape == (2, T)
+    R = rot6d_to_mat_t(out["rot6d"])
+    np.testing.assert_allclose((R.transpose(-1, -2) @ R).detach().numpy(), np.broadcast_to(np.eye(3), R.shape),
+                               atol=1e-5)
+    np.testing.assert_allclose(out["rot6d"].numpy(), torch.cat([R[..., :, 0], R[..., :, 1]], -1).numpy(), atol=1e-6)
+    assert all(torch.isfinite(v).all() for v in out.values() if v.is_floating_point())
+    if name == "bind":
+        V = pol.config.n_candidates
+        assert out["candidates"].shape == (2, V, 3) and out["probs"].shape == (2, T, V)
+        np.testing.assert_allclose(out["probs"].sum(-1).numpy(), 1.0, atol=1e-5)
+        g = out["gripper"]
+        assert ((g == 0.0) | ((g - 0.08).abs() < 1e-7)).all()  # decoded bins are the two commands
+
+
+def test_padded_steps_do_not_count(batch, stats):
+    """Garbage in a padded step leaves the loss unchanged; unpadding it changes it.
+
+    BIND's rotation/gripper head reads phi at all T ground-truth candidates (flattened), so a padded
+    step's *position* still feeds that head's input (the batch contract repeats the last frame there);
+    its translation loss and every loss on rotation/gripper targets ignore the step.
+    """
+    torch.manual_seed(0)
+    assert batch["action_is_pad"][0, -1]
+    for name in POLICIES:
+        pol = make_policy(name, tiny(name), stats=stats).eval()  # eval: no dropout
+        key = "loss_trans" if name == "bind" else "loss"
+        l1, logs1 = pol(batch)
+        for dims in (slice(3, 10), slice(0, 3)):
+            b2 = dict(batch)
+            b2["action"] = batch["action"].clone()
+            b2["action"][0, -1, dims] += 0.37  # garbage on the padded step
+            l2, logs2 = pol(b2)
+            if dims.start == 3:
+                assert l2.item() == pytest.approx(l1.item(), rel=1e-6), name
+            assert logs2[key].item() == pytest.approx(logs1[key].item(), rel=1e-6), name
+            b2["action_is_pad"] = torch.zeros_like(batch["action_is_pad"])
+            l3, _ = pol(b2)
+            assert abs(l3.item() - l1.item()) > 1e-3, name
+
+
+def test_bad_batch_shape_is_named(batch, stats):
+    pol = make_policy("act", tiny("act"), stats=stats)
+    with pytest.raises(ShapeError, match="intrinsics"):
+        pol({**batch, "intrinsics": batch["intrinsics"][:, :1]})
+    with pytest.raises(ShapeError, match="action_is_pad"):
+        pol({k: v for k, v in batch.items() if k != "action_is_pad"})
+    with pytest.raises(ShapeError, match="uint8"):
+        pol({**batch, "images": batch["images"].float()})
+
+
+def test_policy_needs_stats_when_it_normalizes(batch):
+    pol = make_policy("act", tiny("act"))
+    with pytest.raises(ConfigError, match="stats"):
+        pol(batch)
+    pol = make_policy("bind", tiny("bind", query_cond="none"))  # BIND without state conditioning needs none
+    loss, _ = pol(batch)
+    assert torch.isfinite(loss)
+
+
+def test_checkpoint_round_trip_same_predictions(batch, stats):
+    torch.manual_seed(0)
+    for name in POLICIES:
+        a = make_policy(name, tiny(name), stats=stats).eval()
+        b = make_policy(name, config_from_dict(name, config_to_dict(a.config))).eval()
+        b.load_state_dict(a.state_dict())
+        pa, pb = a.predict_action_chunk(obs_of(batch)), b.predict_action_chunk(obs_of(batch))
+        for k in ("pos", "rot6d", "gripper"):
+            torch.testing.assert_close(pa[k], pb[k])
+
+
+def test_select_action_queue_and_reset(batch, stats):
+    pol = make_policy("act", tiny("act"), stats=stats).eval()
+    chunk = pol.predict_action_chunk(obs_of(batch))
+    calls = []
+    orig = pol.predict_action_chunk
+
+    def counting(obs):
+        calls.append(1)
+        return orig(obs)
+
+    pol.predict_action_chunk = counting
+    steps = [pol.select_action(obs_of(batch)) for _ in range(T + 1)]
+    assert len(calls) == 2  # one chunk of T steps, then a new chunk
+    for t in range(T):
+        torch.testing.assert_close(steps[t]["pos"], chunk["pos"][:, t])
+    pol.reset()
+    pol.select_action(obs_of(batch))
+    assert len(calls) == 3
+
+
+# ------------------------------------------------------------------------------------------------
+# BIND specifics
+# ------------------------------------------------------------------------------------------------
+
+
+def _bruteforce_nearest(points, targets, valid):
+    d = torch.cdist(targets.double(), points.double())  # (B, T, V)
+    return d.masked_fill(~valid[:, None, :], float("inf")).argmin(-1)
+
+
+def test_nearest_candidate_matches_bruteforce_on_policy_volume(batch):
+    pol = make_policy("bind", tiny("bind", grid=8, n_heights=8, query_cond="none"))
+    K, Tw = pol.cameras(batch)
+    points, z, valid = pol.volume(K, Tw)
+    assert points.shape == (2, 2 * 8 * 8 * 8, 3)
+    g = torch.Generator().manual_seed(0)
+    targets = torch.rand(2, 50, 3, generator=g) * torch.tensor([0.4, 0.5, 0.45]) + torch.tensor([0.25, -0.25, 0.0])
+    targets = torch.cat([targets, points[:, :5] + 1e-4], 1)  # also points right next to candidates
+    idx = ops.nearest_candidate(points, targets, valid, backend="torch")
+    ref = _bruteforce_nearest(points, targets, valid)
+    d_idx = (points.gather(1, idx[..., None].expand(-1, -1, 3)) - targets).norm(dim=-1)
+    d_ref = (points.gather(1, ref[..., None].expand(-1, -1, 3)) - targets).norm(dim=-1)
+    np.testing.assert_allclose(d_idx.numpy(), d_ref.numpy(), atol=1e-6)
+    assert (idx == ref).float().mean() > 0.99  # equal up to exact float ties
+
+
+def _record_features_at(pol):
+    seen = []
+    orig = pol.scorer.features_at
+
+    def rec(points_sel, z_sel, *args):
+        seen.append((points_sel.detach().clone(), z_sel.detach().clone()))
+        return orig(points_sel, z_sel, *args)
+
+    pol.scorer.features_at = rec
+    logits = []
+    pol.scorer.register_forward_hook(lambda mod, inp, out: logits.append(out.detach().clone()))
+    return seen, logits
+
+
+def test_teacher_forcing_uses_ground_truth_candidates_in_training_and_argmax_at_inference(batch):
+    torch.manual_seed(0)
+    pol = make_policy("bind", tiny("bind", query_cond="none"))
+    seen, logits = _record_features_at(pol)
+    K, Tw = pol.cameras(batch)
+    points, z, valid = pol.volume(K, Tw)
+    gt = _bruteforce_nearest(points, batch["action"][..., :3], valid)
+    pol.train()
+    pol(batch)
+    (p_sel, z_sel), lg = seen[-1], logits[-1]
+    np.testing.assert_array_equal(p_sel.numpy(), points.gather(1, gt[..., None].expand(-1, -1, 3)).numpy())
+    np.testing.assert_array_equal(z_sel.numpy(), z.gather(1, gt).numpy())
+    am = lg.argmax(-1)
+    assert (am != gt).any(), "untrained argmax equals the ground truth: the check would not tell them apart"
+    pol.eval()
+    out = pol.predict_action_chunk(obs_of(batch))
+    (p_sel, z_sel), lg = seen[-1], logits[-1]
+    am = lg.argmax(-1)
+    np.testing.assert_array_equal(out["index"].numpy(), am.numpy())
+    np.testing.assert_array_equal(p_sel.numpy(), points.gather(1, am[..., None].expand(-1, -1, 3)).numpy())
+    np.testing.assert_array_equal(out["pos"].numpy(), p_sel.numpy())
+
+
+def test_bind_rotation_gripper_head_reads_only_chosen_candidates(batch):
+    """The rot/grip logits depend on phi at the chosen candidates only (flattened over the chunk)."""
+    torch.manual_seed(0)
+    pol = make_policy("bind", tiny("bind", query_cond="none")).eval()
+    phi = torch.randn(2, T, pol.config.phi_dim, requires_grad=True)
+    rot, grip, off = pol._heads(phi)
+    assert rot.shape == (2, T, 72) and grip.shape == (2, T, 2) and off is None
+    g, = torch.autograd.grad(rot[1, 0].sum() + grip[1, 2].sum(), phi)
+    assert g[0].abs().sum() == 0 and g[1].abs().sum(-1).gt(0).all()  # per sample, all T steps feed every step
+
+
+def test_candidate_volume_quantization_on_realistic_cameras(capsys):
+    """Nearest-candidate distance for random targets near the TCP, cube-scene cameras at 128 x 128.
+
+    Defaults P = 32, D = 32: with the wrist view's candidates, targets within 10 cm of the TCP are
+    a few mm from a candidate (median); the scene grid alone is ~1 cm (its rays are ~2.6 cm apart
+    at 1 m). The bounds guard against a volume that loses the wrist candidates or the geometry.
+    """
+    cfg = BindConfig()
+    rng = np.random.default_rng(0)
+    Hc, Wc = cfg.image_size
+    errs, errs_scene = [], []
+    Ks, Ts = scene_camera(Hc, Wc)
+    for _ in range(6):
+        tcp = np.array([rng.uniform(0.38, 0.58), rng.uniform(-0.18, 0.18), rng.uniform(0.06, 0.3)])
+        Kw, Tw = wrist_camera(tcp, Hc, Wc)
+        K = torch.tensor(np.stack([Ks, Kw]), dtype=torch.float32)[None]
+        Tt = torch.tensor(np.stack([Ts, Tw]), dtype=torch.float32)[None]
+        pts, _, valid = ops.candidate_volume(K, Tt, cfg.image_size, cfg.grid, cfg.n_heights, *cfg.z_range,
+                                             cam_margin=cfg.cam_margin, backend="torch")
+        off = rng.normal(size=(200, 3))
+        off *= rng.uniform(0, 0.1, (200, 1)) / np.linalg.norm(off, axis=1, keepdims=True)
+        tg = torch.tensor(np.clip(tcp + off, [0.0, -1.0, 0.0], [1.0, 1.0, 0.45]), dtype=torch.float32)[None]
+        half = pts.shape[1] // 2  # candidates are view-major: the first half comes from the scene view
+        for pts_, valid_, acc in ((pts[0], valid[0], errs), (pts[0, :half], valid[0, :half], errs_scene)):
+            d = torch.cdist(tg[0], pts_).masked_fill(~valid_[None], float("inf"))
+            acc.append(d.amin(-1))
+    e, es = torch.cat(errs) * 1000, torch.cat(errs_scene) * 1000
+    with capsys.disabled():
+        print(f"\n[quantization P={cfg.grid} D={cfg.n_heights}] both views: median {e.median():.1f} mm, "
+              f"p95 {e.quantile(0.95):.1f} mm, max {e.max():.1f} mm; scene grid only: median {es.median():.1f} mm, "
+              f"p95 {es.quantile(0.95):.1f} mm")
+    assert e.median() < 5.0 and e.quantile(0.95) < 16.0 and e.max() < 25.0
+    assert 5.0 < es.median() < 15.0  # the scene grid alone is coarser: the wrist candidates matter
+    assert (e <= es + 1e-3).all()  # more candidates never hurt
+
+
+# ------------------------------------------------------------------------------------------------
+# Motion Tracks
+# ------------------------------------------------------------------------------------------------
+
+
+def test_motion_tracks_project_matches_bindgen_and_lift_recovers_points():
+    rng = np.random.default_rng(1)
+    Ks, Ts = scene_camera(128, 128, azimuth_deg=30.0, elevation_deg=50.0)
+    Kw, Tw = wrist_camera(np.array([0.45, 0.05, 0.2]), 128, 128)
+    K = torch.tensor(np.stack([Ks, Kw]), dtype=torch.float64)
+    Tt = torch.tensor(np.stack([Ts, Tw]), dtype=torch.float64)
+    pts = np.stack([rng.uniform(0.3, 0.6, 100), rng.uniform(-0.2, 0.2, 100), rng.uniform(0.0, 0.15, 100)], -1)
+    P = torch.tensor(np.stack([pts, pts]))
+    uv, depth = project_points(P, K, Tt)
+    for n in range(2):
+        uv_ref, d_ref = project(pts, K[n].numpy(), Tt[n].numpy())
+        np.testing.assert_allclose(uv[n].numpy(), uv_ref, atol=1e-9)
+        np.testing.assert_allclose(depth[n].numpy(), d_ref, atol=1e-12)
+    back = lift_uvz(uv, P[..., 2], K, Tt)
+    assert (back - P).abs().max() < 1e-9
+    # float32, as in the policy: still well under 0.1 mm.
+    back32 = lift_uvz(uv.float(), P[..., 2].float(), K.float(), Tt.float())
+    assert (back32.double() - P).norm(dim=-1).max() < 1e-4
+
+
+def test_motion_tracks_targets_decode_to_ground_truth(batch, stats):
+    """Feeding the exact targets through the decoder returns the ground-truth positions and gripper."""
+    pol = make_policy("motion_tracks", tiny("motion_tracks"), stats=stats)
+    target = pol._targets(batch)
+    out = pol._decode(target, batch)
+    assert (out["pos"] - batch["action"][..., :3]).norm(dim=-1).max() < 1e-4
+    torch.testing.assert_close(out["gripper"], batch["action"][..., 9], atol=1e-5, rtol=0)
+    # (u, v) targets are the normalized projections into the scene view.
+    uv_ref, _ = project(batch["action"][0, :, :3].numpy(), batch["intrinsics"][0, 0].numpy(),
+                        batch["extrinsics"][0, 0].numpy())
+    np.testing.assert_allclose(target[0, :, :2].numpy(), uv_ref / np.array([W, H]) * 2 - 1, atol=1e-5)
+
+
+def test_act_targets_decode_to_ground_truth(batch, stats):
+    pol = make_policy("act", tiny("act"), stats=stats)
+    out = pol._decode(pol._targets(batch), batch)
+    torch.testing.assert_close(out["pos"], batch["action"][..., :3], atol=1e-5, rtol=0)
+    torch.testing.assert_close(out["rot6d"], batch["action"][..., 3:9], atol=1e-5, rtol=0)
+
+
+def test_default_configs_build():
+    for name in POLICIES:
+        pol = make_policy(name)
+        assert sum(p.numel() for p in pol.parameters()) > 1e5
+    assert dataclasses.asdict(BindConfig())["grid"] == 32
