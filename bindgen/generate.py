@@ -130,11 +130,12 @@ class Summary:
         }
 
 
-def make_ik(name: str, task: SceneTask, workers: int):
+def make_ik(name: str, task: SceneTask, workers: int, *, device: str | None = None, nworld: int | None = None):
+    """The IK solver named `name` (one of IK_SOLVERS) for batches of up to `nworld` episodes."""
     choice("ik", name, IK_SOLVERS)
     from bindgen.ik import MinkIK
 
-    return MinkIK(task, workers=workers)
+    return MinkIK(task, workers=max(1, workers))
 
 
 def reject_reasons(ik: IKResult, rollout: Rollout, outcome: Outcome) -> np.ndarray:

@@ -5,12 +5,14 @@ CPU device). Everything is allocated once in `__init__`; a batch of episodes is 
 writing its inputs (initial state, per-world camera and target placement, the per-tick control
 table) into the existing buffers, then *run* by replaying captured graphs:
 
-  reset graph:  reset_data -> set initial qpos -> forward (kinematics for frame 0)
-  frame graph:  record frame f (state, cameras, contact flags) -> render -> pack images
-                -> record_every x [apply ctrl(tick) -> substeps x step -> contact flags -> tick += 1]
+  reset graph:    reset_data -> set initial qpos -> forward (kinematics for frame 0)
+  observe graph:  record frame f (state, cameras, contact flags) -> render -> pack images
+  act graph:      record_every x [apply ctrl(tick) -> substeps x step -> contact flags -> tick += 1]
 
-The frame graph is replayed once per recorded frame; kernels read the tick counter from device
-memory, so no host round trip happens during an episode. Per-world model fields (scene camera
+Open loop (`simulate`), observe and act are replayed once per recorded frame; kernels read the
+tick counter from device memory, so no host round trip happens during an episode. Closed loop
+(evaluation), the caller reads the observation between the two and writes the next ticks'
+commands with `set_ctrl`. Per-world model fields (scene camera
 pose and field of view, target body position) are batched through `put_model(batch_sizes=...)`
 and assigned in place, never replaced (the graphs hold their pointers).
 
@@ -34,7 +36,7 @@ from bindgen.rotation import mat_to_quat, mat_to_rot6d
 from bindgen.types import EEFPlan, EpisodeParams, Rollout, SceneTask
 
 log = logging.getLogger(__name__)
-wp.config.quiet = True  # no per-module load lines; errors still raise
+wp.config.log_level = wp.LOG_WARNING  # no per-module load lines; warnings and errors still show
 
 # Overflow bits that invalidate physics (mujoco_warp OverflowType): nefc, njmax_nnz, broadphase,
 # narrowphase, ccd. Solver iteration limits are not errors.
@@ -357,11 +359,14 @@ class BatchSim:
 
             # Warm up (compiles and loads every kernel), then capture.
             self._reset_ops()
-            self._frame_ops()
+            self._observe_ops()
+            self._act_ops()
             self.reset_graph = self._capture(self._reset_ops)
-            self.frame_graph = self._capture(self._frame_ops)
+            self.observe_graph = self._capture(self._observe_ops)
+            self.act_graph = self._capture(self._act_ops)
         self.params: EpisodeParams | None = None
         self.n_active = 0
+        self.frame = 0  # host mirror of the device tick counter / record_every
 
     # ---------------------------------------------------------------- captured sequences
 
@@ -381,7 +386,7 @@ class BatchSim:
         self.flags.zero_()
         self.out["bad"].zero_()
 
-    def _frame_ops(self):
+    def _observe_ops(self):
         import mujoco_warp as mjw
 
         m, d, o, task, idx = self.m, self.d, self.out, self.task, self.idx
@@ -405,6 +410,11 @@ class BatchSim:
                         int(self.cfg.store_images)],
                 outputs=[self.images],
             )
+
+    def _act_ops(self):
+        import mujoco_warp as mjw
+
+        m, d, task = self.m, self.d, self.task
         npair = len(task.contact_pairs)
         for _ in range(task.record_every):
             wp.launch(_apply_ctrl, dim=(self.nworld, self.mjm.nu), inputs=[self.tick, self.ctrl_table],
@@ -423,23 +433,27 @@ class BatchSim:
 
     # ---------------------------------------------------------------- batches
 
-    def load(self, params: EpisodeParams, ctrl: np.ndarray) -> None:
+    def load(self, params: EpisodeParams, ctrl: np.ndarray | None = None) -> None:
         """Writes a batch of B <= nworld episodes into the simulator's buffers.
 
         Args:
             params: The episodes' randomization.
-            ctrl: (B, episode_ticks, nu) actuator commands per control tick.
+            ctrl: (B, episode_ticks, nu) actuator commands per control tick, or None for closed-loop
+                control (`set_ctrl` before each `act`).
         """
         B = len(params)
         N, nu = self.task.episode_ticks, self.mjm.nu
         if not 1 <= B <= self.nworld:
             raise ConfigError(f"batch of {B} episodes does not fit nworld={self.nworld}")
-        if ctrl.shape != (B, N, nu):
+        if ctrl is not None and ctrl.shape != (B, N, nu):
             raise ConfigError(f"ctrl must have shape {(B, N, nu)}, got {ctrl.shape}")
-        pad = np.r_[np.arange(B), np.zeros(self.nworld - B, dtype=np.int64)]  # idle worlds replay row 0
+        self._pad = pad = np.r_[np.arange(B), np.zeros(self.nworld - B, dtype=np.int64)]  # idle worlds copy row 0
         full = params.take(pad)
         self.qpos_init.assign(initial_qpos(self.task, self.mjm, full))
-        self.ctrl_table.assign(np.ascontiguousarray(np.swapaxes(ctrl[pad], 0, 1)))
+        if ctrl is not None:
+            self.ctrl_table.assign(np.ascontiguousarray(np.swapaxes(ctrl[pad], 0, 1)))
+        else:
+            self.ctrl_table.zero_()
         sc = self.idx.scene_cam
         cam_pos = self.m.cam_pos.numpy()
         cam_quat = self.m.cam_quat.numpy()
@@ -458,12 +472,73 @@ class BatchSim:
 
     def simulate(self) -> None:
         """Runs the loaded batch to the end of the episode (asynchronous on CUDA)."""
+        self.reset()
+        for _ in range(self.n_frames):
+            self.observe()
+            self.act()
+
+    # Closed-loop stepping: reset(), then per frame observe() -> (read obs, set_ctrl) -> act().
+
+    def reset(self) -> None:
+        """Resets every world to its loaded initial state (frame 0)."""
         if self.params is None:
-            raise ConfigError("BatchSim.simulate called before load")
-        with wp.ScopedDevice(self.device):
-            wp.capture_launch(self.reset_graph)
-            for _ in range(self.n_frames):
-                wp.capture_launch(self.frame_graph)
+            raise ConfigError("BatchSim.reset called before load")
+        wp.capture_launch(self.reset_graph)
+        self.frame = 0
+
+    def observe(self) -> None:
+        """Records and renders the current frame (into slot `self.frame`)."""
+        if self.frame >= self.n_frames:
+            raise ConfigError(f"episode is over: all {self.n_frames} frames were observed")
+        wp.capture_launch(self.observe_graph)
+
+    def act(self) -> None:
+        """Runs the `record_every` control ticks that follow the current frame."""
+        wp.capture_launch(self.act_graph)
+        self.frame += 1
+
+    def set_ctrl(self, ctrl: np.ndarray) -> None:
+        """Sets the commands of the ticks following the current frame.
+
+        Args:
+            ctrl: (B, record_every, nu) for the B loaded episodes (host array or torch tensor).
+        """
+        k, nu, B = self.task.record_every, self.mjm.nu, self.n_active
+        if tuple(ctrl.shape) != (B, k, nu):
+            raise ConfigError(f"set_ctrl expects shape {(B, k, nu)}, got {tuple(ctrl.shape)}")
+        t0 = self.frame * k
+        rows = self.ctrl_table[t0:t0 + k]
+        if hasattr(ctrl, "detach"):  # torch: stays on the device
+            import torch
+
+            full = torch.as_tensor(ctrl, dtype=torch.float32)[torch.as_tensor(self._pad, device=ctrl.device)]
+            wp.copy(rows, wp.from_torch(full.transpose(0, 1).contiguous().to(wp.device_to_torch(self.device))))
+        else:
+            rows.assign(np.ascontiguousarray(np.swapaxes(np.asarray(ctrl)[self._pad], 0, 1), dtype=np.float32))
+
+    def torch_views(self) -> dict:
+        """Zero-copy torch views of the device records (all nworld rows; the first n_active are live).
+
+        Keys: images (ncam, nworld, T, H, W, 3) uint8 (when images are stored), tcp_pos (nworld, T, 3),
+        tcp_mat (nworld, T, 3, 3), gripper (nworld, T), qpos (nworld, T, n_arm), object_pos (nworld, T, 3),
+        extrinsics (nworld, T, ncam, 4, 4).
+        """
+        import torch
+
+        B, T, ncam = self.nworld, self.n_frames, len(self.idx.cams)
+        o = self.out
+        v = {
+            "tcp_pos": wp.to_torch(o["tcp_pos"]),
+            "tcp_mat": wp.to_torch(o["tcp_mat"]).reshape(B, T, 3, 3),
+            "gripper": wp.to_torch(o["gripper"]),
+            "qpos": wp.to_torch(o["qpos"]),
+            "object_pos": wp.to_torch(o["object_pos"]),
+            "extrinsics": wp.to_torch(o["extrinsics"]).reshape(B, T, ncam, 4, 4),
+        }
+        if self.images is not None and self.cfg.store_images:
+            W, H = self.cfg.res
+            v["images"] = wp.to_torch(self.images).view(torch.uint8).reshape(ncam, B, T, H, W, 3)
+        return v
 
     def rollout(self, plan: EEFPlan | None = None, with_images: bool = True) -> Rollout:
         """Copies the finished batch to the host as a `Rollout` of the B active episodes."""
