@@ -189,19 +189,45 @@ class Generator:
         ctrl = self._plan_to_ctrl(task, plan, ik)
         return params, plan, ik, ctrl, time.perf_counter() - t0
 
+    def launch(self) -> None:
+        """Starts simulating the next batch (asynchronous on CUDA; `harvest` waits for it)."""
+        params, plan, ik, ctrl, t_ik = self._pending.result()
+        self.timing["ik"] += t_ik
+        self._pending = self._submit_plan()
+        self._t_launch = time.perf_counter()
+        self.sim.load(params, ctrl)
+        self.sim.simulate()
+        self._inflight = (params, plan, ik)
+
+    def harvest(self, host_images: bool = True) -> Batch:
+        """Waits for the launched batch; its records (and images, if `host_images`) come to the host.
+
+        Without host images the images stay in `self.sim` (`torch_views()["images"]`) until the next
+        `launch`.
+        """
+        params, plan, ik = self._inflight
+        rollout = self.sim.rollout(plan, with_images=host_images)
+        self.timing["sim"] += time.perf_counter() - self._t_launch
+        outcome = self.task.evaluate(self.task, rollout)
+        return Batch(params, plan, ik, rollout, outcome, reject_reasons(ik, rollout, outcome))
+
     def batches(self) -> Iterator[Batch]:
         """Endless iterator over simulated batches (episode indices increase)."""
         while True:
-            params, plan, ik, ctrl, t_ik = self._pending.result()
-            self.timing["ik"] += t_ik
-            self._pending = self._submit_plan()
-            t0 = time.perf_counter()
-            self.sim.load(params, ctrl)
-            self.sim.simulate()
-            rollout = self.sim.rollout(plan)
-            self.timing["sim"] += time.perf_counter() - t0
-            outcome = self.task.evaluate(self.task, rollout)
-            yield Batch(params, plan, ik, rollout, outcome, reject_reasons(ik, rollout, outcome))
+            self.launch()
+            yield self.harvest()
+
+    def set_cameras(self, cameras: str | CameraDistribution) -> None:
+        """Changes the scene-camera distribution of batches planned from now on (curricula).
+
+        The batch already being planned keeps its cameras; episode identity (seed, index) and the object
+        placement are unaffected (independent random streams).
+        """
+        import dataclasses
+
+        if not isinstance(cameras, CameraDistribution):
+            choice("cameras", cameras, CAMERA_DISTRIBUTIONS)
+        self.cfg = dataclasses.replace(self.cfg, cameras=cameras)
 
     def close(self):
         self._pending.cancel()
