@@ -46,6 +46,7 @@ tensor and the expected shape.
 
 from __future__ import annotations
 
+import contextlib
 import math
 from collections.abc import Sequence
 
@@ -309,7 +310,7 @@ def candidate_volume(
         raise UnknownChoiceError("backend", backend, GATHER_BACKENDS)
     be = _resolve_backend(backend, K.dtype)
     if be == "warp":
-        return _warp_ops().candidate_volume(K, T_w2c, H, W, P, D, float(z_lo), float(z_hi), float(cam_margin))
+        return _warp_candidate_volume(K, T_w2c, H, W, P, D, float(z_lo), float(z_hi), float(cam_margin))
     return _candidate_volume_torch(K, T_w2c, H, W, P, D, float(z_lo), float(z_hi), float(cam_margin))
 
 
@@ -367,7 +368,7 @@ def gather_features(
     _check_cameras(K, T_w2c, dims, dtypes=dt, device=dev)
     be = _resolve_backend(backend, points.dtype)
     if be == "warp":
-        return _warp_ops().gather_features(points, feats, K, T_w2c, H, W, bool(deterministic))
+        return _WarpGather.apply(feats, points, K, T_w2c, (H, W), bool(deterministic))
     return _gather_torch(points, feats, K, T_w2c, H, W)
 
 
@@ -394,14 +395,225 @@ def nearest_candidate(
         _check("valid", valid, ("B", "V"), dims, dtype=torch.bool, device=dev)
     be = _resolve_backend(backend, points.dtype)
     if be == "warp":
-        return _warp_ops().nearest_candidate(points, targets, valid)
+        return _warp_nearest(points, targets, valid)
     return _nearest_torch(points, targets, valid)
 
 
-def _warp_ops():
-    from policy import _warp_ops as mod  # lazy: keeps `import policy.ops` free of Warp
+# --------------------------------------------------------------------------------------------------------------------
+# Warp adapter: the one place where torch tensors become Warp arrays (zero-copy) and launches join torch's stream
+# --------------------------------------------------------------------------------------------------------------------
 
-    return mod
+
+def _kernels():
+    import bindgen.kernels as kernels  # lazy: `import policy.ops` stays free of Warp
+
+    return kernels
+
+
+def _wp(t: torch.Tensor, dtype=None):
+    """Zero-copy Warp view of a torch tensor (any strides; Warp arrays have at most 4 dims)."""
+    import warp as wp
+
+    return wp.from_torch(t, dtype=dtype, requires_grad=False)
+
+
+@contextlib.contextmanager
+def _torch_stream(device: torch.device):
+    """Runs Warp launches on torch's current stream of `device` (no-op on CPU)."""
+    if device.type != "cuda":
+        yield
+        return
+    import warp as wp
+
+    stream = wp.stream_from_torch(torch.cuda.current_stream(device))
+    with wp.ScopedStream(stream, sync_enter=False):
+        yield
+
+
+def _warp_candidate_volume(K, T_w2c, H, W, P, D, z_lo, z_hi, cam_margin):
+    B, N = K.shape[:2]
+    V = N * D * P * P
+    points = torch.empty(B, V, 3, dtype=K.dtype, device=K.device)
+    z = torch.empty(B, V, dtype=K.dtype, device=K.device)
+    valid = torch.empty(B, V, dtype=torch.bool, device=K.device)
+    with _torch_stream(K.device):
+        _kernels().candidate_volume(
+            _wp(K), _wp(T_w2c), (H, W), P, D, z_lo, z_hi, cam_margin, _wp(points), _wp(z), _wp(valid)
+        )
+    return points, z, valid
+
+
+def _warp_nearest(points, targets, valid):
+    k = _kernels()
+    B, V = points.shape[:2]
+    T = targets.shape[1]
+    best_d = torch.empty(B, T, k.n_chunks(V), dtype=torch.float32, device=points.device)
+    best_i = torch.empty(B, T, k.n_chunks(V), dtype=torch.int32, device=points.device)
+    index = torch.empty(B, T, dtype=torch.int64, device=points.device)
+    use_valid = valid is not None
+    if valid is None:
+        valid = torch.ones(1, 1, dtype=torch.bool, device=points.device)
+    with _torch_stream(points.device):
+        k.nearest_candidate(_wp(points), _wp(targets), _wp(valid), use_valid, _wp(best_d), _wp(best_i), _wp(index))
+    return index
+
+
+def _empty_like_layout(shape, stride, dtype, device, zero: bool) -> torch.Tensor:
+    """A tensor with the given shape and (dense) strides, zeroed if asked."""
+    t = torch.empty_strided(shape, stride, dtype=dtype, device=device)
+    return t.zero_() if zero else t
+
+
+def _scatter_to_maps(points, K, T_w2c, grad, view_stride, image_size, shape, stride, deterministic):
+    """Backward of the bilinear gather: (B, V, *) row gradients -> feature-map gradient of `shape`/`stride`.
+
+    Row (n * view_stride + c) of `grad` is the gradient of view n, channel c (view_stride 0: shared by all views).
+    """
+    k = _kernels()
+    B, N, C, h, w = shape
+    V = points.shape[1]
+    dev = points.device
+    grad_maps = _empty_like_layout(shape, stride, torch.float32, dev, zero=not deterministic)
+    with _torch_stream(dev):
+        if deterministic:
+            sizes = k.binned_scratch_sizes(B, V, N, C, h, w)
+            keys = torch.empty(sizes["keys"], dtype=torch.int32, device=dev)
+            values = torch.empty(sizes["values"], dtype=torch.int32, device=dev)
+            start = torch.zeros(sizes["start"], dtype=torch.int32, device=dev)
+            end = torch.zeros(sizes["end"], dtype=torch.int32, device=dev)
+            partial = torch.empty(sizes["partial"], dtype=torch.float32, device=dev)
+            k.gather_backward_binned(
+                _wp(points), _wp(K), _wp(T_w2c), _wp(grad), view_stride, image_size, _wp(keys), _wp(values),
+                _wp(start), _wp(end), _wp(partial), _wp(grad_maps.flatten(0, 1)),
+            )  # fmt: skip
+        else:
+            k.gather_backward_atomic(
+                _wp(points), _wp(K), _wp(T_w2c), _wp(grad), view_stride, image_size, _wp(grad_maps.flatten(0, 1))
+            )
+    return grad_maps
+
+
+def _dense_stride(t: torch.Tensor) -> tuple[int, ...]:
+    """t's strides if they are a permutation of a dense layout whose dims 0, 1 merge, else contiguous strides."""
+    if t.is_contiguous():
+        return t.stride()
+    if t.stride(0) != t.shape[1] * t.stride(1):
+        return torch.empty(t.shape).stride()
+    order = sorted(range(t.dim()), key=lambda i: t.stride(i))
+    expect, ok = 1, True
+    for i in order:
+        if t.stride(i) != expect and t.shape[i] != 1:
+            ok = False
+            break
+        expect *= t.shape[i]
+    return t.stride() if ok else torch.empty(t.shape).stride()
+
+
+class _WarpGather(torch.autograd.Function):
+    """gather_features on Warp: forward kernel, backward scatter-add to the feature maps (atomic or binned)."""
+
+    @staticmethod
+    def forward(ctx, feats, points, K, T_w2c, image_size, deterministic):
+        k = _kernels()
+        B, V = points.shape[:2]
+        N, C = feats.shape[1], feats.shape[2]
+        samples = torch.empty(B, V, N * C, dtype=torch.float32, device=points.device)
+        valid = torch.empty(B, V, N, dtype=torch.bool, device=points.device)
+        with _torch_stream(points.device):
+            k.gather_forward(
+                _wp(points), _wp(K), _wp(T_w2c), _wp(feats.flatten(0, 1)), image_size, _wp(samples), _wp(valid)
+            )
+        ctx.save_for_backward(points, K, T_w2c)
+        ctx.meta = (tuple(feats.shape), _dense_stride(feats), image_size, deterministic)
+        ctx.mark_non_differentiable(valid)
+        return samples, valid
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad_samples, _grad_valid):
+        points, K, T_w2c = ctx.saved_tensors
+        shape, stride, image_size, deterministic = ctx.meta
+        if not ctx.needs_input_grad[0] or grad_samples is None:
+            return None, None, None, None, None, None
+        grad_feats = _scatter_to_maps(
+            points, K, T_w2c, grad_samples, shape[2], image_size, shape, stride, deterministic
+        )
+        return grad_feats, None, None, None, None, None
+
+
+def _fused_weights(scorer: CandidateScorer, feats: torch.Tensor):
+    """Premultiplied maps G (B, N, h, w, H1) channel-last and the remaining layer parameters of `scorer.mlp`."""
+    lin1, lin2, lin3 = scorer.mlp[0], scorer.mlp[2], scorer.mlp[4]
+    N, C = scorer.n_views, scorer.feat_dim
+    W1 = lin1.weight
+    H1 = W1.shape[0]
+    G = torch.einsum("onc,bnchw->bnhwo", W1[:, : N * C].reshape(H1, N, C), feats).contiguous()
+    return G, (lin1.bias, W1[:, N * C :], lin2.weight, lin2.bias, lin3.weight, lin3.bias)
+
+
+class _WarpFusedScorer(torch.autograd.Function):
+    """Fused candidate scorer on Warp. Inputs: G, b1, Wpe, W2, b2, W3, b3, queries (differentiable), then geometry."""
+
+    @staticmethod
+    def forward(ctx, G, b1, Wpe, W2, b2, W3, b3, queries, points, z, valid, K, T_w2c, image_size, z_lo, z_span,
+                deterministic):  # fmt: skip
+        from bindgen.kernels import fused
+
+        B, V = points.shape[:2]
+        NQ = queries.shape[1]
+        h, w = G.shape[2], G.shape[3]
+        params = [b1, Wpe, W2, b2, W3, b3]
+        logits = torch.empty(B, NQ, V, dtype=torch.float32, device=points.device)
+        with _torch_stream(points.device):
+            fused.fused_forward(
+                _wp(points), _wp(z), _wp(valid), _wp(K), _wp(T_w2c), _wp(G.view(-1)), (h, w), image_size, z_lo, z_span,
+                _fused_wp_weights(params), _wp(queries), _wp(logits),
+            )  # fmt: skip
+        ctx.save_for_backward(G, *params, queries, points, z, valid, K, T_w2c)
+        ctx.meta = (image_size, z_lo, z_span, deterministic)
+        return logits
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad_logits):
+        from bindgen.kernels import fused
+
+        G, b1, Wpe, W2, b2, W3, b3, queries, points, z, valid, K, T_w2c = ctx.saved_tensors
+        image_size, z_lo, z_span, deterministic = ctx.meta
+        dev = points.device
+        B, V = points.shape[:2]
+        N, h, w, H1 = G.shape[1:]
+        H2, OUT, PE, NQ = W2.shape[0], W3.shape[0], Wpe.shape[1], queries.shape[1]
+        import warp as wp
+
+        n_blocks, n_tiles = fused.backward_sizes(wp.device_from_torch(dev), B, V, H1)
+        zeros = lambda *s: torch.zeros(*s, dtype=torch.float32, device=dev)
+        parts = {"dWpe": zeros(n_blocks, H1, PE), "db1": zeros(n_blocks, H1), "dW2": zeros(n_blocks, H2, H1),
+                 "db2": zeros(n_blocks, H2), "dW3": zeros(n_blocks, OUT, H2), "db3": zeros(n_blocks, OUT),
+                 "dq": torch.empty(n_tiles, NQ, OUT, dtype=torch.float32, device=dev)}  # fmt: skip
+        grad_G = zeros(G.shape) if not deterministic else torch.empty(1, dtype=torch.float32, device=dev)
+        da1 = torch.empty(B, V, H1, dtype=torch.float32, device=dev) if deterministic else zeros(1, 1, 1)
+        with _torch_stream(dev):
+            fused.fused_backward(
+                _wp(points), _wp(z), _wp(valid), _wp(K), _wp(T_w2c), _wp(G.view(-1)), (h, w), image_size, z_lo, z_span,
+                _fused_wp_weights([b1, Wpe, W2, b2, W3, b3]), _wp(queries), _wp(grad_logits.contiguous()),
+                deterministic, _wp(grad_G.view(-1)), _wp(da1), {k: _wp(v) for k, v in parts.items()},
+            )  # fmt: skip
+        if deterministic:
+            cl = G.permute(0, 1, 4, 2, 3)  # logical (B, N, H1, h, w) view of the channel-last memory
+            grad_G = _scatter_to_maps(points, K, T_w2c, da1, 0, image_size, tuple(cl.shape), cl.stride(), True).permute(
+                0, 1, 3, 4, 2
+            )
+        dq = parts["dq"].view(B, n_tiles // B, NQ, OUT).sum(1)
+        grads = [parts[k].sum(0) for k in ("db1", "dWpe", "dW2", "db2", "dW3", "db3")]
+        return (grad_G, *grads, dq) + (None,) * 9
+
+
+def _fused_wp_weights(params):
+    b1, Wpe, W2, b2, W3, b3 = params
+    return {"b1": _wp(b1.detach().reshape(-1, 1).contiguous()), "Wpe": _wp(Wpe.detach().contiguous()),
+            "W2": _wp(W2.detach().contiguous()), "b2": _wp(b2.detach().reshape(-1, 1).contiguous()),
+            "W3": _wp(W3.detach().contiguous()), "b3": _wp(b3.detach().reshape(-1, 1).contiguous())}  # fmt: skip
 
 
 # --------------------------------------------------------------------------------------------------------------------
@@ -518,7 +730,22 @@ class CandidateScorer(torch.nn.Module):
         dims["D_out"] = self.out_dim
         _check("queries", queries, ("B", "T", "D_out"), dims, dtype=dt, device=dev)
         if self.backend == "fused" and points.dtype == torch.float32:
-            return _warp_ops().fused_logits(self, points, z, valid, feats, K, T_w2c, image_size, queries)
+            G, params = _fused_weights(self, feats)
+            z_span = max(self.z_hi - self.z_lo, 1e-6)
+            return _WarpFusedScorer.apply(
+                G,
+                *params,
+                queries,
+                points,
+                z,
+                valid,
+                K,
+                T_w2c,
+                _check_image_size(image_size),
+                self.z_lo,
+                z_span,
+                self.deterministic,
+            )
         phi = self._phi(points, z, feats, K, T_w2c, image_size)
         logits = torch.einsum("btc,bvc->btv", queries, phi)
         return logits.masked_fill(~valid[:, None, :], INVALID_LOGIT)
