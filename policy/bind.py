@@ -35,7 +35,7 @@ import torch.nn.functional as F
 from policy import ops
 from policy.base import Policy, masked_mean, mlp
 from policy.config import BindConfig
-from policy.processing import GripperBins, RotationBins, rot6d_to_mat, rotation_angle
+from policy.processing import GripperBins, RotationBins, fp32, rot6d_to_mat, rotation_angle
 
 
 def _gather(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
@@ -76,6 +76,7 @@ class BindPolicy(Policy):
     # Pieces
     # ---------------------------------------------------------------------------------------
 
+    @fp32
     def volume(self, K: torch.Tensor, T_w2c: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Candidate volume of the batch's cameras: points (B, V, 3) [m], z (B, V) [m], valid (B, V)."""
         c = self.config
@@ -137,7 +138,7 @@ class BindPolicy(Policy):
         B, T, V = logits.shape
 
         # (B, T) nearest valid candidate; -1 where a sample has no valid candidate (those steps are masked).
-        target = ops.nearest_candidate(points, action[..., :3], valid, backend=self._ops_backend)
+        target = fp32(ops.nearest_candidate)(points, action[..., :3], valid, backend=self._ops_backend)
         mask = mask & (target >= 0)
         target = target.clamp_min(0)
         ce = F.cross_entropy(logits.reshape(B * T, V), target.reshape(-1), reduction="none").view(B, T)

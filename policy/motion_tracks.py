@@ -16,8 +16,10 @@ import torch
 from policy.act import ACTPolicy
 from policy.base import masked_mean, orthonormal_rot6d
 from policy.config import MotionTracksConfig
+from policy.processing import fp32
 
 
+@fp32
 def project_points(points: torch.Tensor, K: torch.Tensor, T: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """World points -> pixels, batched torch version of `bindgen.camera.project`.
 
@@ -38,6 +40,7 @@ def project_points(points: torch.Tensor, K: torch.Tensor, T: torch.Tensor) -> tu
     return pix[..., :2] / den, depth
 
 
+@fp32
 def lift_uvz(uv: torch.Tensor, z: torch.Tensor, K: torch.Tensor, T: torch.Tensor) -> torch.Tensor:
     """Pixels + world heights -> world points: the pixel's ray intersected with the plane z = height.
 

@@ -10,6 +10,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Iterable, Mapping
 
@@ -28,6 +29,26 @@ STAT_FIELDS = ("mean", "std", "min", "max")
 # --------------------------------------------------------------------------------------------
 # Rotations (torch, batched)
 # --------------------------------------------------------------------------------------------
+
+
+def fp32(fn):
+    """Runs `fn` in float32 with autocast off (geometry must not drop to bf16 under the trainer's autocast).
+
+    Floating tensor arguments are cast to float32 (float64 is kept); the device of the first tensor
+    argument picks the autocast context to disable.
+    """
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        dev = next((a.device.type for a in (*args, *kwargs.values()) if isinstance(a, torch.Tensor)), "cpu")
+
+        def cast(a):
+            return a.float() if isinstance(a, torch.Tensor) and a.dtype in (torch.float16, torch.bfloat16) else a
+
+        with torch.autocast(dev, enabled=False):
+            return fn(*[cast(a) for a in args], **{k: cast(v) for k, v in kwargs.items()})
+
+    return wrapper
 
 
 def rot6d_to_mat(r: torch.Tensor) -> torch.Tensor:
@@ -115,6 +136,7 @@ class RotationBins(nn.Module):
     def centers(self, axis: int) -> torch.Tensor:
         return getattr(self, f"centers{axis}")
 
+    @fp32
     def encode(self, rot6d: torch.Tensor) -> torch.Tensor:
         """6-D rotations S + (6,) -> bin indices S + (3,) int64 (one per axis; 0 for fixed axes)."""
         rel = rot6d_to_mat(rot6d.float()) @ self.reference.transpose(0, 1)
@@ -127,6 +149,7 @@ class RotationBins(nn.Module):
             out.append(d.abs().argmin(-1))
         return torch.stack(out, -1)
 
+    @fp32
     def decode(self, idx: torch.Tensor) -> torch.Tensor:
         """Bin indices S + (3,) -> 6-D rotations S + (6,)."""
         ang = torch.stack([self.centers(a)[idx[..., a]] for a in range(3)], -1)

@@ -364,8 +364,8 @@ def test_policy_shapes_loss_and_backbone_grads(batch, stats, name, extra):
         assert isinstance(v, torch.Tensor) and v.dim() == 0 and not v.requires_grad and torch.isfinite(v), k
     assert logs["loss"] == loss.detach()
     loss.backward()
-    bb = dict(pol.backbone.named_parameters())
-    no_grad = [n for n, p in bb.items() if p.grad is None]
+    # Every parameter (backbone included: end to end) gets a gradient; DDP needs no unused parameters.
+    no_grad = [n for n, p in pol.named_parameters() if p.grad is None]
     assert not no_grad, no_grad
     assert pol.backbone.stem[0].weight.grad.abs().sum() > 0
     assert pol.backbone.view_embed.grad.abs().sum() > 0
@@ -503,7 +503,7 @@ def _record_features_at(pol):
 
 def test_teacher_forcing_uses_ground_truth_candidates_in_training_and_argmax_at_inference(batch):
     torch.manual_seed(0)
-    pol = make_policy("bind", tiny("bind", query_cond="none"))
+    pol = make_policy("bind", tiny("bind", query_cond="none", offset=False))
     seen, logits = _record_features_at(pol)
     K, Tw = pol.cameras(batch)
     points, z, valid = pol.volume(K, Tw)
@@ -530,8 +530,8 @@ def test_bind_rotation_gripper_head_reads_only_chosen_candidates(batch):
     pol = make_policy("bind", tiny("bind", query_cond="none")).eval()
     phi = torch.randn(2, T, pol.config.phi_dim, requires_grad=True)
     rot, grip, off = pol._heads(phi)
-    assert rot.shape == (2, T, 72) and grip.shape == (2, T, 2) and off is None
-    g, = torch.autograd.grad(rot[1, 0].sum() + grip[1, 2].sum(), phi)
+    assert rot.shape == (2, T, 72) and grip.shape == (2, T, 2) and off.shape == (2, T, 3)
+    g, = torch.autograd.grad(rot[1, 0].sum() + grip[1, 2].sum() + off[1, 1].sum(), phi)
     assert g[0].abs().sum() == 0 and g[1].abs().sum(-1).gt(0).all()  # per sample, all T steps feed every step
 
 
@@ -621,3 +621,69 @@ def test_default_configs_build():
         pol = make_policy(name)
         assert sum(p.numel() for p in pol.parameters()) > 1e5
     assert dataclasses.asdict(BindConfig())["grid"] == 32
+
+
+@pytest.mark.parametrize("offset", [False, True])
+def test_bind_overfits_two_consistent_demos(offset):
+    """Two demos whose chunk positions are marked in both views by colored blobs: BIND learns them.
+
+    The translation cross-entropy drops by > 10x, the argmax is exactly the nearest-candidate target
+    for every step (so its error is the volume's quantization error, below the height spacing), and
+    rotation/gripper bins are all right. With `offset` the sub-candidate offset also cuts the error.
+    """
+    torch.manual_seed(0)
+    b = make_batch(2, 2, H, W, seed=3, pad_last=False)
+    cfg = dict(backbone=dict(name="cnn", feature_dim=16, widths=(16, 32, 32), norm_groups=4, token_dim=16, stride=4),
+               image_size=(H, W), chunk=2, grid=8, n_heights=8, scorer_hidden=(32, 32), phi_dim=16,
+               head_hidden=(32,), query_cond="none", rot_bins=(1, 1, 36), offset=offset)
+    pol = make_policy("bind", cfg)
+    opt = torch.optim.Adam(pol.parameters(), lr=3e-3)
+    first = None
+    for _ in range(150):
+        loss, logs = pol(b)
+        first = logs["loss_trans"].item() if first is None else first
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    pol.eval()
+    _, logs = pol(b)
+    assert logs["loss_trans"].item() < first / 10, (first, logs["loss_trans"].item())
+    assert logs["rot_acc"].item() == 1.0 and logs["grip_acc"].item() == 1.0
+    out = pol.predict_action_chunk(obs_of(b))
+    K, Tw = pol.cameras(b)
+    points, _, valid = pol.volume(K, Tw)
+    target = _bruteforce_nearest(points, b["action"][..., :3], valid)
+    np.testing.assert_array_equal(out["index"].numpy(), target.numpy())
+    err = (out["pos"] - b["action"][..., :3]).norm(dim=-1)
+    quant = (points.gather(1, target[..., None].expand(-1, -1, 3)) - b["action"][..., :3]).norm(dim=-1)
+    spacing = (cfg_z := pol.config.z_range)[1] - cfg_z[0]
+    if offset:
+        assert err.max() < 0.5 * quant.max() and err.mean() < 0.5 * quant.mean()
+    else:
+        np.testing.assert_allclose(err.numpy(), quant.numpy(), atol=1e-6)
+    assert err.max() < spacing / pol.config.n_heights
+    torch.testing.assert_close(out["rot6d"], pol.rot_bins.decode(pol.rot_bins.encode(b["action"][..., 3:9])))
+    torch.testing.assert_close(out["gripper"], b["action"][..., 9])
+
+
+def test_bf16_autocast_keeps_geometry_and_bins_in_float32(batch, stats):
+    """Under the trainer's autocast, geometry (volume, lifting) and rotation bins stay exact float32."""
+    torch.manual_seed(0)
+    bind = make_policy("bind", tiny("bind", offset=True), stats=stats).eval()
+    mt = make_policy("motion_tracks", tiny("motion_tracks"), stats=stats).eval()
+    K, Tw = bind.cameras(batch)
+    ref_points = bind.volume(K, Tw)[0]
+    ref_mt = mt._decode(mt._targets(batch), batch)["pos"]
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        points = bind.volume(K, Tw)[0]
+        out = bind.predict_action_chunk(obs_of(batch))
+        loss, _ = bind(batch)
+        pos = mt._decode(mt._targets(batch), batch)["pos"]
+        r6 = bind.rot_bins.decode(bind.rot_bins.encode(batch["action"][..., 3:9]))
+    assert points.dtype == torch.float32 and torch.equal(points, ref_points)
+    assert torch.isfinite(loss)
+    for k in ("pos", "rot6d", "gripper", "probs"):
+        assert out[k].dtype == torch.float32, k
+    assert pos.dtype == torch.float32 and (pos - ref_mt).abs().max() < 1e-6
+    torch.testing.assert_close(r6, bind.rot_bins.decode(bind.rot_bins.encode(batch["action"][..., 3:9])))
+    assert r6.dtype == torch.float32

@@ -1,0 +1,126 @@
+"""Training throughput of the default policies (BIND, ACT, Motion Tracks) on synthetic 128 x 128 batches.
+
+One JSON line per case: samples/s of a full training step (forward, backward, AdamW step) under
+bf16 autocast on CUDA (fp32 on CPU), the peak GPU memory, and the parameter count. Cameras are the
+cube scene's nominal scene camera and a wrist camera; images are random (speed does not depend on
+content).
+
+    PYTHONPATH=$PWD python bench/policy_speed.py                 # all policies, B = 64
+    PYTHONPATH=$PWD python bench/policy_speed.py --batch 32 128 --policies bind --backend torch warp fused
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numpy as np
+import torch
+
+from bindgen.camera import extrinsics_from_mujoco, intrinsics_from_fovy, look_at_quat
+from bindgen.rotation import quat_to_mat
+from policy import make_policy
+from policy.processing import compute_stats
+
+
+def synthetic_batch(B: int, cfg, device) -> dict[str, torch.Tensor]:
+    H, W = cfg.image_size
+    T = cfg.chunk
+    rng = np.random.default_rng(0)
+    look = np.array([0.42, 0.0, 0.05])
+    eye = look + np.array([np.cos(np.pi / 4), 0.0, np.sin(np.pi / 4)])
+    Ks, Ts = intrinsics_from_fovy(45.0, W, H), extrinsics_from_mujoco(eye, quat_to_mat(look_at_quat(eye, look)))
+    a, b = 2 / np.sqrt(5), 1 / np.sqrt(5)
+    wrist_xmat = np.array([[0.0, -a, b], [1.0, 0.0, 0.0], [0.0, b, a]])
+    K = np.zeros((B, 2, 3, 3))
+    Tw = np.zeros((B, 2, 4, 4))
+    tcp = np.stack([rng.uniform(0.4, 0.6, B), rng.uniform(-0.2, 0.2, B), rng.uniform(0.05, 0.3, B)], -1)
+    for i in range(B):
+        K[i] = np.stack([Ks, intrinsics_from_fovy(75.0, W, H)])
+        Tw[i] = np.stack([Ts, extrinsics_from_mujoco(tcp[i] + np.array([0.05, 0.0, 0.06]), wrist_xmat)])
+    pos = tcp[:, None] + rng.normal(scale=0.03, size=(B, T, 3))
+    rot = np.broadcast_to(np.array([-1.0, 0, 0, 0, 1, 0]), (B, T, 6))
+    grip = rng.choice([0.0, 0.08], size=(B, T, 1))
+    f = dict(dtype=torch.float32, device=device)
+    return {
+        "images": torch.randint(0, 256, (B, 2, H, W, 3), dtype=torch.uint8, device=device),
+        "intrinsics": torch.tensor(K, **f),
+        "extrinsics": torch.tensor(Tw, **f),
+        "state": torch.tensor(np.concatenate([tcp, rot[:, 0], rng.uniform(0, 0.08, (B, 1))], -1), **f),
+        "action": torch.tensor(np.concatenate([pos, rot, grip], -1), **f),
+        "action_is_pad": torch.zeros(B, T, dtype=torch.bool, device=device),
+    }
+
+
+def bench(name: str, B: int, backend: str, device: torch.device, steps: int, warmup: int) -> dict:
+    cfg = {"backend": backend} if name == "bind" else {}
+    pol = make_policy(name, cfg).to(device)
+    batch = synthetic_batch(B, pol.config, device)
+    pol.processor.set_stats(compute_stats(batch["state"], batch["action"]))
+    opt = torch.optim.AdamW(pol.parameters(), lr=1e-4)
+    cuda = device.type == "cuda"
+
+    def step():
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=cuda):
+            loss, _ = pol(batch)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+
+    for _ in range(warmup):
+        step()
+    if cuda:
+        torch.cuda.synchronize()
+        torch.cuda.reset_peak_memory_stats()
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        step()
+    if cuda:
+        torch.cuda.synchronize()
+    dt = (time.perf_counter() - t0) / steps
+    pol.eval()
+    with torch.autocast(device.type, dtype=torch.bfloat16, enabled=cuda):
+        obs = {k: v for k, v in batch.items() if not k.startswith("action")}
+        pol.predict_action_chunk(obs)
+        if cuda:
+            torch.cuda.synchronize()
+        t1 = time.perf_counter()
+        for _ in range(max(1, steps // 2)):
+            pol.predict_action_chunk(obs)
+        if cuda:
+            torch.cuda.synchronize()
+    dt_inf = (time.perf_counter() - t1) / max(1, steps // 2)
+    return {
+        "policy": name, "backend": backend if name == "bind" else "-", "batch": B, "device": str(device),
+        "train_step_ms": round(dt * 1e3, 2), "train_samples_per_s": round(B / dt, 1),
+        "infer_chunk_ms": round(dt_inf * 1e3, 2),
+        "peak_GiB": round(torch.cuda.max_memory_allocated() / 2**30, 2) if cuda else None,
+        "params": sum(p.numel() for p in pol.parameters()),
+        "candidates": pol.config.n_candidates if name == "bind" else None,
+    }
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--policies", nargs="+", default=["bind", "act", "motion_tracks"])
+    ap.add_argument("--batch", nargs="+", type=int, default=[64])
+    ap.add_argument("--backend", nargs="+", default=["torch"], help="BIND scorer backends to time")
+    ap.add_argument("--steps", type=int, default=20)
+    ap.add_argument("--warmup", type=int, default=3)
+    args = ap.parse_args()
+    device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    for name in args.policies:
+        for backend in args.backend if name == "bind" else ["torch"]:
+            for B in args.batch:
+                try:
+                    print(json.dumps(bench(name, B, backend, device, args.steps, args.warmup)), flush=True)
+                except Exception as e:  # one failing case (e.g. OOM, missing Warp) must not hide the others
+                    print(json.dumps({"policy": name, "backend": backend, "batch": B, "error": repr(e)[:300]}),
+                          flush=True)
+                if device.type == "cuda":
+                    torch.cuda.empty_cache()
+
+
+if __name__ == "__main__":
+    main()
