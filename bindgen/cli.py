@@ -138,7 +138,9 @@ GENERATE_OPTIONS = {
     "device": Option(device_name, None, "auto, cpu, cuda, cuda:N"),
     "rerun": Option(str, None, "also log the first episodes to this .rrd file"),
     "overwrite": Option(boolean("overwrite"), False, "replace an existing output"),
-    "ik_workers": Option(nonneg_int("ik_workers"), 1, "IK worker processes (0: in-process)"),
+    "ik": Option(lambda s: one_of("ik", ("auto", "mink", "warp"))(s), "auto",
+                 "IK solver: auto (Warp IK on CUDA, mink on CPU), mink, warp"),
+    "ik_workers": Option(nonneg_int("ik_workers"), 1, "mink IK worker processes"),
     "deterministic": Option(boolean("deterministic"), False, "mujoco-warp deterministic mode"),
 }
 
@@ -150,7 +152,7 @@ def cmd_generate(words: list[str]) -> int:
     out = Path(v["out"] or f"data/{v['scene']}")
     cfg = GenerateConfig(
         scene=v["scene"], n=v["n"], seed=v["seed"], nworld=v["nworld"], split=v["split"], cameras=v["cameras"],
-        res=v["res"], device=v["device"], ik_workers=v["ik_workers"], deterministic=v["deterministic"],
+        res=v["res"], device=v["device"], ik=v["ik"], ik_workers=v["ik_workers"], deterministic=v["deterministic"],
     )
     summary = generate(cfg, out, overwrite=v["overwrite"], rerun=v["rerun"])
     d = summary.as_dict()

@@ -28,7 +28,8 @@ from bindgen.types import REJECT_REASONS, EEFPlan, EpisodeParams, IKResult, Outc
 
 log = logging.getLogger(__name__)
 
-IK_SOLVERS = ("mink",)
+IK_SOLVERS = ("auto", "mink", "warp")
+"""IK solvers by name; auto = the batched Warp IK on CUDA, mink (the IK of record) on the CPU."""
 
 
 @dataclass(frozen=True)
@@ -44,7 +45,7 @@ class GenerateConfig:
         cameras: Scene-camera distribution, one of CAMERA_DISTRIBUTIONS or a CameraDistribution.
         res: Image size (width, height) [px].
         device: Warp device; None = CUDA when present, else CPU.
-        ik: IK solver, one of IK_SOLVERS.
+        ik: IK solver, one of IK_SOLVERS (auto: Warp IK on CUDA, mink on the CPU).
         ik_workers: Processes for per-episode IK (0 = in this process).
         deterministic: mujoco-warp deterministic mode (bitwise reproducible on CUDA).
         max_episodes: Give up after simulating this many episodes (default 4 n + nworld).
@@ -59,7 +60,7 @@ class GenerateConfig:
     cameras: str | CameraDistribution = "fixed"
     res: tuple[int, int] = (128, 128)
     device: str | None = None
-    ik: str = "mink"
+    ik: str = "auto"
     ik_workers: int = 1
     deterministic: bool = False
     max_episodes: int | None = None
@@ -133,6 +134,12 @@ class Summary:
 def make_ik(name: str, task: SceneTask, workers: int, *, device: str | None = None, nworld: int | None = None):
     """The IK solver named `name` (one of IK_SOLVERS) for batches of up to `nworld` episodes."""
     choice("ik", name, IK_SOLVERS)
+    if name == "auto":
+        name = "mink" if (device or "cpu") == "cpu" else "warp"
+    if name == "warp":
+        from bindgen.ik_warp import WarpIK
+
+        return WarpIK(task, nworld_max=nworld or 1024, device=device)
     from bindgen.ik import MinkIK
 
     return MinkIK(task, workers=max(1, workers))
@@ -166,7 +173,7 @@ class Generator:
         self.device = cfg.device or default_device()
         self.nworld = cfg.resolved_nworld("cpu" if self.device == "cpu" else "cuda")
         self._plan_to_ctrl = plan_to_ctrl
-        self.ik = make_ik(cfg.ik, self.task, cfg.ik_workers)
+        self.ik = make_ik(cfg.ik, self.task, cfg.ik_workers, device=self.device, nworld=self.nworld)
         self._pool = ThreadPoolExecutor(max_workers=1)  # drives IK for the next batch meanwhile
         self._next_index = cfg.first_index
         self._pending = self._submit_plan()  # IK of batch 0 overlaps the simulator's compile
