@@ -28,6 +28,8 @@ reference. Gripper: `gripper_bins` evenly spaced commands over `gripper_values` 
 
 from __future__ import annotations
 
+import contextlib
+
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
@@ -117,13 +119,25 @@ class BindPolicy(Policy):
         points, z, valid = self.volume(K, T_w2c)
         q = self.queries(token, batch["state"]).float()
         # Invalid candidates get ops.INVALID_LOGIT (finite), so they are never chosen nor take mass.
-        logits = self.scorer(points, z, valid, feats, K, T_w2c, self.config.image_size, q).float()
+        with self._scorer_precision(points):
+            logits = self.scorer(points, z, valid, feats, K, T_w2c, self.config.image_size, q).float()
         return feats, K, T_w2c, points, z, valid, logits
 
     def _phi_at(self, idx, points, z, feats, K, T_w2c) -> tuple[torch.Tensor, torch.Tensor]:
         """The candidates idx (B, T): their points (B, T, 3) and phi (B, T, phi_dim)."""
         p_sel, z_sel = _gather(points, idx), _gather(z, idx)
-        return p_sel, self.scorer.features_at(p_sel, z_sel, feats, K, T_w2c, self.config.image_size)
+        with self._scorer_precision(points):
+            phi = self.scorer.features_at(p_sel, z_sel, feats, K, T_w2c, self.config.image_size)
+        return p_sel, phi
+
+    def _scorer_precision(self, points: torch.Tensor):
+        """Autocast context of the scorer. The torch scorer projects candidates with einsum, which autocast
+        would run in bf16 (pixel coordinates off by up to ~0.5 px at 128 px), and the fused Warp kernel
+        takes float32 maps only: both run in float32. "warp" projects in float32 kernels and keeps the
+        trainer's autocast for its MLP."""
+        if self.config.backend != "warp":
+            return torch.autocast(points.device.type, enabled=False)
+        return contextlib.nullcontext()
 
     # ---------------------------------------------------------------------------------------
     # Training / inference

@@ -283,6 +283,8 @@ class BindConfig(PolicyConfig):
         for n in ("rot_weight", "gripper_weight", "offset_weight"):
             _check_nonneg(c, n, getattr(self, n))
         _check_choice(c, "backend", self.backend, BIND_BACKENDS)
+        if self.backend == "fused" and len(self.scorer_hidden) != 2:
+            raise _fail(c, "scorer_hidden", self.scorer_hidden, "backend 'fused' needs exactly 2 hidden layers")
 
     @property
     def n_candidates(self) -> int:

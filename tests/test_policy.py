@@ -81,6 +81,7 @@ def stats(batch):
         (BindConfig, dict(query_cond="everything"), "query_cond"),
         (BindConfig, dict(pe_dim=15), "pe_dim"),
         (BindConfig, dict(gripper_bins=1), "gripper_bins"),
+        (BindConfig, dict(backend="fused", scorer_hidden=(64,)), "scorer_hidden"),
         (BindConfig, dict(image_size=(130, 128)), "image_size"),
         (ACTConfig, dict(dropout=1.5), "dropout"),
         (ACTConfig, dict(loss="huber"), "loss"),
@@ -687,3 +688,36 @@ def test_bf16_autocast_keeps_geometry_and_bins_in_float32(batch, stats):
     assert pos.dtype == torch.float32 and (pos - ref_mt).abs().max() < 1e-6
     torch.testing.assert_close(r6, bind.rot_bins.decode(bind.rot_bins.encode(batch["action"][..., 3:9])))
     assert r6.dtype == torch.float32
+
+
+def _warp_ok() -> bool:
+    try:
+        import bindgen.kernels  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+@pytest.mark.skipif(not _warp_ok(), reason="Warp kernels (bindgen.kernels) not importable")
+@pytest.mark.parametrize("backend", ["warp", "fused"])
+def test_bind_backends_agree_with_torch(batch, stats, backend):
+    """Same weights, same batch: loss, backbone gradients and probabilities match the torch reference."""
+    out = {}
+    for be in ("torch", backend):
+        torch.manual_seed(0)
+        pol = make_policy("bind", tiny("bind", backend=be, scorer_hidden=(16, 16)), stats=stats)
+        loss, _ = pol(batch)
+        loss.backward()
+        pol.eval()
+        out[be] = (loss.detach(), pol.backbone.stem[0].weight.grad.clone(),
+                   pol.predict_action_chunk(obs_of(batch))["probs"])
+    (l0, g0, p0), (l1, g1, p1) = out["torch"], out[backend]
+    torch.testing.assert_close(l1, l0, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(g1, g0, atol=1e-5, rtol=1e-4)
+    torch.testing.assert_close(p1, p0, atol=1e-6, rtol=1e-4)
+    # The trainer's bf16 autocast works with the Warp paths too.
+    pol.train()
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        loss, _ = pol(batch)
+    loss.backward()
+    assert torch.isfinite(loss) and abs(loss.item() - l0.item()) < 0.05 * l0.item()
