@@ -68,7 +68,8 @@ def check(ref_path: str | None, device: str) -> None:
               flush=True)
     hits = 0
     for b in range(N):
-        uv, depth = project(r.object_pos[b, 0], r.intrinsics[b, 0, 0].astype(float), r.extrinsics[b, 0, 0].astype(float))
+        K, T = r.intrinsics[b, 0, 0].astype(float), r.extrinsics[b, 0, 0].astype(float)
+        uv, depth = project(r.object_pos[b, 0], K, T)
         px = r.images["scene"][b, 0, int(uv[1]), int(uv[0])].astype(int)
         hits += int(px[0] > 80 and px[0] > 2 * px[1] and px[0] > 2 * px[2])
     print(json.dumps({"check": "projection_hits_cube", "hits": hits, "n": N}), flush=True)

@@ -40,7 +40,8 @@ def _free_bytes(device) -> int | None:
     return getattr(device, "free_memory", None) if device.is_cuda else None
 
 
-def bench_case(task, device: str, nworld: int, res: int, ik_name: str, ik_workers: int, seed: int = 0) -> dict:
+def bench_case(task, device: str, nworld: int, res: int, ik_name: str, ik_workers: int, seed: int = 0,
+               textures: bool = True) -> dict:
     import warp as wp
 
     from bindgen.generate import make_ik
@@ -51,7 +52,8 @@ def bench_case(task, device: str, nworld: int, res: int, ik_name: str, ik_worker
     dev = wp.get_device(device)
     free0 = _free_bytes(dev)
     t0 = time.perf_counter()
-    sim = BatchSim(task, SimConfig(nworld=nworld, device=device, res=(res, res), store_images=False))
+    sim = BatchSim(task, SimConfig(nworld=nworld, device=device, res=(res, res), store_images=False,
+                                   textures=textures))
     t_init = time.perf_counter() - t0
     free1 = _free_bytes(dev)
     phys = BatchSim(task, SimConfig(nworld=nworld, device=device, render=False))
@@ -99,7 +101,7 @@ def bench_case(task, device: str, nworld: int, res: int, ik_name: str, ik_worker
     total = t_plan + t_ik + t_sim + t_eval
     return {
         "bench": "generate", "device": str(dev), "device_name": dev.name, "nworld": nworld, "res": res,
-        "ik": ik_name, "ik_workers": ik_workers, "success": ok, "episodes": nworld,
+        "ik": ik_name, "ik_workers": ik_workers, "textures": textures, "success": ok, "episodes": nworld,
         "demos_per_s": ok / total, "demos_per_min": 60 * ok / total,
         "demos_per_s_pipelined": ok / max(t_plan + t_ik, t_sim + t_eval),
         "physics_world_steps_per_s": steps / t_phys, "images_per_s": images / t_render,
@@ -135,6 +137,7 @@ def main():
     ap.add_argument("--ik-workers", type=int, default=max(1, (os.cpu_count() or 2) - 1))
     ap.add_argument("--cli", action="store_true", help="also time `just generate scene=cube n=50`")
     ap.add_argument("--scene", default="cube")
+    ap.add_argument("--no-textures", action="store_true", help="render flat material colors")
     args = ap.parse_args()
 
     from bindgen.sim import default_device
@@ -146,7 +149,7 @@ def main():
     rows = []
     out_dir = os.environ.get("OUT")
     for nw in nworlds:
-        row = bench_case(task, device, nw, args.res, args.ik, args.ik_workers)
+        row = bench_case(task, device, nw, args.res, args.ik, args.ik_workers, textures=not args.no_textures)
         rows.append(row)
         line = json.dumps(row)
         print(line, flush=True)

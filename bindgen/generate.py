@@ -80,17 +80,41 @@ class GenerateConfig:
         if self.ik_workers < 0:
             raise ConfigError(f"ik_workers must be >= 0, got {self.ik_workers}")
 
-    def resolved_nworld(self, device: str) -> int:
+    def resolved_nworld(self, device: str, task: SceneTask | None = None, store_images: bool = True) -> int:
+        """nworld, or by default: on the CPU one batch covering n at the expert's success rate; on a GPU
+        as many worlds as 60% of the free device memory holds (see `bytes_per_world`), capped by host
+        memory when images come back to the host, by MAX_AUTO_NWORLD, and by what n needs."""
         if self.nworld is not None:
             return int(self.nworld)
-        # CPU: one batch covers n=50 at the expert's success rate; GPU: fill the card.
-        return min(64, self.n + 8) if device == "cpu" else 1024
+        need = int(np.ceil(self.n * 1.1)) + 8
+        if device == "cpu" or task is None:
+            return min(64, need)
+        import warp as wp
+
+        per_world = bytes_per_world(task, self.res, store_images)
+        budget = 0.6 * wp.get_device(device).free_memory
+        if store_images:  # the dataset path copies a batch's images to the host
+            budget = min(budget, 0.4 * os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
+        fit = int(budget // per_world)
+        return int(max(1, min(fit, MAX_AUTO_NWORLD, max(64, need))))
 
     def to_dict(self) -> dict:
         d = asdict(self)
         if isinstance(self.cameras, CameraDistribution):
             d["cameras"] = asdict(self.cameras)
         return d
+
+
+MAX_AUTO_NWORLD = 8192
+SIM_BYTES_PER_WORLD = 256 * 1024
+"""Device memory of one world without stored images [bytes] (214 kB measured at 4,096 worlds on an H100:
+model, data, contact and constraint buffers, render context, records), rounded up."""
+
+
+def bytes_per_world(task: SceneTask, res: tuple[int, int], store_images: bool) -> int:
+    """Device memory one world of a BatchSim needs [bytes]."""
+    images = len(task.cameras.names) * task.n_frames * res[0] * res[1] * 3 if store_images else 0
+    return SIM_BYTES_PER_WORLD + images
 
 
 @dataclass
@@ -171,7 +195,7 @@ class Generator:
         self.cfg = cfg
         self.task = get_scene(cfg.scene)
         self.device = cfg.device or default_device()
-        self.nworld = cfg.resolved_nworld("cpu" if self.device == "cpu" else "cuda")
+        self.nworld = cfg.resolved_nworld(self.device, self.task, store_images)
         self._plan_to_ctrl = plan_to_ctrl
         self.ik = make_ik(cfg.ik, self.task, cfg.ik_workers, device=self.device, nworld=self.nworld)
         self._pool = ThreadPoolExecutor(max_workers=1)  # drives IK for the next batch meanwhile

@@ -68,6 +68,7 @@ class SimConfig:
         njmax: Constraint rows allocated per world.
         deterministic: mujoco-warp's deterministic mode (stable contact and constraint ordering,
             invariant atomics): bitwise run-to-run reproducible on CUDA, at some cost.
+        textures: Render the MJCF's textures (False: flat material colors, faster).
     """
 
     nworld: int
@@ -79,6 +80,7 @@ class SimConfig:
     nconmax: int = 32
     njmax: int = 128
     deterministic: bool = False
+    textures: bool = True
 
     def __post_init__(self):
         if not isinstance(self.nworld, (int, np.integer)) or self.nworld < 1:
@@ -327,6 +329,7 @@ class BatchSim:
                 self.rc = mjw.create_render_context(
                     mjm, nw, cam_res=(W, H), render_rgb=True, render_depth=cfg.depth,
                     cam_active=[int(c) for c in self.idx.cams], use_precomputed_rays=False,
+                    use_textures=cfg.textures,
                 )
                 # mujoco-warp orders active cameras by id; map our camera order onto its slots.
                 order = np.argsort(np.argsort(self.idx.cams))
