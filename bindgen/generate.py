@@ -23,7 +23,13 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from bindgen.errors import ConfigError, choice
-from bindgen.randomize import CAMERA_DISTRIBUTIONS, OBJECT_SPLITS, CameraDistribution, sample_episodes
+from bindgen.randomize import (
+    CAMERA_DISTRIBUTIONS,
+    OBJECT_SPLITS,
+    CameraDistribution,
+    CameraMixture,
+    sample_episodes,
+)
 from bindgen.types import REJECT_REASONS, EEFPlan, EpisodeParams, IKResult, Outcome, Rollout, SceneTask
 
 log = logging.getLogger(__name__)
@@ -57,7 +63,7 @@ class GenerateConfig:
     seed: int = 0
     nworld: int | None = None
     split: str = "full"
-    cameras: str | CameraDistribution = "fixed"
+    cameras: str | CameraDistribution | CameraMixture = "fixed"
     res: tuple[int, int] = (128, 128)
     device: str | None = None
     ik: str = "auto"
@@ -74,7 +80,7 @@ class GenerateConfig:
         if self.nworld is not None and (not isinstance(self.nworld, (int, np.integer)) or self.nworld < 1):
             raise ConfigError(f"nworld must be a positive integer, got {self.nworld!r}")
         choice("split", self.split, OBJECT_SPLITS)
-        if not isinstance(self.cameras, CameraDistribution):
+        if not isinstance(self.cameras, (CameraDistribution, CameraMixture)):
             choice("cameras", self.cameras, CAMERA_DISTRIBUTIONS)
         choice("ik", self.ik, IK_SOLVERS)
         if self.ik_workers < 0:
@@ -100,7 +106,7 @@ class GenerateConfig:
 
     def to_dict(self) -> dict:
         d = asdict(self)
-        if isinstance(self.cameras, CameraDistribution):
+        if isinstance(self.cameras, (CameraDistribution, CameraMixture)):
             d["cameras"] = asdict(self.cameras)
         return d
 
@@ -248,7 +254,7 @@ class Generator:
             self.launch()
             yield self.harvest()
 
-    def set_cameras(self, cameras: str | CameraDistribution) -> None:
+    def set_cameras(self, cameras: str | CameraDistribution | CameraMixture) -> None:
         """Changes the scene-camera distribution of batches planned from now on (curricula).
 
         The batch already being planned keeps its cameras; episode identity (seed, index) and the object
@@ -256,7 +262,7 @@ class Generator:
         """
         import dataclasses
 
-        if not isinstance(cameras, CameraDistribution):
+        if not isinstance(cameras, (CameraDistribution, CameraMixture)):
             choice("cameras", cameras, CAMERA_DISTRIBUTIONS)
         self.cfg = dataclasses.replace(self.cfg, cameras=cameras)
 

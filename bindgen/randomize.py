@@ -31,7 +31,7 @@ from bindgen.types import EpisodeParams, SceneTask
 OBJECT_SPLITS = ("full", "left", "right")
 
 # One independent random stream per randomized factor (see module docstring).
-_STREAM_OBJECT, _STREAM_CAMERA, _STREAM_EXPERT = 1, 2, 3
+_STREAM_OBJECT, _STREAM_CAMERA, _STREAM_EXPERT, _STREAM_MIXTURE = 1, 2, 3, 4
 
 GRID_SIZE = 14
 """The held-out viewpoint grid is GRID_SIZE x GRID_SIZE (azimuth x elevation)."""
@@ -121,6 +121,54 @@ GRID_ELEVATION_DEG = (15.0, 80.0)
 CAMERA_DISTRIBUTIONS = ("fixed", "wide", "grid", "heldout")
 
 
+@dataclass(frozen=True)
+class CameraMixture:
+    """A weighted mixture of camera distributions: each episode draws a component by weight (its own
+    random stream), then its camera from that component.
+
+    Attributes:
+        components: The distributions.
+        weights: Non-negative weights, one per component (normalized when sampling).
+    """
+
+    components: tuple[CameraDistribution, ...]
+    weights: tuple[float, ...]
+
+    def __post_init__(self):
+        if not self.components or len(self.components) != len(self.weights):
+            raise ConfigError(f"CameraMixture needs one weight per component, got {len(self.components)} "
+                              f"components and {len(self.weights)} weights")
+        w = np.asarray(self.weights, dtype=np.float64)
+        if not (np.isfinite(w).all() and (w >= 0).all() and w.sum() > 0):
+            raise ConfigError(f"CameraMixture weights must be finite, >= 0 and not all 0, got {self.weights}")
+
+    def component_of(self, seed: int, index: np.ndarray) -> np.ndarray:
+        """The component each episode draws from, (B,) int."""
+        cdf = np.cumsum(np.asarray(self.weights, dtype=np.float64))
+        cdf /= cdf[-1]
+        u = np.array([_rng(seed, i, _STREAM_MIXTURE).random() for i in np.asarray(index, dtype=np.int64)])
+        return np.minimum(np.searchsorted(cdf, u, side="right"), len(cdf) - 1)
+
+
+def viewpoint_cells(rows: int, cols: int, base: CameraDistribution | None = None) -> list[CameraDistribution]:
+    """The `wide` azimuth x elevation box cut into rows x cols cells (row = elevation band), each keeping
+    `base`'s (default `wide`'s) distance, roll, fovy and look-at ranges. For adaptive curricula."""
+    base = base or WIDE
+    az = np.linspace(*base.azimuth_deg, cols + 1)
+    el = np.linspace(*base.elevation_deg, rows + 1)
+    return [dataclasses.replace(base, azimuth_deg=(float(az[c]), float(az[c + 1])),
+                                elevation_deg=(float(el[r]), float(el[r + 1])))
+            for r in range(rows) for c in range(cols)]
+
+
+def cell_center(cell: CameraDistribution) -> CameraDistribution:
+    """The single camera at the center of a cell (nominal distance, no roll, nominal or mid fovy)."""
+    mid = lambda r: ((r[0] + r[1]) / 2,) * 2  # noqa: E731
+    return CameraDistribution(azimuth_deg=mid(cell.azimuth_deg),
+                              elevation_deg=mid(cell.elevation_deg) if cell.elevation_deg else None,
+                              fovy_deg=mid(cell.fovy_deg) if cell.fovy_deg else None)
+
+
 def grid_viewpoints() -> tuple[np.ndarray, np.ndarray]:
     """The held-out grid: (azimuth offsets (196,) [deg], elevations (196,) [deg]), row-major with
     elevation as the row (cell = row * 14 + col)."""
@@ -139,7 +187,8 @@ def _spherical_camera(task: SceneTask, azimuth_off, elevation, distance, roll, l
     return pos, look_at_quat(pos, look_at, roll)
 
 
-def sample_cameras(task: SceneTask, seed: int, index: np.ndarray, cameras: str | CameraDistribution):
+def sample_cameras(task: SceneTask, seed: int, index: np.ndarray,
+                   cameras: str | CameraDistribution | CameraMixture):
     """Scene-camera poses for episodes `index`.
 
     Returns:
@@ -148,6 +197,13 @@ def sample_cameras(task: SceneTask, seed: int, index: np.ndarray, cameras: str |
     rig = task.cameras
     index = np.asarray(index, dtype=np.int64)
     B = len(index)
+    if isinstance(cameras, CameraMixture):
+        comp = cameras.component_of(seed, index)
+        pos, quat, fovy = np.zeros((B, 3)), np.zeros((B, 4)), np.zeros(B)
+        for k in np.unique(comp):
+            rows = comp == k
+            pos[rows], quat[rows], fovy[rows] = sample_cameras(task, seed, index[rows], cameras.components[k])
+        return pos, quat, fovy
     look_at = np.broadcast_to(np.asarray(rig.look_at, dtype=np.float64), (B, 3)).copy()
     if isinstance(cameras, str):
         choice("camera distribution", cameras, CAMERA_DISTRIBUTIONS)
@@ -258,7 +314,7 @@ def sample_episodes(
     index: np.ndarray | range,
     *,
     split: str = "full",
-    cameras: str | CameraDistribution = "fixed",
+    cameras: str | CameraDistribution | CameraMixture = "fixed",
 ) -> EpisodeParams:
     """Samples the randomized parameters of episodes `index` (see module docstring).
 
@@ -267,7 +323,7 @@ def sample_episodes(
         seed: Dataset seed.
         index: Episode indices, any order.
         split: Object split, one of OBJECT_SPLITS.
-        cameras: One of CAMERA_DISTRIBUTIONS or a CameraDistribution.
+        cameras: One of CAMERA_DISTRIBUTIONS, a CameraDistribution or a CameraMixture.
     """
     if not isinstance(seed, (int, np.integer)) or seed < 0:
         raise ConfigError(f"seed must be a non-negative integer, got {seed!r}")

@@ -147,3 +147,32 @@ def test_bad_inputs():
         sample_episodes(TASK, -1, range(2))
     with pytest.raises(ConfigError, match="lo <= hi"):
         CameraDistribution(azimuth_deg=(10.0, -10.0))
+
+
+def test_camera_mixture_follows_weights_and_components():
+    from bindgen.randomize import CameraMixture, cell_center, viewpoint_cells
+
+    cells = viewpoint_cells(2, 3)
+    assert len(cells) == 6
+    az_edges = sorted({c.azimuth_deg for c in cells})
+    assert az_edges[0][0] == WIDE.azimuth_deg[0] and az_edges[-1][1] == WIDE.azimuth_deg[1]
+    mix = CameraMixture(tuple(cells), (0.0, 0.0, 3.0, 0.0, 1.0, 0.0))
+    idx = np.arange(400)
+    comp = mix.component_of(4, idx)
+    assert set(np.unique(comp)) == {2, 4}
+    assert 0.65 < np.mean(comp == 2) < 0.85  # 3 : 1
+    p = sample_episodes(TASK, 4, idx, cameras=mix)
+    off = p.cam_pos - np.asarray(TASK.cameras.look_at)
+    el = np.degrees(np.arcsin(off[:, 2] / np.linalg.norm(off, axis=1)))
+    for k in (2, 4):  # each camera lies in its component's elevation band (look-at jitter aside)
+        lo, hi = cells[k].elevation_deg
+        assert (el[comp == k] > lo - 3).all() and (el[comp == k] < hi + 3).all()
+    # Pure in (seed, index): the same episodes in another order.
+    q = sample_episodes(TASK, 4, idx[::-1], cameras=mix)
+    np.testing.assert_array_equal(q.cam_pos, p.cam_pos[::-1])
+    c = cell_center(cells[0])
+    assert c.azimuth_deg[0] == c.azimuth_deg[1] == np.mean(cells[0].azimuth_deg)
+    with pytest.raises(ConfigError, match="one weight per component"):
+        CameraMixture(tuple(cells), (1.0,))
+    with pytest.raises(ConfigError, match="not all 0"):
+        CameraMixture(tuple(cells[:2]), (0.0, 0.0))
