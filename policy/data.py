@@ -216,13 +216,15 @@ class StreamSource(Source):
         rank, world_size: DDP shard: rank r draws episode indices from its own disjoint range.
         camera_schedule: Optional callable `step -> CameraDistribution` (curricula); evaluated at every
             refresh with the number of batches drawn so far.
+        budget: Endless stream only: stop simulating once this many demos were accepted (then keep
+            training on the ring), so runs with different curricula see the same number of demos.
     """
 
     SHARD_STRIDE = 1 << 40  # rank r uses episode indices [r * stride, (r + 1) * stride)
 
     def __init__(self, gen, *, batch_size: int, chunk: int, seed: int = 0, pool: int | None = None,
                  capacity: int | None = None, refresh: int = 50, rank: int = 0, world_size: int = 1,
-                 camera_schedule=None):
+                 camera_schedule=None, budget: int | None = None):
         import dataclasses
 
         from bindgen.generate import Generator
@@ -242,11 +244,13 @@ class StreamSource(Source):
         self.generator_ = Generator(self.gen_cfg, store_images=True)
         self._intrinsics = camera_intrinsics
         self.task = self.generator_.task
-        self.pool, self.refresh, self.rank = pool, int(refresh), rank
+        if budget is not None and budget < 1:
+            raise ConfigError(f"budget must be a positive number of demos, got {budget}")
+        self.pool, self.refresh, self.rank, self.budget = pool, int(refresh), rank, budget
         self.camera_schedule = camera_schedule
         T, ncam = self.task.n_frames, len(self.task.cameras.names)
         W, H = self.gen_cfg.res
-        cap = pool if pool is not None else (capacity or 4 * nworld)
+        cap = pool if pool is not None else (capacity or (budget if budget else 4 * nworld))
         self.buffer = EpisodeBuffer.empty(cap, ncam, T, (H, W), dev)
         self._slot = 0
         self.simulated = 0
@@ -278,8 +282,9 @@ class StreamSource(Source):
         g = self.generator_
         batch = g.harvest(host_images=False)
         acc = np.flatnonzero(batch.accepted)
-        if self.pool is not None:
-            acc = acc[: self.pool - self.accepted]
+        limit = self.pool if self.pool is not None else self.budget
+        if limit is not None:
+            acc = acc[: limit - self.accepted]
         self.simulated += len(batch.reason)
         if len(acc):
             views = g.sim.torch_views()
@@ -310,12 +315,16 @@ class StreamSource(Source):
     def __next__(self) -> dict[str, torch.Tensor]:
         if self.generator_ is not None and self._drawn > 0 and self._drawn % self.refresh == 0:
             self._harvest()
-            self._launch()
+            if self.budget is not None and self.accepted >= self.budget:
+                self.close()  # demo budget spent: train on the ring from now on
+            else:
+                self._launch()
         self._drawn += 1
         return super().__next__()
 
     def describe(self) -> dict:
-        return {"source": "stream", "pool": self.pool, "simulated": self.simulated, "accepted": self.accepted,
+        return {"source": "stream", "pool": self.pool, "budget": self.budget, "simulated": self.simulated,
+                "accepted": self.accepted,
                 "rank": self.rank, "first_index": self.gen_cfg.first_index, "nworld": self.gen_cfg.nworld}
 
     def close(self) -> None:
@@ -326,13 +335,13 @@ class StreamSource(Source):
 
 def make_source(spec: str, *, batch_size: int, chunk: int, seed: int = 0, device="cpu", views=None,
                 gen=None, pool: int | None = None, episodes: int | None = None, rank: int = 0,
-                world_size: int = 1, refresh: int = 50, camera_schedule=None) -> Source:
+                world_size: int = 1, refresh: int = 50, camera_schedule=None, budget: int | None = None) -> Source:
     """`spec` is "stream" (the simulator, configured by `gen`) or a dataset directory."""
     if spec == "stream":
         if gen is None:
             raise ConfigError("source=stream needs a generation config")
         return StreamSource(gen, batch_size=batch_size, chunk=chunk, seed=seed, pool=pool, rank=rank,
-                            world_size=world_size, refresh=refresh, camera_schedule=camera_schedule)
+                            world_size=world_size, refresh=refresh, camera_schedule=camera_schedule, budget=budget)
     from pathlib import Path
 
     if not Path(spec).is_dir():

@@ -1,0 +1,95 @@
+"""Training data sources: the streaming simulator and datasets give the same episodes in the same format."""
+
+import numpy as np
+import pytest
+import torch
+
+from bindgen.cli import main as cli_main
+from bindgen.errors import ConfigError
+from bindgen.generate import GenerateConfig
+from policy.curriculum import AdaptiveCurriculum, LinearCurriculum, make_curriculum
+from policy.data import DatasetSource, EpisodeBuffer, StreamSource, make_source
+from scenes import get_scene
+
+TASK = get_scene("cube")
+GEN = GenerateConfig(n=1, seed=3, nworld=3, device="cpu", res=(16, 16))
+
+
+@pytest.fixture(scope="module")
+def pool2():
+    return StreamSource(GEN, batch_size=16, chunk=8, pool=2)
+
+
+def test_pool_is_the_first_successful_demos_and_reproducible(pool2):
+    assert pool2.episode_ids == [0, 1]
+    again = StreamSource(GEN, batch_size=16, chunk=8, pool=2)
+    for k in ("images", "state", "action", "extrinsics", "intrinsics", "length"):
+        assert torch.equal(getattr(again.buffer, k), getattr(pool2.buffer, k)), k
+
+
+def test_stream_matches_dataset_written_by_generate(pool2, tmp_path):
+    out = tmp_path / "ds"
+    assert cli_main(["generate", "n=2", "seed=3", "nworld=3", "res=16", "device=cpu", f"out={out}"]) == 0
+    ds = DatasetSource(out, batch_size=16, chunk=8)
+    a, b = ds.buffer, pool2.buffer
+    assert torch.equal(a.episode_id, b.episode_id)
+    assert torch.equal(a.images, b.images)
+    for k in ("state", "action", "extrinsics", "intrinsics"):
+        torch.testing.assert_close(getattr(a, k), getattr(b, k), rtol=0, atol=1e-6, msg=k)
+
+
+def test_sampler_chunks_and_padding():
+    F, E, T = 6, 3, 4
+    buf = EpisodeBuffer.empty(E, 2, F, (4, 4), "cpu")
+    buf.action[:] = (100 * torch.arange(E)[:, None] + torch.arange(F)[None]).float()[..., None]  # 100 e + f
+    buf.state[:] = buf.action
+    buf.length[:] = torch.tensor([6, 3, 0])  # slot 2 empty, slot 1 short
+    g = torch.Generator().manual_seed(0)
+    b = buf.sample(4096, T, g)
+    e, f = b["episode"], b["frame"]
+    ep = b["state"][:, 0].long() // 100
+    assert set(ep.tolist()) == {0, 1}  # never the empty slot
+    assert (f < buf.length[ep]).all()
+    want = torch.minimum(f[:, None] + torch.arange(T), (buf.length[ep] - 1)[:, None]) + 100 * ep[:, None]
+    assert torch.equal(b["action"][..., 0].long(), want)
+    assert torch.equal(b["action_is_pad"], f[:, None] + torch.arange(T) >= buf.length[ep][:, None])
+    assert b["action_is_pad"].any() and not b["action_is_pad"][:, 0].any()
+    # Frames are uniform over valid frames: episode 0 has 6 of the 9.
+    assert abs((ep == 0).float().mean().item() - 6 / 9) < 0.03
+    assert e.shape == (4096,)
+
+
+def test_endless_stream_shards_refresh_and_budget():
+    s0 = StreamSource(GEN, batch_size=4, chunk=4, refresh=2, rank=0, world_size=2)
+    s1 = StreamSource(GEN, batch_size=4, chunk=4, refresh=2, rank=1, world_size=2)
+    for _ in range(5):
+        next(s0), next(s1)
+    assert s0.accepted >= 6 and s0.episode_ids == sorted(s0.episode_ids)
+    assert not set(s0.episode_ids) & set(s1.episode_ids)
+    assert min(s1.episode_ids) >= StreamSource.SHARD_STRIDE
+    s0.close(), s1.close()
+    b = StreamSource(GEN, batch_size=4, chunk=4, refresh=1, budget=4)
+    for _ in range(6):
+        next(b)
+    assert b.accepted == 4 and b.generator_ is None and b.buffer.n_episodes == 4
+
+
+def test_curricula():
+    lin = LinearCurriculum(TASK, steps=100, ramp=0.5)
+    assert lin.cameras(0).azimuth_deg == (0.0, 0.0)
+    assert lin.cameras(25).azimuth_deg == (-30.0, 30.0)
+    assert lin.cameras(80).azimuth_deg == (-60.0, 60.0)
+    ad = AdaptiveCurriculum(TASK, steps=100, rows=2, cols=2, every=10, episodes_per_cell=1)
+    assert ad.wants_update(10) and not ad.wants_update(5) and not ad.wants_update(0)
+    p = ad.evaluation_params()
+    assert len(p) == 4 and len(np.unique(np.round(p.cam_pos, 6), axis=0)) == 4
+    assert make_curriculum("fixed", TASK, 10).cameras(5) == "fixed"
+    with pytest.raises(ConfigError, match="adaptive, fixed, linear, wide"):
+        make_curriculum("spiral", TASK, 10)
+
+
+def test_bad_sources(tmp_path):
+    with pytest.raises(ConfigError, match="neither"):
+        make_source(str(tmp_path / "missing"), batch_size=2, chunk=2)
+    with pytest.raises(ConfigError, match="pool"):
+        StreamSource(GEN, batch_size=2, chunk=2, pool=0)
