@@ -238,4 +238,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # Run the imported module's main, not __main__'s: plugins register into `bindgen.cli`.
+    from bindgen.cli import main as _main
+
+    sys.exit(_main())
