@@ -49,10 +49,17 @@ def gelu_grad(x: float, g: float) -> float:
     return g * (cdf + x * wp.exp(-0.5 * x * x) * INV_SQRT_2PI)
 
 
-BLOCKS_PER_SM = 2  # persistent CUDA blocks per SM (shared memory allows about 2 forward blocks of 64 threads)
+# Persistent CUDA blocks per SM: with H1 = 64 the forward needs ~81 KB of shared memory per block (2 fit in an
+# H100 SM's 227 KB), the backward ~144 KB (1 fits).
+BLOCKS_PER_SM_FORWARD = 2
+BLOCKS_PER_SM_BACKWARD = 1
 CPU_BLOCKS = 64  # persistent "blocks" (single threads) on CPU
 
 _CACHE: dict[tuple, tuple] = {}
+
+
+def _row_chunk(rows: int) -> int:
+    return next(r for r in (16, 8, 4, 2, 1) if rows % r == 0)
 
 
 def fused_kernels(n_views: int, h1: int, h2: int, out_dim: int, pe_dim: int, n_queries: int, block: int):
@@ -123,6 +130,8 @@ def _build(NV: int, H1: int, H2: int, OUT: int, PE: int, NQ: int, BD: int):
         return wp.kernel(f, enable_backward=False, module="unique", module_options=options)
 
     M = BD  # candidates per tile
+    # elementwise maps run over row chunks of the (rows, M) tiles: fewer live registers per thread
+    R1, R2, R3 = _row_chunk(H1), _row_chunk(H2), _row_chunk(OUT)
 
     @wp.func
     def add(a: float, b: float) -> float:
@@ -209,11 +218,32 @@ def _build(NV: int, H1: int, H2: int, OUT: int, PE: int, NQ: int, BD: int):
                         acc[m] = s
                     wp.tile_assign(XT, wp.tile(acc))
                 wp.tile_matmul(Wpe, PEs, X)  # X += Wpe pe
-                wp.tile_assign(X, wp.tile_map(gelu, X))
+                for r in range(H1 // R1):
+                    wp.tile_assign(
+                        X, wp.tile_map(gelu, wp.tile_view(X, offset=(r * R1, 0), shape=(R1, M))), offset=(r * R1, 0)
+                    )
                 wp.tile_matmul(W2, X, Y, 1.0, 0.0)
-                wp.tile_assign(Y, wp.tile_map(gelu_bias, Y, B2))
+                for r in range(H2 // R2):
+                    wp.tile_assign(
+                        Y,
+                        wp.tile_map(
+                            gelu_bias,
+                            wp.tile_view(Y, offset=(r * R2, 0), shape=(R2, M)),
+                            wp.tile_view(B2, offset=(r * R2, 0), shape=(R2, M)),
+                        ),
+                        offset=(r * R2, 0),
+                    )
                 wp.tile_matmul(W3, Y, Z, 1.0, 0.0)
-                wp.tile_assign(Z, wp.tile_map(add, Z, B3))
+                for r in range(OUT // R3):
+                    wp.tile_assign(
+                        Z,
+                        wp.tile_map(
+                            add,
+                            wp.tile_view(Z, offset=(r * R3, 0), shape=(R3, M)),
+                            wp.tile_view(B3, offset=(r * R3, 0), shape=(R3, M)),
+                        ),
+                        offset=(r * R3, 0),
+                    )
                 Qb = wp.tile_load(queries_in[b], shape=(NQ, OUT), storage="shared")
                 wp.tile_matmul(Qb, Z, Ls, 1.0, 0.0)
                 lv = wp.untile(Ls)
@@ -275,18 +305,19 @@ def _build(NV: int, H1: int, H2: int, OUT: int, PE: int, NQ: int, BD: int):
         B3 = wp.tile_broadcast(wp.tile_load(b3_in, shape=(OUT, 1), storage="shared"), shape=(OUT, M))
         XAT = wp.tile_zeros(shape=(M, H1), dtype=float, storage="shared")  # a1, candidate-major
         XH = wp.tile_zeros(shape=(H1, M), dtype=float, storage="shared")  # h1 -> dL/dh1 -> dL/da1
-        YA = wp.tile_zeros(shape=(H2, M), dtype=float, storage="shared")  # a2 (then dW2 scratch if M == H1)
+        YA = wp.tile_zeros(shape=(H2, M), dtype=float, storage="shared")  # a2
         YH = wp.tile_zeros(shape=(H2, M), dtype=float, storage="shared")  # h2 -> dL/dh2 -> dL/da2
         Z = wp.tile_zeros(shape=(OUT, M), dtype=float, storage="shared")  # phi -> dL/dphi
         PEs = wp.tile_zeros(shape=(PE, M), dtype=float, storage="shared")
         DLs = wp.tile_zeros(shape=(NQ, M), dtype=float, storage="shared")
         DQ = wp.tile_zeros(shape=(NQ, OUT), dtype=float, storage="shared")
-        S3 = wp.tile_zeros(shape=(OUT, H2), dtype=float, storage="shared")
-        Spe = wp.tile_zeros(shape=(H1, PE), dtype=float, storage="shared")
-        if wp.static(M == H1):
-            S2 = YA
-        else:
-            S2 = wp.tile_zeros(shape=(H2, H1), dtype=float, storage="shared")
+        # weight-gradient accumulators of this block (stored once, after its last tile)
+        acc_dW3 = wp.tile_zeros(shape=(OUT, H2), dtype=float, storage="shared")
+        acc_dW2 = wp.tile_zeros(shape=(H2, H1), dtype=float, storage="shared")
+        acc_dWpe = wp.tile_zeros(shape=(H1, PE), dtype=float, storage="shared")
+        acc_db3 = wp.tile_zeros(shape=OUT, dtype=float)
+        acc_db2 = wp.tile_zeros(shape=H2, dtype=float)
+        acc_db1 = wp.tile_zeros(shape=H1, dtype=float)
         XA = wp.tile_transpose(XAT)
         for it in range(n_iter):
             tile = blk + it * n_blocks
@@ -321,12 +352,36 @@ def _build(NV: int, H1: int, H2: int, OUT: int, PE: int, NQ: int, BD: int):
                         acc[m] = s
                     wp.tile_assign(XAT, wp.tile(acc))
                 wp.tile_matmul(Wpe, PEs, XA)
-                wp.tile_assign(XH, wp.tile_map(gelu, XA))
+                for r in range(H1 // R1):
+                    wp.tile_assign(
+                        XH, wp.tile_map(gelu, wp.tile_view(XA, offset=(r * R1, 0), shape=(R1, M))), offset=(r * R1, 0)
+                    )
                 wp.tile_matmul(W2, XH, YA, 1.0, 0.0)
-                wp.tile_assign(YA, wp.tile_map(add, YA, B2))
-                wp.tile_assign(YH, wp.tile_map(gelu, YA))
+                for r in range(H2 // R2):
+                    wp.tile_assign(
+                        YA,
+                        wp.tile_map(
+                            add,
+                            wp.tile_view(YA, offset=(r * R2, 0), shape=(R2, M)),
+                            wp.tile_view(B2, offset=(r * R2, 0), shape=(R2, M)),
+                        ),
+                        offset=(r * R2, 0),
+                    )
+                for r in range(H2 // R2):
+                    wp.tile_assign(
+                        YH, wp.tile_map(gelu, wp.tile_view(YA, offset=(r * R2, 0), shape=(R2, M))), offset=(r * R2, 0)
+                    )
                 wp.tile_matmul(W3, YH, Z, 1.0, 0.0)
-                wp.tile_assign(Z, wp.tile_map(add, Z, B3))
+                for r in range(OUT // R3):
+                    wp.tile_assign(
+                        Z,
+                        wp.tile_map(
+                            add,
+                            wp.tile_view(Z, offset=(r * R3, 0), shape=(R3, M)),
+                            wp.tile_view(B3, offset=(r * R3, 0), shape=(R3, M)),
+                        ),
+                        offset=(r * R3, 0),
+                    )
                 # backward: logits -> phi -> queries, W3, b3
                 dl = vec_q()
                 if active:
@@ -338,21 +393,36 @@ def _build(NV: int, H1: int, H2: int, OUT: int, PE: int, NQ: int, BD: int):
                 wp.tile_matmul(DLs, wp.tile_transpose(Z), DQ, 1.0, 0.0)
                 wp.tile_store(dq_out[tile], DQ)
                 wp.tile_matmul(wp.tile_transpose(Qb), DLs, Z, 1.0, 0.0)  # Z = dL/dphi
-                wp.tile_matmul(Z, wp.tile_transpose(YH), S3, 1.0, 0.0)
-                wp.tile_atomic_add(dW3_out[blk], S3)
-                wp.tile_atomic_add(db3_out[blk], wp.tile_sum(Z, axis=1))
+                wp.tile_matmul(Z, wp.tile_transpose(YH), acc_dW3)
+                acc_db3 += wp.tile_sum(Z, axis=1)
                 # -> a2 -> W2, b2
                 wp.tile_matmul(wp.tile_transpose(W3), Z, YH, 1.0, 0.0)  # YH = dL/dh2
-                wp.tile_assign(YH, wp.tile_map(gelu_grad, YA, YH))  # YH = dL/da2
-                wp.tile_matmul(YH, wp.tile_transpose(XH), S2, 1.0, 0.0)
-                wp.tile_atomic_add(dW2_out[blk], S2)
-                wp.tile_atomic_add(db2_out[blk], wp.tile_sum(YH, axis=1))
+                for r in range(H2 // R2):  # YH = dL/da2
+                    wp.tile_assign(
+                        YH,
+                        wp.tile_map(
+                            gelu_grad,
+                            wp.tile_view(YA, offset=(r * R2, 0), shape=(R2, M)),
+                            wp.tile_view(YH, offset=(r * R2, 0), shape=(R2, M)),
+                        ),
+                        offset=(r * R2, 0),
+                    )
+                wp.tile_matmul(YH, wp.tile_transpose(XH), acc_dW2)
+                acc_db2 += wp.tile_sum(YH, axis=1)
                 # -> a1 -> Wpe, b1, G
                 wp.tile_matmul(wp.tile_transpose(W2), YH, XH, 1.0, 0.0)  # XH = dL/dh1
-                wp.tile_assign(XH, wp.tile_map(gelu_grad, XA, XH))  # XH = dL/da1
-                wp.tile_matmul(XH, wp.tile_transpose(PEs), Spe, 1.0, 0.0)
-                wp.tile_atomic_add(dWpe_out[blk], Spe)
-                wp.tile_atomic_add(db1_out[blk], wp.tile_sum(XH, axis=1))
+                for r in range(H1 // R1):  # XH = dL/da1
+                    wp.tile_assign(
+                        XH,
+                        wp.tile_map(
+                            gelu_grad,
+                            wp.tile_view(XA, offset=(r * R1, 0), shape=(R1, M)),
+                            wp.tile_view(XH, offset=(r * R1, 0), shape=(R1, M)),
+                        ),
+                        offset=(r * R1, 0),
+                    )
+                wp.tile_matmul(XH, wp.tile_transpose(PEs), acc_dWpe)
+                acc_db1 += wp.tile_sum(XH, axis=1)
                 if store_da1 != 0:
                     wp.tile_store(da1_out[b], wp.tile_transpose(XH), offset=(v0, 0))
                 else:
@@ -369,22 +439,28 @@ def _build(NV: int, H1: int, H2: int, OUT: int, PE: int, NQ: int, BD: int):
                                 o = wp.tile_extract(OFF, k, m)
                                 if o >= 0:
                                     wp.atomic_add(grad_G_out, o + lane, wp.tile_extract(WT, k, m) * g)
+        wp.tile_store(dW3_out[blk], acc_dW3)
+        wp.tile_store(dW2_out[blk], acc_dW2)
+        wp.tile_store(dWpe_out[blk], acc_dWpe)
+        wp.tile_store(db3_out[blk], acc_db3)
+        wp.tile_store(db2_out[blk], acc_db2)
+        wp.tile_store(db1_out[blk], acc_db1)
 
     return fused_forward, fused_backward
 
 
-def _tiling(device, B: int, V: int, h1: int) -> tuple[int, int, int, int, int]:
+def _tiling(device, B: int, V: int, h1: int, per_sm: int) -> tuple[int, int, int, int, int]:
     """(block, tiles_per_b, n_tiles, n_blocks, n_iter): M = block candidates per tile, persistent blocks."""
     block = h1 if device.is_cuda else 1
     tiles_per_b = (V + block - 1) // block
     n_tiles = B * tiles_per_b
-    n_blocks = min(n_tiles, BLOCKS_PER_SM * device.sm_count if device.is_cuda else CPU_BLOCKS)
+    n_blocks = min(n_tiles, per_sm * device.sm_count if device.is_cuda else CPU_BLOCKS)
     return block, tiles_per_b, n_tiles, n_blocks, (n_tiles + n_blocks - 1) // n_blocks
 
 
 def backward_sizes(device: wp.context.Device, B: int, V: int, h1: int) -> tuple[int, int]:
     """(n_blocks, n_tiles): leading sizes of the per-block weight and per-tile query gradient partials."""
-    _, _, n_tiles, n_blocks, _ = _tiling(device, B, V, h1)
+    _, _, n_tiles, n_blocks, _ = _tiling(device, B, V, h1, BLOCKS_PER_SM_BACKWARD)
     return n_blocks, n_tiles
 
 
@@ -411,7 +487,7 @@ def fused_forward(
     N, NQ, OUT = K.shape[1], queries.shape[1], queries.shape[2]
     H1, PE = weights["Wpe"].shape
     H2 = weights["W2"].shape[0]
-    block, tiles_per_b, n_tiles, n_blocks, n_iter = _tiling(points.device, B, V, H1)
+    block, tiles_per_b, n_tiles, n_blocks, n_iter = _tiling(points.device, B, V, H1, BLOCKS_PER_SM_FORWARD)
     fwd, _ = fused_kernels(N, H1, H2, OUT, PE, NQ, block)
     h, w = map_size
     H, W = image_size
@@ -457,7 +533,7 @@ def fused_backward(
     N, NQ, OUT = K.shape[1], queries.shape[1], queries.shape[2]
     H1, PE = weights["Wpe"].shape
     H2 = weights["W2"].shape[0]
-    block, tiles_per_b, n_tiles, n_blocks, n_iter = _tiling(points.device, B, V, H1)
+    block, tiles_per_b, n_tiles, n_blocks, n_iter = _tiling(points.device, B, V, H1, BLOCKS_PER_SM_BACKWARD)
     _, bwd = fused_kernels(N, H1, H2, OUT, PE, NQ, block)
     h, w = map_size
     H, W = image_size

@@ -26,6 +26,9 @@ from bindgen.kernels.geometry import bilinear_weights, corner_inside, load_mat33
 GROUP = 4  # channels per thread in the forward
 
 
+wp.set_module_options({"enable_backward": False})  # hand-written backward; halves compile time
+
+
 @wp.func
 def sample_point(points_in: wp.array3d(dtype=float), b: int, v: int) -> wp.vec3:
     return wp.vec3(points_in[b, v, 0], points_in[b, v, 1], points_in[b, v, 2])

@@ -13,6 +13,9 @@ import warp as wp
 CHUNK = 256
 
 
+wp.set_module_options({"enable_backward": False})  # hand-written backward; halves compile time
+
+
 @wp.kernel
 def nearest_chunk_kernel(
     # In:

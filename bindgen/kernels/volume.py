@@ -10,6 +10,8 @@ import warp as wp
 
 from bindgen.kernels.geometry import MIN_DEPTH, PARALLEL_EPS, load_mat33, load_rt
 
+wp.set_module_options({"enable_backward": False})  # hand-written backward; halves compile time
+
 
 @wp.kernel
 def candidate_volume_kernel(
