@@ -133,6 +133,30 @@ def test_features_at_matches_reference(device, backend):
     assert phi.shape == (2, 3, OUT) and rel_err(phi, ref) < TOL
 
 
+@pytest.mark.parametrize("deterministic", [False, True])
+def test_fused_block_tiling_on_cpu_blocks(monkeypatch, deterministic):
+    """The CUDA tiling (a block of M = H1 threads, lane = candidate and lane = channel, partial last tiles) run by
+    Warp's cooperative CPU blocks: same results as the reference."""
+    import warp as wp
+
+    from bindgen.kernels import fused
+
+    monkeypatch.setattr(wp.config, "enable_cpu_blocks", True)
+    monkeypatch.setattr(fused, "CPU_TILE_BLOCKS", True)
+    data = inputs("cpu")
+    if data[0].shape[1] % HID[0] == 0:  # keep a partial last tile per sample
+        pts, z, valid, *rest = data
+        data = (pts[:, 1:], z[:, 1:], valid[:, 1:], *rest)
+    scorer = make("cpu", "fused", deterministic)
+    grad_logits = torch.randn(2, NQ, data[0].shape[1], dtype=torch.float64)
+    ref, ref_grads = reference(scorer, *data, grad_logits)
+    logits, grads = run(scorer, *data, grad_logits, "cpu")
+    ok = data[2][:, None].expand_as(ref)
+    assert rel_err(logits[ok], ref[ok]) < TOL
+    for g, gr in zip(grads, ref_grads, strict=True):
+        assert rel_err(g, gr) < TOL
+
+
 def test_scorer_gradcheck_float64_torch_backend():
     pts, z, valid, feats, K, T, queries = inputs("cpu")
     pts, z, valid = pts[:1, :6], z[:1, :6], valid[:1, :6]

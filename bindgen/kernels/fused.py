@@ -53,7 +53,8 @@ def gelu_grad(x: float, g: float) -> float:
 # H100 SM's 227 KB), the backward ~144 KB (1 fits).
 BLOCKS_PER_SM_FORWARD = 2
 BLOCKS_PER_SM_BACKWARD = 1
-CPU_BLOCKS = 64  # persistent "blocks" (single threads) on CPU
+CPU_BLOCKS = 64  # persistent blocks on CPU
+CPU_TILE_BLOCKS = False  # True: CPU runs the CUDA tiling (block = M = H1); needs wp.config.enable_cpu_blocks
 
 _CACHE: dict[tuple, tuple] = {}
 
@@ -451,7 +452,7 @@ def _build(NV: int, H1: int, H2: int, OUT: int, PE: int, NQ: int, BD: int):
 
 def _tiling(device, B: int, V: int, h1: int, per_sm: int) -> tuple[int, int, int, int, int]:
     """(block, tiles_per_b, n_tiles, n_blocks, n_iter): M = block candidates per tile, persistent blocks."""
-    block = h1 if device.is_cuda else 1
+    block = h1 if device.is_cuda or CPU_TILE_BLOCKS else 1
     tiles_per_b = (V + block - 1) // block
     n_tiles = B * tiles_per_b
     n_blocks = min(n_tiles, per_sm * device.sm_count if device.is_cuda else CPU_BLOCKS)
