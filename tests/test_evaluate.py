@@ -1,0 +1,588 @@
+"""Closed-loop evaluation: scripted references through the executor, grid mapping and heatmap, outputs, rerun
+log, a tiny untrained BIND end to end, and every bad option (CPU, 32 x 32 images, a few episodes)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import subprocess
+import sys
+import types
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from bindgen.cli import main
+from bindgen.errors import ConfigError, ShapeError, UnknownChoiceError
+from bindgen.expert import home_tcp
+from bindgen.ik import MinkIK
+from bindgen.mjsim import plan_to_ctrl
+from bindgen.randomize import GRID_SIZE, grid_viewpoints, sample_cameras
+from bindgen.rotation import quat_mul, quat_to_mat, rotation_angle, yaw_quat
+from bindgen.types import STAGES
+from policy import make_policy
+from policy.evaluate import (
+    EvalConfig,
+    Evaluator,
+    ExpertPolicy,
+    FrozenPolicy,
+    chunk_to_ticks,
+    evaluate,
+    grid_axes,
+    grid_progress,
+    slerp,
+    write_heatmap,
+    write_summary,
+)
+from policy.processing import compute_stats
+from scenes import get_scene
+
+TASK = get_scene("cube")
+RES = (32, 32)
+N = 6
+
+# The expert replayed through the executor with n_action_steps = chunk - 1 (every tick interpolated
+# between consecutive frame targets) follows its open-loop rollout; the remaining difference is the
+# linear interpolation of the min-jerk profile between 10 Hz frames (measured: 1.7 mm TCP, 1.0 mm cube).
+REPLAY_TCP_TOL = 4e-3  # [m]
+REPLAY_OBJECT_TOL = 3e-3  # [m]
+# The frozen policy commands the home pose: the arm's PD actuators hold it to within this [m].
+HOME_HOLD_TOL = 5e-3
+
+
+@pytest.fixture(scope="module")
+def ev():
+    with Evaluator(EvalConfig(n=N, device="cpu", res=RES)) as e:
+        yield e
+
+
+@pytest.fixture(scope="module")
+def expert_result(ev):
+    return ev.run(ExpertPolicy(TASK, ev.episodes()), keep_rollout=True)
+
+
+# --------------------------------------------------------------------------------------------
+# Scripted references through the full closed-loop executor
+# --------------------------------------------------------------------------------------------
+
+
+def test_expert_policy_scores_about_100(expert_result):
+    s = expert_result.summary
+    assert s["n"] == N and len(expert_result.outcome.progress) == N
+    assert s["mean_progress"] >= 95.0, expert_result.outcome.progress
+    assert s["success_rate"] >= 0.9, expert_result.outcome.success
+    assert s["diverged"] == 0 and s["overflow"] == 0
+    np.testing.assert_array_equal(expert_result.params.index, np.arange(N))
+    assert expert_result.params.seed == 10_000
+
+
+def test_expert_replay_matches_open_loop_rollout(ev):
+    """Reference: the generator's open-loop path (plan -> IK over all ticks -> ctrl table) in the same simulator."""
+    params = ev.episodes()
+    plan = TASK.expert(TASK, params)
+    ik = MinkIK(TASK).solve(plan, np.tile(TASK.home_qpos, (N, 1)))
+    ev.sim.load(params, plan_to_ctrl(TASK, plan, ik, ev.sim.mjm))
+    ev.sim.simulate()
+    ref = ev.sim.rollout(plan, with_images=False)
+
+    chunk = 8
+    ev_cfg = ev.cfg
+    ev.cfg = dataclasses.replace(ev_cfg, n_action_steps=chunk - 1)
+    try:
+        r = ev.run(ExpertPolicy(TASK, params, chunk=chunk), keep_rollout=True)
+    finally:
+        ev.cfg = ev_cfg
+    tcp = np.linalg.norm(r.rollout.tcp_pos - ref.tcp_pos, axis=-1).max()
+    obj = np.linalg.norm(r.rollout.object_pos - ref.object_pos, axis=-1).max()
+    assert tcp < REPLAY_TCP_TOL, f"closed-loop expert TCP deviates {tcp * 1e3:.2f} mm from the open loop"
+    assert obj < REPLAY_OBJECT_TOL, f"cube deviates {obj * 1e3:.2f} mm from the open loop"
+    assert r.summary["n_action_steps"] == chunk - 1
+    np.testing.assert_array_equal(r.outcome.progress, TASK.evaluate(TASK, ref).progress)
+
+
+def test_frozen_policy_scores_exactly_zero(ev):
+    r = ev.run(FrozenPolicy(TASK), keep_rollout=True)
+    np.testing.assert_array_equal(r.outcome.progress, np.zeros(N))
+    assert not r.outcome.success.any()
+    for s in STAGES:
+        assert not r.outcome.stages[s].any(), s
+    assert r.summary["mean_progress"] == 0.0 and r.summary["success_rate"] == 0.0
+    home, _ = home_tcp(TASK)
+    dev = np.linalg.norm(r.rollout.tcp_pos - home, axis=-1).max()
+    assert dev < HOME_HOLD_TOL, f"the frozen arm drifted {dev * 1e3:.1f} mm from home"
+    # The cube was never moved.
+    np.testing.assert_allclose(r.rollout.object_pos, r.rollout.object_pos[:, :1].repeat(TASK.n_frames, 1),
+                               atol=1e-3)
+
+
+class Recorder:
+    """Wraps a policy and keeps a copy of every observation it is given."""
+
+    def __init__(self, inner):
+        self.inner, self.config, self.name = inner, inner.config, "recorder"
+        self.calls, self.resets = [], 0
+
+    def reset(self):
+        self.resets += 1
+
+    def predict_action_chunk(self, obs):
+        self.calls.append({k: v.clone() for k, v in obs.items()})
+        return self.inner.predict_action_chunk(obs)
+
+
+def test_batches_give_the_same_episodes(ev, expert_result):
+    """6 episodes in batches of 4 + 2 (the last one padded) = the same episodes in one batch of 6."""
+    rec = Recorder(ExpertPolicy(TASK, ev.episodes()))
+    with Evaluator(EvalConfig(n=N, nworld=4, device="cpu", res=RES)) as ev4:
+        r = ev4.run(rec, keep_rollout=True)
+    assert rec.resets == 2 and [len(c["state"]) for c in rec.calls[:1]] == [4] and len(rec.calls[-1]["state"]) == 2
+    np.testing.assert_array_equal(r.params.index, expert_result.params.index)
+    np.testing.assert_array_equal(r.outcome.progress, expert_result.outcome.progress)
+    for name in ("tcp_pos", "object_pos", "qpos", "contacts"):
+        np.testing.assert_array_equal(getattr(r.rollout, name), getattr(expert_result.rollout, name), err_msg=name)
+
+
+def _check_observations(ev: Evaluator, n: int) -> None:
+    """The policy sees frame f's rendered images, cameras and measured state, every n_action_steps frames."""
+    params = ev.episodes()
+    rec = Recorder(ExpertPolicy(TASK, params, chunk=5))
+    r = ev.run(rec, params, keep_rollout=True)
+    assert r.summary["mean_progress"] >= 95.0
+    frames = [int(c["frame"][0]) for c in rec.calls]
+    assert frames == list(range(0, TASK.n_frames - 1, 5)) and rec.resets == 1
+    views = ev.sim.torch_views()
+    K = r.rollout.intrinsics
+    W, H = ev.res
+    for c in rec.calls:
+        f = int(c["frame"][0])
+        c = {k: v.cpu() for k, v in c.items()}
+        assert c["images"].shape == (n, 2, H, W, 3) and c["images"].dtype == torch.uint8
+        # The buffer slot of frame f is only written by frame f's render: the policy saw it rendered.
+        torch.testing.assert_close(c["images"], views["images"][:, :n, f].transpose(0, 1).cpu(), rtol=0, atol=0)
+        assert c["images"].float().std() > 5.0  # a rendered scene, not an empty buffer
+        np.testing.assert_allclose(c["state"][:, :3].numpy(), r.rollout.tcp_pos[:, f], atol=1e-6)
+        np.testing.assert_allclose(c["state"][:, 9].numpy(), r.rollout.gripper[:, f], atol=1e-6)
+        R = quat_to_mat(r.rollout.tcp_quat[:, f])
+        np.testing.assert_allclose(c["state"][:, 3:9].numpy(), np.concatenate([R[..., 0], R[..., 1]], -1),
+                                   atol=1e-5)
+        np.testing.assert_allclose(c["extrinsics"].numpy(), r.rollout.extrinsics[:, f], atol=1e-6)
+        np.testing.assert_allclose(c["intrinsics"].numpy(), K[:, f], rtol=1e-6)
+        np.testing.assert_array_equal(c["episode_index"].numpy(), params.index)
+    # Those checks discriminate frames: the TCP and the wrist camera move between calls.
+    tcp = r.rollout.tcp_pos[:, frames]
+    assert np.linalg.norm(np.diff(tcp, axis=1), axis=-1).max() > 0.02
+    ex = r.rollout.extrinsics[:, frames, 1]
+    assert np.abs(np.diff(ex, axis=1)).max() > 0.02
+
+
+def test_observations_are_the_current_frame(ev):
+    _check_observations(ev, N)
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_cuda_closed_loop():
+    """On CUDA (graphs, torch policy and copies on one stream): current observations, expert ~100, frozen 0."""
+    with Evaluator(EvalConfig(n=16, device="cuda", res=(64, 64))) as e:
+        _check_observations(e, 16)
+        r = e.run(FrozenPolicy(TASK))
+        np.testing.assert_array_equal(r.outcome.progress, np.zeros(16))
+        r = e.run(ExpertPolicy(TASK, e.episodes()))
+        assert r.summary["mean_progress"] >= 95.0 and r.summary["success_rate"] >= 0.9
+
+
+# --------------------------------------------------------------------------------------------
+# Chunk execution
+# --------------------------------------------------------------------------------------------
+
+
+def _chunk(B=2, T=4, seed=0):
+    rng = np.random.default_rng(seed)
+    pos = rng.normal(size=(B, T, 3))
+    quat = quat_mul(yaw_quat(rng.uniform(-1, 1, (B, T))), np.array([0.0, 1.0, 0.0, 0.0]))
+    grip = rng.uniform(0, 0.08, (B, T))
+    return pos, quat, grip
+
+
+def test_chunk_to_ticks_interpolates_consecutive_actions():
+    pos, quat, grip = _chunk()
+    R = 5
+    p, q, g = chunk_to_ticks(pos, quat, grip, 3, R)
+    assert p.shape == (2, 15, 3) and q.shape == (2, 15, 4) and g.shape == (2, 15)
+    for k in range(3):
+        for j in range(R):
+            s = j / R
+            np.testing.assert_allclose(p[:, k * R + j], pos[:, k] + s * (pos[:, k + 1] - pos[:, k]), atol=1e-12)
+            np.testing.assert_allclose(g[:, k * R + j], grip[:, k] + s * (grip[:, k + 1] - grip[:, k]), atol=1e-12)
+            # slerp: the angle from a_k is the fraction s of the angle between a_k and a_{k+1}, on the arc.
+            Rk, Rk1, Rt = quat_to_mat(quat[:, k]), quat_to_mat(quat[:, k + 1]), quat_to_mat(q[:, k * R + j])
+            total = rotation_angle(Rk, Rk1)
+            np.testing.assert_allclose(rotation_angle(Rk, Rt), s * total, atol=1e-9)
+            np.testing.assert_allclose(rotation_angle(Rt, Rk1), (1 - s) * total, atol=1e-9)
+    # Tick 0 of each step is the action itself.
+    np.testing.assert_allclose(p[:, ::R], pos[:, :3], atol=1e-12)
+
+
+def test_chunk_last_action_hold_and_extrapolate():
+    pos, quat, grip = _chunk(T=3)
+    R = 4
+    p, q, g = chunk_to_ticks(pos, quat, grip, 3, R, last="hold")
+    np.testing.assert_allclose(p[:, 2 * R:], np.repeat(pos[:, 2:3], R, 1), atol=1e-12)
+    np.testing.assert_allclose(g[:, 2 * R:], np.repeat(grip[:, 2:3], R, 1), atol=1e-12)
+    p, q, g = chunk_to_ticks(pos, quat, grip, 3, R, last="extrapolate", gripper_range=(0.0, 0.08))
+    step = pos[:, 2] - pos[:, 1]
+    for j in range(R):
+        np.testing.assert_allclose(p[:, 2 * R + j], pos[:, 2] + (j / R) * step, atol=1e-12)
+    assert ((g >= 0.0) & (g <= 0.08)).all()
+    # The orientation keeps turning by the last step's rotation.
+    a12 = rotation_angle(quat_to_mat(quat[:, 1]), quat_to_mat(quat[:, 2]))
+    np.testing.assert_allclose(rotation_angle(quat_to_mat(quat[:, 2]), quat_to_mat(q[:, 2 * R + 2])), 0.5 * a12,
+                               atol=1e-9)
+    # With steps left in the chunk, the next predicted action is used either way.
+    np.testing.assert_allclose(chunk_to_ticks(pos, quat, grip, 2, R, last="extrapolate")[0],
+                               chunk_to_ticks(pos, quat, grip, 2, R, last="hold")[0])
+    with pytest.raises(ConfigError, match=r"n_action_steps must be in \[1, chunk=3\], got 4"):
+        chunk_to_ticks(pos, quat, grip, 4, R)
+    with pytest.raises(UnknownChoiceError, match="valid choices: extrapolate, hold"):
+        chunk_to_ticks(pos, quat, grip, 1, R, last="coast")
+
+
+def test_slerp_endpoints_and_short_arc():
+    _, quat, _ = _chunk(T=2)
+    q0, q1 = quat[:, 0], -quat[:, 1]  # the sign flip must not take the long way round
+    np.testing.assert_allclose(np.abs(np.sum(slerp(q0, q1, 0.0) * q0, -1)), 1.0, atol=1e-12)
+    np.testing.assert_allclose(np.abs(np.sum(slerp(q0, q1, 1.0) * q1, -1)), 1.0, atol=1e-12)
+    mid = slerp(q0, q1, 0.5)
+    a = rotation_angle(quat_to_mat(q0), quat_to_mat(q1))
+    np.testing.assert_allclose(rotation_angle(quat_to_mat(q0), quat_to_mat(mid)), a / 2, atol=1e-9)
+    np.testing.assert_allclose(slerp(q0, q0, 0.3), q0, atol=1e-12)
+
+
+# --------------------------------------------------------------------------------------------
+# Viewpoint grid
+# --------------------------------------------------------------------------------------------
+
+
+def test_grid_progress_maps_episodes_to_cells():
+    rng = np.random.default_rng(3)
+    cells = GRID_SIZE * GRID_SIZE
+    index = np.concatenate([np.arange(cells + 30), [5, 5 + cells]])  # repeats of some cells
+    index = index[index % cells != 17]  # cell 17 unevaluated
+    progress = rng.uniform(0, 100, len(index))
+    mean, count = grid_progress(index, progress)
+    assert mean.shape == count.shape == (GRID_SIZE, GRID_SIZE)
+    ref = np.full(cells, np.nan)
+    ref_n = np.zeros(cells, int)
+    for c in range(cells):  # brute force
+        sel = [progress[i] for i, e in enumerate(index) if e % cells == c]
+        ref_n[c] = len(sel)
+        if sel:
+            ref[c] = np.mean(sel)
+    np.testing.assert_allclose(mean.reshape(-1), ref, atol=1e-12)
+    np.testing.assert_array_equal(count.reshape(-1), ref_n)
+    assert np.isnan(mean[17 // GRID_SIZE, 17 % GRID_SIZE]) and count[1, 3] == 0
+    # Row = elevation, column = azimuth, as grid_viewpoints.
+    az_axis, el_axis = grid_axes("cube")
+    az, el = grid_viewpoints()
+    for cell in (0, 13, 14, 100, 195):
+        r, c = divmod(cell, GRID_SIZE)
+        assert el[cell] == el_axis[r] and az[cell] + TASK.cameras.azimuth_deg == az_axis[c]
+    assert np.all(np.diff(el_axis) > 0) and np.all(np.diff(az_axis) > 0)
+    with pytest.raises(ShapeError):
+        grid_progress(np.arange(3), np.zeros(4))
+
+
+def _png_size(path: Path) -> tuple[int, int]:
+    from PIL import Image
+
+    with Image.open(path) as im:
+        im.verify()
+    with Image.open(path) as im:
+        return im.size
+
+
+def test_heatmap_png(tmp_path):
+    from PIL import Image
+
+    az, el = grid_axes("cube")
+    g = np.tile(np.linspace(0, 100, GRID_SIZE), (GRID_SIZE, 1))
+    g[3, 4] = np.nan
+    a = write_heatmap(g, tmp_path / "a.png", az, el)
+    b = write_heatmap(100.0 - g, tmp_path / "b.png", az, el)
+    w, h = _png_size(a)
+    assert w >= 600 and h >= 500
+    ia, ib = (np.asarray(Image.open(p).convert("RGB"), dtype=int) for p in (a, b))
+    assert ia.shape == ib.shape and np.abs(ia - ib).mean() > 5  # the values are drawn
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.png", "b.png"]  # no temp files left
+    with pytest.raises(ShapeError, match=r"grid must be .* \(14, 14\), got \(3, 14\)"):
+        write_heatmap(g[:3], tmp_path / "c.png", az, el)
+
+
+def test_grid_run_writes_heatmap_and_summary(tmp_path):
+    n = 3
+    cfg = EvalConfig(cameras="grid", n=n, device="cpu", res=RES, first_index=GRID_SIZE * GRID_SIZE + 20)
+    r = evaluate(FrozenPolicy(TASK), cfg)
+    cells = (np.arange(n) + 20)
+    # Episode i is viewed from grid cell i % 196.
+    cam_pos, _, _ = sample_cameras(TASK, cfg.seed, cells, "grid")
+    np.testing.assert_allclose(r.params.cam_pos, cam_pos, atol=1e-12)
+    assert r.grid.shape == (GRID_SIZE, GRID_SIZE)
+    for c in range(GRID_SIZE * GRID_SIZE):
+        row, col = divmod(c, GRID_SIZE)
+        if c in cells:
+            assert r.grid[row, col] == 0.0 and r.grid_count[row, col] == 1
+        else:
+            assert np.isnan(r.grid[row, col]) and r.grid_count[row, col] == 0
+    paths = write_summary(r, tmp_path / "out")
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["episodes.jsonl", "grid.png", "summary.json"]
+    _png_size(paths["grid.png"])
+    doc = json.loads(paths["summary.json"].read_text())
+    g = doc["grid"]
+    assert len(g["progress"]) == GRID_SIZE and all(len(row) == GRID_SIZE for row in g["progress"])
+    assert g["progress"][1][6] == 0.0 and g["progress"][0][0] is None  # cell 20 = row 1, col 6
+    assert g["count"][1][6] == 1 and len(g["azimuth_deg"]) == len(g["elevation_deg"]) == GRID_SIZE
+    eps = [json.loads(line) for line in paths["episodes.jsonl"].read_text().splitlines()]
+    assert [e["cell"] for e in eps] == cells.tolist() and [(e["row"], e["col"]) for e in eps][0] == (1, 6)
+    assert doc["summary"]["cameras"] == "grid" and doc["summary"]["n"] == n
+
+
+# --------------------------------------------------------------------------------------------
+# Outputs
+# --------------------------------------------------------------------------------------------
+
+
+def test_summary_schema(expert_result, tmp_path):
+    paths = write_summary(expert_result, tmp_path)
+    assert set(paths) == {"summary.json", "episodes.jsonl"}  # no heatmap outside the grid
+    doc = json.loads(paths["summary.json"].read_text())
+    s = doc["summary"]
+    for key, typ in [("n", int), ("mean_progress", float), ("success_rate", float), ("stage_rates", dict),
+                     ("seed", int), ("split", str), ("cameras", str), ("policy", str), ("seconds", float),
+                     ("episodes_per_s", float), ("diverged", int), ("overflow", int), ("ik_unreachable", int),
+                     ("chunk", int), ("n_action_steps", int)]:
+        assert isinstance(s[key], typ), (key, s[key])
+    assert list(s["stage_rates"]) == list(STAGES)
+    o = expert_result.outcome
+    assert s["mean_progress"] == pytest.approx(o.progress.mean(), abs=1e-3)
+    assert s["success_rate"] == pytest.approx(o.success.mean(), abs=1e-4)
+    for st in STAGES:
+        assert s["stage_rates"][st] == pytest.approx(o.stages[st].mean(), abs=1e-4)
+    assert doc["config"]["split"] == "full" and doc["config"]["n"] == N and "grid" not in doc
+    eps = [json.loads(line) for line in paths["episodes.jsonl"].read_text().splitlines()]
+    assert len(eps) == N
+    assert [e["index"] for e in eps] == list(range(N))
+    assert [e["progress"] for e in eps] == o.progress.tolist()
+    assert set(eps[0]["stages"]) == set(STAGES) and len(eps[0]["object_pos"]) == 3
+
+
+# --------------------------------------------------------------------------------------------
+# A real (tiny, untrained) BIND policy, with the rerun log
+# --------------------------------------------------------------------------------------------
+
+TINY_BIND = dict(backbone=dict(name="cnn", feature_dim=8, widths=(8, 16, 16), norm_groups=4, token_dim=16, stride=4),
+                 image_size=(RES[1], RES[0]), chunk=4, views=("scene", "wrist"), grid=4, n_heights=4,
+                 scorer_hidden=(16,), phi_dim=8, head_hidden=(16,), query_hidden=16)
+
+
+def _tiny_bind(params):
+    from bindgen.sim import plan_action
+
+    torch.manual_seed(0)
+    a = plan_action(TASK.expert(TASK, params), TASK.record_every, TASK.n_frames)
+    return make_policy("bind", TINY_BIND, stats=compute_stats(a, a))
+
+
+def _rerun_cli() -> str:
+    exe = Path(sys.executable).parent / "rerun"
+    return str(exe) if exe.exists() else "rerun"
+
+
+def test_untrained_bind_end_to_end_with_rerun_log(tmp_path):
+    from bindgen.viz import rrd_entity_paths
+
+    rrd = tmp_path / "eval.rrd"
+    cfg = EvalConfig(n=2, device="cpu", rerun=str(rrd), max_rerun_episodes=1, n_action_steps=3)
+    ev = Evaluator(cfg, res=RES)
+    pol = _tiny_bind(ev.episodes())
+    pol.train()
+    r = ev.run(pol)
+    assert r.outcome.progress.shape == (2,) and np.all((r.outcome.progress >= 0) & (r.outcome.progress <= 100))
+    assert r.summary["policy"] == "bind" and r.summary["n_action_steps"] == 3 and r.summary["chunk"] == 4
+    assert pol.training  # evaluation restores the training mode
+    res = subprocess.run([_rerun_cli(), "rrd", "verify", str(rrd)], capture_output=True, text=True)
+    assert res.returncode == 0, res.stdout + res.stderr
+    ents = set(rrd_entity_paths(rrd))
+    ep = "world/episode_000000"
+    for e in (f"{ep}/policy/candidates", f"{ep}/policy/predicted/chunk", f"{ep}/cameras/scene/image",
+              f"{ep}/cameras/wrist/image", f"{ep}/tcp/trajectory", f"{ep}/cameras/wrist"):
+        assert e in ents, (e, sorted(ents))
+    assert not any("episode_000001" in e for e in ents)  # max_rerun_episodes = 1
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["eval.rrd"]
+
+
+@pytest.mark.parametrize("name", ["act", "motion_tracks"])
+def test_untrained_baselines_run(ev, name):
+    from bindgen.sim import plan_action
+
+    params = ev.episodes().take([0, 1])
+    a = plan_action(TASK.expert(TASK, params), TASK.record_every, TASK.n_frames)
+    torch.manual_seed(0)
+    cfg = {k: v for k, v in TINY_BIND.items() if k in ("backbone", "image_size", "chunk", "views")}
+    pol = make_policy(name, dict(cfg, hidden=(32,)), stats=compute_stats(a, a))
+    r = ev.run(pol, params)
+    assert r.summary["policy"] == name and r.summary["n"] == 2
+    assert np.all((r.outcome.progress >= 0) & (r.outcome.progress <= 100))
+
+
+def test_candidate_subsample_keeps_the_mass():
+    from policy.evaluate import MAX_CANDIDATE_POINTS, _prediction_record
+
+    V, T = 70_000, 3
+    g = torch.Generator().manual_seed(0)
+    cand = torch.rand((2, V, 3), generator=g)
+    probs = torch.rand((2, T, V), generator=g) ** 8
+    probs = probs / probs.sum(-1, keepdim=True)
+    pos = np.zeros((2, T, 3))
+    f, p, c, pr = _prediction_record(7, {"candidates": cand, "probs": probs}, pos, [1])
+    assert f == 7 and p.shape == (1, T, 3) and c.shape[:2] == pr.shape and c.shape[2] == 3
+    assert 0.9 * MAX_CANDIDATE_POINTS <= pr.shape[1] <= MAX_CANDIDATE_POINTS
+    top = torch.topk(probs[1, 0], 100).indices
+    for v in top[:5].tolist():  # the most probable candidates are logged, with their own points and probabilities
+        i = np.flatnonzero(np.all(c[0] == cand[1, v].numpy(), -1))
+        assert len(i) >= 1 and pr[0, i[0]] == probs[1, 0, v].item()
+
+
+# --------------------------------------------------------------------------------------------
+# Bad options
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("kw, message", [
+    (dict(split="middle"), "unknown split 'middle'; valid choices: full, left, right"),
+    (dict(cameras="orbit"), "unknown cameras 'orbit'; valid choices: fixed, grid, heldout, wide"),
+    (dict(scene="pyramid"), "unknown scene 'pyramid'; valid choices: cube"),
+    (dict(n=0), "EvalConfig.n must be a positive integer or None, got 0"),
+    (dict(nworld=-1), "EvalConfig.nworld must be a positive integer or None, got -1"),
+    (dict(seed=-2), "EvalConfig.seed must be a non-negative integer, got -2"),
+    (dict(ik="ikfast"), "unknown ik 'ikfast'; valid choices: mink, warp"),
+    (dict(ik=3), "EvalConfig.ik must be one of mink, warp or an IKSolver, got int"),
+    (dict(n_action_steps=0), "EvalConfig.n_action_steps must be a positive integer or None, got 0"),
+    (dict(last_action="coast"), "unknown last_action 'coast'; valid choices: extrapolate, hold"),
+    (dict(res=(4, 32)), "EvalConfig.res must be (width, height) with each >= 8 px, got (4, 32)"),
+    (dict(device="tpu"), "EvalConfig.device must be cpu, cuda, cuda:N or None, got 'tpu'"),
+    (dict(rerun="x.txt"), "rerun must be a path ending in .rrd, got 'x.txt'"),
+    (dict(max_rerun_episodes=0), "EvalConfig.max_rerun_episodes must be a positive integer, got 0"),
+])
+def test_bad_config(kw, message):
+    with pytest.raises(ConfigError) as e:
+        EvalConfig(**kw)
+    assert message in str(e.value)
+
+
+def test_policy_mismatch_errors(ev):
+    with pytest.raises(ConfigError, match=r"n_action_steps=9 exceeds the policy's chunk of 8 actions"):
+        ev.cfg, old = dataclasses.replace(ev.cfg, n_action_steps=9), ev.cfg
+        try:
+            ev.run(FrozenPolicy(TASK))
+        finally:
+            ev.cfg = old
+    pol = FrozenPolicy(TASK)
+    pol.config = dataclasses.replace(pol.config, views=("scene", "top"))
+    with pytest.raises(ConfigError, match=r"views \['top'\] are not cameras of scene 'cube'; cameras: scene, wrist"):
+        ev.run(pol)
+    pol.config = dataclasses.replace(pol.config, views=("scene",), image_size=(64, 64))
+    with pytest.raises(ConfigError, match=r"takes 64 x 64 \(H x W\) images but the evaluator renders 32 x 32"):
+        ev.run(pol)
+
+    class Short(FrozenPolicy):
+        def predict_action_chunk(self, obs):
+            out = super().predict_action_chunk(obs)
+            return {**out, "pos": out["pos"][:, :2]}
+
+    with pytest.raises(ShapeError, match=r"\['pos'\] has shape \(6, 2, 3\), expected \(6, 8, 3\)"):
+        ev.run(Short(TASK))
+
+
+def _fake_checkpoint(monkeypatch, meta):
+    """policy.checkpoint.load_policy stand-in (the checkpoint module is written separately)."""
+    calls = []
+
+    def load_policy(path, device):
+        calls.append((str(path), device))
+        pol = FrozenPolicy(TASK)
+        pol.config = dataclasses.replace(pol.config, image_size=(RES[1], RES[0]))
+        return pol, meta
+
+    monkeypatch.setitem(sys.modules, "policy.checkpoint", types.SimpleNamespace(load_policy=load_policy))
+    return calls
+
+
+@pytest.mark.parametrize("words, message", [
+    ([], "eval: ckpt=PATH is required"),
+    (["ckpt=CKPT", "split=middle"], "unknown split 'middle'; valid choices: full, left, right"),
+    (["ckpt=CKPT", "cameras=orbit"], "unknown cameras 'orbit'"),
+    (["ckpt=CKPT", "n=0"], "n must be a positive integer, got '0'"),
+    (["ckpt=CKPT", "seed=x"], "seed must be a non-negative integer, got 'x'"),
+    (["ckpt=CKPT", "nworld=-4"], "nworld must be a positive integer, got '-4'"),
+    (["ckpt=CKPT", "device=tpu"], "device must be one of auto, cpu, cuda, cuda:N; got 'tpu'"),
+    (["ckpt=CKPT", "ik=ikfast"], "unknown ik 'ikfast'; valid choices: mink, warp"),
+    (["ckpt=CKPT", "n_action_steps=0"], "n_action_steps must be a positive integer, got '0'"),
+    (["ckpt=CKPT", "last_action=coast"], "unknown last_action 'coast'"),
+    (["ckpt=CKPT", "rerun=log.txt"], "rerun must be a path ending in .rrd"),
+    (["ckpt=CKPT", "colour=red"], "unknown key 'colour'; valid keys: ckpt, scene, split"),
+    (["ckpt=MISSING"], "nope.pt' does not exist (give a checkpoint file or a run directory)"),
+    (["ckpt=CKPT", "seed=0"], "seed=0 is the checkpoint's training seed"),
+    (["ckpt=CKPT", "out=CKPT/sub"], "last.pt' is not a directory"),
+])
+def test_cmd_eval_bad_options(tmp_path, capsys, monkeypatch, words, message):
+    ckpt = tmp_path / "run" / "last.pt"
+    ckpt.parent.mkdir()
+    ckpt.write_bytes(b"x")
+    _fake_checkpoint(monkeypatch, {"data": {"seed": 0, "split": "full", "cameras": "fixed"}})
+    words = [w.replace("CKPT", str(ckpt)).replace("MISSING", str(tmp_path / "nope.pt")) for w in words]
+    assert main(["eval", *words]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and err.startswith("error: "), err
+    assert message in err
+    assert sorted(p.name for p in ckpt.parent.iterdir()) == ["last.pt"]  # nothing written
+
+
+def test_cmd_eval_end_to_end(tmp_path, capsys, monkeypatch):
+    ckpt = tmp_path / "run" / "last.pt"
+    ckpt.parent.mkdir()
+    ckpt.write_bytes(b"x")
+    calls = _fake_checkpoint(monkeypatch, {"data": {"seed": 0, "split": "left", "cameras": "fixed"}})
+    assert main(["eval", f"ckpt={ckpt}", "n=2", "device=cpu", "split=right"]) == 0
+    assert calls == [(str(ckpt), "cpu")]
+    out = capsys.readouterr().out.strip().splitlines()
+    line = json.loads(out[-1])
+    s = line["summary"]
+    assert s["n"] == 2 and s["split"] == "right" and s["cameras"] == "fixed" and s["mean_progress"] == 0.0
+    assert s["seed"] == 10_000 and s["ckpt"] == str(ckpt)
+    out_dir = ckpt.parent / "eval-right-fixed"
+    assert line["out"] == str(out_dir)
+    doc = json.loads((out_dir / "summary.json").read_text())
+    assert doc["summary"]["n"] == 2 and doc["config"]["split"] == "right"
+    assert (out_dir / "episodes.jsonl").read_text().count("\n") == 2
+
+
+def test_cmd_eval_real_checkpoint(tmp_path, capsys):
+    """A tiny BIND saved by policy.checkpoint, evaluated by `bindgen eval` with the training data's defaults."""
+    ckpt_mod = pytest.importorskip("policy.checkpoint")
+    from bindgen.randomize import sample_episodes
+
+    pol = _tiny_bind(sample_episodes(TASK, 0, range(2)))
+    run = tmp_path / "runs" / "bind-tiny"
+    path = ckpt_mod.save_checkpoint(run / "last.pt", policy=pol, step=1, extra={
+        "data": {"scene": "cube", "split": "left", "cameras": "fixed", "res": [RES[0], RES[1]], "seed": 0}})
+    assert main(["eval", f"ckpt={path}", "n=2", "device=cpu", "n_action_steps=2"]) == 0
+    line = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    s = line["summary"]
+    assert s["policy"] == "bind" and s["split"] == "left" and s["cameras"] == "fixed" and s["n"] == 2
+    assert s["chunk"] == 4 and s["n_action_steps"] == 2 and 0.0 <= s["mean_progress"] <= 100.0
+    assert line["out"] == str(run / "eval-left-fixed")
+    assert sorted(p.name for p in (run / "eval-left-fixed").iterdir()) == ["episodes.jsonl", "summary.json"]
+    assert main(["eval", f"ckpt={path}", "seed=0"]) == 2
+    assert "seed=0 is the checkpoint's training seed" in capsys.readouterr().err
