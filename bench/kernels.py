@@ -228,6 +228,13 @@ def bench_shape(name, B, N, P, D, C, hw, device, timer, out_path, quick):
         del scorer, f, params, fwd, fb
         release(device)
 
+    # fused path, piece by piece (kernels called directly)
+    try:
+        fused_parts(shape, points, z, valid, feats_cf, K, T, queries, device, timer, out_path)
+    except Exception as e:  # noqa: BLE001 - a breakdown failure must not stop the run
+        emit(out_path, case="fused/parts", **shape, error=repr(e)[:200])
+    release(device)
+
     # fused determinism
     for det in (False, True):
         scorer = ops.CandidateScorer(N, C, (64, 64), 32, 16, 0.0, 0.5, backend="fused", deterministic=det).to(device)
@@ -242,6 +249,54 @@ def bench_shape(name, B, N, P, D, C, hw, device, timer, out_path, quick):
              max_abs_diff=diff)  # fmt: skip
         del scorer, f, grads
         release(device)
+
+
+def fused_parts(shape, points, z, valid, feats, K, T, queries, device, timer, out_path) -> None:
+    """Times the pieces of the fused path: premultiplied maps (torch einsum), forward kernel, backward kernel
+    (atomic scatter), backward kernel storing dL/da1 + the binned scatter (deterministic)."""
+    import warp as wp
+
+    from bindgen.kernels import fused
+
+    B, V = points.shape[:2]
+    scorer = ops.CandidateScorer(shape["N"], shape["C"], (64, 64), 32, 16, 0.0, 0.5, backend="fused").to(device)
+    f = channel_last(feats)
+    with torch.no_grad():
+        G, params = ops._fused_weights(scorer, f)
+    w = lambda t: wp.from_torch(t)
+    wts = ops._fused_wp_weights(list(params))
+    h, wd = G.shape[2], G.shape[3]
+    logits = torch.empty(B, N_QUERIES, V, device=device)
+    grad_logits = torch.randn_like(logits)
+    n_blocks, n_tiles = fused.backward_sizes(wp.device_from_torch(device), B, V, 64)
+    zeros = lambda *sz: torch.zeros(*sz, device=device)
+    parts = {"dWpe": zeros(n_blocks, 64, 16), "db1": zeros(n_blocks, 64), "dW2": zeros(n_blocks, 64, 64),
+             "db2": zeros(n_blocks, 64), "dW3": zeros(n_blocks, 32, 64), "db3": zeros(n_blocks, 32),
+             "dq": zeros(n_tiles, N_QUERIES, 32)}  # fmt: skip
+    parts = {k: w(v) for k, v in parts.items()}
+    grad_G = torch.zeros_like(G)
+    da1 = torch.empty(B, V, 64, device=device)
+    common = [w(points), w(z), w(valid), w(K), w(T), w(G.view(-1)), (h, wd), IMAGE, 0.0, 0.5]
+
+    def run_fwd():
+        with ops._torch_stream(device):
+            fused.fused_forward(*common, wts, w(queries), w(logits))
+
+    def run_bwd(store):
+        with ops._torch_stream(device):
+            fused.fused_backward(*common, wts, w(queries), w(grad_logits), store, w(grad_G.view(-1)), w(da1), parts)
+
+    def run_binned():
+        cl = G.permute(0, 1, 4, 2, 3)
+        ops._scatter_to_maps(points, K, T, da1, 0, IMAGE, tuple(cl.shape), cl.stride(), True)
+
+    def run_premultiply():
+        with torch.no_grad():
+            ops._fused_weights(scorer, f)
+
+    emit(out_path, case="fused/parts", **shape, premultiply_ms=timer(run_premultiply), fwd_kernel_ms=timer(run_fwd),
+         bwd_kernel_atomic_ms=timer(lambda: run_bwd(False)), bwd_kernel_store_da1_ms=timer(lambda: run_bwd(True)),
+         binned_scatter_ms=timer(run_binned))  # fmt: skip
 
 
 def channel_last(feats: torch.Tensor) -> torch.Tensor:
@@ -289,6 +344,10 @@ def table() -> None:
             print(f"device: {r['name']} (torch {r['torch']}, warp {r['warp']})")
         elif case == "copy":
             print(f"{'copy':<31}{r['ms']:>9.3f}  {r['GBps']:.0f} GB/s")
+        elif case == "fused/parts":
+            keys = ("premultiply_ms", "fwd_kernel_ms", "bwd_kernel_atomic_ms", "bwd_kernel_store_da1_ms",
+                    "binned_scatter_ms")  # fmt: skip
+            print(f"{case:<24}{shape:<7}" + (r.get("error") or "  ".join(f"{k}={r[k]:.3f}" for k in keys)))
         elif case.startswith("det/"):
             print(f"{case:<24}{shape:<7}bitwise_equal={r['bitwise_equal']}  max|diff|={r['max_abs_diff']:.2e}")
         else:

@@ -53,7 +53,7 @@ from collections.abc import Sequence
 import torch
 import torch.nn.functional as F
 
-from bindgen.errors import ShapeError, UnknownChoiceError
+from bindgen.errors import ConfigError, ShapeError, UnknownChoiceError
 
 MIN_DEPTH = 1e-4
 """Smallest depth [m] in front of a camera that counts as visible."""
@@ -667,6 +667,8 @@ class CandidateScorer(torch.nn.Module):
                 f"got n_views={n_views}, feat_dim={feat_dim}, hidden={tuple(hidden)}, out_dim={out_dim}, "
                 f"pe_dim={pe_dim}"
             )
+        if backend == "fused" and len(hidden) != 2:
+            raise ConfigError(f"CandidateScorer backend 'fused' needs exactly 2 hidden layers, got {tuple(hidden)}")
         self.n_views, self.feat_dim, self.out_dim, self.pe_dim = int(n_views), int(feat_dim), int(out_dim), pe_dim
         self.hidden = tuple(int(h) for h in hidden)
         self.z_lo, self.z_hi = float(z_lo), float(z_hi)

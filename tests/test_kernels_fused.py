@@ -10,7 +10,7 @@ import torch
 from test_kernels_gather import scene
 from test_kernels_reference import IMAGE, devices, max_rel_err, ref_gather, ref_logits, ref_pe, rel_err
 
-from bindgen.errors import ShapeError, UnknownChoiceError
+from bindgen.errors import ConfigError, ShapeError, UnknownChoiceError
 from policy import ops
 
 TOL = 1e-5  # float32 relative error ||err|| / ||ref||
@@ -196,3 +196,5 @@ def test_scorer_bad_inputs_raise():
         scorer(pts, z[:, :3], valid, feats, K, T, IMAGE, queries)
     with pytest.raises(UnknownChoiceError, match="fused, torch, warp"):
         ops.CandidateScorer(N, C, backend="cuda")
+    with pytest.raises(ConfigError, match="exactly 2 hidden layers"):
+        ops.CandidateScorer(N, C, hidden=(16, 16, 16), backend="fused")
