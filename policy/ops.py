@@ -30,15 +30,17 @@ Public API:
   grid_sample exactly (a point just outside the image still gets its zero-padded partial sample), points
   behind the camera sample zero. Gradients flow to ``feats`` only. ``deterministic=True`` makes the Warp
   backward bit-reproducible run to run (sort-based gather instead of atomics).
-* ``nearest_candidate(points, targets, valid=None)`` -> (B, T) int64: index of the nearest (Euclidean) valid
-  candidate, the lowest index among exact ties, -1 where a sample has no valid candidate. Never materializes
-  (B, T, V, 3).
+* ``nearest_candidate(points, targets, valid=None, *, backend="auto")`` -> (B, T) int64: index of the nearest
+  (Euclidean) valid candidate, the lowest index among exact ties, -1 where a sample has no valid candidate.
+  Never materializes (B, T, V, 3).
 * ``CandidateScorer(n_views, feat_dim, hidden=(64, 64), out_dim=32, pe_dim=16, z_lo=0.0, z_hi=0.5,
   backend="torch", deterministic=False)``: phi(x) = MLP([F_1(u_1) | ... | F_N(u_N) | pe(z)]) with GELU (exact
   erf) between layers, logits l[b, t, v] = <q[b, t], phi(x_v)>.
   ``forward(points, z, valid, feats, K, T_w2c, image_size, queries)`` -> logits (B, T, V), where invalid
   candidates (``valid`` False) get ``INVALID_LOGIT`` (-1e9, finite so a softmax never sees all -inf).
   ``features_at(points_sel (B, T, 3), z_sel (B, T), feats, K, T_w2c, image_size)`` -> phi (B, T, out_dim).
+  Backends: "torch" (the reference path), "warp" (Warp gather + torch MLP), "fused" (one Warp kernel per pass,
+  exactly two hidden layers; activations recomputed in the backward). `self.mlp` holds the layers in every case.
 
 Errors: a bad tensor (shape, dtype, device, batch mismatch) raises one ``bindgen.errors.ShapeError`` naming the
 tensor and the expected shape.
