@@ -471,6 +471,8 @@ def _scatter_to_maps(points, K, T_w2c, grad, view_stride, image_size, shape, str
 
     Row (n * view_stride + c) of `grad` is the gradient of view n, channel c (view_stride 0: shared by all views).
     """
+    import warp as wp
+
     k = _kernels()
     B, N, C, h, w = shape
     V = points.shape[1]
@@ -481,12 +483,13 @@ def _scatter_to_maps(points, K, T_w2c, grad, view_stride, image_size, shape, str
             sizes = k.binned_scratch_sizes(B, V, N, C, h, w)
             keys = torch.empty(sizes["keys"], dtype=torch.int32, device=dev)
             values = torch.empty(sizes["values"], dtype=torch.int32, device=dev)
+            weights = torch.empty(sizes["weights"], dtype=torch.float32, device=dev)
             start = torch.zeros(sizes["start"], dtype=torch.int32, device=dev)
             end = torch.zeros(sizes["end"], dtype=torch.int32, device=dev)
             partial = torch.empty(sizes["partial"], dtype=torch.float32, device=dev)
             k.gather_backward_binned(
                 _wp(points), _wp(K), _wp(T_w2c), _wp(grad), view_stride, image_size, _wp(keys), _wp(values),
-                _wp(start), _wp(end), _wp(partial), _wp(grad_maps.flatten(0, 1)),
+                _wp(weights, wp.vec4), _wp(start), _wp(end), _wp(partial), _wp(grad_maps.flatten(0, 1)),
             )  # fmt: skip
         else:
             k.gather_backward_atomic(

@@ -134,9 +134,11 @@ def test_gather_kernels_write_every_element():
     assert bool(torch.isfinite(samples).all()) and bool(valid.any())
     grad_feats = torch.full(feats.shape, float("nan"))
     sizes = kernels.binned_scratch_sizes(B, V, 2, 3, feats.shape[3], feats.shape[4])
-    scratch = {k: torch.zeros(s, dtype=torch.float32 if k == "partial" else torch.int32) for k, s in sizes.items()}
+    floats = ("partial", "weights")
+    scratch = {k: torch.zeros(s, dtype=torch.float32 if k in floats else torch.int32) for k, s in sizes.items()}
     kernels.gather_backward_binned(
         w(pts), w(K), w(T), w(torch.randn(B, V, 6)), 3, IMAGE, w(scratch["keys"]), w(scratch["values"]),
+        wp.from_torch(scratch["weights"], dtype=wp.vec4),
         w(scratch["start"]), w(scratch["end"]), w(scratch["partial"]), w(grad_feats.flatten(0, 1)),
     )  # fmt: skip
     assert bool(torch.isfinite(grad_feats).all())

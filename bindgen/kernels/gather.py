@@ -134,6 +134,7 @@ def bin_keys_kernel(
     # Out:
     keys_out: wp.array(dtype=wp.int32),
     values_out: wp.array(dtype=wp.int32),
+    weights_out: wp.array(dtype=wp.vec4),
 ):
     b, v, n = wp.tid()
     n_points = points_in.shape[1]
@@ -148,6 +149,7 @@ def bin_keys_kernel(
         key = ((b * n_views + n) * (map_h + 1) + (y0 + 1)) * (map_w + 1) + (x0 + 1)
     keys_out[q] = key
     values_out[q] = q
+    weights_out[q] = bilinear_weights(co[0], co[1])
 
 
 @wp.kernel
@@ -176,33 +178,25 @@ def cell_ranges_kernel(
 @wp.kernel
 def cell_accumulate_kernel(
     # In:
-    points_in: wp.array3d(dtype=float),
-    K_in: wp.array4d(dtype=float),
-    T_w2c_in: wp.array4d(dtype=float),
     grad_in: wp.array3d(dtype=float),
     values_in: wp.array(dtype=wp.int32),
+    weights_in: wp.array(dtype=wp.vec4),
     start_in: wp.array(dtype=wp.int32),
     end_in: wp.array(dtype=wp.int32),
     n_views: int,
+    n_points: int,
     view_stride: int,
-    map_w: int,
-    map_h: int,
-    img_w: float,
-    img_h: float,
     # Out:
     partial_out: wp.array3d(dtype=float),
 ):
     cell, c = wp.tid()
-    n_points = points_in.shape[1]
     acc = wp.vec4(0.0)
     for i in range(start_in[cell], end_in[cell]):
         q = values_in[i]
         n = q % n_views
         v = (q // n_views) % n_points
         b = q // (n_views * n_points)
-        co = map_coords(load_mat33(K_in, b, n), load_rt(T_w2c_in, b, n), sample_point(points_in, b, v), img_w,
-                        img_h, map_w, map_h)  # fmt: skip
-        acc += bilinear_weights(co[0], co[1]) * grad_in[b, v, n * view_stride + c]
+        acc += weights_in[q] * grad_in[b, v, n * view_stride + c]
     partial_out[cell, 0, c] = acc[0]
     partial_out[cell, 1, c] = acc[1]
     partial_out[cell, 2, c] = acc[2]
@@ -277,11 +271,11 @@ def gather_backward_atomic(
 
 
 def binned_scratch_sizes(B: int, V: int, N: int, C: int, map_h: int, map_w: int) -> dict[str, tuple[int, ...]]:
-    """Shapes of the scratch buffers `gather_backward_binned` needs (int32 except `partial`, float32)."""
+    """Shapes of the scratch buffers `gather_backward_binned` needs (int32 except `weights`, `partial`: float32)."""
     count = B * V * N
     n_cells = B * N * (map_h + 1) * (map_w + 1)
-    return {"keys": (2 * count,), "values": (2 * count,), "start": (n_cells,), "end": (n_cells,),
-            "partial": (n_cells, 4, C)}  # fmt: skip
+    return {"keys": (2 * count,), "values": (2 * count,), "weights": (count, 4), "start": (n_cells,),
+            "end": (n_cells,), "partial": (n_cells, 4, C)}  # fmt: skip
 
 
 def gather_backward_binned(
@@ -293,6 +287,7 @@ def gather_backward_binned(
     image_size: tuple[int, int],
     keys: wp.array,
     values: wp.array,
+    weights: wp.array,
     start: wp.array,
     end: wp.array,
     partial: wp.array3d,
@@ -313,7 +308,7 @@ def gather_backward_binned(
         bin_keys_kernel,
         dim=(B, V, N),
         inputs=[points, K, T_w2c, N, map_w, map_h, float(W), float(H)],
-        outputs=[keys, values],
+        outputs=[keys, values, weights],
         device=device,
     )
     wp.utils.radix_sort_pairs(keys, values, count, 0, max(1, n_cells.bit_length()))
@@ -321,7 +316,7 @@ def gather_backward_binned(
     wp.launch(
         cell_accumulate_kernel,
         dim=(n_cells, C),
-        inputs=[points, K, T_w2c, grad, values, start, end, N, view_stride, map_w, map_h, float(W), float(H)],
+        inputs=[grad, values, weights, start, end, N, V, view_stride],
         outputs=[partial],
         device=device,
     )
