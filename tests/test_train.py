@@ -1,0 +1,335 @@
+"""The trainer (policy/train.py) and checkpoints (policy/checkpoint.py), on CPU.
+
+Real data throughout: the streaming simulator (fixed pools of 2 demos at 32 x 32) and a dataset
+written by `bindgen.cli generate`. Tiny policy configs keep the file within a few CPU minutes.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from bindgen import cli
+from bindgen.errors import ConfigError, OutputExistsError
+from bindgen.generate import GenerateConfig
+from policy import make_policy
+from policy.checkpoint import LAST, load_checkpoint, load_policy, save_checkpoint
+from policy.data import make_source
+from policy.train import TrainConfig, config_from_words, lr_factor, train
+
+REPO = Path(__file__).resolve().parents[1]
+RES = (32, 32)
+TINY_BACKBONE = dict(name="cnn", feature_dim=16, widths=(16, 32, 32), norm_groups=4, token_dim=16, stride=4)
+TINY = {
+    "bind": dict(backbone=TINY_BACKBONE, chunk=4, grid=8, n_heights=8, scorer_hidden=(32, 32), phi_dim=16,
+                 head_hidden=(32,), query_hidden=16, query_cond="gripper", offset=False),
+    "act": dict(backbone=TINY_BACKBONE, chunk=4, hidden=(32,)),
+    "motion_tracks": dict(backbone=TINY_BACKBONE, chunk=4, hidden=(32,)),
+}
+STREAM = dict(source="stream", res=RES, nworld=4, ik_workers=0)
+
+
+def tiny_cfg(tmp: Path, policy: str = "bind", **kw) -> TrainConfig:
+    base = dict(policy=policy, steps=6, batch_size=8, lr=1e-3, warmup=2, log_every=2, ckpt_every=0, device="cpu",
+                out=str(tmp), progress=False, overrides=TINY[policy])
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def metrics(run_dir: Path) -> list[dict]:
+    return [json.loads(ln) for ln in (run_dir / "metrics.jsonl").read_text().splitlines()]
+
+
+def all_frames(buf, chunk: int) -> dict[str, torch.Tensor]:
+    """Every (episode, frame) of a buffer with its action chunk, padded as EpisodeBuffer.sample pads."""
+    E = buf.capacity
+    L = buf.length
+    e = torch.cat([torch.full((int(L[i]),), i) for i in range(E)])
+    t = torch.cat([torch.arange(int(L[i])) for i in range(E)])
+    k = t[:, None] + torch.arange(chunk)[None]
+    pad = k >= L[e][:, None]
+    k = torch.minimum(k, (L[e] - 1)[:, None])
+    views = torch.arange(buf.images.shape[1])
+    return {"images": buf.images[e[:, None], views[None], t[:, None]], "intrinsics": buf.intrinsics[e, t],
+            "extrinsics": buf.extrinsics[e, t], "state": buf.state[e, t], "action": buf.action[e[:, None], k],
+            "action_is_pad": pad}
+
+
+def obs(batch):
+    return {k: batch[k] for k in ("images", "intrinsics", "extrinsics", "state")}
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory) -> Path:
+    """A 2-demo 32 x 32 dataset written by the CLI (`just generate`)."""
+    out = tmp_path_factory.mktemp("data") / "cube"
+    rc = cli.main(["generate", "n=2", "res=32", "nworld=4", "device=cpu", "ik_workers=0", f"out={out}"])
+    assert rc == 0 and (out / "meta" / "bindgen.json").is_file()
+    return out
+
+
+# ------------------------------------------------------------------------------------------------
+# (a) BIND overfits 2 streamed demos
+# ------------------------------------------------------------------------------------------------
+
+
+def test_bind_overfits_two_streamed_demos(tmp_path):
+    """train() on a fixed pool of 2 simulated demos: translation CE falls > 10x on every training frame
+    and the argmax candidate is, on average, within the candidate spacing of the demonstrated position
+    (an untrained model is several spacings off)."""
+    cfg = tiny_cfg(tmp_path / "run", steps=300, batch_size=32, lr=3e-3, warmup=10, log_every=50, pool=2, **STREAM)
+    run = train(cfg)
+    lines = metrics(run)
+    assert [m["step"] for m in lines] == list(range(50, 301, 50))
+    assert all(math.isfinite(m["loss"]) and m["samples_per_s"] > 0 and m["grad_norm"] > 0 for m in lines)
+    assert lines[-1]["lr"] == pytest.approx(cfg.lr * lr_factor(cfg.steps - 1, cfg), rel=1e-9)
+    assert lines[-1]["lr"] == pytest.approx(cfg.lr * cfg.min_lr_ratio, rel=1e-3)  # end of the cosine
+    assert lr_factor(0, cfg) == pytest.approx(0.1) and lr_factor(cfg.warmup, cfg) == pytest.approx(1.0)
+
+    pol, meta = load_policy(run)
+    assert meta["step"] == 300 and meta["policy"] == "bind" and meta["source"]["accepted"] == 2
+    assert meta["data"]["split"] == "full" and meta["data"]["cameras"] == "fixed"
+    assert tuple(pol.config.image_size) == RES and pol.config.views == ("scene", "wrist")
+    # The same 2 demos again (a fixed pool is a pure function of the seed).
+    src = make_source("stream", batch_size=1, chunk=pol.config.chunk, seed=0, pool=2,
+                      gen=GenerateConfig(scene="cube", n=2, res=RES, nworld=4, ik_workers=0, device="cpu"))
+    batch = all_frames(src.buffer, pol.config.chunk)
+    fresh = make_policy("bind", meta["policy_config"], stats=src.stats()).eval()
+    with torch.no_grad():
+        _, before = fresh(batch)
+        _, after = pol(batch)
+    spacing = (pol.config.z_range[1] - pol.config.z_range[0]) / pol.config.n_heights
+    out = pol.predict_action_chunk(obs(batch))
+    err = (out["pos"] - batch["action"][..., :3]).norm(dim=-1)[~batch["action_is_pad"]]
+    assert after["loss_trans"] < before["loss_trans"] / 10, (before["loss_trans"], after["loss_trans"])
+    assert before["pos_err"] > 2 * spacing  # the bound below is not met by chance
+    assert err.mean() < spacing, (err.mean(), spacing)
+    torch.testing.assert_close(err.mean(), after["pos_err"])
+    # Most steps pick exactly the nearest candidate (the error is the volume's quantization).
+    assert after["pos_err"] < after["quant_err"] + 0.25 * spacing
+
+
+# ------------------------------------------------------------------------------------------------
+# (b) checkpoints and resume
+# ------------------------------------------------------------------------------------------------
+
+
+def test_checkpoint_round_trip_identical_predictions(tmp_path, dataset):
+    src = make_source(str(dataset), batch_size=4, chunk=4, seed=0)
+    for name in ("bind", "act", "motion_tracks"):
+        pol = make_policy(name, {**TINY[name], "image_size": RES}, stats=src.stats()).eval()
+        opt = torch.optim.AdamW(pol.parameters(), lr=1e-3)
+        batch = next(src)
+        loss, _ = pol(batch)
+        loss.backward()
+        opt.step()
+        path = save_checkpoint(tmp_path / name / LAST, policy=pol, optimizer=opt, step=7,
+                               train_config={"policy": name}, extra={"source": src.describe()})
+        assert sorted(p.name for p in path.parent.iterdir()) == [LAST]  # temp file renamed away
+        loaded, meta = load_policy(path.parent, "cpu")
+        assert type(loaded) is type(pol) and meta["step"] == 7 and meta["source"]["episodes"] == 2
+        assert loaded.processor.has_stats and not loaded.training
+        a, b = pol.predict_action_chunk(obs(batch)), loaded.predict_action_chunk(obs(batch))
+        for k in ("pos", "rot6d", "gripper"):
+            torch.testing.assert_close(a[k], b[k], rtol=0, atol=0)
+        ck = load_checkpoint(path)
+        assert ck["optimizer"]["state"] and ck["policy_config"]["image_size"] == RES
+
+
+def test_not_a_checkpoint_is_a_config_error(tmp_path):
+    with pytest.raises(ConfigError, match="no checkpoint"):
+        load_policy(tmp_path)
+    (tmp_path / LAST).write_bytes(b"not a checkpoint")
+    with pytest.raises(ConfigError, match="not a readable checkpoint"):
+        load_policy(tmp_path)
+    torch.save({"state_dict": {}}, tmp_path / "other.pt")
+    with pytest.raises(ConfigError, match="not a bindgen policy checkpoint"):
+        load_policy(tmp_path / "other.pt")
+
+
+@pytest.mark.parametrize("name", ["bind", "act"])
+def test_resume_continues_step_optimizer_and_schedule(tmp_path, dataset, name):
+    """k straight steps == k/2 steps + resume to k (parameters, optimizer moments, step count).
+
+    The LR is still warming up at step k (warmup > k), so a scheduler restarted from 0 would change
+    the result; ACT has dropout, so the RNG state matters too.
+    """
+    common = dict(source=str(dataset), warmup=10, min_lr_ratio=0.1, log_every=2, ckpt_every=2)
+    straight = train(tiny_cfg(tmp_path / "straight", name, steps=6, **common))
+    half = train(tiny_cfg(tmp_path / "split", name, steps=3, **common))
+    assert load_checkpoint(half)["step"] == 3
+    resumed = train(tiny_cfg(tmp_path / "split", name, steps=6, resume=True, **common))
+    a, b = load_checkpoint(straight), load_checkpoint(resumed)
+    assert a["step"] == b["step"] == 6
+    for k, v in a["model"].items():
+        torch.testing.assert_close(b["model"][k], v, rtol=1e-5, atol=1e-6, msg=k)
+    sa, sb = a["optimizer"]["state"], b["optimizer"]["state"]
+    assert sa.keys() == sb.keys() and all(int(sa[i]["step"]) == 6 == int(sb[i]["step"]) for i in sa)
+    for i in sa:
+        torch.testing.assert_close(sb[i]["exp_avg_sq"], sa[i]["exp_avg_sq"], rtol=1e-4, atol=1e-10)
+    assert a["scheduler"]["last_epoch"] == b["scheduler"]["last_epoch"] == 6
+    assert [m["step"] for m in metrics(resumed)] == [2, 3, 4, 6]  # steps 1-3, then 4-6 appended
+    m_a, m_b = metrics(straight), metrics(resumed)
+    assert m_b[-1]["loss"] == pytest.approx(m_a[-1]["loss"], rel=1e-4)
+    # A third, already finished run returns at once and touches nothing.
+    before = (resumed / LAST).stat().st_mtime_ns, (resumed / "metrics.jsonl").read_text()
+    assert train(tiny_cfg(tmp_path / "split", name, steps=6, resume=True, **common)) == resumed
+    assert before == ((resumed / LAST).stat().st_mtime_ns, (resumed / "metrics.jsonl").read_text())
+
+
+def test_resume_refuses_other_configs_and_fresh_runs_refuse_to_clobber(tmp_path, dataset):
+    common = dict(source=str(dataset), steps=2, log_every=1)
+    run = train(tiny_cfg(tmp_path / "r", **common))
+    with pytest.raises(OutputExistsError, match="resume=true"):
+        train(tiny_cfg(tmp_path / "r", **common))
+    with pytest.raises(ConfigError, match=r"lr: checkpoint 0\.001 vs now 0\.002"):
+        train(tiny_cfg(tmp_path / "r", **{**common, "lr": 2e-3, "steps": 4}, resume=True))
+    with pytest.raises(ConfigError, match="policy: checkpoint 'bind' vs now 'act'"):
+        train(tiny_cfg(tmp_path / "r", "act", **{**common, "steps": 4}, resume=True))
+    with pytest.raises(ConfigError, match="overrides"):
+        train(tiny_cfg(tmp_path / "r", **{**common, "steps": 4}, resume=True,
+                       overrides={**TINY["bind"], "grid": 4}))
+    assert load_checkpoint(run)["step"] == 2  # untouched
+    again = train(tiny_cfg(tmp_path / "r", **common, overwrite=True))
+    assert [m["step"] for m in metrics(again)] == [1, 2]
+
+
+# ------------------------------------------------------------------------------------------------
+# (c) command line
+# ------------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("words, needle", [
+    (["colour=red"], "unknown key 'colour'"),
+    (["policy=diffusion"], "unknown policy 'diffusion'; valid choices: act, bind, motion_tracks"),
+    (["steps=0"], "steps must be a positive integer, got '0'"),
+    (["source=/no/such/dataset"], "'/no/such/dataset'"),
+    (["lr=-1"], "lr must be a number > 0"),
+    (["policy=act", "grid=8"], "unknown ACTConfig field(s) ['grid']"),
+    (["source=stream", "episodes=3"], "episodes applies to a dataset source"),
+    (["backend=cuda"], "unknown backend 'cuda'"),
+    (["res=7"], "res must be"),
+    (["steps"], "expected key=value"),
+    (["curriculum=linear", "pool=5"], "curriculum and budget apply to the endless stream"),
+    (["curriculum=linear", "cameras=wide"], "give either cameras=wide or curriculum=linear"),
+    (["curriculum=spiral"], "unknown curriculum 'spiral'"),
+])
+def test_bad_options_exit_2_with_one_line(capsys, words, needle):
+    assert cli.main(["train", *words]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith("error: ") and needle in err, err
+
+
+def test_dataset_only_options_on_a_dataset(capsys, dataset):
+    assert cli.main(["train", f"source={dataset}", "pool=2", "res=64"]) == 2
+    err = capsys.readouterr().err
+    assert "pool, res apply to source=stream only" in err
+
+
+def test_cli_words_map_to_train_config():
+    cfg = config_from_words(["policy=bind", "steps=10", "batch=4", "grid=16", "heights=12", "chunk=6",
+                             "backbone=vit", "res=64x48", "pool=50", "resume=false", "amp=off"])
+    assert (cfg.steps, cfg.batch_size, cfg.res, cfg.pool, cfg.resume, cfg.amp) == (10, 4, (64, 48), 50, False, "off")
+    assert cfg.overrides == {"grid": 16, "n_heights": 12, "chunk": 6, "backbone": {"name": "vit"}}
+
+
+def test_cli_process_exit_status():
+    """A real `python -m policy.train` process: exit status 2 and one error line."""
+    r = subprocess.run([sys.executable, "-m", "policy.train", "steps=0"], cwd=REPO, capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 2 and r.stderr.strip() == "error: steps must be a positive integer, got '0'", r.stderr
+
+
+def test_just_train_process_exit_status():
+    """`python -m bindgen.cli train` (what `just train` runs)."""
+    r = subprocess.run([sys.executable, "-m", "bindgen.cli", "train", "policy=act", "grid=8"], cwd=REPO,
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert r.stderr.startswith("error: unknown ACTConfig field(s) ['grid']"), r.stderr
+
+
+def test_curriculum_drives_stream_cameras_from_the_resumed_step():
+    """A linear curriculum sets the stream's cameras at the run's (resumed) step, not at 0."""
+    from policy.train import Dist, build_curriculum, build_source
+
+    cfg = TrainConfig(policy="bind", steps=10, curriculum="linear", overrides=TINY["bind"], device="cpu", **STREAM)
+    cur = build_curriculum(cfg, Dist(), None)
+    src = build_source(cfg, Dist(), 4, None, cur, start=5)
+    try:
+        assert cur.cameras(5) != cur.cameras(0)
+        assert src.gen_cfg.cameras == cur.cameras(5) and src.camera_schedule(2) == cur.cameras(7)
+    finally:
+        src.close()
+
+
+# ------------------------------------------------------------------------------------------------
+# (d) DDP: 2 gloo processes under torchrun
+# ------------------------------------------------------------------------------------------------
+
+
+def test_ddp_two_ranks_gloo(tmp_path):
+    """torchrun -m policy.train on 2 CPU processes (endless stream): both ranks take every step, their
+    episode ids are disjoint, their parameters end bit-identical; the checkpoint then resumes on 1 process."""
+    run = tmp_path / "ddp"
+    words = ["policy=bind", "source=stream", "steps=4", "batch=4", "log_every=2", "ckpt_every=2", "device=cpu",
+             "res=32", "nworld=4", "ik_workers=0", "refresh=2", "chunk=4", "grid=8", "heights=8", "progress=false",
+             f"out={run}"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO)}
+    r = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+                        "-m", "policy.train", *words], cwd=REPO, env=env, capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    final = json.loads(r.stdout.strip().splitlines()[-1])
+    assert final["world_size"] == 2 and final["steps"] == 4
+    r0, r1 = final["ranks"]
+    assert (r0["rank"], r1["rank"]) == (0, 1) and r0["steps"] == r1["steps"] == 4
+    assert r0["params"] == r1["params"]
+    lo0, hi0 = r0["episode_id_range"]
+    lo1, hi1 = r1["episode_id_range"]
+    assert r0["episodes_held"] > 0 and r1["episodes_held"] > 0 and (hi0 < lo1 or hi1 < lo0)
+    assert r0["source"]["simulated"] > r0["source"]["nworld"]  # refreshed mid-run
+    m = metrics(run)
+    assert [x["step"] for x in m] == [2, 4]
+    assert m[-1]["samples_per_s"] > 0  # global: 2 ranks x batch 4 per step
+    ck = load_checkpoint(run)
+    assert ck["extra"]["world_size"] == 2 and len(ck["extra"]["sampler_states"]) == 2
+    assert not any(k.startswith("module.") for k in ck["model"])  # the unwrapped policy's state
+    # Resume on a single process.
+    cfg = config_from_words([w for w in words if not w.startswith("steps=")] + ["steps=6", "resume=true"])
+    train(cfg)
+    assert load_checkpoint(run)["step"] == 6 and [x["step"] for x in metrics(run)] == [2, 4, 6]
+
+
+# ------------------------------------------------------------------------------------------------
+# (e) dataset written by `bindgen.cli generate`
+# ------------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("name", ["act", "motion_tracks"])
+def test_train_from_generated_dataset(tmp_path, dataset, name, capsys):
+    words = [f"policy={name}", f"source={dataset}", "steps=4", "batch=4", "log_every=2", "device=cpu",
+             "episodes=1", "chunk=4", "progress=false", f"out={tmp_path / 'run'}"]
+    # the tiny backbone is not a CLI option: go through TrainConfig for it, and check the CLI parse agrees
+    cfg = config_from_words(words)
+    assert (cfg.source, cfg.episodes, cfg.overrides) == (str(dataset), 1, {"chunk": 4})
+    run = train(tiny_cfg(tmp_path / "run", name, source=str(dataset), steps=4, batch_size=4, episodes=1))
+    pol, meta = load_policy(run)
+    assert meta["source"]["episodes"] == 1 and meta["source"]["views"] == ["scene", "wrist"]
+    assert meta["data"]["scene"] == "cube" and meta["data"]["res"] == [32, 32]
+    assert tuple(pol.config.image_size) == RES and pol.config.gripper_values == (0.0, 0.08)
+    cfgjson = json.loads((run / "config.json").read_text())
+    assert cfgjson["policy"] == name and cfgjson["train"]["episodes"] == 1
+    assert [m["step"] for m in metrics(run)] == [2, 4]
+    # the CLI end to end (prints the run directory, then the final metrics as JSON)
+    assert cli.main(["train", *words[:-1], f"out={tmp_path / 'cli'}"]) == 0
+    out = capsys.readouterr().out.strip().splitlines()
+    assert out[-2] == f"run directory: {tmp_path / 'cli'}"
+    final = json.loads(out[-1])
+    assert final["final"]["step"] == 4 and math.isfinite(final["final"]["loss"])
