@@ -72,15 +72,16 @@ def fused_kernels(n_views: int, h1: int, h2: int, out_dim: int, pe_dim: int, n_q
 
 
 def _build(NV: int, H1: int, H2: int, OUT: int, PE: int, NQ: int, BD: int):
-    if BD != 1 and BD != H1:
-        raise ValueError(f"fused kernels need block size 1 (CPU) or H1={H1}, got {BD}")
+    if BD != 1 and (BD != H1 or H1 % 4):
+        raise ValueError(f"fused kernels need block size 1 (CPU) or H1={H1} (a multiple of 4), got {BD}")
     NCORNER = NV * 4
     vec_corner_i = wp.types.vector(length=NCORNER, dtype=wp.int32)
     vec_corner_f = wp.types.vector(length=NCORNER, dtype=float)
     vec_pe = wp.types.vector(length=PE, dtype=float)
     vec_h1 = wp.types.vector(length=H1, dtype=float)
     vec_q = wp.types.vector(length=NQ, dtype=float)
-    options = {"enable_backward": False, "block_dim": BD, "enable_mathdx_gemm": False}
+    # max_unroll 8: unroll the corner loops, keep the candidate loops rolled (bounded code size and registers)
+    options = {"enable_backward": False, "block_dim": BD, "enable_mathdx_gemm": False, "max_unroll": 8}
 
     @wp.func
     def candidate_geometry(
@@ -95,7 +96,7 @@ def _build(NV: int, H1: int, H2: int, OUT: int, PE: int, NQ: int, BD: int):
         img_w: float,
         img_h: float,
     ):
-        """Flat channel-0 offsets into G (-1: no contribution) and bilinear weights of the 4 corners per view."""
+        """Flat channel-0 offsets into G and bilinear weights of the 4 corners per view (0, 0: no contribution)."""
         offs = vec_corner_i()
         wts = vec_corner_f()
         p = wp.vec3(points_in[b, v, 0], points_in[b, v, 1], points_in[b, v, 2])
@@ -108,11 +109,13 @@ def _build(NV: int, H1: int, H2: int, OUT: int, PE: int, NQ: int, BD: int):
             for k in range(4):
                 x = x0 + k % 2
                 y = y0 + k // 2
-                off = int(-1)  # noqa: UP018 (Warp: dynamic variable)
+                off = int(0)  # noqa: UP018 (Warp: dynamic variable)
+                wt = float(0.0)  # noqa: UP018
                 if active and co[2] > 0.5 and corner_inside(x, y, map_w, map_h):
                     off = ((base + y) * map_w + x) * H1
+                    wt = w4[k]
                 offs[n * 4 + k] = off
-                wts[n * 4 + k] = w4[k]
+                wts[n * 4 + k] = wt
         return offs, wts
 
     @wp.func
@@ -201,8 +204,7 @@ def _build(NV: int, H1: int, H2: int, OUT: int, PE: int, NQ: int, BD: int):
                     for c in range(H1):
                         acc[c] = b1_in[c, 0]
                         for k in range(NCORNER):
-                            if offs[k] >= 0:
-                                acc[c] += wts[k] * G_in[offs[k] + c]
+                            acc[c] += wts[k] * G_in[offs[k] + c]
                     wp.tile_assign(X, wp.tile(acc))
                 else:
                     # thread `lane` gathers channel `lane` of all M candidates (coalesced over the warp)
@@ -210,13 +212,14 @@ def _build(NV: int, H1: int, H2: int, OUT: int, PE: int, NQ: int, BD: int):
                     WT = wp.tile(wts)
                     bias = b1_in[lane, 0]
                     acc = vec_h1()
-                    for m in range(M):
-                        s = bias
-                        for k in range(NCORNER):
-                            o = wp.tile_extract(OFF, k, m)
-                            if o >= 0:
-                                s += wp.tile_extract(WT, k, m) * G_in[o + lane]
-                        acc[m] = s
+                    for m0 in range(0, M, 4):  # 4 candidates per step: 4 * NCORNER independent loads in flight
+                        s4 = wp.vec4(bias)
+                        for j in range(wp.static(4)):
+                            for k in range(NCORNER):
+                                o = wp.tile_extract(OFF, k, m0 + j)
+                                s4[j] += wp.tile_extract(WT, k, m0 + j) * G_in[o + lane]
+                        for j in range(wp.static(4)):
+                            acc[m0 + j] = s4[j]
                     wp.tile_assign(XT, wp.tile(acc))
                 wp.tile_matmul(Wpe, PEs, X)  # X += Wpe pe
                 for r in range(H1 // R1):
@@ -338,19 +341,19 @@ def _build(NV: int, H1: int, H2: int, OUT: int, PE: int, NQ: int, BD: int):
                     for c in range(H1):
                         acc[c] = b1_in[c, 0]
                         for k in range(NCORNER):
-                            if offs[k] >= 0:
-                                acc[c] += wts[k] * G_in[offs[k] + c]
+                            acc[c] += wts[k] * G_in[offs[k] + c]
                     wp.tile_assign(XA, wp.tile(acc))
                 else:
                     bias = b1_in[lane, 0]
                     acc = vec_h1()
-                    for m in range(M):
-                        s = bias
-                        for k in range(NCORNER):
-                            o = wp.tile_extract(OFF, k, m)
-                            if o >= 0:
-                                s += wp.tile_extract(WT, k, m) * G_in[o + lane]
-                        acc[m] = s
+                    for m0 in range(0, M, 4):  # 4 candidates per step: 4 * NCORNER independent loads in flight
+                        s4 = wp.vec4(bias)
+                        for j in range(wp.static(4)):
+                            for k in range(NCORNER):
+                                o = wp.tile_extract(OFF, k, m0 + j)
+                                s4[j] += wp.tile_extract(WT, k, m0 + j) * G_in[o + lane]
+                        for j in range(wp.static(4)):
+                            acc[m0 + j] = s4[j]
                     wp.tile_assign(XAT, wp.tile(acc))
                 wp.tile_matmul(Wpe, PEs, XA)
                 for r in range(H1 // R1):
@@ -431,15 +434,15 @@ def _build(NV: int, H1: int, H2: int, OUT: int, PE: int, NQ: int, BD: int):
                         da1 = wp.untile(XH)
                         for c in range(H1):
                             for k in range(NCORNER):
-                                if offs[k] >= 0:
+                                if wts[k] != 0.0:
                                     wp.atomic_add(grad_G_out, offs[k] + c, wts[k] * da1[c])
                     else:
                         for m in range(M):
                             g = wp.tile_extract(XH, lane, m)
                             for k in range(NCORNER):
-                                o = wp.tile_extract(OFF, k, m)
-                                if o >= 0:
-                                    wp.atomic_add(grad_G_out, o + lane, wp.tile_extract(WT, k, m) * g)
+                                wt = wp.tile_extract(WT, k, m)
+                                if wt != 0.0:
+                                    wp.atomic_add(grad_G_out, wp.tile_extract(OFF, k, m) + lane, wt * g)
         wp.tile_store(dW3_out[blk], acc_dW3)
         wp.tile_store(dW2_out[blk], acc_dW2)
         wp.tile_store(dWpe_out[blk], acc_dWpe)
