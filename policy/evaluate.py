@@ -135,7 +135,7 @@ class EvalConfig:
     ik: Any = "mink"
     ik_workers: int = 1
     n_action_steps: int | None = None
-    last_action: str = "hold"
+    last_action: str = "extrapolate"
     rerun: str | None = None
     max_rerun_episodes: int = 4
 
@@ -922,7 +922,7 @@ def _eval_options():
         "rerun": Option(str, None, "log the first episodes to this .rrd file"),
         "rerun_episodes": Option(positive_int("rerun_episodes"), 4, "episodes logged to rerun"),
         "n_action_steps": Option(positive_int("n_action_steps"), None, "frames executed per chunk (default: chunk)"),
-        "last_action": Option(one_of("last_action", LAST_ACTION), "hold", "after a chunk's last action: hold or "
+        "last_action": Option(one_of("last_action", LAST_ACTION), "extrapolate", "after a chunk's last action: hold or "
                               "extrapolate"),
         "ik": Option(one_of("ik", IK_CHOICES), "mink", "IK solver: mink or warp"),
         "ik_workers": Option(positive_int("ik_workers"), 1, "mink IK processes"),

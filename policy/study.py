@@ -1,0 +1,423 @@
+"""Studies, one command each: data scaling and viewpoint curricula (`just study data-scaling ...`).
+
+A study is a list of cells; a cell is one training run plus its evaluations, each an ordinary
+`bindgen train` / `bindgen eval` command (recorded verbatim, so every cell can be reproduced by hand).
+Cells run as separate processes, `jobs` at a time on one device (small trainings share a GPU well).
+A finished cell leaves `cells/NAME/cell.json` and is never recomputed; a killed study re-run with the
+same command resumes: finished cells are read back, unfinished trainings continue from their last
+checkpoint (`resume=true`).
+
+Outputs in the study directory: `results.json`, `results.md` (tables, card, wall time, commands) and
+figures (`data_scaling.png`, `viewpoint_heatmaps.png`).
+
+Data scaling: for each policy x training-set size x seed, train on exactly the first N successful
+demos of the seed (`source=stream pool=N`), evaluate in distribution on the same held-out episodes
+(a fixed evaluation seed); plus the OOD-object cells (train `split=left`, evaluate on the mirrored
+`split=right` and on `split=left`).
+
+Viewpoint: for each policy x curriculum (fixed, wide, linear, adaptive), train from the endless stream
+with the same demo budget and steps, evaluate on the 196-view grid (heatmap) and on random held-out
+cameras from outside the training ranges (`cameras=heldout`).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shlex
+import subprocess
+import sys
+import time
+import warnings
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from bindgen.cli import Option, boolean, parse_kv, positive_int
+from bindgen.errors import ConfigError, choice
+
+STUDIES = ("data-scaling", "viewpoint")
+PAPER_DEMOS = (3, 5, 10, 20, 30, 40, 50, 60, 70)
+
+
+def _int_list(what: str):
+    def parse(s: str) -> tuple[int, ...]:
+        try:
+            v = tuple(int(x) for x in s.split(",") if x)
+        except ValueError:
+            raise ConfigError(f"{what} must be comma-separated integers, got {s!r}") from None
+        if not v or min(v) < 0:
+            raise ConfigError(f"{what} must be comma-separated non-negative integers, got {s!r}")
+        return v
+
+    return parse
+
+
+def _name_list(what: str, choices: tuple[str, ...]):
+    def parse(s: str) -> tuple[str, ...]:
+        v = tuple(x for x in s.split(",") if x)
+        if not v:
+            raise ConfigError(f"{what} must be a comma-separated list of {', '.join(choices)}; got {s!r}")
+        for x in v:
+            choice(what, x, choices)
+        return v
+
+    return parse
+
+
+def _policies():
+    from policy import POLICIES
+
+    return tuple(POLICIES)
+
+
+def _curricula():
+    from policy.curriculum import CURRICULA
+
+    return CURRICULA
+
+
+COMMON = {
+    "out": Option(str, None, "study directory (default: runs/study-KIND)"),
+    "steps": Option(positive_int("steps"), 3000, "training steps per cell"),
+    "batch": Option(positive_int("batch"), 64, "training batch size"),
+    "eval_n": Option(positive_int("eval_n"), 100, "evaluation episodes per cell and split"),
+    "jobs": Option(positive_int("jobs"), 1, "cells trained at the same time"),
+    "device": Option(str, "auto", "device for training and evaluation"),
+    "res": Option(positive_int("res"), 128, "image size"),
+    "dry_run": Option(boolean("dry_run"), False, "print the cells' commands and stop"),
+}
+
+DATA_SCALING_OPTIONS = {
+    **COMMON,
+    "policies": Option(lambda s: _name_list("policies", _policies())(s), ("bind", "act", "motion_tracks"),
+                       "comma-separated policies"),
+    "demos": Option(_int_list("demos"), PAPER_DEMOS, "comma-separated training-set sizes"),
+    "seeds": Option(_int_list("seeds"), (0, 1, 2), "comma-separated seeds"),
+    "ood": Option(boolean("ood"), True, "also the OOD-object cells (train left, evaluate right) at ood_demos"),
+    "ood_demos": Option(positive_int("ood_demos"), 50, "training-set size of the OOD-object cells"),
+}
+
+VIEWPOINT_OPTIONS = {
+    **COMMON,
+    "policies": Option(lambda s: _name_list("policies", _policies())(s), ("bind", "act"), "comma-separated policies"),
+    "curricula": Option(lambda s: _name_list("curricula", _curricula())(s), ("fixed", "wide", "linear", "adaptive"),
+                        "comma-separated curricula"),
+    "budget": Option(positive_int("budget"), 200, "demos generated per training run"),
+    "seeds": Option(_int_list("seeds"), (0,), "comma-separated seeds"),
+    "heldout_n": Option(positive_int("heldout_n"), 100, "held-out random cameras per cell"),
+    "grid_n": Option(positive_int("grid_n"), 196, "grid episodes per cell (196 = one per viewpoint)"),
+}
+
+EVAL_SEED = 10_000
+"""Seed of every evaluation episode set (never a training seed), so all cells see the same episodes."""
+
+
+@dataclass
+class Cell:
+    """One training run and its evaluations, as CLI words."""
+
+    name: str
+    meta: dict
+    train: list[str]
+    evals: dict[str, list[str]] = field(default_factory=dict)
+
+
+def _common_train(v: dict) -> list[str]:
+    words = [f"steps={v['steps']}", f"batch={v['batch']}", f"res={v['res']}"]
+    if v["device"] != "auto":
+        words.append(f"device={v['device']}")
+    return words
+
+
+def _eval_words(v: dict, n: int, **kw) -> list[str]:
+    words = [f"n={n}", f"seed={EVAL_SEED}"] + [f"{k}={x}" for k, x in kw.items()]
+    if v["device"] != "auto":
+        words.append(f"device={v['device']}")
+    return words
+
+
+def data_scaling_cells(v: dict) -> list[Cell]:
+    cells = []
+    for pol in v["policies"]:
+        for n in v["demos"]:
+            for s in v["seeds"]:
+                cells.append(Cell(
+                    name=f"{pol}-d{n}-s{s}", meta={"policy": pol, "demos": n, "seed": s, "split": "full"},
+                    train=[f"policy={pol}", "source=stream", f"pool={n}", f"seed={s}", "split=full",
+                           "cameras=fixed", *_common_train(v)],
+                    evals={"full": _eval_words(v, v["eval_n"], split="full", cameras="fixed")}))
+        if v["ood"]:
+            for s in v["seeds"]:
+                n = v["ood_demos"]
+                cells.append(Cell(
+                    name=f"{pol}-left-d{n}-s{s}", meta={"policy": pol, "demos": n, "seed": s, "split": "left"},
+                    train=[f"policy={pol}", "source=stream", f"pool={n}", f"seed={s}", "split=left",
+                           "cameras=fixed", *_common_train(v)],
+                    evals={"left": _eval_words(v, v["eval_n"], split="left", cameras="fixed"),
+                           "right": _eval_words(v, v["eval_n"], split="right", cameras="fixed")}))
+    return cells
+
+
+def viewpoint_study_cells(v: dict) -> list[Cell]:
+    cells = []
+    for pol in v["policies"]:
+        for cur in v["curricula"]:
+            for s in v["seeds"]:
+                cells.append(Cell(
+                    name=f"{pol}-{cur}-s{s}", meta={"policy": pol, "curriculum": cur, "seed": s,
+                                                    "budget": v["budget"]},
+                    train=[f"policy={pol}", "source=stream", f"curriculum={cur}", f"budget={v['budget']}",
+                           f"seed={s}", "split=full", *_common_train(v)],
+                    evals={"grid": _eval_words(v, v["grid_n"], split="full", cameras="grid"),
+                           "heldout": _eval_words(v, v["heldout_n"], split="full", cameras="heldout")}))
+    return cells
+
+
+def _cmd(words: list[str]) -> list[str]:
+    return [sys.executable, "-m", "bindgen.cli", *words]
+
+
+def _shell(cmd: str, words: list[str]) -> str:
+    return "just " + cmd + " " + " ".join(shlex.quote(w) for w in words)
+
+
+def _atomic_json(path: Path, obj) -> None:
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(json.dumps(obj, indent=1, default=float))
+    os.replace(tmp, path)
+
+
+def run_cell(cell: Cell, root: Path, log) -> dict:
+    """Trains and evaluates one cell unless its cell.json exists (then reads it back)."""
+    cdir = root / "cells" / cell.name
+    done = cdir / "cell.json"
+    if done.is_file():
+        return json.loads(done.read_text())
+    cdir.mkdir(parents=True, exist_ok=True)
+    run = cdir / "run"
+    train_words = ["train", *cell.train, f"out={run}", "resume=true", "progress=false"]
+    commands = {"train": _shell("train", train_words[1:])}
+    t0 = time.perf_counter()
+    _run(train_words, cdir / "train.log", cell.name)
+    t_train = time.perf_counter() - t0
+    results = {}
+    for name, words in cell.evals.items():
+        out = cdir / f"eval-{name}"
+        ew = ["eval", f"ckpt={run / 'last.pt'}", f"out={out}", *words]
+        commands[f"eval_{name}"] = _shell("eval", ew[1:])
+        _run(ew, cdir / f"eval-{name}.log", cell.name)
+        doc = json.loads((out / "summary.json").read_text())
+        results[name] = {**doc["summary"], "grid": doc.get("grid", {}).get("progress")}
+    record = {"name": cell.name, "meta": cell.meta, "commands": commands, "results": results,
+              "seconds": {"train": t_train, "total": time.perf_counter() - t0}}
+    train_summary = run / "summary.json"
+    if train_summary.is_file():
+        record["train"] = json.loads(train_summary.read_text())
+    _atomic_json(done, record)
+    log(f"done {cell.name} in {record['seconds']['total']:.0f} s")
+    return record
+
+
+def _run(words: list[str], log_path: Path, name: str) -> None:
+    with open(log_path, "a") as f:
+        p = subprocess.run(_cmd(words), stdout=f, stderr=subprocess.STDOUT)
+    if p.returncode != 0:
+        tail = log_path.read_text()[-1500:]
+        raise ConfigError(f"cell {name}: `bindgen {' '.join(words[:1])}` failed (exit {p.returncode}); "
+                          f"log {log_path}:\n{tail}")
+
+
+def _device_name(device: str) -> str:
+    try:
+        import torch
+
+        if device != "cpu" and torch.cuda.is_available():
+            return torch.cuda.get_device_name(0)
+    except Exception:  # pragma: no cover
+        pass
+    import platform
+
+    return f"CPU ({platform.processor() or platform.machine()}, {os.cpu_count()} cores)"
+
+
+def _ms(x) -> tuple[float, float]:
+    a = np.asarray(x, dtype=np.float64)
+    return float(a.mean()), float(a.std()) if len(a) > 1 else 0.0
+
+
+def aggregate_data_scaling(records: list[dict]) -> dict:
+    table: dict = {}
+    ood: dict = {}
+    for r in records:
+        m = r["meta"]
+        if m["split"] == "full":
+            table.setdefault(m["policy"], {}).setdefault(m["demos"], []).append(r["results"]["full"])
+        else:
+            d = ood.setdefault(m["policy"], {"left": [], "right": []})
+            d["left"].append(r["results"]["left"])
+            d["right"].append(r["results"]["right"])
+
+    def cell(summaries):
+        p = _ms([s["mean_progress"] for s in summaries])
+        sr = _ms([100 * s["success_rate"] for s in summaries])
+        return {"progress_mean": p[0], "progress_std": p[1], "success_mean": sr[0], "success_std": sr[1],
+                "seeds": len(summaries)}
+
+    return {
+        "in_distribution": {pol: {str(n): cell(v) for n, v in sorted(d.items())} for pol, d in table.items()},
+        "ood_object": {pol: {k: cell(v) for k, v in d.items() if v} for pol, d in ood.items()},
+    }
+
+
+def aggregate_viewpoint(records: list[dict]) -> dict:
+    out: dict = {}
+    for r in records:
+        m = r["meta"]
+        g, h = r["results"]["grid"], r["results"]["heldout"]
+        out.setdefault(m["policy"], {}).setdefault(m["curriculum"], []).append({
+            "grid_progress": g["mean_progress"], "grid_success": 100 * g["success_rate"],
+            "heldout_progress": h["mean_progress"], "heldout_success": 100 * h["success_rate"],
+            "grid": g.get("grid"), "seed": m["seed"]})
+    return out
+
+
+def _fmt(c: dict) -> str:
+    pm, ps, sm = c["progress_mean"], c["progress_std"], c["success_mean"]
+    return f"{pm:.0f} ± {ps:.0f} / {sm:.0f}%" if c["seeds"] > 1 else f"{pm:.0f} / {sm:.0f}%"
+
+
+def write_data_scaling(root: Path, agg: dict, records: list[dict], header: str) -> None:
+    pols = list(agg["in_distribution"])
+    sizes = sorted({int(n) for d in agg["in_distribution"].values() for n in d})
+    lines = [header, "", "## In distribution: mean progress ± std over seeds / success", "",
+             "| demos | " + " | ".join(pols) + " |", "| ---: |" + " ---: |" * len(pols)]
+    for n in sizes:
+        row = [(_fmt(agg["in_distribution"][p][str(n)]) if str(n) in agg["in_distribution"][p] else "not run")
+               for p in pols]
+        lines.append(f"| {n} | " + " | ".join(row) + " |")
+    if agg["ood_object"]:
+        lines += ["", "## OOD object position (trained on `left`)", "", "| policy | left (in dist.) | right (OOD) |",
+                  "| --- | ---: | ---: |"]
+        for p, d in agg["ood_object"].items():
+            lines.append(f"| {p} | {_fmt(d['left']) if 'left' in d else '-'} | "
+                         f"{_fmt(d['right']) if 'right' in d else '-'} |")
+    lines += ["", "## Commands", ""] + [f"- `{r['name']}`: `{r['commands']['train']}`; "
+                                         + "; ".join(f"`{c}`" for k, c in r["commands"].items() if k != "train")
+                                         for r in records]
+    (root / "results.md").write_text("\n".join(lines) + "\n")
+    _plot_data_scaling(root / "data_scaling.png", agg)
+
+
+def _plot_data_scaling(path: Path, agg: dict) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4), dpi=110)
+    for pol, d in agg["in_distribution"].items():
+        n = np.array(sorted(int(k) for k in d))
+        m = np.array([d[str(k)]["progress_mean"] for k in n])
+        s = np.array([d[str(k)]["progress_std"] for k in n])
+        ax.plot(n, m, marker="o", label=pol)
+        ax.fill_between(n, m - s, m + s, alpha=0.2)
+    ax.set_xlabel("training demos")
+    ax.set_ylabel("mean progress (0-100)")
+    ax.set_ylim(0, 100)
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    fig.savefig(tmp)
+    plt.close(fig)
+    os.replace(tmp, path)
+
+
+def write_viewpoint(root: Path, agg: dict, records: list[dict], header: str) -> None:
+    lines = [header, "", "## Mean progress / success: 196-view grid and held-out random cameras", "",
+             "| policy | curriculum | grid progress | grid success | held-out progress | held-out success |",
+             "| --- | --- | ---: | ---: | ---: | ---: |"]
+    for pol, d in agg.items():
+        for cur, runs in d.items():
+            gp, gs = _ms([r["grid_progress"] for r in runs]), _ms([r["grid_success"] for r in runs])
+            hp, hs = _ms([r["heldout_progress"] for r in runs]), _ms([r["heldout_success"] for r in runs])
+            lines.append(f"| {pol} | {cur} | {gp[0]:.1f} | {gs[0]:.0f}% | {hp[0]:.1f} | {hs[0]:.0f}% |")
+    lines += ["", "## Commands", ""] + [f"- `{r['name']}`: `{r['commands']['train']}`; "
+                                         + "; ".join(f"`{c}`" for k, c in r["commands"].items() if k != "train")
+                                         for r in records]
+    (root / "results.md").write_text("\n".join(lines) + "\n")
+    _plot_heatmaps(root / "viewpoint_heatmaps.png", agg)
+
+
+def _plot_heatmaps(path: Path, agg: dict) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from bindgen.randomize import GRID_AZIMUTH_DEG, GRID_ELEVATION_DEG
+
+    rows = [(pol, cur, runs) for pol, d in agg.items() for cur, runs in d.items() if runs[0].get("grid")]
+    if not rows:
+        return
+    pols = list(dict.fromkeys(r[0] for r in rows))
+    curs = list(dict.fromkeys(r[1] for r in rows))
+    fig, axes = plt.subplots(len(pols), len(curs), figsize=(3.2 * len(curs), 3.0 * len(pols)), dpi=100,
+                             squeeze=False)
+    for ax in axes.flat:
+        ax.axis("off")
+    for pol, cur, runs in rows:
+        ax = axes[pols.index(pol), curs.index(cur)]
+        ax.axis("on")
+        with warnings.catch_warnings():  # cells no run visited stay NaN (blank)
+            warnings.simplefilter("ignore", RuntimeWarning)
+            g = np.nanmean([np.array([[np.nan if x is None else x for x in row] for row in r["grid"]], dtype=float)
+                            for r in runs], axis=0)
+        im = ax.imshow(g, origin="lower", vmin=0, vmax=100, cmap="viridis", aspect="auto",
+                       extent=[*GRID_AZIMUTH_DEG, *GRID_ELEVATION_DEG])
+        ax.set_title(f"{pol} / {cur}: {np.nanmean(g):.0f}", fontsize=9)
+        ax.set_xlabel("azimuth offset [deg]", fontsize=8)
+        ax.set_ylabel("elevation [deg]", fontsize=8)
+    fig.colorbar(im, ax=axes, shrink=0.8, label="progress")
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    fig.savefig(tmp)
+    plt.close(fig)
+    os.replace(tmp, path)
+
+
+def cmd_study(words: list[str]) -> int:
+    if not words or "=" in words[0]:
+        raise ConfigError(f"study: first word must be the study, one of {', '.join(STUDIES)}")
+    kind = choice("study", words[0], STUDIES)
+    v = parse_kv(f"study {kind}", words[1:], DATA_SCALING_OPTIONS if kind == "data-scaling" else VIEWPOINT_OPTIONS)
+    cells = data_scaling_cells(v) if kind == "data-scaling" else viewpoint_study_cells(v)
+    root = Path(v["out"] or f"runs/study-{kind}")
+    if v["dry_run"]:
+        for c in cells:
+            print(c.name, _shell("train", c.train), *(_shell("eval", e) for e in c.evals.values()), sep="\n  ")
+        return 0
+    root.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+
+    def log(msg):
+        print(f"[study {kind} {time.perf_counter() - t0:7.0f} s] {msg}", flush=True)
+
+    log(f"{len(cells)} cells, {v['jobs']} at a time, in {root}")
+    with ThreadPoolExecutor(max_workers=v["jobs"]) as pool:
+        records = list(pool.map(lambda c: run_cell(c, root, log), cells))
+    wall = time.perf_counter() - t0
+    device = _device_name(v["device"])
+    header = (f"# Study: {kind}\n\nRun on {device}; {len(cells)} cells, {v['jobs']} at a time; "
+              f"this invocation took {wall:.0f} s (cells finished earlier were read back, not recomputed).\n\n"
+              f"Reproduce: `just study {kind} {' '.join(words[1:])}`")
+    agg = aggregate_data_scaling(records) if kind == "data-scaling" else aggregate_viewpoint(records)
+    _atomic_json(root / "results.json", {"study": kind, "options": {k: v[k] for k in v}, "device": device,
+                                         "wall_s": wall, "results": agg, "cells": records})
+    (write_data_scaling if kind == "data-scaling" else write_viewpoint)(root, agg, records, header)
+    log(f"wrote {root / 'results.md'}")
+    return 0
+
+

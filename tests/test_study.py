@@ -1,0 +1,67 @@
+"""Studies: cells run through the real train/eval commands, results are aggregated, finished cells resume."""
+
+import json
+
+import pytest
+
+from bindgen.errors import ConfigError
+from policy.study import cmd_study
+
+TINY = ["steps=3", "batch=4", "res=16", "jobs=2", "device=cpu"]
+
+
+@pytest.mark.slow
+def test_data_scaling_study_end_to_end_and_resume(tmp_path):
+    out = tmp_path / "ds"
+    words = ["data-scaling", "policies=act", "demos=1,2", "seeds=0,1", "eval_n=2", "ood=true", "ood_demos=1",
+             f"out={out}", *TINY]
+    assert cmd_study(words) == 0
+    res = json.loads((out / "results.json").read_text())
+    cells = {c["name"]: c for c in res["cells"]}
+    assert set(cells) == {"act-d1-s0", "act-d1-s1", "act-d2-s0", "act-d2-s1", "act-left-d1-s0", "act-left-d1-s1"}
+    table = res["results"]["in_distribution"]["act"]
+    assert set(table) == {"1", "2"} and table["1"]["seeds"] == 2
+    for c in cells.values():
+        for summary in c["results"].values():
+            assert 0 <= summary["mean_progress"] <= 100 and summary["n"] == 2
+        assert c["commands"]["train"].startswith("just train policy=act source=stream pool=")
+    assert "split=right" in cells["act-left-d1-s0"]["commands"]["eval_right"]
+    md = (out / "results.md").read_text()
+    assert "| 1 |" in md and "OOD object position" in md and "Run on" in md
+    assert (out / "data_scaling.png").stat().st_size > 1000
+    # A second run reads every finished cell back instead of recomputing it.
+    logs = {p: p.stat().st_mtime_ns for p in out.glob("cells/*/train.log")}
+    assert cmd_study(words) == 0
+    assert {p: p.stat().st_mtime_ns for p in out.glob("cells/*/train.log")} == logs
+    # A killed study: a cell without cell.json is trained again (resuming its run), the others are kept.
+    (out / "cells" / "act-d2-s1" / "cell.json").unlink()
+    assert cmd_study(words) == 0
+    assert (out / "cells" / "act-d2-s1" / "cell.json").is_file()
+    assert {p: m for p, m in logs.items() if "act-d2-s1" not in str(p)} == \
+        {p: p.stat().st_mtime_ns for p in out.glob("cells/*/train.log") if "act-d2-s1" not in str(p)}
+
+
+@pytest.mark.slow
+def test_viewpoint_study_end_to_end(tmp_path):
+    out = tmp_path / "vp"
+    words = ["viewpoint", "policies=act", "curricula=fixed,linear", "budget=2", "grid_n=3", "heldout_n=2",
+             f"out={out}", *TINY]
+    assert cmd_study(words) == 0
+    res = json.loads((out / "results.json").read_text())["results"]["act"]
+    assert set(res) == {"fixed", "linear"}
+    g = res["linear"][0]["grid"]
+    assert len(g) == 14 and len(g[0]) == 14
+    assert (out / "viewpoint_heatmaps.png").stat().st_size > 1000
+    cell = json.loads((out / "cells" / "act-linear-s0" / "cell.json").read_text())
+    assert "curriculum=linear" in cell["commands"]["train"] and "budget=2" in cell["commands"]["train"]
+
+
+def test_bad_study_options():
+    with pytest.raises(ConfigError, match="valid choices: data-scaling, viewpoint"):
+        cmd_study(["scaling"])
+    with pytest.raises(ConfigError, match="unknown key 'demoss'"):
+        cmd_study(["data-scaling", "demoss=3"])
+    with pytest.raises(ConfigError, match="unknown policies 'diffusion'"):
+        cmd_study(["data-scaling", "policies=bind,diffusion"])
+    with pytest.raises(ConfigError, match="comma-separated"):
+        cmd_study(["viewpoint", "seeds=a,b"])
