@@ -107,7 +107,10 @@ def test_volume_kernel_writes_every_element():
         wp.from_torch(K.float()), wp.from_torch(T.float()), IMAGE, P, D, 0.0, 0.5, 0.05,
         wp.from_torch(points), wp.from_torch(z), wp.from_torch(valid),
     )  # fmt: skip
-    assert bool(torch.isfinite(points).all()) and bool(torch.isfinite(z).all()) and bool(valid.all())
+    assert bool(torch.isfinite(points).all()) and bool(torch.isfinite(z).all())
+    # Validity is written too (random rigs can look above the horizon: compare with the reference).
+    _, _, ref_valid = ref_unproject(K, T, IMAGE, P, D, 0.0, 0.5, 0.05)
+    assert torch.equal(valid, ref_valid.bool())
 
 
 def test_volume_bad_inputs_raise_shape_error():
