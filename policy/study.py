@@ -88,6 +88,7 @@ COMMON = {
     "device": Option(str, "auto", "device for training and evaluation"),
     "res": Option(positive_int("res"), 128, "image size"),
     "dry_run": Option(boolean("dry_run"), False, "print the cells' commands and stop"),
+    "grid_n": Option(positive_int("grid_n"), 196, "viewpoint-grid episodes per evaluation (196 = one per view)"),
 }
 
 DATA_SCALING_OPTIONS = {
@@ -98,6 +99,8 @@ DATA_SCALING_OPTIONS = {
     "seeds": Option(_int_list("seeds"), (0, 1, 2), "comma-separated seeds"),
     "ood": Option(boolean("ood"), True, "also the OOD-object cells (train left, evaluate right) at ood_demos"),
     "ood_demos": Option(positive_int("ood_demos"), 50, "training-set size of the OOD-object cells"),
+    "view_eval": Option(boolean("view_eval"), True,
+                        "also evaluate the ood_demos in-distribution cells on the 196-view grid (OOD viewpoint)"),
 }
 
 VIEWPOINT_OPTIONS = {
@@ -108,7 +111,6 @@ VIEWPOINT_OPTIONS = {
     "budget": Option(positive_int("budget"), 200, "demos generated per training run"),
     "seeds": Option(_int_list("seeds"), (0,), "comma-separated seeds"),
     "heldout_n": Option(positive_int("heldout_n"), 100, "held-out random cameras per cell"),
-    "grid_n": Option(positive_int("grid_n"), 196, "grid episodes per cell (196 = one per viewpoint)"),
 }
 
 EVAL_SEED = 10_000
@@ -148,7 +150,9 @@ def data_scaling_cells(v: dict) -> list[Cell]:
                     name=f"{pol}-d{n}-s{s}", meta={"policy": pol, "demos": n, "seed": s, "split": "full"},
                     train=[f"policy={pol}", "source=stream", f"pool={n}", f"seed={s}", "split=full",
                            "cameras=fixed", *_common_train(v)],
-                    evals={"full": _eval_words(v, v["eval_n"], split="full", cameras="fixed")}))
+                    evals={"full": _eval_words(v, v["eval_n"], split="full", cameras="fixed"),
+                           **({"grid": _eval_words(v, v["grid_n"], split="full", cameras="grid")}
+                              if v["view_eval"] and n == v["ood_demos"] else {})}))
         if v["ood"]:
             for s in v["seeds"]:
                 n = v["ood_demos"]
@@ -266,9 +270,14 @@ def aggregate_data_scaling(records: list[dict]) -> dict:
         return {"progress_mean": p[0], "progress_std": p[1], "success_mean": sr[0], "success_std": sr[1],
                 "seeds": len(summaries)}
 
+    grid: dict = {}
+    for r in records:
+        if "grid" in r["results"]:
+            grid.setdefault(r["meta"]["policy"], []).append(r["results"]["grid"])
     return {
         "in_distribution": {pol: {str(n): cell(v) for n, v in sorted(d.items())} for pol, d in table.items()},
         "ood_object": {pol: {k: cell(v) for k, v in d.items() if v} for pol, d in ood.items()},
+        "ood_viewpoint": {pol: cell(v) for pol, v in grid.items()},
     }
 
 
@@ -304,6 +313,10 @@ def write_data_scaling(root: Path, agg: dict, records: list[dict], header: str) 
         for p, d in agg["ood_object"].items():
             lines.append(f"| {p} | {_fmt(d['left']) if 'left' in d else '-'} | "
                          f"{_fmt(d['right']) if 'right' in d else '-'} |")
+    if agg["ood_viewpoint"]:
+        lines += ["", "## OOD viewpoint (trained on the fixed camera, evaluated on the 196-view grid)", "",
+                  "| policy | grid |", "| --- | ---: |"]
+        lines += [f"| {p} | {_fmt(c)} |" for p, c in agg["ood_viewpoint"].items()]
     lines += ["", "## Commands", ""] + [f"- `{r['name']}`: `{r['commands']['train']}`; "
                                          + "; ".join(f"`{c}`" for k, c in r["commands"].items() if k != "train")
                                          for r in records]

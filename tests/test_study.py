@@ -14,7 +14,7 @@ TINY = ["steps=3", "batch=4", "res=16", "jobs=2", "device=cpu"]
 def test_data_scaling_study_end_to_end_and_resume(tmp_path):
     out = tmp_path / "ds"
     words = ["data-scaling", "policies=act", "demos=1,2", "seeds=0,1", "eval_n=2", "ood=true", "ood_demos=1",
-             f"out={out}", *TINY]
+             "grid_n=3", f"out={out}", *TINY]
     assert cmd_study(words) == 0
     res = json.loads((out / "results.json").read_text())
     cells = {c["name"]: c for c in res["cells"]}
@@ -26,8 +26,11 @@ def test_data_scaling_study_end_to_end_and_resume(tmp_path):
             assert 0 <= summary["mean_progress"] <= 100 and summary["n"] == 2
         assert c["commands"]["train"].startswith("just train policy=act source=stream pool=")
     assert "split=right" in cells["act-left-d1-s0"]["commands"]["eval_right"]
+    assert "cameras=grid" in cells["act-d1-s0"]["commands"]["eval_grid"] and "eval_grid" not in cells["act-d2-s0"][
+        "commands"]
+    assert res["results"]["ood_viewpoint"]["act"]["seeds"] == 2
     md = (out / "results.md").read_text()
-    assert "| 1 |" in md and "OOD object position" in md and "Run on" in md
+    assert "| 1 |" in md and "OOD object position" in md and "OOD viewpoint" in md and "Run on" in md
     assert (out / "data_scaling.png").stat().st_size > 1000
     # A second run reads every finished cell back instead of recomputing it.
     logs = {p: p.stat().st_mtime_ns for p in out.glob("cells/*/train.log")}
