@@ -22,8 +22,8 @@ def test_data_scaling_study_end_to_end_and_resume(tmp_path):
     table = res["results"]["in_distribution"]["act"]
     assert set(table) == {"1", "2"} and table["1"]["seeds"] == 2
     for c in cells.values():
-        for summary in c["results"].values():
-            assert 0 <= summary["mean_progress"] <= 100 and summary["n"] == 2
+        for name, summary in c["results"].items():
+            assert 0 <= summary["mean_progress"] <= 100 and summary["n"] == (3 if name == "grid" else 2)
         assert c["commands"]["train"].startswith("just train policy=act source=stream pool=")
     assert "split=right" in cells["act-left-d1-s0"]["commands"]["eval_right"]
     assert "cameras=grid" in cells["act-d1-s0"]["commands"]["eval_grid"] and "eval_grid" not in cells["act-d2-s0"][
