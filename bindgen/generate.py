@@ -92,7 +92,7 @@ class GenerateConfig:
         memory when images come back to the host, by MAX_AUTO_NWORLD, and by what n needs."""
         if self.nworld is not None:
             return int(self.nworld)
-        need = int(np.ceil(self.n * 1.1)) + 8
+        need = int(np.ceil(self.n * 1.05)) + 2  # the expert succeeds in > 98% of episodes
         if device == "cpu" or task is None:
             return min(64, need)
         import warp as wp
@@ -133,6 +133,7 @@ class Batch:
     rollout: Rollout
     outcome: Outcome
     reason: np.ndarray  # (B,) object: None when accepted, else one of REJECT_REASONS
+    seconds: dict = field(default_factory=dict)  # "ik", "sim": time spent on this batch
 
     @property
     def accepted(self) -> np.ndarray:
@@ -193,7 +194,15 @@ def reject_reasons(ik: IKResult, rollout: Rollout, outcome: Outcome) -> np.ndarr
 class Generator:
     """Produces batches of simulated episodes for one configuration (see module docstring)."""
 
-    def __init__(self, cfg: GenerateConfig, *, render: bool = True, store_images: bool = True):
+    def __init__(self, cfg: GenerateConfig, *, render: bool = True, store_images: bool = True,
+                 nworld: int | None = None, stride: int | None = None):
+        """Args:
+            cfg: What to generate.
+            render, store_images: See `SimConfig`.
+            nworld: Overrides `cfg.resolved_nworld`.
+            stride: Episode-index step between consecutive batches (default nworld); processes that
+                share a run interleave their batches with stride = processes x nworld.
+        """
         from bindgen.mjsim import plan_to_ctrl
         from bindgen.sim import BatchSim, SimConfig, default_device
         from scenes import get_scene
@@ -201,7 +210,8 @@ class Generator:
         self.cfg = cfg
         self.task = get_scene(cfg.scene)
         self.device = cfg.device or default_device()
-        self.nworld = cfg.resolved_nworld(self.device, self.task, store_images)
+        self.nworld = nworld or cfg.resolved_nworld(self.device, self.task, store_images)
+        self.stride = stride or self.nworld
         self._plan_to_ctrl = plan_to_ctrl
         self.ik = make_ik(cfg.ik, self.task, cfg.ik_workers, device=self.device, nworld=self.nworld)
         self._pool = ThreadPoolExecutor(max_workers=1)  # drives IK for the next batch meanwhile
@@ -213,7 +223,7 @@ class Generator:
 
     def _submit_plan(self) -> Future:
         index = np.arange(self._next_index, self._next_index + self.nworld)
-        self._next_index += self.nworld
+        self._next_index += self.stride
         return self._pool.submit(self._plan, index)
 
     def _plan(self, index: np.ndarray):
@@ -230,6 +240,7 @@ class Generator:
         """Starts simulating the next batch (asynchronous on CUDA; `harvest` waits for it)."""
         params, plan, ik, ctrl, t_ik = self._pending.result()
         self.timing["ik"] += t_ik
+        self._t_ik = t_ik
         self._pending = self._submit_plan()
         self._t_launch = time.perf_counter()
         self.sim.load(params, ctrl)
@@ -244,9 +255,11 @@ class Generator:
         """
         params, plan, ik = self._inflight
         rollout = self.sim.rollout(plan, with_images=host_images)
-        self.timing["sim"] += time.perf_counter() - self._t_launch
+        t_sim = time.perf_counter() - self._t_launch
+        self.timing["sim"] += t_sim
         outcome = self.task.evaluate(self.task, rollout)
-        return Batch(params, plan, ik, rollout, outcome, reject_reasons(ik, rollout, outcome))
+        return Batch(params, plan, ik, rollout, outcome, reject_reasons(ik, rollout, outcome),
+                     {"ik": self._t_ik, "sim": t_sim})
 
     def batches(self) -> Iterator[Batch]:
         """Endless iterator over simulated batches (episode indices increase)."""
@@ -274,34 +287,103 @@ class Generator:
             close()
 
 
+def _batch_worker(cfg: GenerateConfig, nworld: int, rank: int, procs: int, queue) -> None:
+    """Process `rank` of `procs`: simulates batches rank, rank + procs, ... and queues them."""
+    import dataclasses
+
+    try:
+        gen = Generator(dataclasses.replace(cfg, first_index=cfg.first_index + rank * nworld), nworld=nworld,
+                        stride=procs * nworld)
+        for batch in gen.batches():
+            queue.put(batch)
+    except BaseException as e:  # noqa: BLE001 - reported to the parent, which raises
+        queue.put(e)
+
+
+class ParallelBatches:
+    """Batches of one configuration simulated by `procs` processes (one simulator each; Warp's CPU
+    kernels use one core per process), yielded in episode-index order, so the accepted set is the
+    same as with one process."""
+
+    def __init__(self, cfg: GenerateConfig, procs: int, nworld: int):
+        import multiprocessing as mp
+
+        ctx = mp.get_context("spawn")
+        self.nworld, self.procs = nworld, procs
+        self.queues = [ctx.Queue(maxsize=1) for _ in range(procs)]
+        self.workers = [ctx.Process(target=_batch_worker, args=(cfg, nworld, r, procs, q), daemon=True)
+                        for r, q in enumerate(self.queues)]
+        for w in self.workers:
+            w.start()
+        self.timing = Counter()
+
+    def batches(self) -> Iterator[Batch]:
+        b = 0
+        while True:
+            item = self.queues[b % self.procs].get()
+            if isinstance(item, BaseException):
+                raise item
+            self.timing.update(item.seconds)
+            yield item
+            b += 1
+
+    def close(self) -> None:
+        for w in self.workers:
+            w.terminate()
+        for w in self.workers:
+            w.join(timeout=5)
+
+
+def default_sim_procs(device: str) -> int:
+    """Simulator processes: one per core (at most 2) on the CPU, where Warp runs a launch on one core; one
+    on a GPU."""
+    return max(1, min(2, os.cpu_count() or 1)) if device == "cpu" else 1
+
+
 def generate(cfg: GenerateConfig, out, *, overwrite: bool = False, rerun: str | None = None,
-             progress: bool = True, image_workers: int | None = None, extra_meta: dict | None = None) -> Summary:
+             progress: bool = True, image_workers: int | None = None, sim_procs: int | None = None,
+             extra_meta: dict | None = None) -> Summary:
     """Generates `cfg.n` accepted demonstrations into a LeRobot v3 dataset at `out`.
 
     Nothing is left at `out` unless the run completes (the writer renames a temp directory).
+
+    Args:
+        image_workers: PNG encoder processes (default: 0 on the CPU, up to 8 on GPU hosts).
+        sim_procs: Simulator processes (default `default_sim_procs`); the written set is the same.
     """
     from bindgen.dataset import DatasetWriter, check_output
 
     check_output(out, overwrite)
     if rerun is not None:
         _check_rrd_path(rerun)
+    from bindgen.sim import default_device
+    from scenes import get_scene
+
     t_start = time.perf_counter()
     summary = Summary(out=str(out))
-    gen = Generator(cfg)
+    task = get_scene(cfg.scene)
+    device = cfg.device or default_device()
+    procs = sim_procs or default_sim_procs(device)
+    if procs > 1:  # each process takes an equal share of one batch's worth of episodes
+        nworld = cfg.nworld or max(1, -(-cfg.resolved_nworld(device, task) // procs))
+        gen = ParallelBatches(cfg, procs, nworld)
+    else:
+        gen = Generator(cfg)
+        nworld = gen.nworld
     if image_workers is None:  # PNG encoding in parallel only where cores are plentiful (GPU hosts)
-        image_workers = 0 if gen.device == "cpu" else max(0, min(8, (os.cpu_count() or 1) - 2))
-    max_episodes = cfg.max_episodes or 4 * cfg.n + gen.nworld
+        image_workers = 0 if device == "cpu" else max(0, min(8, (os.cpu_count() or 1) - 2))
+    max_episodes = cfg.max_episodes or 4 * cfg.n + procs * nworld
     logged = []
     bar = _progress(cfg.n, progress)
     try:
-        with DatasetWriter(out, gen.task, overwrite=overwrite, workers=image_workers,
-                           config={"config": cfg.to_dict(), **(extra_meta or {})}) as writer:
+        with DatasetWriter(out, task, overwrite=overwrite, workers=image_workers,
+                           config={"config": cfg.to_dict(), "sim_procs": procs, **(extra_meta or {})}) as writer:
             for batch in gen.batches():
                 acc = np.flatnonzero(batch.accepted)[: cfg.n - summary.written]
                 B = len(batch.reason)
                 summary.simulated += B
                 summary.rejected.update(r for r in batch.reason if r is not None)
-                summary.images += B * gen.task.n_frames * len(gen.task.cameras.names)
+                summary.images += B * task.n_frames * len(task.cameras.names)
                 if len(acc):
                     writer.add(batch.rollout.take(acc), batch.params.take(acc),
                                batch.outcome.take(acc))
@@ -328,7 +410,7 @@ def generate(cfg: GenerateConfig, out, *, overwrite: bool = False, rerun: str | 
         from bindgen.viz import log_episodes
 
         rollout, params, outcome = logged[0]
-        log_episodes(rerun, gen.task, rollout, params, outcome)
+        log_episodes(rerun, task, rollout, params, outcome)
     return summary
 
 

@@ -544,16 +544,20 @@ class BatchSim:
         return v
 
     def rollout(self, plan: EEFPlan | None = None, with_images: bool = True) -> Rollout:
-        """Copies the finished batch to the host as a `Rollout` of the B active episodes."""
+        """Copies the finished batch to the host as a `Rollout` of the B active episodes.
+
+        The arrays are copies (on Warp's CPU device `.numpy()` would alias the simulator's buffers,
+        which the next batch overwrites).
+        """
         B, T = self.n_active, self.n_frames
-        o = {k: v.numpy()[:B] for k, v in self.out.items()}
+        o = {k: np.array(v.numpy()[:B]) for k, v in self.out.items()}
         ncam = len(self.idx.cams)
         tcp_mat = o["tcp_mat"].reshape(B, T, 3, 3)
         images = {}
         if with_images and self.images is not None and self.cfg.store_images:
             W, H = self.cfg.res
             im = self.images.numpy().reshape(ncam, self.nworld, T, H, W, 3)
-            images = {name: im[c, :B] for c, name in enumerate(self.task.cameras.names)}
+            images = {name: np.array(im[c, :B]) for c, name in enumerate(self.task.cameras.names)}
         K = camera_intrinsics(self.mjm, self.idx, self.params, self.cfg.res)
         action = (plan_action(plan, self.task.record_every, T) if plan is not None
                   else np.zeros((B, T, 10), np.float32))

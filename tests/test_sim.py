@@ -144,3 +144,16 @@ def test_generator_batches_are_independent_of_nworld():
         out[nw] = rows
     for idx in range(6):
         np.testing.assert_array_equal(out[3][idx], out[5][idx], err_msg=f"episode {idx}")
+
+
+def test_rollout_owns_its_arrays(sim4, batch4):
+    """A rollout must survive the next batch (on the CPU, warp arrays' .numpy() aliases device memory)."""
+    params, plan, ctrl, r = batch4
+    before = {k: getattr(r, k).copy() for k in ("tcp_pos", "extrinsics")}
+    scene = r.images["scene"].copy()
+    other = _episodes(range(10, 14))
+    sim4.load(other[0], other[2])
+    sim4.simulate()
+    for k, v in before.items():
+        np.testing.assert_array_equal(getattr(r, k), v, err_msg=k)
+    np.testing.assert_array_equal(r.images["scene"], scene)
