@@ -117,7 +117,10 @@ def test_invalid_candidates_take_no_gradient(device, backend):
     scorer = make(device, backend)
     _, grads1 = run(scorer, *data, g1, device)
     _, grads2 = run(scorer, *data, g2, device)
-    assert all(torch.equal(a, b) for a, b in zip(grads1, grads2, strict=True))
+    # Not bitwise: torch's CUDA backward (atomic scatter) is not run-to-run deterministic (seen on an H200).
+    # A leak of the 1e3 gradients would be many orders of magnitude above this tolerance.
+    for a, b in zip(grads1, grads2, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-9)
 
 
 @pytest.mark.parametrize("device", devices())
