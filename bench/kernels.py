@@ -268,7 +268,7 @@ def fused_parts(shape, points, z, valid, feats, K, T, queries, device, timer, ou
     h, wd = G.shape[2], G.shape[3]
     logits = torch.empty(B, N_QUERIES, V, device=device)
     grad_logits = torch.randn_like(logits)
-    n_blocks, n_tiles = fused.backward_sizes(wp.device_from_torch(device), B, V, 64)
+    n_blocks, n_tiles = fused.backward_sizes(wp.device_from_torch(points.device), B, V, 64)  # with its index
     zeros = lambda *sz: torch.zeros(*sz, device=device)
     parts = {"dWpe": zeros(n_blocks, 64, 16), "db1": zeros(n_blocks, 64), "dW2": zeros(n_blocks, 64, 64),
              "db2": zeros(n_blocks, 64), "dW3": zeros(n_blocks, 32, 64), "db3": zeros(n_blocks, 32),
