@@ -25,30 +25,25 @@ class Option:
     help: str
 
 
-def positive_int(what: str) -> Callable[[str], int]:
+def _int_at_least(what: str, lo: int, kind: str) -> Callable[[str], int]:
     def parse(s: str) -> int:
         try:
             v = int(s)
         except ValueError:
-            raise ConfigError(f"{what} must be a positive integer, got {s!r}") from None
-        if v < 1:
-            raise ConfigError(f"{what} must be a positive integer, got {s!r}")
+            v = lo - 1
+        if v < lo:
+            raise ConfigError(f"{what} must be a {kind} integer, got {s!r}")
         return v
 
     return parse
+
+
+def positive_int(what: str) -> Callable[[str], int]:
+    return _int_at_least(what, 1, "positive")
 
 
 def nonneg_int(what: str) -> Callable[[str], int]:
-    def parse(s: str) -> int:
-        try:
-            v = int(s)
-        except ValueError:
-            raise ConfigError(f"{what} must be a non-negative integer, got {s!r}") from None
-        if v < 0:
-            raise ConfigError(f"{what} must be a non-negative integer, got {s!r}")
-        return v
-
-    return parse
+    return _int_at_least(what, 0, "non-negative")
 
 
 def boolean(what: str) -> Callable[[str], bool]:

@@ -25,7 +25,16 @@ from bindgen.types import EEFPlan, IKResult, SceneTask
 
 
 class IKSolver(ABC):
-    """Maps TCP targets to arm joint commands for B episodes at once."""
+    """Maps TCP targets to arm joint commands for B episodes at once.
+
+    Implementations keep their tolerances in `self.settings.pos_tol` [m] and `.rot_tol` [rad].
+    """
+
+    def _result(self, qpos: np.ndarray, pos_err: np.ndarray, rot_err: np.ndarray) -> IKResult:
+        """IKResult with per-episode reachability: every tick within both tolerances."""
+        s = self.settings
+        reachable = np.all((pos_err <= s.pos_tol) & (rot_err <= s.rot_tol), axis=1)
+        return IKResult(qpos=qpos, pos_err=pos_err, rot_err=rot_err, reachable=reachable)
 
     @abstractmethod
     def solve(self, plan: EEFPlan, q0: np.ndarray) -> IKResult:
@@ -226,11 +235,6 @@ class MinkIK(IKSolver):
             raise ShapeError(f"{what}: targets must be pos (B={B}, N, 3) and quat (B, N, 4), "
                              f"got {pos.shape} and {quat.shape}")
         return B, N
-
-    def _result(self, qpos, pos_err, rot_err) -> IKResult:
-        s = self.settings
-        reachable = np.all((pos_err <= s.pos_tol) & (rot_err <= s.rot_tol), axis=1)
-        return IKResult(qpos=qpos, pos_err=pos_err, rot_err=rot_err, reachable=reachable)
 
     def solve(self, plan: EEFPlan, q0: np.ndarray) -> IKResult:
         pos, quat = np.asarray(plan.pos, np.float64), np.asarray(plan.quat, np.float64)

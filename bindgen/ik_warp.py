@@ -846,11 +846,6 @@ class WarpIK(IKSolver):
         qpos, pos_err, rot_err = (np.swapaxes(r, 0, 1).astype(np.float64) for r in res)
         return qpos, pos_err, rot_err
 
-    def _result(self, qpos, pos_err, rot_err) -> IKResult:
-        s = self.settings
-        reachable = np.all((pos_err <= s.pos_tol) & (rot_err <= s.rot_tol), axis=1)
-        return IKResult(qpos=qpos, pos_err=pos_err, rot_err=rot_err, reachable=reachable)
-
     def solve(self, plan: EEFPlan, q0: np.ndarray) -> IKResult:
         pos, quat = np.asarray(plan.pos, np.float64), np.asarray(plan.quat, np.float64)
         q0 = np.asarray(q0, np.float64)

@@ -317,11 +317,16 @@ def write_data_scaling(root: Path, agg: dict, records: list[dict], header: str) 
         lines += ["", "## OOD viewpoint (trained on the fixed camera, evaluated on the 196-view grid)", "",
                   "| policy | grid |", "| --- | ---: |"]
         lines += [f"| {p} | {_fmt(c)} |" for p, c in agg["ood_viewpoint"].items()]
-    lines += ["", "## Commands", ""] + [f"- `{r['name']}`: `{r['commands']['train']}`; "
-                                         + "; ".join(f"`{c}`" for k, c in r["commands"].items() if k != "train")
-                                         for r in records]
+    lines += _commands_md(records)
     (root / "results.md").write_text("\n".join(lines) + "\n")
     _plot_data_scaling(root / "data_scaling.png", agg)
+
+
+def _commands_md(records: list[dict]) -> list[str]:
+    """The exact commands of every cell, as markdown lines."""
+    return ["", "## Commands", ""] + [
+        f"- `{r['name']}`: `{r['commands']['train']}`; "
+        + "; ".join(f"`{c}`" for k, c in r["commands"].items() if k != "train") for r in records]
 
 
 def _plot_data_scaling(path: Path, agg: dict) -> None:
@@ -358,9 +363,7 @@ def write_viewpoint(root: Path, agg: dict, records: list[dict], header: str) -> 
             gp, gs = _ms([r["grid_progress"] for r in runs]), _ms([r["grid_success"] for r in runs])
             hp, hs = _ms([r["heldout_progress"] for r in runs]), _ms([r["heldout_success"] for r in runs])
             lines.append(f"| {pol} | {cur} | {gp[0]:.1f} | {gs[0]:.0f}% | {hp[0]:.1f} | {hs[0]:.0f}% |")
-    lines += ["", "## Commands", ""] + [f"- `{r['name']}`: `{r['commands']['train']}`; "
-                                         + "; ".join(f"`{c}`" for k, c in r["commands"].items() if k != "train")
-                                         for r in records]
+    lines += _commands_md(records)
     (root / "results.md").write_text("\n".join(lines) + "\n")
     _plot_heatmaps(root / "viewpoint_heatmaps.png", agg)
 
