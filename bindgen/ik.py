@@ -30,6 +30,17 @@ class IKSolver(ABC):
     Implementations keep their tolerances in `self.settings.pos_tol` [m] and `.rot_tol` [rad].
     """
 
+    def _check(self, pos: np.ndarray, quat: np.ndarray, q: np.ndarray, what: str) -> tuple[int, int]:
+        """(B, N) of targets pos (B, N, 3), quat (B, N, 4) and start configurations q (B, n_arm), or ShapeError."""
+        B = q.shape[0] if q.ndim == 2 else -1
+        if q.ndim != 2 or q.shape[1] != self.n_arm:
+            raise ShapeError(f"{what}: q must be (B, {self.n_arm}), got {q.shape}")
+        N = pos.shape[1] if pos.ndim == 3 else -1
+        if pos.shape != (B, N, 3) or quat.shape != (B, N, 4):
+            raise ShapeError(f"{what}: targets must be pos (B={B}, N, 3) and quat (B, N, 4), "
+                             f"got {pos.shape} and {quat.shape}")
+        return B, N
+
     def _result(self, qpos: np.ndarray, pos_err: np.ndarray, rot_err: np.ndarray) -> IKResult:
         """IKResult with per-episode reachability: every tick within both tolerances."""
         s = self.settings
@@ -225,16 +236,6 @@ class MinkIK(IKSolver):
         if self._local is None:
             self._local = _EpisodeSolver(self.task, self.settings)
         return self._local
-
-    def _check(self, pos: np.ndarray, quat: np.ndarray, q: np.ndarray, what: str) -> tuple[int, int]:
-        B = q.shape[0] if q.ndim == 2 else -1
-        if q.ndim != 2 or q.shape[1] != self.n_arm:
-            raise ShapeError(f"{what}: q must be (B, {self.n_arm}), got {q.shape}")
-        N = pos.shape[1] if pos.ndim == 3 else -1
-        if pos.shape != (B, N, 3) or quat.shape != (B, N, 4):
-            raise ShapeError(f"{what}: targets must be pos (B={B}, N, 3) and quat (B, N, 4), "
-                             f"got {pos.shape} and {quat.shape}")
-        return B, N
 
     def solve(self, plan: EEFPlan, q0: np.ndarray) -> IKResult:
         pos, quat = np.asarray(plan.pos, np.float64), np.asarray(plan.quat, np.float64)

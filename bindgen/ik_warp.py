@@ -790,13 +790,7 @@ class WarpIK(IKSolver):
                                pos_err=e(N, B), rot_err=e(N, B))
 
     def _check(self, pos: np.ndarray, quat: np.ndarray, q: np.ndarray, what: str) -> tuple[int, int]:
-        B = q.shape[0] if q.ndim == 2 else -1
-        if q.ndim != 2 or q.shape[1] != self.n_arm:
-            raise ShapeError(f"{what}: q must be (B, {self.n_arm}), got {q.shape}")
-        N = pos.shape[1] if pos.ndim == 3 else -1
-        if pos.shape != (B, N, 3) or quat.shape != (B, N, 4):
-            raise ShapeError(f"{what}: targets must be pos (B={B}, N, 3) and quat (B, N, 4), "
-                             f"got {pos.shape} and {quat.shape}")
+        B, N = super()._check(pos, quat, q, what)
         if not 1 <= N <= self.max_ticks:
             raise ShapeError(f"{what}: plans must have 1 to max_ticks={self.max_ticks} ticks, got N={N} "
                              f"(construct WarpIK with a larger max_ticks)")
