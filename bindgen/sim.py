@@ -64,7 +64,7 @@ class SimConfig:
         depth: Also render depth (not recorded in datasets yet; kept on device).
         store_images: Keep the images of every frame on the device (needed to return them);
             False renders every frame into one slot (throughput benchmarks).
-        nconmax: Contacts allocated per world.
+        nconmax: Contacts allocated per world (also the CCD contact capacity, nccdmax).
         njmax: Constraint rows allocated per world.
         deterministic: mujoco-warp's deterministic mode (stable contact and constraint ordering,
             invariant atomics): bitwise run-to-run reproducible on CUDA, at some cost.
@@ -323,7 +323,7 @@ class BatchSim:
                 self.m.opt.deterministic = 7  # DeterminismType.ALL
             mjd = mujoco.MjData(mjm)
             mujoco.mj_forward(mjm, mjd)
-            self.d = mjw.put_data(mjm, mjd, nworld=nw, nconmax=cfg.nconmax, njmax=cfg.njmax)
+            self.d = mjw.put_data(mjm, mjd, nworld=nw, nconmax=cfg.nconmax, njmax=cfg.njmax, nccdmax=cfg.nconmax)
             self.rc = None
             if cfg.render:
                 self.rc = mjw.create_render_context(
