@@ -32,7 +32,7 @@ def make(policy: str, task, params, res: int, device: str):
         return FrozenPolicy(task)
     import torch
 
-    from bindgen.sim import plan_action
+    from bindgen.expert import plan_action
     from policy import make_policy
     from policy.processing import compute_stats
 

@@ -18,7 +18,7 @@ import functools
 import numpy as np
 
 from bindgen.errors import ConfigError, ShapeError
-from bindgen.rotation import quat_mul, yaw_quat
+from bindgen.rotation import mat_to_rot6d, quat_mul, quat_to_mat, yaw_quat
 from bindgen.types import EEFPlan, EpisodeParams, SceneTask
 
 PHASES = ("approach", "descend", "close", "lift", "transport", "lower", "release", "retreat", "hold")
@@ -152,3 +152,13 @@ def pick_place_expert(task: SceneTask, params: EpisodeParams) -> EEFPlan:
     y0, y1 = yaw_start[rows, phase], yaw_end[rows, phase]
     quat = quat_mul(yaw_quat(y0 + s * (y1 - y0)), home_quat)
     return EEFPlan(pos=pos, quat=quat, gripper=gripper, phase=phase.astype(np.int8))
+
+
+def plan_action(plan: EEFPlan, record_every: int, n_frames: int, dtype=np.float32) -> np.ndarray:
+    """Per-frame commanded action (B, T, 10): TCP pos [m], rot6d, gripper command at ticks f * record_every.
+
+    This is the `action` of every recorded frame (datasets, rollouts, the scripted reference policy).
+    """
+    ticks = np.arange(n_frames) * record_every
+    rot6d = mat_to_rot6d(quat_to_mat(plan.quat[:, ticks]))
+    return np.concatenate([plan.pos[:, ticks], rot6d, plan.gripper[:, ticks, None]], -1).astype(dtype)

@@ -12,7 +12,7 @@ import numpy as np
 
 from bindgen.camera import extrinsics_from_mujoco, intrinsics_from_fovy
 from bindgen.errors import ConfigError, ShapeError
-from bindgen.rotation import mat_to_quat, mat_to_rot6d, quat_to_mat, yaw_quat
+from bindgen.rotation import mat_to_quat, mat_to_rot6d, yaw_quat
 from bindgen.types import EEFPlan, EpisodeParams, IKResult, Rollout, SceneTask
 
 
@@ -250,8 +250,9 @@ def rollout_mujoco(task: SceneTask, params: EpisodeParams, ctrl: np.ndarray, pla
 
     frames = np.arange(T) * R
     if plan is not None:
-        action = np.concatenate([plan.pos[:, frames], mat_to_rot6d(quat_to_mat(plan.quat[:, frames])),
-                                 plan.gripper[:, frames, None]], axis=-1)
+        from bindgen.expert import plan_action
+
+        action = plan_action(plan, R, T, dtype=np.float64)
     else:
         action = np.stack([_action_from_ctrl(task, model, idx, ctrl[b, frames]) for b in range(B)])
     return Rollout(contacts=contacts, action=action, diverged=diverged, overflow=overflow, **out)

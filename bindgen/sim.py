@@ -31,8 +31,9 @@ import warp as wp
 
 from bindgen.camera import intrinsics_from_fovy
 from bindgen.errors import ConfigError
+from bindgen.expert import plan_action
 from bindgen.mjsim import SceneIndex, initial_qpos, load_model
-from bindgen.rotation import mat_to_quat, mat_to_rot6d
+from bindgen.rotation import mat_to_quat
 from bindgen.types import EEFPlan, EpisodeParams, Rollout, SceneTask
 
 log = logging.getLogger(__name__)
@@ -281,15 +282,6 @@ def camera_intrinsics(mjm: mujoco.MjModel, idx: SceneIndex, params: EpisodeParam
     fovy = np.tile(mjm.cam_fovy[idx.cams], (len(params), 1)).astype(np.float64)
     fovy[:, 0] = params.cam_fovy
     return intrinsics_from_fovy(fovy, w, h)
-
-
-def plan_action(plan: EEFPlan, record_every: int, n_frames: int) -> np.ndarray:
-    """Per-frame commanded action (B, T, 10): TCP pos, rot6d, gripper command at ticks f * record_every."""
-    from bindgen.rotation import quat_to_mat
-
-    ticks = np.arange(n_frames) * record_every
-    rot6d = mat_to_rot6d(quat_to_mat(plan.quat[:, ticks]))
-    return np.concatenate([plan.pos[:, ticks], rot6d, plan.gripper[:, ticks, None]], -1).astype(np.float32)
 
 
 class BatchSim:

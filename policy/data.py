@@ -22,11 +22,7 @@ import numpy as np
 import torch
 
 from bindgen.errors import ConfigError
-
-
-def rot6d_from_mat(m: torch.Tensor) -> torch.Tensor:
-    """(…, 3, 3) -> (…, 6): first two columns, column by column (bindgen.rotation convention)."""
-    return torch.cat([m[..., :, 0], m[..., :, 1]], dim=-1)
+from policy.processing import mat_to_rot6d
 
 
 @dataclass
@@ -292,7 +288,7 @@ class StreamSource(Source):
             cap = self.buffer.capacity
             slots = (torch.arange(len(acc), device=self.device) + self._slot) % cap
             self._slot = (self._slot + len(acc)) % cap
-            rot6d = rot6d_from_mat(views["tcp_mat"][a])
+            rot6d = mat_to_rot6d(views["tcp_mat"][a])
             state = torch.cat([views["tcp_pos"][a], rot6d, views["gripper"][a][..., None]], -1)
             K = self._intrinsics(g.sim.mjm, g.sim.idx, batch.params.take(acc), self.gen_cfg.res)  # (A, ncam, 3, 3)
             T = self.buffer.state.shape[1]

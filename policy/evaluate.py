@@ -277,7 +277,7 @@ class ExpertPolicy:
     """The scripted expert as a policy: predicts the expert plan's actions at the current frames.
 
     Action k of the chunk predicted at frame f is the plan's commanded TCP pose and gripper command at
-    frame f + k (the training data's action, `bindgen.sim.plan_action`), held at the last frame.
+    frame f + k (the training data's action, `bindgen.expert.plan_action`), held at the last frame.
     Episodes are identified by obs["episode_index"], the current frame by obs["frame"].
 
     Args:
@@ -287,7 +287,7 @@ class ExpertPolicy:
     """
 
     def __init__(self, task: SceneTask, params: EpisodeParams, chunk: int = 8):
-        from bindgen.sim import plan_action
+        from bindgen.expert import plan_action
 
         if not _is_int(chunk, 1):
             raise ConfigError(f"ExpertPolicy chunk must be a positive integer, got {chunk!r}")

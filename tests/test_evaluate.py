@@ -387,7 +387,7 @@ TINY_BIND = dict(backbone=dict(name="cnn", feature_dim=8, widths=(8, 16, 16), no
 
 
 def _tiny_bind(params):
-    from bindgen.sim import plan_action
+    from bindgen.expert import plan_action
 
     torch.manual_seed(0)
     a = plan_action(TASK.expert(TASK, params), TASK.record_every, TASK.n_frames)
@@ -424,7 +424,7 @@ def test_untrained_bind_end_to_end_with_rerun_log(tmp_path):
 
 @pytest.mark.parametrize("name", ["act", "motion_tracks"])
 def test_untrained_baselines_run(ev, name):
-    from bindgen.sim import plan_action
+    from bindgen.expert import plan_action
 
     params = ev.episodes().take([0, 1])
     a = plan_action(TASK.expert(TASK, params), TASK.record_every, TASK.n_frames)
