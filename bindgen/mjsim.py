@@ -164,8 +164,8 @@ def _action_from_ctrl(task: SceneTask, model, idx: SceneIndex, ctrl_frames: np.n
 
 
 def rollout_mujoco(task: SceneTask, params: EpisodeParams, ctrl: np.ndarray, plan: EEFPlan | None = None, *,
-                   width: int = 128, height: int = 128) -> Rollout:
-    """Simulates B episodes one after another with `mujoco.mj_step` and records them (no images).
+                   width: int = 128, height: int = 128, render: bool = False) -> Rollout:
+    """Simulates B episodes one after another with `mujoco.mj_step` and records them.
 
     Each control tick writes ctrl[b, i] and takes round(control_dt / timestep) physics steps;
     frame f is recorded after f * record_every ticks, so (T - 1) * record_every ticks run.
@@ -178,9 +178,11 @@ def rollout_mujoco(task: SceneTask, params: EpisodeParams, ctrl: np.ndarray, pla
             otherwise the TCP pose the commanded joints reach (forward kinematics).
         width: Image width for the intrinsics [px].
         height: Image height for the intrinsics [px].
+        render: Also render every recorded camera at every frame with MuJoCo's own OpenGL renderer
+            (`mujoco.Renderer`; headless needs `MUJOCO_GL=egl` or `osmesa`).
 
     Returns:
-        Rollout of B episodes, T = task.n_frames frames, images empty.
+        Rollout of B episodes, T = task.n_frames frames; images only when `render`.
     """
     import mujoco
 
@@ -205,6 +207,8 @@ def rollout_mujoco(task: SceneTask, params: EpisodeParams, ctrl: np.ndarray, pla
                object_pos=nan(B, T, 3), object_quat=nan(B, T, 4), object_linvel=nan(B, T, 3),
                target_pos=nan(B, 3), extrinsics=nan(B, T, ncam, 4, 4), intrinsics=nan(B, T, ncam, 3, 3))
     contacts = np.zeros((B, T, idx.n_pairs), dtype=bool)
+    renderer = mujoco.Renderer(model, height, width) if render else None
+    images = {name: np.zeros((B, T, height, width, 3), np.uint8) for name in task.cameras.names} if render else {}
     diverged = np.zeros(B, dtype=bool)
     overflow = np.zeros(B, dtype=bool)
     bits = 1 << np.arange(idx.n_pairs)
@@ -221,6 +225,9 @@ def rollout_mujoco(task: SceneTask, params: EpisodeParams, ctrl: np.ndarray, pla
         out["object_linvel"][b, f] = data.qvel[idx.obj_vadr:idx.obj_vadr + 3]
         out["extrinsics"][b, f] = extrinsics_from_mujoco(data.cam_xpos[idx.cams], data.cam_xmat[idx.cams])
         contacts[b, f] = (mask & bits) != 0
+        for name in images:
+            renderer.update_scene(data, camera=name)
+            images[name][b, f] = renderer.render()
 
     def touching() -> int:
         n = data.ncon
@@ -255,4 +262,6 @@ def rollout_mujoco(task: SceneTask, params: EpisodeParams, ctrl: np.ndarray, pla
         action = plan_action(plan, R, T, dtype=np.float64)
     else:
         action = np.stack([_action_from_ctrl(task, model, idx, ctrl[b, frames]) for b in range(B)])
-    return Rollout(contacts=contacts, action=action, diverged=diverged, overflow=overflow, **out)
+    if renderer is not None:
+        renderer.close()
+    return Rollout(contacts=contacts, action=action, diverged=diverged, overflow=overflow, images=images, **out)

@@ -157,3 +157,26 @@ def test_rollout_owns_its_arrays(sim4, batch4):
     for k, v in before.items():
         np.testing.assert_array_equal(getattr(r, k), v, err_msg=k)
     np.testing.assert_array_equal(r.images["scene"], scene)
+
+
+# MuJoCo's rasterizer and mujoco-warp's ray tracer shade a little differently (measured: 2.7 levels mean at
+# 64 x 64); the same frame seen from another episode's camera differs by 15-27 levels.
+RENDERER_MEAN_ABS_TOL = 8.0  # [0-255 levels], mean over the image
+
+
+def test_mujoco_renderer_sees_what_the_warp_renderer_sees(batch4):
+    """The plain-MuJoCo reference renders the same camera views (the baseline in bench/baseline_mujoco.py)."""
+    params, plan, ctrl, r = batch4
+    try:
+        ref = rollout_mujoco(TASK, params.take([0]), ctrl[:1], plan, width=RES[0], height=RES[1], render=True)
+    except Exception as e:  # no OpenGL backend on this machine
+        pytest.skip(f"MuJoCo's renderer is not available here: {e}")
+    assert set(ref.images) == set(TASK.cameras.names)
+    for name in TASK.cameras.names:
+        assert ref.images[name].shape == (1, TASK.n_frames, RES[1], RES[0], 3)
+        diff = np.abs(ref.images[name][0, 0].astype(float) - r.images[name][0, 0].astype(float)).mean()
+        assert diff < RENDERER_MEAN_ABS_TOL, f"{name}: mean |mujoco - warp| = {diff:.1f} levels"
+    uv, _ = project(r.object_pos[0, 0], r.intrinsics[0, 0, 0].astype(float), r.extrinsics[0, 0, 0].astype(float))
+    assert _is_red(ref.images["scene"][0, 0, int(uv[1]), int(uv[0])])
+    # The frames differ over time (the renderer follows the state, not a cached first frame).
+    assert np.abs(ref.images["wrist"][0, 0].astype(float) - ref.images["wrist"][0, -1].astype(float)).mean() > 2.0
