@@ -492,7 +492,7 @@ def _scatter_to_maps(points, K, T_w2c, grad, view_stride, image_size, shape, str
                 _wp(weights, wp.vec4), _wp(start), _wp(end), _wp(partial), _wp(grad_maps.flatten(0, 1)),
             )  # fmt: skip
         else:
-            k.gather_backward_atomic(
+            k.gather_backward_scatter(
                 _wp(points), _wp(K), _wp(T_w2c), _wp(grad), view_stride, image_size, _wp(grad_maps.flatten(0, 1))
             )
     return grad_maps
@@ -514,6 +514,15 @@ def _dense_stride(t: torch.Tensor) -> tuple[int, ...]:
     return t.stride() if ok else torch.empty(t.shape).stride()
 
 
+def _channel_last(feats: torch.Tensor) -> torch.Tensor:
+    """feats (B, N, C, h, w) with channel-last dense memory: itself if it already is, else a permuted copy (the
+    maps are small next to the (B, V, N * C) samples)."""
+    B, N, C, h, w = feats.shape
+    if feats.stride() == (N * h * w * C, h * w * C, 1, w * C, C):
+        return feats
+    return feats.detach().permute(0, 1, 3, 4, 2).contiguous().permute(0, 1, 4, 2, 3)
+
+
 class _WarpGather(torch.autograd.Function):
     """gather_features on Warp: forward kernel, backward scatter-add to the feature maps (atomic or binned)."""
 
@@ -524,9 +533,10 @@ class _WarpGather(torch.autograd.Function):
         N, C = feats.shape[1], feats.shape[2]
         samples = torch.empty(B, V, N * C, dtype=torch.float32, device=points.device)
         valid = torch.empty(B, V, N, dtype=torch.bool, device=points.device)
+        maps = _channel_last(feats) if C % 4 == 0 else feats  # the vectorized kernel's layout (a small copy)
         with _torch_stream(points.device):
             k.gather_forward(
-                _wp(points), _wp(K), _wp(T_w2c), _wp(feats.flatten(0, 1)), image_size, _wp(samples), _wp(valid)
+                _wp(points), _wp(K), _wp(T_w2c), _wp(maps.flatten(0, 1)), image_size, _wp(samples), _wp(valid)
             )
         ctx.save_for_backward(points, K, T_w2c)
         ctx.meta = (tuple(feats.shape), _dense_stride(feats), image_size, deterministic)

@@ -63,6 +63,36 @@ def test_gather_backward_matches_autograd(device, channel_last, deterministic):
     assert rel_err(g, g_ref) < TOL and max_rel_err(g, g_ref) < TOL_MAX
 
 
+@pytest.mark.parametrize("channel_last", [False, True])
+@pytest.mark.parametrize("smem_bytes", [None, 2 * 208 * 4])  # None: one tile of 8 channels; else 2-channel tiles
+def test_shared_scatter_block_logic_on_cpu_blocks(monkeypatch, channel_last, smem_bytes):
+    """The CUDA scatter (blocks of 32 threads, candidates split over 3 blocks per (b, n, group), channel groups,
+    barrier-free shared adds, flush in both orders) run by Warp's cooperative CPU blocks matches autograd of the
+    reference; vector (16-byte) and scalar gradient loads."""
+    import warp as wp
+
+    from bindgen.kernels import gather
+
+    monkeypatch.setattr(wp.config, "enable_cpu_blocks", True)
+    monkeypatch.setattr(gather, "CPU_SCATTER_BLOCK", 32)
+    monkeypatch.setattr(gather, "CPU_SCATTER_SPLITS", 3)
+    if smem_bytes is not None:
+        monkeypatch.setattr(gather, "SCATTER_SMEM_BYTES", smem_bytes)
+    C = 8 if smem_bytes is None else 5  # 5: groups of 2 channels, the last one partial
+    pts, feats, K, T = scene(C=C, channel_last=channel_last)
+    plan = gather.scatter_plan(wp.get_device("cpu"), 2, pts.shape[1], 2, C, 12, 16)
+    assert plan[0] == (8 if smem_bytes is None else 2) and plan[4] == 3
+    feats64 = feats.detach().requires_grad_()
+    ref, _ = ref_gather(pts, feats64, K, T, IMAGE)
+    grad_out = torch.randn(ref.shape, dtype=torch.float64)
+    (g_ref,) = torch.autograd.grad(ref, feats64, grad_out)
+    for grad32 in (grad_out.float(), grad_out.float()[..., None].expand(-1, -1, -1, 2)[..., 0]):  # dense, strided
+        feats32 = feats.float().requires_grad_()
+        out, _ = ops.gather_features(*f32(pts), feats32, *f32(K, T), IMAGE, backend="warp")
+        (g,) = torch.autograd.grad(out, feats32, grad32)
+        assert rel_err(g, g_ref) < TOL and max_rel_err(g, g_ref) < TOL_MAX
+
+
 def test_gather_gradcheck_float64_torch_backend():
     pts, feats, K, T = scene(B=1, C=2, h=4, w=5)
     feats = feats.requires_grad_()

@@ -9,7 +9,9 @@ from bindgen.kernels.gather import (
     binned_scratch_sizes,
     gather_backward_atomic,
     gather_backward_binned,
+    gather_backward_scatter,
     gather_forward,
+    scatter_plan,
 )
 from bindgen.kernels.nearest import n_chunks, nearest_candidate
 from bindgen.kernels.volume import candidate_volume
@@ -21,7 +23,9 @@ __all__ = [
     "candidate_volume",
     "gather_backward_atomic",
     "gather_backward_binned",
+    "gather_backward_scatter",
     "gather_forward",
     "n_chunks",
     "nearest_candidate",
+    "scatter_plan",
 ]
