@@ -66,6 +66,9 @@ PARALLEL_EPS = 1e-6
 INVALID_LOGIT = -1e9
 """Logit given to invalid candidates by `CandidateScorer.forward`."""
 
+FUSED_DA1_BYTES = 128 << 20
+"""Fused backward: dL/da1 (samples, V, H1) is kept for at most this many bytes of samples at a time."""
+
 GATHER_BACKENDS = ("auto", "torch", "warp")
 SCORER_BACKENDS = ("torch", "warp", "fused")
 
@@ -601,26 +604,47 @@ class _WarpFusedScorer(torch.autograd.Function):
         H2, OUT, PE, NQ = W2.shape[0], W3.shape[0], Wpe.shape[1], queries.shape[1]
         import warp as wp
 
-        n_blocks, n_tiles = fused.backward_sizes(wp.device_from_torch(dev), B, V, H1)
+        wdev = wp.device_from_torch(dev)
+        weights = _fused_wp_weights([b1, Wpe, W2, b2, W3, b3])
+        grad_logits = grad_logits.contiguous()
+        # dL/dG: deterministic -> dL/da1 of the whole batch, binned scatter; else dL/da1 of a few samples at a time
+        # (FUSED_DA1_BYTES), shared-memory scatter; maps too large for it -> atomics in the fused kernel.
+        shared = not deterministic and _kernels().scatter_plan(wdev, B, V, N, H1, h, w) is not None
+        chunk = max(1, min(B, FUSED_DA1_BYTES // (V * H1 * 4))) if shared else B
         zeros = lambda *s: torch.zeros(*s, dtype=torch.float32, device=dev)
-        parts = {"dWpe": zeros(n_blocks, H1, PE), "db1": zeros(n_blocks, H1), "dW2": zeros(n_blocks, H2, H1),
-                 "db2": zeros(n_blocks, H2), "dW3": zeros(n_blocks, OUT, H2), "db3": zeros(n_blocks, OUT),
-                 "dq": torch.empty(n_tiles, NQ, OUT, dtype=torch.float32, device=dev)}  # fmt: skip
-        grad_G = zeros(G.shape) if not deterministic else torch.empty(1, dtype=torch.float32, device=dev)
-        da1 = torch.empty(B, V, H1, dtype=torch.float32, device=dev) if deterministic else zeros(1, 1, 1)
-        with _torch_stream(dev):
-            fused.fused_backward(
-                _wp(points), _wp(z), _wp(valid), _wp(K), _wp(T_w2c), _wp(G.view(-1)), (h, w), image_size, z_lo, z_span,
-                _fused_wp_weights([b1, Wpe, W2, b2, W3, b3]), _wp(queries), _wp(grad_logits.contiguous()),
-                deterministic, _wp(grad_G.view(-1)), _wp(da1), {k: _wp(v) for k, v in parts.items()},
-            )  # fmt: skip
-        if deterministic:
-            cl = G.permute(0, 1, 4, 2, 3)  # logical (B, N, H1, h, w) view of the channel-last memory
-            grad_G = _scatter_to_maps(points, K, T_w2c, da1, 0, image_size, tuple(cl.shape), cl.stride(), True).permute(
-                0, 1, 3, 4, 2
-            )
-        dq = parts["dq"].view(B, n_tiles // B, NQ, OUT).sum(1)
-        grads = [parts[k].sum(0) for k in ("db1", "dWpe", "dW2", "db2", "dW3", "db3")]
+        grad_G = zeros(G.shape) if not deterministic else None
+        da1_buf = torch.empty(chunk, V, H1, dtype=torch.float32, device=dev) if deterministic or shared else None
+        dummy = zeros(1, 1, 1)
+        names = ("db1", "dWpe", "dW2", "db2", "dW3", "db3")
+        grads, dqs = [0.0] * len(names), []
+        for b0 in range(0, B, chunk):
+            sl = slice(b0, min(B, b0 + chunk))
+            Bc = sl.stop - b0
+            n_blocks, n_tiles = fused.backward_sizes(wdev, Bc, V, H1)
+            parts = {"dWpe": zeros(n_blocks, H1, PE), "db1": zeros(n_blocks, H1), "dW2": zeros(n_blocks, H2, H1),
+                     "db2": zeros(n_blocks, H2), "dW3": zeros(n_blocks, OUT, H2), "db3": zeros(n_blocks, OUT),
+                     "dq": torch.empty(n_tiles, NQ, OUT, dtype=torch.float32, device=dev)}  # fmt: skip
+            da1 = da1_buf[:Bc] if da1_buf is not None else dummy
+            gG = grad_G[sl] if not (deterministic or shared) else dummy
+            with _torch_stream(dev):
+                fused.fused_backward(
+                    _wp(points[sl]), _wp(z[sl]), _wp(valid[sl]), _wp(K[sl]), _wp(T_w2c[sl]), _wp(G[sl].reshape(-1)),
+                    (h, w), image_size, z_lo, z_span, weights, _wp(queries[sl]), _wp(grad_logits[sl]),
+                    da1_buf is not None, _wp(gG.reshape(-1)), _wp(da1), {k: _wp(v) for k, v in parts.items()},
+                )  # fmt: skip
+                if shared:  # logical (Bc * N, H1, h, w) view of the channel-last gradient memory
+                    cl = grad_G[sl].permute(0, 1, 4, 2, 3).flatten(0, 1)
+                    _kernels().gather_backward_scatter(
+                        _wp(points[sl]), _wp(K[sl]), _wp(T_w2c[sl]), _wp(da1), 0, image_size, _wp(cl)
+                    )
+            if deterministic:
+                cl = G.permute(0, 1, 4, 2, 3)  # logical (B, N, H1, h, w) view of the channel-last memory
+                grad_G = _scatter_to_maps(
+                    points, K, T_w2c, da1, 0, image_size, tuple(cl.shape), cl.stride(), True
+                ).permute(0, 1, 3, 4, 2)
+            dqs.append(parts["dq"].view(Bc, n_tiles // Bc, NQ, OUT).sum(1))
+            grads = [g + parts[k].sum(0) for g, k in zip(grads, names, strict=True)]
+        dq = torch.cat(dqs) if len(dqs) > 1 else dqs[0]
         return (grad_G, *grads, dq) + (None,) * 9
 
 

@@ -160,6 +160,29 @@ def test_fused_block_tiling_on_cpu_blocks(monkeypatch, deterministic):
         assert rel_err(g, gr) < TOL
 
 
+def test_fused_chunked_shared_scatter_on_cpu_blocks(monkeypatch):
+    """The non-deterministic fused backward one sample at a time (dL/da1 of one sample, shared-memory scatter with
+    view stride 0 run by cooperative CPU blocks of 32 threads, candidates split over 2 blocks): same gradients."""
+    import warp as wp
+
+    from bindgen.kernels import gather
+
+    monkeypatch.setattr(wp.config, "enable_cpu_blocks", True)
+    monkeypatch.setattr(gather, "CPU_SCATTER_BLOCK", 32)
+    monkeypatch.setattr(gather, "CPU_SCATTER_SPLITS", 2)
+    monkeypatch.setattr(ops, "FUSED_DA1_BYTES", 1)  # one sample per chunk
+    data = inputs("cpu")
+    scorer = make("cpu", "fused")
+    grad_logits = torch.randn(2, NQ, data[0].shape[1], dtype=torch.float64)
+    ref, ref_grads = reference(scorer, *data, grad_logits)
+    logits, grads = run(scorer, *data, grad_logits, "cpu")
+    ok = data[2][:, None].expand_as(ref)
+    assert rel_err(logits[ok], ref[ok]) < TOL
+    names = ["feats", "queries"] + [n for n, _ in scorer.named_parameters()]
+    for name, g, gr in zip(names, grads, ref_grads, strict=True):
+        assert rel_err(g, gr) < TOL and max_rel_err(g, gr) < TOL_MAX, name
+
+
 def test_scorer_gradcheck_float64_torch_backend():
     pts, z, valid, feats, K, T, queries = inputs("cpu")
     pts, z, valid = pts[:1, :6], z[:1, :6], valid[:1, :6]
