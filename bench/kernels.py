@@ -129,6 +129,8 @@ def bench_shape(name, B, N, P, D, C, hw, device, timer, out_path, quick):
     shape = dict(shape=name, B=B, N=N, P=P, D=D, C=C, map=hw, V=V)
     el = 4
     gather_bytes = B * V * 3 * el + B * N * C * hw * hw * el + B * V * N * C * el + B * V * N
+    # backward: read the sample gradients and the points, zero and write the map gradients
+    gather_bwd_bytes = B * V * N * C * el + B * V * 3 * el + 2 * B * N * C * hw * hw * el
     scorer_bytes = B * V * (3 * el + el + 1) + B * N * 64 * hw * hw * el + B * N_QUERIES * V * el
 
     # ---- gathers alone ---------------------------------------------------------------------------------------------
@@ -162,6 +164,9 @@ def bench_shape(name, B, N, P, D, C, hw, device, timer, out_path, quick):
         rec["bwd_ms"] = rec["fwdbwd_ms"] - rec["fwd_ms"]
         rec["bwd_det_ms"] = rec["fwdbwd_det_ms"] - rec["fwd_ms"]
         rec["frac_bw"] = frac(gather_bytes, rec["fwd_ms"])
+        rec["bwd_bytes"] = gather_bwd_bytes
+        rec["frac_bw_bwd"] = frac(gather_bwd_bytes, rec["bwd_ms"])
+        rec["scatter_plan"] = scatter_plan(device, B, V, N, C, hw)
         emit(out_path, **rec)
         del f
     release(device)
@@ -177,7 +182,7 @@ def bench_shape(name, B, N, P, D, C, hw, device, timer, out_path, quick):
         emit(out_path, case=f"det/gather_{'binned' if det else 'atomic'}", **shape,
              bitwise_equal=bool(torch.equal(grads[0], grads[1])),
              max_abs_diff=float((grads[0] - grads[1]).abs().max()))  # fmt: skip
-    del f, g, grads
+    del f, g, grads, out  # `out` (B, V, N*C) would otherwise stay alive through every scorer peak below
     release(device)
 
     # ---- whole scorer ---------------------------------------------------------------------------------------------
@@ -185,6 +190,9 @@ def bench_shape(name, B, N, P, D, C, hw, device, timer, out_path, quick):
     for variant in ("ref", "ref_bf16", "warp", "warp_det", "fused", "fused_det"):
         if quick and variant in ("ref_bf16", "warp_det"):
             continue
+        if variant == "warp":  # the reference's own inputs (grids, height encoding) are not held in its peaks
+            del pe, grids
+            release(device)
         backend = {"ref": "torch", "ref_bf16": "torch"}.get(variant, variant.removesuffix("_det"))
         scorer = ops.CandidateScorer(N, C, (64, 64), 32, 16, 0.0, 0.5, backend=backend,
                                      deterministic=variant.endswith("_det")).to(device)  # fmt: skip
@@ -290,13 +298,29 @@ def fused_parts(shape, points, z, valid, feats, K, T, queries, device, timer, ou
         cl = G.permute(0, 1, 4, 2, 3)
         ops._scatter_to_maps(points, K, T, da1, 0, IMAGE, tuple(cl.shape), cl.stride(), True)
 
+    def run_shared():
+        cl = grad_G.permute(0, 1, 4, 2, 3).flatten(0, 1)
+        with ops._torch_stream(device):
+            ops._kernels().gather_backward_scatter(w(points), w(K), w(T), w(da1), 0, IMAGE, w(cl))
+
     def run_premultiply():
         with torch.no_grad():
             ops._fused_weights(scorer, f)
 
     emit(out_path, case="fused/parts", **shape, premultiply_ms=timer(run_premultiply), fwd_kernel_ms=timer(run_fwd),
          bwd_kernel_atomic_ms=timer(lambda: run_bwd(False)), bwd_kernel_store_da1_ms=timer(lambda: run_bwd(True)),
-         binned_scatter_ms=timer(run_binned))  # fmt: skip
+         shared_scatter_ms=timer(run_shared), binned_scatter_ms=timer(run_binned))  # fmt: skip
+
+
+def scatter_plan(device, B, V, N, C, hw) -> dict | None:
+    """The shared-memory scatter's configuration for this shape (None: global-atomic fallback)."""
+    import warp as wp
+
+    from bindgen import kernels
+
+    plan = kernels.scatter_plan(wp.device_from_torch(device), B, V, N, C, hw, hw)
+    keys = ("group", "hw_pad", "block", "n_groups", "n_splits")
+    return None if plan is None else dict(zip(keys, plan, strict=True))
 
 
 def channel_last(feats: torch.Tensor) -> torch.Tensor:
@@ -346,7 +370,7 @@ def table() -> None:
             print(f"{'copy':<31}{r['ms']:>9.3f}  {r['GBps']:.0f} GB/s")
         elif case == "fused/parts":
             keys = ("premultiply_ms", "fwd_kernel_ms", "bwd_kernel_atomic_ms", "bwd_kernel_store_da1_ms",
-                    "binned_scatter_ms")  # fmt: skip
+                    "shared_scatter_ms", "binned_scatter_ms")  # fmt: skip
             print(f"{case:<24}{shape:<7}" + (r.get("error") or "  ".join(f"{k}={r[k]:.3f}" for k in keys)))
         elif case.startswith("det/"):
             print(f"{case:<24}{shape:<7}bitwise_equal={r['bitwise_equal']}  max|diff|={r['max_abs_diff']:.2e}")
