@@ -37,8 +37,9 @@ def f32(*xs):
 @pytest.mark.parametrize("device", devices())
 @pytest.mark.parametrize("backend", ["torch", "warp"])
 @pytest.mark.parametrize("channel_last", [False, True])
-def test_gather_forward_matches_grid_sample(device, backend, channel_last):
-    pts, feats, K, T = scene(channel_last=channel_last, device=device)
+@pytest.mark.parametrize("C", [5, 8])  # 5: the generic strided kernel; 8: the vectorized channel-last kernel
+def test_gather_forward_matches_grid_sample(device, backend, channel_last, C):
+    pts, feats, K, T = scene(C=C, channel_last=channel_last, device=device)
     ref, valid_ref = ref_gather(*[x.cpu() for x in (pts, feats, K, T)], IMAGE)
     out, valid = ops.gather_features(*f32(pts, feats, K, T), IMAGE, backend=backend)
     assert out.shape == ref.shape and out.dtype == torch.float32
@@ -157,11 +158,14 @@ def test_gather_kernels_write_every_element():
 
     pts, feats, K, T = [x.float() for x in scene(B=2, C=3)]
     B, V = pts.shape[:2]
-    samples = torch.full((B, V, 6), float("nan"))
-    valid = torch.zeros(B, V, 2, dtype=torch.bool)
     w = lambda t: wp.from_torch(t)
-    kernels.gather_forward(w(pts), w(K), w(T), w(feats.flatten(0, 1)), IMAGE, w(samples), w(valid))
-    assert bool(torch.isfinite(samples).all()) and bool(valid.any())
+    for maps in (feats, ops._channel_last(feats.repeat(1, 1, 4, 1, 1))):  # generic (C=3), vectorized (C=12)
+        vectorized = kernels.gather._channel_last_rows(w(maps.flatten(0, 1))) is not None
+        assert vectorized == (maps.shape[2] == 12)
+        samples = torch.full((B, V, 2 * maps.shape[2]), float("nan"))
+        valid = torch.zeros(B, V, 2, dtype=torch.bool)
+        kernels.gather_forward(w(pts), w(K), w(T), w(maps.flatten(0, 1)), IMAGE, w(samples), w(valid))
+        assert bool(torch.isfinite(samples).all()) and bool(valid.any())
     grad_feats = torch.full(feats.shape, float("nan"))
     sizes = kernels.binned_scratch_sizes(B, V, 2, 3, feats.shape[3], feats.shape[4])
     floats = ("partial", "weights")
