@@ -1,20 +1,33 @@
 """Projection + bilinear feature gathering, forward and backward (w.r.t. the feature maps).
 
 Layout: feature maps are one 4D array (B * N, C, h, w) with arbitrary strides, so channel-first (contiguous
-(B, N, C, h, w)) and channel-last (a (B, N, h, w, C) tensor permuted to (B, N, C, h, w)) memory both work without
-a copy. The forward launches one thread per (b, v, n, group of GROUP channels) with the channel group fastest, so
-with channel-last memory the threads of a warp read and write contiguous channels.
+(B, N, C, h, w)) and channel-last (a (B, N, h, w, C) tensor permuted to (B, N, C, h, w)) memory both work.
 
-Backward (scatter-add into grad_feats), two implementations:
+Forward, two kernels:
 
-* `gather_backward_atomic`: one thread per (b, v, n, c), c fastest, four `atomic_add`s (one per bilinear corner).
-  With channel-last memory a warp's atomics hit one or two 128 B lines. Not run-to-run deterministic on CUDA
-  (float atomics commute only up to rounding); deterministic on CPU (serial).
+* `gather_forward_vec_kernel` (channel-last contiguous maps, C % 4 == 0, 16-byte aligned; `policy.ops` makes the
+  small channel-last copy when needed): one thread per (b, v, n, quad of 4 channels), quad fastest; 16-byte loads
+  of each corner pixel's quad and one 16-byte store, so a warp reads 128 contiguous bytes per corner (C = 32) and
+  writes 512 contiguous bytes of samples.
+* `gather_forward_kernel` (any strides, any C): one thread per (b, v, n, group of GROUP channels), scalar.
+
+Backward (scatter-add into grad_feats), three implementations:
+
+* `gather_backward_scatter` (default): shared-memory accumulation. One block per (b, n, group of `group` channels,
+  split of the candidates) zeroes a channel-major shared tile of view n's map (group x hw_pad floats, <= 100 KB:
+  two blocks per H100 SM), adds its candidates' bilinear contributions with a barrier-free compare-and-swap loop
+  (`smem_add`; sm_90 has no native shared-memory float add, the loop keeps the 8 channel addresses in flight
+  together), then adds the tile into grad_feats with one global atomic per nonzero element. Global atomics drop
+  from B * V * N * C * 4 to about B * N * C * h * w * n_splits. Not run-to-run deterministic on CUDA (the order of
+  the shared and global adds varies). Maps with h * w > 25,600 take the global-atomic kernel (`scatter_plan`).
+* `gather_backward_atomic`: one thread per (b, v, n, c), c fastest, four global `atomic_add`s (one per corner).
 * `gather_backward_binned`: deterministic gather-based backward. Keys = bilinear cell (b, n, y0 + 1, x0 + 1) of
   every (b, v, n); a stable radix sort groups the samples by cell in ascending (b, v, n) order; one thread per
   (cell, c) sums its cell's samples into four corner partials in that fixed order; one thread per (b, n, c, y, x)
   adds the four partials of the cells touching its pixel in a fixed order. No float atomics, bit-reproducible.
-  The same kernels serve the fused path (view stride 0: one gradient row shared by every view).
+
+The scatter and the binned kernels also serve the fused path (view stride 0: one gradient row shared by every
+view).
 """
 
 from __future__ import annotations
