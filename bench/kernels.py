@@ -318,6 +318,8 @@ def scatter_plan(device, B, V, N, C, hw) -> dict | None:
 
     from bindgen import kernels
 
+    if device.type == "cuda" and device.index is None:  # Warp needs the index (a bare "cuda" failed on the H200)
+        device = torch.device("cuda", torch.cuda.current_device())
     plan = kernels.scatter_plan(wp.device_from_torch(device), B, V, N, C, hw, hw)
     keys = ("group", "hw_pad", "block", "n_groups", "n_splits")
     return None if plan is None else dict(zip(keys, plan, strict=True))
