@@ -182,7 +182,19 @@ def bench_shape(name, B, N, P, D, C, hw, device, timer, out_path, quick):
         emit(out_path, case=f"det/gather_{'binned' if det else 'atomic'}", **shape,
              bitwise_equal=bool(torch.equal(grads[0], grads[1])),
              max_abs_diff=float((grads[0] - grads[1]).abs().max()))  # fmt: skip
-    del f, g, grads, out  # `out` (B, V, N*C) would otherwise stay alive through every scorer peak below
+        if not det:
+            atomic_grad = grads[0]
+    # correctness on this device at this shape (the tests run tiny shapes): the Warp gather against the torch path,
+    # on the first two samples (the gradients of a sample depend on its own inputs only)
+    del out
+    s2 = slice(0, 2)
+    f_ref = feats_cf[s2].detach().clone().requires_grad_()
+    ref_out, _ = ops.gather_features(points[s2], f_ref, K[s2], T[s2], IMAGE, backend="torch")
+    (ref_grad,) = torch.autograd.grad(ref_out, f_ref, g[s2])
+    out, _ = ops.gather_features(points[s2], f[s2], K[s2], T[s2], IMAGE, backend="warp")
+    emit(out_path, case="check/gather", **shape, fwd_rel_err=rel_err(out, ref_out),
+         bwd_rel_err=rel_err(atomic_grad[s2], ref_grad), bwd_det_rel_err=rel_err(grads[0][s2], ref_grad))  # fmt: skip
+    del f, g, grads, out, f_ref, ref_out, ref_grad, atomic_grad  # (B, V, N*C) tensors must not stay in the peaks
     release(device)
 
     # ---- whole scorer ---------------------------------------------------------------------------------------------
@@ -243,20 +255,28 @@ def bench_shape(name, B, N, P, D, C, hw, device, timer, out_path, quick):
         emit(out_path, case="fused/parts", **shape, error=repr(e)[:200])
     release(device)
 
-    # fused determinism
+    # fused determinism, and the fused path against the unfused one (same weights) on this device
+    unfused = ops.CandidateScorer(N, C, (64, 64), 32, 16, 0.0, 0.5, backend="warp").to(device)
+    f = channel_last(feats_cf)
+    logits_u = unfused(points, z, valid, f, K, T, IMAGE, queries)
+    grads_u = torch.autograd.grad(logits_u.square().mean(), [f, *unfused.parameters()])
     for det in (False, True):
         scorer = ops.CandidateScorer(N, C, (64, 64), 32, 16, 0.0, 0.5, backend="fused", deterministic=det).to(device)
-        f = channel_last(feats_cf)
+        scorer.load_state_dict(unfused.state_dict())
         grads = []
         for _ in range(2):
-            loss = scorer(points, z, valid, f, K, T, IMAGE, queries).square().mean()
-            grads.append(torch.autograd.grad(loss, [f, *scorer.parameters()]))
+            logits = scorer(points, z, valid, f, K, T, IMAGE, queries)
+            grads.append(torch.autograd.grad(logits.square().mean(), [f, *scorer.parameters()]))
         eq = all(torch.equal(a, b) for a, b in zip(*grads, strict=True))
         diff = max(float((a - b).abs().max()) for a, b in zip(*grads, strict=True))
+        worst = max(rel_err(a, b) for a, b in zip(grads[0], grads_u, strict=True))
         emit(out_path, case=f"det/fused_{'binned' if det else 'atomic'}", **shape, bitwise_equal=eq,
-             max_abs_diff=diff)  # fmt: skip
-        del scorer, f, grads
+             max_abs_diff=diff, logits_rel_err_vs_unfused=rel_err(logits, logits_u),
+             max_grad_rel_err_vs_unfused=worst)  # fmt: skip
+        del scorer, grads, logits
         release(device)
+    del unfused, f, logits_u, grads_u
+    release(device)
 
 
 def fused_parts(shape, points, z, valid, feats, K, T, queries, device, timer, out_path) -> None:
@@ -333,6 +353,12 @@ def channel_last(feats: torch.Tensor) -> torch.Tensor:
 COPY_BW: dict[str, float] = {}
 
 
+def rel_err(a: torch.Tensor, b: torch.Tensor) -> float:
+    """||a - b|| / ||b|| in float64."""
+    a, b = a.detach().double(), b.detach().double()
+    return float((a - b).norm() / b.norm().clamp_min(1e-30))
+
+
 def frac(nbytes: float, ms: float) -> float | None:
     bw = COPY_BW.get("bytes_per_s")
     return None if not bw or ms <= 0 else nbytes / (ms * 1e-3) / bw
@@ -375,7 +401,14 @@ def table() -> None:
                     "shared_scatter_ms", "binned_scatter_ms")  # fmt: skip
             print(f"{case:<24}{shape:<7}" + (r.get("error") or "  ".join(f"{k}={r[k]:.3f}" for k in keys)))
         elif case.startswith("det/"):
-            print(f"{case:<24}{shape:<7}bitwise_equal={r['bitwise_equal']}  max|diff|={r['max_abs_diff']:.2e}")
+            extra = ""
+            if "logits_rel_err_vs_unfused" in r:
+                extra = (f"  vs unfused: logits {r['logits_rel_err_vs_unfused']:.1e}, "
+                         f"grads <= {r['max_grad_rel_err_vs_unfused']:.1e}")  # fmt: skip
+            print(f"{case:<24}{shape:<7}bitwise_equal={r['bitwise_equal']}  max|diff|={r['max_abs_diff']:.2e}{extra}")
+        elif case.startswith("check/"):
+            errs = "  ".join(f"{k}={v:.1e}" for k, v in r.items() if k.endswith("rel_err"))
+            print(f"{case:<24}{shape:<7}{errs}")
         else:
             r = dict(r, frac=r.get("frac_bw", r.get("frac_bw_fwd")))
             cols = "".join(_num(r, k) for k in ("fwd_ms", "bwd_ms", "fwdbwd_ms", "fwdbwd_det_ms"))
