@@ -160,7 +160,7 @@ def test_gather_kernels_write_every_element():
     B, V = pts.shape[:2]
     w = lambda t: wp.from_torch(t)
     for maps in (feats, ops._channel_last(feats.repeat(1, 1, 4, 1, 1))):  # generic (C=3), vectorized (C=12)
-        vectorized = kernels.gather._channel_last_rows(w(maps.flatten(0, 1))) is not None
+        vectorized = kernels.gather._channel_last_flat(w(maps.flatten(0, 1))) is not None
         assert vectorized == (maps.shape[2] == 12)
         samples = torch.full((B, V, 2 * maps.shape[2]), float("nan"))
         valid = torch.zeros(B, V, 2, dtype=torch.bool)

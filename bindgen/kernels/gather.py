@@ -37,6 +37,7 @@ import warp as wp
 from bindgen.kernels.geometry import bilinear_weights, corner_inside, load_mat33, load_rt, map_coords
 
 GROUP = 4  # channels per thread in the generic (strided) forward
+VEC_RUN = wp.constant(8)  # candidates per thread in the vectorized forward
 
 SCATTER_BLOCK = 256  # threads per block of the shared-memory scatter on CUDA
 SCATTER_SMEM_BYTES = 100 * 1024  # largest shared map tile of the scatter: 2 blocks fit an H100/H200 SM (227 KB)
@@ -71,8 +72,25 @@ def load4(a: wp.array3d(dtype=float), i: int, j: int, k: int) -> wp.vec4:
     ...
 
 
-_STORE4 = """
-float* p = &wp::index(a, i, j, k);
+_LOAD4_FLAT = """
+const float* p = a.data + off;
+#if defined(__CUDA_ARCH__)
+const float4 q = *reinterpret_cast<const float4*>(p);
+return wp::vec4(q.x, q.y, q.z, q.w);
+#else
+return wp::vec4(p[0], p[1], p[2], p[3]);
+#endif
+"""
+
+
+@wp.func_native(_LOAD4_FLAT)
+def load4_flat(a: wp.array(dtype=float), off: int) -> wp.vec4:
+    """a[off:off+4] of a contiguous array as one 16-byte load on CUDA (off % 4 == 0, 16-byte aligned data)."""
+    ...
+
+
+_STORE4_ROW = """
+float* p = a.data + static_cast<long long>(i) * a.shape[1] + j;
 #if defined(__CUDA_ARCH__)
 float4 q;
 q.x = x[0]; q.y = x[1]; q.z = x[2]; q.w = x[3];
@@ -83,9 +101,9 @@ p[0] = x[0]; p[1] = x[1]; p[2] = x[2]; p[3] = x[3];
 """
 
 
-@wp.func_native(_STORE4)
-def store4(a: wp.array3d(dtype=float), i: int, j: int, k: int, x: wp.vec4):
-    """a[i, j, k:k+4] = x as one 16-byte store on CUDA (caller guarantees contiguity and 16-byte alignment)."""
+@wp.func_native(_STORE4_ROW)
+def store4_row(a: wp.array2d(dtype=float), i: int, j: int, x: wp.vec4):
+    """a[i, j:j+4] = x of a contiguous 2D array as one 16-byte store on CUDA (64-bit row offset)."""
     ...
 
 
@@ -206,7 +224,7 @@ def gather_forward_vec_kernel(
     points_in: wp.array3d(dtype=float),
     K_in: wp.array4d(dtype=float),
     T_w2c_in: wp.array4d(dtype=float),
-    feats_in: wp.array3d(dtype=float),
+    feats_in: wp.array(dtype=float),
     n_views: int,
     n_channels: int,
     map_w: int,
@@ -214,35 +232,44 @@ def gather_forward_vec_kernel(
     img_w: float,
     img_h: float,
     # Out:
-    samples_out: wp.array3d(dtype=float),
+    samples_out: wp.array2d(dtype=float),
     valid_out: wp.array3d(dtype=wp.bool),
 ):
-    # feats_in: channel-last (B * N, h * w, C), contiguous rows, C % 4 == 0, 16-byte aligned; one thread per
-    # (b, v, n, quad of 4 channels), quad fastest: a warp reads 128 contiguous bytes per corner pixel and writes
-    # 512 contiguous bytes of samples, all as 16-byte vectors.
-    b, v, k = wp.tid()
+    # feats_in: flat channel-last (B * N, h, w, C) maps, C % 4 == 0, 16-byte aligned; samples_out: contiguous
+    # (B * V, N * C) rows. One thread per (b, run of VEC_RUN candidates, n, quad of 4 channels), quad fastest: per
+    # candidate a warp reads 128 contiguous bytes per corner pixel (C = 32) and writes 256 contiguous bytes per
+    # candidate row, all as 16-byte vectors. The thread decodes its index and loads its camera once for VEC_RUN
+    # candidates; flat 32-bit map offsets (one multiply-add per corner) instead of strided 4D indexing.
+    b, r, k = wp.tid()
     n_quads = n_channels // 4
     n = k // n_quads
     c = (k % n_quads) * 4
-    co = map_coords(load_mat33(K_in, b, n), load_rt(T_w2c_in, b, n), sample_point(points_in, b, v), img_w, img_h,
-                    map_w, map_h)  # fmt: skip
-    if c == 0:
-        valid_out[b, v, n] = co[3] > 0.5
-    wts = bilinear_weights(co[0], co[1])
-    x0 = int(wp.floor(co[0]))
-    y0 = int(wp.floor(co[1]))
-    bn = b * n_views + n
-    acc = wp.vec4(0.0)
-    if co[2] > 0.5:
-        if corner_inside(x0, y0, map_w, map_h):
-            acc += wts[0] * load4(feats_in, bn, y0 * map_w + x0, c)
-        if corner_inside(x0 + 1, y0, map_w, map_h):
-            acc += wts[1] * load4(feats_in, bn, y0 * map_w + x0 + 1, c)
-        if corner_inside(x0, y0 + 1, map_w, map_h):
-            acc += wts[2] * load4(feats_in, bn, (y0 + 1) * map_w + x0, c)
-        if corner_inside(x0 + 1, y0 + 1, map_w, map_h):
-            acc += wts[3] * load4(feats_in, bn, (y0 + 1) * map_w + x0 + 1, c)
-    store4(samples_out, b, v, n * n_channels + c, acc)
+    n_points = points_in.shape[1]
+    Kb = load_mat33(K_in, b, n)
+    Tb = load_rt(T_w2c_in, b, n)
+    map_base = (b * n_views + n) * map_h * map_w * n_channels + c
+    col = n * n_channels + c
+    for j in range(VEC_RUN):
+        v = r * VEC_RUN + j
+        if v < n_points:
+            co = map_coords(Kb, Tb, sample_point(points_in, b, v), img_w, img_h, map_w, map_h)
+            if c == 0:
+                valid_out[b, v, n] = co[3] > 0.5
+            wts = bilinear_weights(co[0], co[1])
+            x0 = int(wp.floor(co[0]))
+            y0 = int(wp.floor(co[1]))
+            acc = wp.vec4(0.0)
+            if co[2] > 0.5:
+                o = map_base + (y0 * map_w + x0) * n_channels
+                if corner_inside(x0, y0, map_w, map_h):
+                    acc += wts[0] * load4_flat(feats_in, o)
+                if corner_inside(x0 + 1, y0, map_w, map_h):
+                    acc += wts[1] * load4_flat(feats_in, o + n_channels)
+                if corner_inside(x0, y0 + 1, map_w, map_h):
+                    acc += wts[2] * load4_flat(feats_in, o + map_w * n_channels)
+                if corner_inside(x0 + 1, y0 + 1, map_w, map_h):
+                    acc += wts[3] * load4_flat(feats_in, o + (map_w + 1) * n_channels)
+            store4_row(samples_out, b * n_points + v, col, acc)
 
 
 @wp.kernel
@@ -495,15 +522,22 @@ def cell_combine_kernel(
     grad_feats_out[bn, c, y, x] = s
 
 
-def _channel_last_rows(feats: wp.array4d) -> wp.array3d | None:
-    """(B * N, h * w, C) view of channel-last contiguous, 16-byte aligned maps with C % 4 == 0, else None."""
+def _channel_last_flat(feats: wp.array4d) -> wp.array | None:
+    """Flat view of channel-last contiguous, 16-byte aligned maps (B * N, C, h, w) with C % 4 == 0, else None."""
     BN, C, h, w = feats.shape
     el = 4
     dense = feats.strides == (h * w * C * el, el, w * C * el, C * el)
-    if not dense or C % 4 or feats.ptr % 16:
+    if not dense or C % 4 or feats.ptr % 16 or BN * h * w * C >= 2**31:
         return None
-    return wp.array(ptr=feats.ptr, dtype=float, shape=(BN, h * w, C), strides=(h * w * C * el, C * el, el),
-                    device=feats.device)  # fmt: skip
+    return wp.array(ptr=feats.ptr, dtype=float, shape=(BN * h * w * C,), device=feats.device)
+
+
+def _contiguous_rows(a: wp.array3d) -> wp.array2d | None:
+    """(B * V, R) view of a contiguous (B, V, R) array with 16-byte aligned rows (R % 4 == 0), else None."""
+    B, V, R = a.shape
+    if a.strides != (V * R * 4, R * 4, 4) or R % 4 or a.ptr % 16:
+        return None
+    return wp.array(ptr=a.ptr, dtype=float, shape=(B * V, R), device=a.device)
 
 
 def _rows_vectorizable(a: wp.array3d, *offsets: int) -> bool:
@@ -535,13 +569,14 @@ def gather_forward(
     N = K.shape[1]
     C, h, w = feats.shape[1], feats.shape[2], feats.shape[3]
     H, W = image_size
-    rows = _channel_last_rows(feats)
-    if rows is not None and _rows_vectorizable(samples, N * C):
+    flat = _channel_last_flat(feats)
+    rows = _contiguous_rows(samples)
+    if flat is not None and rows is not None:
         wp.launch(
             gather_forward_vec_kernel,
-            dim=(B, V, N * (C // 4)),
-            inputs=[points, K, T_w2c, rows, N, C, w, h, float(W), float(H)],
-            outputs=[samples, valid],
+            dim=(B, (V + VEC_RUN - 1) // VEC_RUN, N * (C // 4)),
+            inputs=[points, K, T_w2c, flat, N, C, w, h, float(W), float(H)],
+            outputs=[rows, valid],
             device=points.device,
         )
         return
