@@ -1,6 +1,6 @@
 """Benchmark of the BIND kernels against the torch reference path (one JSON line per case).
 
-Run on a GPU (one call, < 4 min including Warp's first compile):
+Run on a GPU (one call, ~3 min including Warp's first compile):
 
     python bench/kernels.py                     # both shapes on cuda
     python bench/kernels.py --device cpu --small  # smoke test
@@ -20,7 +20,10 @@ maps), all float32 and on realistic candidate volumes (a scene and a wrist camer
   warp (our gather + the same torch MLP), fused (one Warp kernel forward, one backward), *_det (deterministic
   backward). fwd, bwd (backward alone on a retained graph), fwd+bwd, and peak memory of fwd+bwd (GiB, absolute
   as in ref_gather.py, and above the inputs).
-* det/*: run-to-run bitwise equality of the feature-map gradients of the atomic and deterministic backwards.
+* det/*: run-to-run bitwise equality of the feature-map gradients of the atomic and deterministic backwards (the
+  fused ones also carry the relative error of logits and gradients against the unfused path, same weights).
+* check/gather: relative error of the Warp gather forward and of both backwards against the torch path on this
+  device (first two samples of the shape).
 """
 
 from __future__ import annotations
@@ -460,7 +463,7 @@ def main() -> None:
             shapes = [s for s in shapes if s[0] == args.only]
     for name, B, N, P, D, C, hw in shapes:
         if name == "large":
-            timer.iters = 9  # ~0.2 s per reference iteration here
+            timer.iters = 7  # ~0.2 s per reference iteration here (keeps the whole run under ~3 min)
         bench_shape(name, B, N, P, D, C, hw, device, timer, out_path, quick=args.small)
     table()
     print(f"total {time.time() - t0:.1f} s")
