@@ -625,11 +625,14 @@ def scatter_plan(device: wp.context.Device, B: int, V: int, N: int, C: int, map_
     """
     hw = map_h * map_w
     cap = 1 << max(0, (C - 1).bit_length())  # C rounded up to a power of two
+    budget = SCATTER_SMEM_BYTES
+    if device.is_cuda:  # smaller opt-in limits than sm_90's 227 KB (e.g. 99 KB on sm_86): leave 4 KB for the rest
+        budget = min(budget, device.max_shared_memory_per_block - 4096)
     for group in SCATTER_GROUPS:
         if group > cap:
             continue
         hw_pad = hw + ((32 // group) % 32 - hw) % 32
-        if group * hw_pad * 4 <= SCATTER_SMEM_BYTES:
+        if group * hw_pad * 4 <= budget:
             break
     else:
         return None
