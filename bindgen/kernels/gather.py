@@ -43,6 +43,7 @@ SCATTER_BLOCK = 256  # threads per block of the shared-memory scatter on CUDA
 SCATTER_SMEM_BYTES = 100 * 1024  # largest shared map tile of the scatter: 2 blocks fit an H100/H200 SM (227 KB)
 SCATTER_GROUPS = (8, 4, 2, 1)  # channels per shared tile, largest first
 SM_SHARED_BYTES = 227 * 1024  # shared memory per SM usable by blocks (sm_90)
+SCATTER_REGS = 128  # registers per thread of the scatter, rounded up (sm_90 NVRTC: 124 for group 8, 96 for group 4)
 CPU_SCATTER_BLOCK = 1  # block size of the scatter on CPU (Warp CPU tile semantics); tests set > 1 with cpu blocks
 CPU_SCATTER_SPLITS = 1  # candidate splits per (b, n, group) on CPU; tests set > 1 to exercise the CUDA split logic
 
@@ -640,7 +641,7 @@ def scatter_plan(device: wp.context.Device, B: int, V: int, N: int, C: int, map_
     if device.is_cuda:
         block = SCATTER_BLOCK
         tile_bytes = group * hw_pad * 4 + 4 * block + 1024  # + Warp's allocator offsets, + reserved
-        per_sm = max(1, min(2048 // block, SM_SHARED_BYTES // tile_bytes))
+        per_sm = max(1, min(65536 // (block * SCATTER_REGS), SM_SHARED_BYTES // tile_bytes))
         base = B * N * n_groups
         n_splits = max(1, min((per_sm * device.sm_count) // base, V // (4 * block)))
     else:
