@@ -49,6 +49,19 @@ def test_gather_forward_matches_grid_sample(device, backend, channel_last, C):
 
 
 @pytest.mark.parametrize("device", devices())
+def test_gather_forward_two_quads_per_thread(device, monkeypatch):
+    """The vectorized forward variant with 8 channels per thread (two strided quads) matches grid_sample."""
+    from bindgen.kernels import gather
+
+    monkeypatch.setattr(gather, "VEC_QUADS", 2)
+    pts, feats, K, T = scene(C=16, device=device)
+    ref, valid_ref = ref_gather(*[x.cpu() for x in (pts, feats, K, T)], IMAGE)
+    out, valid = ops.gather_features(*f32(pts, feats, K, T), IMAGE, backend="warp")
+    assert rel_err(out, ref) < TOL and max_rel_err(out, ref) < TOL_MAX
+    assert torch.equal(valid.cpu(), valid_ref)
+
+
+@pytest.mark.parametrize("device", devices())
 @pytest.mark.parametrize("channel_last", [False, True])
 @pytest.mark.parametrize("deterministic", [False, True])
 def test_gather_backward_matches_autograd(device, channel_last, deterministic):

@@ -38,6 +38,7 @@ from bindgen.kernels.geometry import bilinear_weights, corner_inside, load_mat33
 
 GROUP = 4  # channels per thread in the generic (strided) forward
 VEC_RUN = wp.constant(8)  # candidates per thread in the vectorized forward
+VEC_QUADS = 1  # quads of 4 channels per thread in the vectorized forward (2: half the projections per output)
 
 SCATTER_BLOCK = 256  # threads per block of the shared-memory scatter on CUDA
 SCATTER_SMEM_BYTES = 100 * 1024  # largest shared map tile of the scatter: 2 blocks fit an H100/H200 SM (227 KB)
@@ -219,58 +220,79 @@ def gather_forward_kernel(
             samples_out[b, v, n * n_channels + c] = acc
 
 
-@wp.kernel
-def gather_forward_vec_kernel(
-    # In:
-    points_in: wp.array3d(dtype=float),
-    K_in: wp.array4d(dtype=float),
-    T_w2c_in: wp.array4d(dtype=float),
-    feats_in: wp.array(dtype=float),
-    n_views: int,
-    n_channels: int,
-    map_w: int,
-    map_h: int,
-    img_w: float,
-    img_h: float,
-    # Out:
-    samples_out: wp.array2d(dtype=float),
-    valid_out: wp.array3d(dtype=wp.bool),
-):
-    # feats_in: flat channel-last (B * N, h, w, C) maps, C % 4 == 0, 16-byte aligned; samples_out: contiguous
-    # (B * V, N * C) rows. One thread per (b, run of VEC_RUN candidates, n, quad of 4 channels), quad fastest: per
-    # candidate a warp reads 128 contiguous bytes per corner pixel (C = 32) and writes 256 contiguous bytes per
-    # candidate row, all as 16-byte vectors. The thread decodes its index and loads its camera once for VEC_RUN
-    # candidates; flat 32-bit map offsets (one multiply-add per corner) instead of strided 4D indexing.
-    b, r, k = wp.tid()
-    n_quads = n_channels // 4
-    n = k // n_quads
-    c = (k % n_quads) * 4
-    n_points = points_in.shape[1]
-    Kb = load_mat33(K_in, b, n)
-    Tb = load_rt(T_w2c_in, b, n)
-    map_base = (b * n_views + n) * map_h * map_w * n_channels + c
-    col = n * n_channels + c
-    for j in range(VEC_RUN):
-        v = r * VEC_RUN + j
-        if v < n_points:
-            co = map_coords(Kb, Tb, sample_point(points_in, b, v), img_w, img_h, map_w, map_h)
-            if c == 0:
-                valid_out[b, v, n] = co[3] > 0.5
-            wts = bilinear_weights(co[0], co[1])
-            x0 = int(wp.floor(co[0]))
-            y0 = int(wp.floor(co[1]))
-            acc = wp.vec4(0.0)
-            if co[2] > 0.5:
+_VEC_CACHE: dict[int, wp.Kernel] = {}
+
+
+def vec_forward_kernel(quads: int) -> wp.Kernel:
+    """The vectorized forward with `quads` quads of 4 channels per thread (1: this module's kernel)."""
+    if quads == 1:
+        return gather_forward_vec_kernel
+    if quads not in _VEC_CACHE:
+        _VEC_CACHE[quads] = _build_vec_forward(quads, "unique")
+    return _VEC_CACHE[quads]
+
+
+def _build_vec_forward(QPT: int, module) -> wp.Kernel:
+    @wp.kernel(enable_backward=False, module=module)
+    def gather_forward_vec_kernel(
+        # In:
+        points_in: wp.array3d(dtype=float),
+        K_in: wp.array4d(dtype=float),
+        T_w2c_in: wp.array4d(dtype=float),
+        feats_in: wp.array(dtype=float),
+        n_views: int,
+        n_channels: int,
+        map_w: int,
+        map_h: int,
+        img_w: float,
+        img_h: float,
+        # Out:
+        samples_out: wp.array2d(dtype=float),
+        valid_out: wp.array3d(dtype=wp.bool),
+    ):
+        # feats_in: flat channel-last (B * N, h, w, C) maps, C % (4 * QPT) == 0, 16-byte aligned; samples_out:
+        # contiguous (B * V, N * C) rows. One thread per (b, run of VEC_RUN candidates, n, slot), slot fastest;
+        # slot s owns the quads s, s + S, ... (S = C / (4 * QPT) slots per view), so each 16-byte load or store
+        # instruction of a warp covers contiguous bytes of a corner pixel (128 per pixel at C = 32, QPT = 1) and of
+        # a candidate row. The thread decodes its index and loads its camera once for VEC_RUN candidates; flat
+        # 32-bit map offsets (one multiply-add per corner) instead of strided 4D indexing.
+        b, r, k = wp.tid()
+        n_slots = n_channels // (4 * QPT)
+        n = k // n_slots
+        c = (k % n_slots) * 4
+        n_points = points_in.shape[1]
+        Kb = load_mat33(K_in, b, n)
+        Tb = load_rt(T_w2c_in, b, n)
+        map_base = (b * n_views + n) * map_h * map_w * n_channels + c
+        col = n * n_channels + c
+        for j in range(VEC_RUN):
+            v = r * VEC_RUN + j
+            if v < n_points:
+                co = map_coords(Kb, Tb, sample_point(points_in, b, v), img_w, img_h, map_w, map_h)
+                if c == 0:
+                    valid_out[b, v, n] = co[3] > 0.5
+                wts = bilinear_weights(co[0], co[1])
+                x0 = int(wp.floor(co[0]))
+                y0 = int(wp.floor(co[1]))
                 o = map_base + (y0 * map_w + x0) * n_channels
-                if corner_inside(x0, y0, map_w, map_h):
-                    acc += wts[0] * load4_flat(feats_in, o)
-                if corner_inside(x0 + 1, y0, map_w, map_h):
-                    acc += wts[1] * load4_flat(feats_in, o + n_channels)
-                if corner_inside(x0, y0 + 1, map_w, map_h):
-                    acc += wts[2] * load4_flat(feats_in, o + map_w * n_channels)
-                if corner_inside(x0 + 1, y0 + 1, map_w, map_h):
-                    acc += wts[3] * load4_flat(feats_in, o + (map_w + 1) * n_channels)
-            store4_row(samples_out, b * n_points + v, col, acc)
+                for q in range(QPT):
+                    d = q * n_slots * 4
+                    acc = wp.vec4(0.0)
+                    if co[2] > 0.5:
+                        if corner_inside(x0, y0, map_w, map_h):
+                            acc += wts[0] * load4_flat(feats_in, o + d)
+                        if corner_inside(x0 + 1, y0, map_w, map_h):
+                            acc += wts[1] * load4_flat(feats_in, o + d + n_channels)
+                        if corner_inside(x0, y0 + 1, map_w, map_h):
+                            acc += wts[2] * load4_flat(feats_in, o + d + map_w * n_channels)
+                        if corner_inside(x0 + 1, y0 + 1, map_w, map_h):
+                            acc += wts[3] * load4_flat(feats_in, o + d + (map_w + 1) * n_channels)
+                    store4_row(samples_out, b * n_points + v, col + d, acc)
+
+    return gather_forward_vec_kernel
+
+
+gather_forward_vec_kernel = _build_vec_forward(1, None)
 
 
 @wp.kernel
@@ -573,9 +595,10 @@ def gather_forward(
     flat = _channel_last_flat(feats)
     rows = _contiguous_rows(samples)
     if flat is not None and rows is not None:
+        quads = VEC_QUADS if C % (4 * VEC_QUADS) == 0 else 1
         wp.launch(
-            gather_forward_vec_kernel,
-            dim=(B, (V + VEC_RUN - 1) // VEC_RUN, N * (C // 4)),
+            vec_forward_kernel(quads),
+            dim=(B, (V + VEC_RUN - 1) // VEC_RUN, N * (C // (4 * quads))),
             inputs=[points, K, T_w2c, flat, N, C, w, h, float(W), float(H)],
             outputs=[rows, valid],
             device=points.device,
