@@ -60,14 +60,15 @@ def main():
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-render", action="store_true", help="physics + IK only")
     a = ap.parse_args()
-    os.environ.setdefault("MUJOCO_GL", "egl")  # inherited by the spawned workers
     render = not a.no_render
-    rendering = f"mujoco.Renderer (MUJOCO_GL={os.environ['MUJOCO_GL']}), 2 cameras at 128 x 128"
     if render:
+        os.environ.setdefault("MUJOCO_GL", "egl")  # inherited by the spawned workers
+        rendering = f"mujoco.Renderer (MUJOCO_GL={os.environ['MUJOCO_GL']}), 2 cameras at 128 x 128"
         try:
             _probe_renderer()
-        except Exception as e:  # no OpenGL backend here
+        except Exception as e:  # no OpenGL backend here: the workers must not try it either
             render, rendering = False, f"none: MuJoCo's renderer failed here ({type(e).__name__}: {e})"
+            os.environ.pop("MUJOCO_GL")
     else:
         rendering = "none (--no-render)"
     t0 = time.perf_counter()

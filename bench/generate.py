@@ -40,8 +40,32 @@ def _free_bytes(device) -> int | None:
     return getattr(device, "free_memory", None) if device.is_cuda else None
 
 
-def bench_case(task, device: str, nworld: int, res: int, ik_name: str, ik_workers: int, seed: int = 0,
-               textures: bool = True) -> dict:
+VARIANTS = {
+    "default": {},  # textures, no specular highlights
+    "specular": {"specular": True},  # the look before 2026-12-13's change of default
+    "flat": {"textures": False},
+}
+"""Render variants (SimConfig fields); physics is the same in all of them."""
+
+
+def _timed(sim, params, ctrl) -> float:
+    """Seconds of one whole-episode replay, after a warm-up replay of a few frames."""
+    sim.load(params, ctrl)
+    sim.reset()
+    for _ in range(3):
+        sim.observe()
+        sim.act()
+    _sync()
+    sim.load(params, ctrl)
+    t = time.perf_counter()
+    sim.simulate()
+    _sync()
+    return time.perf_counter() - t
+
+
+def bench_nworld(task, device: str, nworld: int, res: int, ik_name: str, ik_workers: int, variants: list[str],
+                 seed: int = 0) -> list[dict]:
+    """One JSON row per render variant for a batch of `nworld` episodes (planning, IK and physics shared)."""
     import warp as wp
 
     from bindgen.generate import make_ik
@@ -50,14 +74,6 @@ def bench_case(task, device: str, nworld: int, res: int, ik_name: str, ik_worker
     from bindgen.sim import BatchSim, SimConfig
 
     dev = wp.get_device(device)
-    free0 = _free_bytes(dev)
-    t0 = time.perf_counter()
-    sim = BatchSim(task, SimConfig(nworld=nworld, device=device, res=(res, res), store_images=False,
-                                   textures=textures))
-    t_init = time.perf_counter() - t0
-    free1 = _free_bytes(dev)
-    phys = BatchSim(task, SimConfig(nworld=nworld, device=device, render=False))
-
     t0 = time.perf_counter()
     params = sample_episodes(task, seed, range(nworld), cameras="wide")
     plan = task.expert(task, params)
@@ -72,45 +88,69 @@ def bench_case(task, device: str, nworld: int, res: int, ik_name: str, ik_worker
     t0 = time.perf_counter()
     ikr = ik.solve(plan, q0)
     t_ik = time.perf_counter() - t0
-    ctrl = plan_to_ctrl(task, plan, ikr)
-
-    def timed(s):
-        s.load(params, ctrl)
-        s.simulate()  # warm-up replay (first replays can be slower)
-        _sync()
-        s.load(params, ctrl)
-        t = time.perf_counter()
-        s.simulate()
-        _sync()
-        return time.perf_counter() - t
-
-    t_sim = timed(sim)
-    t_phys = timed(phys)
-    t0 = time.perf_counter()
-    rollout = sim.rollout(plan, with_images=False)
-    outcome = task.evaluate(task, rollout)
-    t_eval = time.perf_counter() - t0
-    ok = int((outcome.success & ikr.reachable & ~rollout.diverged & ~rollout.overflow).sum())
     close = getattr(ik, "close", None)
     if close:
         close()
+    ctrl = plan_to_ctrl(task, plan, ikr)
 
-    steps = nworld * task.n_frames * task.record_every * sim.substeps
-    images = nworld * task.n_frames * len(task.cameras.names)
-    t_render = max(t_sim - t_phys, 1e-9)
-    total = t_plan + t_ik + t_sim + t_eval
-    return {
-        "bench": "generate", "device": str(dev), "device_name": dev.name, "nworld": nworld, "res": res,
-        "ik": ik_name, "ik_workers": ik_workers, "textures": textures, "success": ok, "episodes": nworld,
-        "demos_per_s": ok / total, "demos_per_min": 60 * ok / total,
-        "demos_per_s_pipelined": ok / max(t_plan + t_ik, t_sim + t_eval),
-        "physics_world_steps_per_s": steps / t_phys, "images_per_s": images / t_render,
-        "share_ik": t_ik / total, "share_physics": t_phys / total, "share_render": t_render / total,
-        "share_other": (t_plan + t_eval) / total,
-        "seconds": {"plan": t_plan, "ik": t_ik, "simulate": t_sim, "physics_only": t_phys, "copy_score": t_eval,
-                    "init": t_init},
-        "gpu_bytes_per_world": (free0 - free1) / nworld if free0 is not None else None,
-    }
+    phys = BatchSim(task, SimConfig(nworld=nworld, device=device, render=False))
+    t_phys = _timed(phys, params, ctrl)
+    del phys
+    rows = []
+    for name in variants:
+        free0 = _free_bytes(dev)
+        t0 = time.perf_counter()
+        sim = BatchSim(task, SimConfig(nworld=nworld, device=device, res=(res, res), store_images=False,
+                                       **VARIANTS[name]))
+        t_init = time.perf_counter() - t0
+        free1 = _free_bytes(dev)
+        t_sim = _timed(sim, params, ctrl)
+        t0 = time.perf_counter()
+        rollout = sim.rollout(plan, with_images=False)
+        outcome = task.evaluate(task, rollout)
+        t_eval = time.perf_counter() - t0
+        ok = int((outcome.success & ikr.reachable & ~rollout.diverged & ~rollout.overflow).sum())
+        steps = nworld * task.n_frames * task.record_every * sim.substeps
+        images = nworld * task.n_frames * len(task.cameras.names)
+        t_render = max(t_sim - t_phys, 1e-9)
+        total = t_plan + t_ik + t_sim + t_eval
+        rows.append({
+            "bench": "generate", "device": str(dev), "device_name": dev.name, "nworld": nworld, "res": res,
+            "ik": ik_name, "ik_workers": ik_workers, "variant": name, **VARIANTS[name], "success": ok,
+            "episodes": nworld, "demos_per_s": ok / total, "demos_per_min": 60 * ok / total,
+            "demos_per_min_pipelined": 60 * ok / max(t_plan + t_ik, t_sim + t_eval),
+            "physics_world_steps_per_s": steps / t_phys, "images_per_s": images / t_render,
+            "share_ik": t_ik / total, "share_physics": t_phys / total, "share_render": t_render / total,
+            "share_other": (t_plan + t_eval) / total,
+            "seconds": {"plan": t_plan, "ik": t_ik, "simulate": t_sim, "physics_only": t_phys, "copy_score": t_eval,
+                        "init": t_init},
+            "gpu_bytes_per_world": (free0 - free1) / nworld if free0 is not None else None,
+        })
+        del sim
+    return rows
+
+
+def bench_stream(task_name: str, device: str, nworld: int, res: int, variant: str, batches: int) -> dict:
+    """End to end in memory: the `Generator` (planning + IK of the next batch in its thread, simulation and
+    rendering on the device, records to the host, scoring), `batches` batches after a warm-up one, images
+    rendered on the device and not retained (`store_images=False`: what the throughput bound is)."""
+    from bindgen.generate import GenerateConfig, Generator
+
+    cfg = GenerateConfig(scene=task_name, n=1, nworld=nworld, res=(res, res), device=device, cameras="wide",
+                         **VARIANTS[variant])
+    t0 = time.perf_counter()
+    gen = Generator(cfg, store_images=False)
+    it = gen.batches()
+    next(it)  # compile, capture, first batch
+    t_warm = time.perf_counter() - t0
+    ok, t0 = 0, time.perf_counter()
+    for _ in range(batches):
+        ok += int(next(it).accepted.sum())
+    dt = time.perf_counter() - t0
+    gen.close()
+    return {"bench": "generate_stream", "device": device, "nworld": nworld, "res": res, "variant": variant,
+            "ik": gen.cfg.ik, "batches": batches, "accepted": ok, "episodes": batches * nworld, "seconds": dt,
+            "demos_per_min": 60 * ok / dt, "warmup_s": t_warm}
 
 
 def bench_cli(n: int = 50) -> dict:
@@ -137,7 +177,11 @@ def main():
     ap.add_argument("--ik-workers", type=int, default=max(1, (os.cpu_count() or 2) - 1))
     ap.add_argument("--cli", action="store_true", help="also time `just generate scene=cube n=50`")
     ap.add_argument("--scene", default="cube")
-    ap.add_argument("--no-textures", action="store_true", help="render flat material colors")
+    ap.add_argument("--stream", type=int, default=0, metavar="K",
+                    help="also time K batches of the Generator end to end (pipelined, in memory) per case")
+    ap.add_argument("--skip-stages", action="store_true", help="only the --stream measurement")
+    ap.add_argument("--variants", nargs="+", default=["default"], choices=sorted(VARIANTS),
+                    help="render variants to time (physics, planning and IK are shared)")
     args = ap.parse_args()
 
     from bindgen.sim import default_device
@@ -148,22 +192,30 @@ def main():
     task = get_scene(args.scene)
     rows = []
     out_dir = os.environ.get("OUT")
-    for nw in nworlds:
-        row = bench_case(task, device, nw, args.res, args.ik, args.ik_workers, textures=not args.no_textures)
-        rows.append(row)
+    def emit(row):
         line = json.dumps(row)
         print(line, flush=True)
         if out_dir:
             with open(Path(out_dir) / "generate.jsonl", "a") as f:
                 f.write(line + "\n")
+
+    for nw in nworlds:
+        if not args.skip_stages:
+            for row in bench_nworld(task, device, nw, args.res, args.ik, args.ik_workers, args.variants):
+                rows.append(row)
+                emit(row)
+        if args.stream:
+            for v in args.variants:
+                emit(bench_stream(args.scene, device, nw, args.res, v, args.stream))
     if args.cli:
         row = bench_cli()
         print(json.dumps(row), flush=True)
-    print(f"{'nworld':>7} {'demos/min':>10} {'steps/s':>10} {'img/s':>9} {'ik%':>5} {'phys%':>6} {'rend%':>6}")
+    print(f"{'nworld':>7} {'variant':>12} {'demos/min':>10} {'steps/s':>10} {'img/s':>9} {'ik%':>5} {'phys%':>6} "
+          f"{'rend%':>6}")
     for r in rows:
-        print(f"{r['nworld']:>7} {r['demos_per_min']:>10.0f} {r['physics_world_steps_per_s']:>10.3g} "
-              f"{r['images_per_s']:>9.3g} {100 * r['share_ik']:>5.1f} {100 * r['share_physics']:>6.1f} "
-              f"{100 * r['share_render']:>6.1f}")
+        print(f"{r['nworld']:>7} {r['variant']:>12} {r['demos_per_min']:>10.0f} "
+              f"{r['physics_world_steps_per_s']:>10.3g} {r['images_per_s']:>9.3g} {100 * r['share_ik']:>5.1f} "
+              f"{100 * r['share_physics']:>6.1f} {100 * r['share_render']:>6.1f}")
 
 
 if __name__ == "__main__":

@@ -125,7 +125,7 @@ GENERATE_OPTIONS = {
     "scene": Option(_scene_name, "cube", "registered scene"),
     "n": Option(positive_int("n"), 50, "number of successful demos to write"),
     "seed": Option(nonneg_int("seed"), 0, "dataset seed"),
-    "nworld": Option(positive_int("nworld"), None, "parallel worlds (default: 64 on CPU, 1024 on GPU)"),
+    "nworld": Option(positive_int("nworld"), None, "parallel worlds (default: <= 64 on CPU, from free memory on GPU)"),
     "out": Option(str, None, "output dataset directory (default: data/SCENE)"),
     "split": Option(_split, "full", "object positions: full, left, right"),
     "cameras": Option(_cameras, "fixed", "scene camera: fixed, wide, grid, heldout"),
@@ -137,6 +137,8 @@ GENERATE_OPTIONS = {
                  "IK solver: auto (Warp IK on CUDA, mink on CPU), mink, warp"),
     "ik_workers": Option(nonneg_int("ik_workers"), 1, "mink IK worker processes"),
     "deterministic": Option(boolean("deterministic"), False, "mujoco-warp deterministic mode"),
+    "textures": Option(boolean("textures"), True, "render the scene's textures"),
+    "specular": Option(boolean("specular"), False, "render specular highlights (slower)"),
 }
 
 
@@ -148,6 +150,7 @@ def cmd_generate(words: list[str]) -> int:
     cfg = GenerateConfig(
         scene=v["scene"], n=v["n"], seed=v["seed"], nworld=v["nworld"], split=v["split"], cameras=v["cameras"],
         res=v["res"], device=v["device"], ik=v["ik"], ik_workers=v["ik_workers"], deterministic=v["deterministic"],
+        textures=v["textures"], specular=v["specular"],
     )
     summary = generate(cfg, out, overwrite=v["overwrite"], rerun=v["rerun"])
     d = summary.as_dict()

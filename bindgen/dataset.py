@@ -48,7 +48,7 @@ import shutil
 import tempfile
 import weakref
 from collections.abc import Mapping, Sequence
-from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures import Future, ProcessPoolExecutor, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from io import BytesIO
 from pathlib import Path
@@ -96,6 +96,7 @@ STAT_KEYS = ("min", "max", "mean", "std", "count") + QUANTILE_KEYS
 IMAGE_FORMATS = ("png", "jpeg")
 IMAGE_LOADING = ("lazy", "eager", "none")
 START_METHODS = ("spawn", "forkserver", "fork")
+POOLS = ("thread", "process")
 
 STATE_NAMES = ["x", "y", "z", "r00", "r10", "r20", "r01", "r11", "r21", "gripper"]
 ACTION_NAMES = STATE_NAMES[:9] + ["gripper_cmd"]
@@ -355,6 +356,72 @@ def _encode_images(images: dict[str, np.ndarray], image_format: str, png_compres
     return out
 
 
+SHM_DIR = "/dev/shm"
+"""Where a process pool's batches of frames are shared with the encoders (tmpfs: memory, not disk)."""
+SHM_HEADROOM = 0.8
+"""A batch goes through shared memory only if it takes at most this fraction of the free space there."""
+
+
+class _SharedFrames:
+    """One `add` batch's frames in a file in shared memory, which encoder processes map instead of receiving
+    pickled copies. Removed when every episode of it has been written (or on abort)."""
+
+    def __init__(self, images: dict[str, np.ndarray], directory: str):
+        fd, self.path = tempfile.mkstemp(prefix="bindgen-frames-", dir=directory)
+        try:
+            self.layout: dict[str, tuple[int, tuple[int, ...]]] = {}
+            offset = 0
+            for key, a in images.items():
+                self.layout[key] = (offset, tuple(a.shape))
+                offset += a.nbytes
+            os.ftruncate(fd, max(offset, 1))
+            mm = np.memmap(self.path, dtype=np.uint8, mode="r+", shape=(max(offset, 1),))
+            for key, a in images.items():
+                off, shape = self.layout[key]
+                np.copyto(np.ndarray(shape, np.uint8, buffer=mm, offset=off), a, casting="no")
+            del mm
+        except BaseException:
+            self.unlink()
+            raise
+        finally:
+            os.close(fd)
+        self.remaining = next(iter(images.values())).shape[0] if images else 0
+
+    @staticmethod
+    def fits(images: dict[str, np.ndarray], directory: str) -> bool:
+        try:
+            st = os.statvfs(directory)
+        except OSError:
+            return False
+        return sum(a.nbytes for a in images.values()) <= SHM_HEADROOM * st.f_bavail * st.f_frsize
+
+    def written_one(self) -> None:
+        self.remaining -= 1
+        if self.remaining <= 0:
+            self.unlink()
+
+    def unlink(self) -> None:
+        try:
+            os.unlink(self.path)
+        except FileNotFoundError:
+            pass
+
+
+_MAPPED: dict[str, np.memmap] = {}  # encoder process: the shared batches it has mapped
+
+
+def _encode_shared(path: str, layout: dict[str, tuple[int, tuple[int, ...]]], row: int, image_format: str,
+                   png_compress_level: int, jpeg_quality: int):
+    """`_encode_images` of episode `row` of a `_SharedFrames` batch (runs in an encoder process)."""
+    for old in [p for p in _MAPPED if p != path and not os.path.exists(p)]:  # batches done: release them
+        del _MAPPED[old]
+    if path not in _MAPPED:
+        _MAPPED[path] = np.memmap(path, dtype=np.uint8, mode="r")
+    mm = _MAPPED[path]
+    images = {key: np.ndarray(shape, np.uint8, buffer=mm, offset=off)[row] for key, (off, shape) in layout.items()}
+    return _encode_images(images, image_format, png_compress_level, jpeg_quality)
+
+
 def decode_image(data: bytes) -> np.ndarray:
     """PNG/JPEG bytes -> (H, W, 3) uint8."""
     from PIL import Image
@@ -430,6 +497,7 @@ class _Pending:
     columns: dict[str, np.ndarray]  # numeric per-frame features (T, *shape)
     meta: dict[str, Any]  # bindgen/* episode metadata
     images: Future | dict  # key -> (blobs, stats), or a Future of it
+    shared: _SharedFrames | None = None  # the shared-memory batch the frames are read from
 
 
 @dataclass
@@ -448,7 +516,7 @@ class DatasetWriter:
     """Writes accepted episodes as a LeRobot v3.0 dataset.
 
     `add` validates a batch, computes the numeric features and submits the image encoding (to a
-    process pool when `workers` > 0) and returns; finished episodes are appended to the data file in
+    pool of `workers` threads or processes) and returns; finished episodes are appended to the data file in
     the order they were added. Everything goes to a temporary directory next to `root`, renamed into
     place by `close()`; on an exception (KeyboardInterrupt included) inside a `with` block, or on
     `abort()`, the temporary directory is removed and nothing is left at `root`.
@@ -464,7 +532,7 @@ class DatasetWriter:
                  workers: int = 0, config: Mapping[str, Any] | None = None, png_compress_level: int = 1,
                  jpeg_quality: int = 95, chunks_size: int = DEFAULT_CHUNK_SIZE,
                  data_files_size_in_mb: float = DEFAULT_DATA_FILE_SIZE_IN_MB, max_pending: int | None = None,
-                 start_method: str = "spawn"):
+                 pool: str = "process", start_method: str = "spawn"):
         """Creates the writer and its temporary directory.
 
         Args:
@@ -472,16 +540,21 @@ class DatasetWriter:
             task: The scene task (name, instruction, fps, cameras, arm joints).
             image_format: "png" (lossless, default) or "jpeg".
             overwrite: Replace an existing dataset at `root` (only at `close()`).
-            workers: Processes encoding images; 0 encodes in the calling thread.
+            workers: Threads or processes (`pool`) encoding images; 0 encodes in the calling thread.
             config: Generation config recorded in meta/bindgen.json (JSON-serializable).
             png_compress_level: zlib level 0..9 of PNG encoding (1: fast, LeRobot uses 6).
             jpeg_quality: JPEG quality 1..95.
             chunks_size: Max files per chunk directory (LeRobot default 1000).
             data_files_size_in_mb: A data file rolls over to the next one past this size [MiB].
             max_pending: Max episodes waiting for encoding before `add` blocks (default 4 x workers
-                + 2), bounding memory (each holds its images). To keep simulating while a large
+                + 2), bounding memory (each holds its images; a shared-memory batch is held until all its
+                episodes are written). To keep simulating while a large
                 batch encodes, call `add` from one writer thread (the writer is not thread-safe).
-            start_method: multiprocessing start method of the pool. "spawn" (default) is safe with
+            pool: "process" (default) or "thread". A process pool reads each `add` batch's frames from one
+                file in shared memory (`SHM_DIR`), so frames are neither pickled nor piped; where that has
+                no room, each episode's frames are pickled to a worker. Threads need no copies but hold
+                the GIL for much of PNG encoding (Pillow's Python-level chunk writing): they scale poorly.
+            start_method: multiprocessing start method of a process pool. "spawn" (default) is safe with
                 CUDA and threads in the parent but, like "forkserver", re-imports the `__main__`
                 module in the workers: scripts need the `if __name__ == "__main__":` guard.
         """
@@ -490,6 +563,7 @@ class DatasetWriter:
         self.overwrite = bool(overwrite)
         self.image_format = choice("image_format", image_format, IMAGE_FORMATS)
         choice("start_method", start_method, START_METHODS)
+        choice("pool", pool, POOLS)
         for name, val, lo, hi in (("workers", workers, 0, 1024), ("png_compress_level", png_compress_level, 0, 9),
                                   ("jpeg_quality", jpeg_quality, 1, 95), ("chunks_size", chunks_size, 1, 10**9)):
             if isinstance(val, bool) or not isinstance(val, int) or not lo <= val <= hi:
@@ -510,6 +584,7 @@ class DatasetWriter:
         self.features: dict[str, dict] | None = None  # fixed by the first batch (image sizes)
         self._schema: pa.Schema | None = None
         self._pending: collections.deque[_Pending] = collections.deque()
+        self._shared: set[_SharedFrames] = set()  # shared-memory batches not fully written yet
         self._episode_rows: list[dict[str, Any]] = []
         self._episode_stats: list[dict[str, dict[str, np.ndarray]]] = []
         self._last_seed_index: int | None = None
@@ -527,8 +602,10 @@ class DatasetWriter:
         os.chmod(self._tmp, 0o777 & ~umask)  # mkdtemp makes it 0700; the dataset gets the usual mode
         # A writer dropped without close()/abort() (or at interpreter exit) still removes its temp dir.
         self._cleanup = weakref.finalize(self, shutil.rmtree, str(self._tmp), True)
-        self._pool: ProcessPoolExecutor | None = None
-        if workers > 0:
+        self._pool: ProcessPoolExecutor | ThreadPoolExecutor | None = None
+        if workers > 0 and pool == "thread":
+            self._pool = ThreadPoolExecutor(workers, thread_name_prefix="bindgen-encode")
+        elif workers > 0:
             self._pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context(start_method))
 
     # -- context manager ------------------------------------------------------------------
@@ -553,10 +630,13 @@ class DatasetWriter:
         """Records the generation summary (e.g. rejections by reason) in meta/bindgen.json."""
         self.summary = dict(summary)
 
-    def add(self, rollout: Rollout, params: EpisodeParams, outcome: Outcome) -> None:
+    def add(self, rollout: Rollout, params: EpisodeParams, outcome: Outcome, *, copy: bool = True) -> None:
         """Queues a batch of accepted episodes (episode indices increasing across calls).
 
-        The arrays are copied, so the caller may reuse its buffers as soon as this returns.
+        Args:
+            rollout, params, outcome: The batch.
+            copy: Copy the images, so the caller may reuse its buffers as soon as this returns. False: the
+                caller leaves `rollout.images` untouched until the episodes are written (`close`).
 
         Raises:
             ShapeError: An array has the wrong shape or dtype, or a camera's images are missing.
@@ -570,11 +650,21 @@ class DatasetWriter:
         cols = self._numeric_columns(rollout)
         metas = self._episode_meta(rollout, params, outcome)
         cams = [c for c in self.task.cameras.names if c in rollout.images]
+        fmt = (self.image_format, self.png_compress_level, self.jpeg_quality)
+        shared = None
+        if isinstance(self._pool, ProcessPoolExecutor) and cams:
+            batch = {image_key(c): rollout.images[c] for c in cams}
+            if _SharedFrames.fits(batch, SHM_DIR):
+                shared = _SharedFrames(batch, SHM_DIR)
+                self._shared.add(shared)
         for i in range(b):
-            imgs = {image_key(c): np.array(rollout.images[c][i], dtype=np.uint8, copy=True) for c in cams}
-            args = (imgs, self.image_format, self.png_compress_level, self.jpeg_quality)
-            job = self._pool.submit(_encode_images, *args) if self._pool is not None else _encode_images(*args)
-            self._pending.append(_Pending({k: v[i] for k, v in cols.items()}, metas[i], job))
+            if shared is not None:
+                job = self._pool.submit(_encode_shared, shared.path, shared.layout, i, *fmt)
+            else:
+                imgs = {image_key(c): np.array(rollout.images[c][i], dtype=np.uint8, copy=copy) for c in cams}
+                job = self._pool.submit(_encode_images, imgs, *fmt) if self._pool is not None else \
+                    _encode_images(imgs, *fmt)
+            self._pending.append(_Pending({k: v[i] for k, v in cols.items()}, metas[i], job, shared))
         self._drain(block=False)
         while len(self._pending) > self.max_pending:
             self._write_next()
@@ -610,6 +700,9 @@ class DatasetWriter:
             self._pool.shutdown(wait=False, cancel_futures=True)
             self._pool = None
         self._pending.clear()
+        for shared in self._shared:
+            shared.unlink()
+        self._shared.clear()
         try:
             if self._cursor.writer is not None:
                 self._cursor.writer.close()
@@ -741,6 +834,10 @@ class DatasetWriter:
         ep = self._pending.popleft()
         images = ep.images.result() if isinstance(ep.images, Future) else ep.images
         self._write_episode(ep.columns, ep.meta, images)
+        if ep.shared is not None:
+            ep.shared.written_one()
+            if ep.shared.remaining <= 0:
+                self._shared.discard(ep.shared)
 
     def _write_episode(self, columns: dict[str, np.ndarray], meta: dict[str, Any],
                        images: dict[str, tuple[list[bytes], dict]]) -> None:

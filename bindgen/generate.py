@@ -54,6 +54,9 @@ class GenerateConfig:
         ik: IK solver, one of IK_SOLVERS (auto: Warp IK on CUDA, mink on the CPU).
         ik_workers: Processes for per-episode IK (0 = in this process).
         deterministic: mujoco-warp deterministic mode (bitwise reproducible on CUDA).
+        textures: Render the MJCF's textures (False: flat material colors, ~5% faster on an H100).
+        specular: Specular highlights (False, the default: diffuse and ambient light only; rendering
+            is 1.45x faster on an H100 without them).
         max_episodes: Give up after simulating this many episodes (default 4 n + nworld).
         first_index: Index of the first episode (streaming shards use disjoint ranges).
     """
@@ -69,6 +72,8 @@ class GenerateConfig:
     ik: str = "auto"
     ik_workers: int = 1
     deterministic: bool = False
+    textures: bool = True
+    specular: bool = False
     max_episodes: int | None = None
     first_index: int = 0
 
@@ -111,7 +116,9 @@ class GenerateConfig:
         return d
 
 
-MAX_AUTO_NWORLD = 8192
+MAX_AUTO_NWORLD = 32768
+"""Cap of the default nworld: physics throughput still grows up to here on an H100 (5.8 M world-steps/s at
+8,192 worlds, 8.1 M at 32,768), rendering is saturated from 4,096."""
 SIM_BYTES_PER_WORLD = 256 * 1024
 """Device memory of one world without stored images [bytes] (214 kB measured at 4,096 worlds on an H100:
 model, data, contact and constraint buffers, render context, records), rounded up."""
@@ -218,7 +225,8 @@ class Generator:
         self._next_index = cfg.first_index
         self._pending = self._submit_plan()  # IK of batch 0 overlaps the simulator's compile
         self.sim = BatchSim(self.task, SimConfig(nworld=self.nworld, device=self.device, res=cfg.res, render=render,
-                                                 store_images=store_images, deterministic=cfg.deterministic))
+                                                 store_images=store_images, deterministic=cfg.deterministic,
+                                                 textures=cfg.textures, specular=cfg.specular))
         self.timing = Counter()
 
     def _submit_plan(self) -> Future:
@@ -253,19 +261,35 @@ class Generator:
         Without host images the images stay in `self.sim` (`torch_views()["images"]`) until the next
         `launch`.
         """
+        return self._score(*self._collect(host_images))
+
+    def _collect(self, host_images: bool):
         params, plan, ik = self._inflight
         rollout = self.sim.rollout(plan, with_images=host_images)
         t_sim = time.perf_counter() - self._t_launch
         self.timing["sim"] += t_sim
+        return params, plan, ik, rollout, {"ik": self._t_ik, "sim": t_sim}
+
+    def _score(self, params, plan, ik, rollout, timing) -> Batch:
         outcome = self.task.evaluate(self.task, rollout)
-        return Batch(params, plan, ik, rollout, outcome, reject_reasons(ik, rollout, outcome),
-                     {"ik": self._t_ik, "sim": t_sim})
+        return Batch(params, plan, ik, rollout, outcome, reject_reasons(ik, rollout, outcome), timing)
 
     def batches(self) -> Iterator[Batch]:
-        """Endless iterator over simulated batches (episode indices increase)."""
+        """Endless iterator over simulated batches (episode indices increase), images on the host.
+
+        Pipelined on CUDA: as soon as a batch's records and images are on the host, the next batch is
+        launched, so the device simulates it while the caller scores and consumes (writes) this one. On the
+        CPU `launch` runs the simulation itself, so batches are made one at a time, when asked for.
+        """
+        prefetch = self.sim.device.is_cuda
+        self.launch()
         while True:
-            self.launch()
-            yield self.harvest()
+            collected = self._collect(host_images=True)
+            if prefetch:
+                self.launch()
+            yield self._score(*collected)
+            if not prefetch:
+                self.launch()
 
     def set_cameras(self, cameras: str | CameraDistribution | CameraMixture) -> None:
         """Changes the scene-camera distribution of batches planned from now on (curricula).
@@ -348,7 +372,7 @@ def generate(cfg: GenerateConfig, out, *, overwrite: bool = False, rerun: str | 
     Nothing is left at `out` unless the run completes (the writer renames a temp directory).
 
     Args:
-        image_workers: PNG encoder processes (default: 0 on the CPU, up to 8 on GPU hosts).
+        image_workers: PNG encoder processes (default: 0 on the CPU, all cores but two on GPU hosts).
         sim_procs: Simulator processes (default `default_sim_procs`); the written set is the same.
     """
     from bindgen.dataset import DatasetWriter, check_output
@@ -371,12 +395,14 @@ def generate(cfg: GenerateConfig, out, *, overwrite: bool = False, rerun: str | 
         gen = Generator(cfg)
         nworld = gen.nworld
     if image_workers is None:  # PNG encoding in parallel only where cores are plentiful (GPU hosts)
-        image_workers = 0 if device == "cpu" else max(0, min(8, (os.cpu_count() or 1) - 2))
+        image_workers = 0 if device == "cpu" else max(0, (os.cpu_count() or 1) - 2)
     max_episodes = cfg.max_episodes or 4 * cfg.n + procs * nworld
     logged = []
     bar = _progress(cfg.n, progress)
     try:
-        with DatasetWriter(out, task, overwrite=overwrite, workers=image_workers,
+        # Up to two batches encode while the next one simulates (a batch's frames wait in shared memory).
+        pending = 2 * nworld * procs if image_workers else None
+        with DatasetWriter(out, task, overwrite=overwrite, workers=image_workers, max_pending=pending,
                            config={"config": cfg.to_dict(), "sim_procs": procs, **(extra_meta or {})}) as writer:
             for batch in gen.batches():
                 acc = np.flatnonzero(batch.accepted)[: cfg.n - summary.written]
@@ -385,8 +411,9 @@ def generate(cfg: GenerateConfig, out, *, overwrite: bool = False, rerun: str | 
                 summary.rejected.update(r for r in batch.reason if r is not None)
                 summary.images += B * task.n_frames * len(task.cameras.names)
                 if len(acc):
-                    writer.add(batch.rollout.take(acc), batch.params.take(acc),
-                               batch.outcome.take(acc))
+                    rows = slice(0, len(acc)) if np.array_equal(acc, np.arange(len(acc))) else acc  # views
+                    writer.add(batch.rollout.take(rows), batch.params.take(rows), batch.outcome.take(rows),
+                               copy=False)  # a batch's arrays are fresh and never reused
                     if rerun is not None and not logged:
                         logged.append((batch.rollout.take(acc[:4]), batch.params.take(acc[:4]),
                                        batch.outcome.take(acc[:4])))
