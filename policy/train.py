@@ -103,7 +103,10 @@ class TrainConfig:
         nworld: Stream: worlds simulated per batch (None: the source's default for the device).
         curriculum: Endless stream: viewpoint curriculum ("fixed", "wide", "linear", "adaptive"; see
             `policy.curriculum`), instead of a fixed `cameras` distribution. None: no curriculum.
-        budget: Endless stream: stop simulating after this many accepted demos (then train on them).
+        budget: Endless stream: stop simulating after this many accepted demos (then train on them). Unless
+            `nworld` is given, the demos arrive spread over the first BUDGET_SPREAD of training (batches of
+            `budget_nworld` worlds every `refresh` steps), so a curriculum's schedule shapes all of them and
+            every run with the same budget sees its demos arrive at the same pace.
         ik_workers: Stream: IK worker processes (0: in the trainer's process).
         refresh: Endless stream: training steps between two simulated batches.
         progress: Show a tqdm progress bar (rank 0).
@@ -345,7 +348,10 @@ def build_source(cfg: TrainConfig, dist: Dist, chunk: int, ckpt: dict | None, cu
         if curriculum is not None:
             cameras = curriculum.cameras(start)
             schedule = lambda drawn: curriculum.cameras(start + drawn)  # noqa: E731  (drawn batches = steps)
-        gen = GenerateConfig(scene=cfg.scene, n=cfg.pool or 1, seed=cfg.seed, nworld=cfg.nworld,
+        nworld = cfg.nworld
+        if nworld is None and cfg.budget is not None:
+            nworld = budget_nworld(cfg.budget, cfg.steps, cfg.refresh)
+        gen = GenerateConfig(scene=cfg.scene, n=cfg.pool or 1, seed=cfg.seed, nworld=nworld,
                              split=cfg.split or "full", cameras=cameras, res=cfg.res or DEFAULT_RES,
                              device=str(dist.device), ik_workers=cfg.ik_workers, first_index=first)
     views = tuple(cfg.overrides["views"]) if "views" in cfg.overrides else None
@@ -353,6 +359,20 @@ def build_source(cfg: TrainConfig, dist: Dist, chunk: int, ckpt: dict | None, cu
                        views=views, gen=gen, pool=cfg.pool, episodes=cfg.episodes, rank=dist.rank,
                        world_size=dist.world_size, refresh=cfg.refresh, budget=cfg.budget,
                        camera_schedule=schedule if curriculum is not None else None)
+
+
+BUDGET_SPREAD = 0.8
+"""Fraction of training over which a demo budget arrives (the linear curriculum's ramp, `policy.curriculum`)."""
+
+
+def budget_nworld(budget: int, steps: int, refresh: int) -> int:
+    """Worlds per simulated batch that spend `budget` demos over about the first BUDGET_SPREAD of `steps`
+    training steps, one batch every `refresh` steps, and always before the end (at the expert's ~100% success
+    rate; at least 1)."""
+    refresh = max(1, int(refresh))
+    spread = max(1, int(BUDGET_SPREAD * steps) // refresh)
+    within = max(1, int(steps) // refresh)
+    return max(1, round(budget / spread), -(-int(budget) // within))
 
 
 def _dataset_meta(root: str) -> dict[str, Any]:

@@ -8,6 +8,7 @@ its loader reads (huggingface/lerobot `src/lerobot/datasets/`: `utils.py` get_hf
 
 from __future__ import annotations
 
+import glob
 import json
 import os
 from pathlib import Path
@@ -18,6 +19,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
+import bindgen.dataset as dataset_mod
 from bindgen.camera import extrinsics_from_mujoco, intrinsics_from_fovy, look_at_quat
 from bindgen.dataset import (
     CODEBASE_VERSION,
@@ -433,10 +435,14 @@ def test_output_independent_of_workers_and_batching(tmp_path, task):
     b1 = [make_batch(task, [0, 1, 4, 6, 7])]
     b2 = [make_batch(task, [0, 1]), make_batch(task, [4]), make_batch(task, [6, 7])]
     a = write(tmp_path / "a", task, b1, workers=0)
-    b = write(tmp_path / "b", task, b2, workers=2, max_pending=1)
+    b = write(tmp_path / "b", task, b2, workers=2, max_pending=1)  # process pool, frames in shared memory
     c = write(tmp_path / "c", task, b2, workers=1, start_method="fork")
+    d = write(tmp_path / "d", task, b1, workers=2, pool="thread")
+    with pytest.MonkeyPatch.context() as mp:  # no room in shared memory: frames pickled per episode
+        mp.setattr(dataset_mod, "SHM_HEADROOM", 0.0)
+        e = write(tmp_path / "e", task, b2, workers=2)
     ta = tree_bytes(a)
-    for other in (tree_bytes(b), tree_bytes(c)):
+    for other in (tree_bytes(b), tree_bytes(c), tree_bytes(d), tree_bytes(e)):
         assert ta.keys() == other.keys()
         for k in ta:
             assert ta[k] == other[k], k
@@ -492,6 +498,25 @@ def test_unwritable_parent(tmp_path, task):
     if os.access("/proc", os.F_OK):
         with pytest.raises(BindgenError, match="not writable"):
             check_output("/proc/bindgen-test/ds", overwrite=False)
+
+
+def _shm_files() -> set[str]:
+    return set(glob.glob(os.path.join(dataset_mod.SHM_DIR, "bindgen-frames-*")))
+
+
+def test_shared_memory_batches_are_removed_when_written_or_aborted(tmp_path, task, batches):
+    before = _shm_files()
+    with DatasetWriter(tmp_path / "ok", task, workers=2) as w:
+        w.add(*batches[0])
+        assert len(_shm_files() - before) == 1  # the batch's frames, read by the encoder processes
+    assert _shm_files() == before
+    with pytest.raises(KeyboardInterrupt):
+        with DatasetWriter(tmp_path / "aborted", task, workers=2, max_pending=100) as w:
+            w.add(*batches[0])
+            w.add(*batches[1])
+            raise KeyboardInterrupt
+    assert _shm_files() == before
+    assert leftovers(tmp_path) == ["ok"]
 
 
 def test_missing_parents_are_created_and_removed_on_abort(tmp_path, task, batches):

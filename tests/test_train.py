@@ -333,3 +333,19 @@ def test_train_from_generated_dataset(tmp_path, dataset, name, capsys):
     assert out[-2] == f"run directory: {tmp_path / 'cli'}"
     final = json.loads(out[-1])
     assert final["final"]["step"] == 4 and math.isfinite(final["final"]["loss"])
+
+
+def test_budget_arrives_spread_over_training_and_before_its_end():
+    """A demo budget reaches the trainer in batches spread over training, so a curriculum's schedule
+    shapes every demo (one batch of 1024 worlds would spend a budget of 200 at step 0)."""
+    from policy.train import BUDGET_SPREAD, budget_nworld
+
+    for budget, steps, refresh in [(200, 4000, 50), (95, 4000, 50), (127, 4000, 50), (10, 100, 5), (3, 4000, 50),
+                                   (5000, 100, 50), (1, 1, 1), (999, 3000, 7)]:
+        n = budget_nworld(budget, steps, refresh)
+        batches = -(-budget // n)
+        assert n >= 1
+        assert batches * refresh <= max(steps, refresh), (budget, steps, refresh, n)  # spent before the end
+        if budget >= 2 * (steps // refresh):  # enough demos to spread: the last batch comes late
+            assert batches * refresh >= 0.5 * BUDGET_SPREAD * steps, (budget, steps, refresh, n)
+    assert budget_nworld(200, 4000, 50) == 3  # 67 batches: the last at step 3350 of 4000
