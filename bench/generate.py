@@ -148,7 +148,10 @@ def bench_stream(task_name: str, device: str, nworld: int, res: int, variant: st
         ok += int(next(it).accepted.sum())
     dt = time.perf_counter() - t0
     gen.close()
-    return {"bench": "generate_stream", "device": device, "nworld": nworld, "res": res, "variant": variant,
+    import warp as wp
+
+    return {"bench": "generate_stream", "device": device, "device_name": wp.get_device(device).name,
+            "nworld": nworld, "res": res, "variant": variant,
             "ik": gen.cfg.ik, "batches": batches, "accepted": ok, "episodes": batches * nworld, "seconds": dt,
             "demos_per_min": 60 * ok / dt, "warmup_s": t_warm}
 
