@@ -247,23 +247,26 @@ def _to_numpy(col: pa.ChunkedArray | pa.Array, ft: Mapping) -> np.ndarray:
 # --------------------------------------------------------------------------------------------
 
 
-def numeric_stats(values: np.ndarray) -> dict[str, np.ndarray]:
-    """Stats of one episode's values of a numeric feature, reduced over frames (axis 0).
+def numeric_stats(values: np.ndarray, batched: bool = False) -> dict[str, np.ndarray]:
+    """Stats of one episode's values of a numeric feature, reduced over frames.
 
     Args:
-        values: (T,) for shape-(1,) features or (T, *shape).
+        values: (T,) for shape-(1,) features or (T, *shape); with `batched`, (B, T) or (B, T, *shape):
+            B episodes at once (one numpy call per statistic instead of B).
 
     Returns:
         min, max (feature dtype), mean, std, quantiles (float64), each of shape `shape` ((1,) for
-        scalar features), and count = [T].
+        scalar features), and count = [T]; with `batched` each with a leading B.
     """
     v = np.asarray(values)
-    if v.ndim == 1:
-        v = v[:, None]
+    if v.ndim == 1 + batched:
+        v = v[..., None]
+    ax = int(batched)
     x = v.astype(np.float64)
-    out = {"min": v.min(axis=0), "max": v.max(axis=0), "mean": x.mean(axis=0), "std": x.std(axis=0),
-           "count": np.array([v.shape[0]], dtype=np.int64)}
-    qs = np.quantile(x, QUANTILES, axis=0)
+    count = np.full((*v.shape[:ax], 1), v.shape[ax], dtype=np.int64)
+    out = {"min": v.min(axis=ax), "max": v.max(axis=ax), "mean": x.mean(axis=ax), "std": x.std(axis=ax),
+           "count": count}
+    qs = np.quantile(x, QUANTILES, axis=ax)
     for k, q in zip(QUANTILE_KEYS, qs, strict=True):
         out[k] = q
     return out
@@ -371,15 +374,12 @@ class _SharedFrames:
         try:
             self.layout: dict[str, tuple[int, tuple[int, ...]]] = {}
             offset = 0
-            for key, a in images.items():
-                self.layout[key] = (offset, tuple(a.shape))
-                offset += a.nbytes
-            os.ftruncate(fd, max(offset, 1))
-            mm = np.memmap(self.path, dtype=np.uint8, mode="r+", shape=(max(offset, 1),))
-            for key, a in images.items():
-                off, shape = self.layout[key]
-                np.copyto(np.ndarray(shape, np.uint8, buffer=mm, offset=off), a, casting="no")
-            del mm
+            with os.fdopen(fd, "wb", closefd=False) as f:  # write(): about 2x the speed of filling an mmap
+                for key, a in images.items():
+                    a = np.ascontiguousarray(a, dtype=np.uint8)
+                    self.layout[key] = (offset, tuple(a.shape))
+                    f.write(a.data)
+                    offset += a.nbytes
         except BaseException:
             self.unlink()
             raise
@@ -498,6 +498,7 @@ class _Pending:
     meta: dict[str, Any]  # bindgen/* episode metadata
     images: Future | dict  # key -> (blobs, stats), or a Future of it
     shared: _SharedFrames | None = None  # the shared-memory batch the frames are read from
+    stats: dict[str, dict[str, np.ndarray]] = field(default_factory=dict)  # numeric feature -> its stats
 
 
 @dataclass
@@ -585,6 +586,8 @@ class DatasetWriter:
         self._schema: pa.Schema | None = None
         self._pending: collections.deque[_Pending] = collections.deque()
         self._shared: set[_SharedFrames] = set()  # shared-memory batches not fully written yet
+        self._queued_episodes = 0  # episodes and frames added so far (written or pending)
+        self._queued_frames = 0
         self._episode_rows: list[dict[str, Any]] = []
         self._episode_stats: list[dict[str, dict[str, np.ndarray]]] = []
         self._last_seed_index: int | None = None
@@ -648,6 +651,8 @@ class DatasetWriter:
         if b == 0:
             return
         cols = self._numeric_columns(rollout)
+        cols.update(self._index_columns(b, next(iter(cols.values())).shape[1]))
+        stats = {key: numeric_stats(col, batched=True) for key, col in cols.items()}
         metas = self._episode_meta(rollout, params, outcome)
         cams = [c for c in self.task.cameras.names if c in rollout.images]
         fmt = (self.image_format, self.png_compress_level, self.jpeg_quality)
@@ -664,7 +669,10 @@ class DatasetWriter:
                 imgs = {image_key(c): np.array(rollout.images[c][i], dtype=np.uint8, copy=copy) for c in cams}
                 job = self._pool.submit(_encode_images, imgs, *fmt) if self._pool is not None else \
                     _encode_images(imgs, *fmt)
-            self._pending.append(_Pending({k: v[i] for k, v in cols.items()}, metas[i], job, shared))
+            self._pending.append(_Pending({k: v[i] for k, v in cols.items()}, metas[i], job, shared,
+                                          {k: {s: a[i] for s, a in st.items()} for k, st in stats.items()}))
+        self._queued_episodes += b
+        self._queued_frames += b * next(iter(cols.values())).shape[1]
         self._drain(block=False)
         while len(self._pending) > self.max_pending:
             self._write_next()
@@ -798,6 +806,18 @@ class DatasetWriter:
             cols[extrinsics_key(cam)] = np.array(r.extrinsics[:, :, c], dtype=f32)
         return cols
 
+    def _index_columns(self, b: int, t: int) -> dict[str, np.ndarray]:
+        """LeRobot's per-frame bookkeeping columns, (b, t) each, for the next b episodes of t frames."""
+        frames = np.arange(t, dtype=np.int64)
+        first = self._queued_episodes + np.arange(b, dtype=np.int64)
+        return {
+            "timestamp": np.tile((frames / float(self.fps)).astype(np.float32), (b, 1)),
+            "frame_index": np.tile(frames, (b, 1)),
+            "episode_index": np.repeat(first[:, None], t, axis=1),
+            "index": self._queued_frames + (first - self._queued_episodes)[:, None] * t + frames,
+            "task_index": np.zeros((b, t), dtype=np.int64),
+        }
+
     def _episode_meta(self, r: Rollout, params: EpisodeParams, outcome: Outcome) -> list[dict[str, Any]]:
         p = BINDGEN_PREFIX
         rows = []
@@ -833,24 +853,19 @@ class DatasetWriter:
     def _write_next(self) -> None:
         ep = self._pending.popleft()
         images = ep.images.result() if isinstance(ep.images, Future) else ep.images
-        self._write_episode(ep.columns, ep.meta, images)
+        self._write_episode(ep.columns, ep.stats, ep.meta, images)
         if ep.shared is not None:
             ep.shared.written_one()
             if ep.shared.remaining <= 0:
                 self._shared.discard(ep.shared)
 
-    def _write_episode(self, columns: dict[str, np.ndarray], meta: dict[str, Any],
-                       images: dict[str, tuple[list[bytes], dict]]) -> None:
+    def _write_episode(self, cols: dict[str, np.ndarray], numeric: dict[str, dict[str, np.ndarray]],
+                       meta: dict[str, Any], images: dict[str, tuple[list[bytes], dict]]) -> None:
         assert self.features is not None and self._schema is not None
-        t = next(iter(columns.values())).shape[0]
+        t = next(iter(cols.values())).shape[0]
         ep_index = self.num_episodes
         start = self.num_frames
-        cols = dict(columns)
-        cols["timestamp"] = (np.arange(t, dtype=np.float64) / float(self.fps)).astype(np.float32)
-        cols["frame_index"] = np.arange(t, dtype=np.int64)
-        cols["episode_index"] = np.full(t, ep_index, dtype=np.int64)
-        cols["index"] = np.arange(start, start + t, dtype=np.int64)
-        cols["task_index"] = np.zeros(t, dtype=np.int64)
+        assert cols["episode_index"][0] == ep_index and cols["index"][0] == start  # written in the order added
 
         ext = "png" if self.image_format == "png" else "jpg"
         arrays, stats = [], {}
@@ -864,7 +879,7 @@ class DatasetWriter:
                 self.num_images += t
             else:
                 arrays.append(_column(cols[key], typ))
-                stats[key] = numeric_stats(cols[key])
+                stats[key] = numeric[key]
         table = pa.Table.from_arrays(arrays, schema=self._schema)
 
         cur = self._cursor

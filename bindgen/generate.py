@@ -202,13 +202,15 @@ class Generator:
     """Produces batches of simulated episodes for one configuration (see module docstring)."""
 
     def __init__(self, cfg: GenerateConfig, *, render: bool = True, store_images: bool = True,
-                 nworld: int | None = None, stride: int | None = None):
+                 nworld: int | None = None, stride: int | None = None, prefetch: bool | None = None):
         """Args:
             cfg: What to generate.
             render, store_images: See `SimConfig`.
             nworld: Overrides `cfg.resolved_nworld`.
             stride: Episode-index step between consecutive batches (default nworld); processes that
                 share a run interleave their batches with stride = processes x nworld.
+            prefetch: `batches` launches the next batch from a thread while the caller consumes this one
+                (default: on CUDA; on the CPU the simulation would compete with the caller for the cores).
         """
         from bindgen.mjsim import plan_to_ctrl
         from bindgen.sim import BatchSim, SimConfig, default_device
@@ -222,12 +224,14 @@ class Generator:
         self._plan_to_ctrl = plan_to_ctrl
         self.ik = make_ik(cfg.ik, self.task, cfg.ik_workers, device=self.device, nworld=self.nworld)
         self._pool = ThreadPoolExecutor(max_workers=1)  # drives IK for the next batch meanwhile
+        self._launcher = ThreadPoolExecutor(max_workers=1)  # enqueues the next batch's graphs (`batches`)
         self._next_index = cfg.first_index
         self._pending = self._submit_plan()  # IK of batch 0 overlaps the simulator's compile
         self.sim = BatchSim(self.task, SimConfig(nworld=self.nworld, device=self.device, res=cfg.res, render=render,
                                                  store_images=store_images, deterministic=cfg.deterministic,
                                                  textures=cfg.textures, specular=cfg.specular))
         self.timing = Counter()
+        self.prefetch = self.sim.device.is_cuda if prefetch is None else bool(prefetch)
 
     def _submit_plan(self) -> Future:
         index = np.arange(self._next_index, self._next_index + self.nworld)
@@ -277,19 +281,29 @@ class Generator:
     def batches(self) -> Iterator[Batch]:
         """Endless iterator over simulated batches (episode indices increase), images on the host.
 
-        Pipelined on CUDA: as soon as a batch's records and images are on the host, the next batch is
-        launched, so the device simulates it while the caller scores and consumes (writes) this one. On the
-        CPU `launch` runs the simulation itself, so batches are made one at a time, when asked for.
+        With `prefetch` (default on CUDA): as soon as a batch's records and images are on the host, the next
+        batch is launched from the launcher thread (enqueueing a batch's graphs blocks for most of its
+        simulation once the device's launch queue is full), so the device simulates it while the caller
+        scores and consumes (writes) this one. Without, batches are made one at a time, when asked for.
+        The batches are the same either way.
         """
-        prefetch = self.sim.device.is_cuda
         self.launch()
+        launched = None
         while True:
+            if launched is not None:
+                launched.result()
             collected = self._collect(host_images=True)
-            if prefetch:
-                self.launch()
+            if self.prefetch:
+                launched = self._launcher.submit(self._launch_on_device)
             yield self._score(*collected)
-            if not prefetch:
+            if not self.prefetch:
                 self.launch()
+
+    def _launch_on_device(self) -> None:
+        import warp as wp
+
+        with wp.ScopedDevice(self.sim.device):
+            self.launch()
 
     def set_cameras(self, cameras: str | CameraDistribution | CameraMixture) -> None:
         """Changes the scene-camera distribution of batches planned from now on (curricula).
@@ -304,6 +318,7 @@ class Generator:
         self.cfg = dataclasses.replace(self.cfg, cameras=cameras)
 
     def close(self):
+        self._launcher.shutdown(wait=True)  # a batch being enqueued finishes enqueueing
         self._pending.cancel()
         self._pool.shutdown(wait=False, cancel_futures=True)
         close = getattr(self.ik, "close", None)

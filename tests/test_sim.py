@@ -128,12 +128,13 @@ def test_projection_hits_the_rendered_object(batch4):
     assert seen == len(params)
 
 
-def test_generator_batches_are_independent_of_nworld():
-    """The accepted set depends on (seed, index) only: nworld=3 and nworld=5 agree episode by episode."""
+def test_generator_batches_are_independent_of_nworld_and_prefetch():
+    """The accepted set depends on (seed, index) only: nworld=3 and nworld=5 agree episode by episode, and so
+    does nworld=3 with the next batch launched from the launcher thread while this one is consumed."""
     out = {}
-    for nw in (3, 5):
+    for nw, prefetch in ((3, False), (5, False), (3, True)):
         gen = Generator(GenerateConfig(n=5, seed=2, nworld=nw, device="cpu", res=(16, 16), ik_workers=1),
-                        store_images=False)
+                        store_images=False, prefetch=prefetch)
         rows = {}
         for batch in gen.batches():
             for i, idx in enumerate(batch.params.index):
@@ -141,9 +142,10 @@ def test_generator_batches_are_independent_of_nworld():
             if len(rows) >= 6:
                 break
         gen.close()
-        out[nw] = rows
+        out[nw, prefetch] = rows
     for idx in range(6):
-        np.testing.assert_array_equal(out[3][idx], out[5][idx], err_msg=f"episode {idx}")
+        np.testing.assert_array_equal(out[3, False][idx], out[5, False][idx], err_msg=f"episode {idx}")
+        np.testing.assert_array_equal(out[3, False][idx], out[3, True][idx], err_msg=f"episode {idx}, prefetch")
 
 
 def test_rollout_owns_its_arrays(sim4, batch4):
