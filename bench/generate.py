@@ -1,4 +1,4 @@
-"""Generation throughput: one JSON line per case (device, nworld).
+"""Generation throughput: one JSON line per case (device, nworld, render variant).
 
 For each case one batch of `nworld` episodes goes through the whole in-memory path (sample, expert,
 IK, simulate + render, copy back, score) and the stages are timed separately:
@@ -9,9 +9,13 @@ IK, simulate + render, copy back, score) and the stages are timed separately:
   demos/s: successful demos / (ik + simulate + copy + score), stages back to back; `pipelined`
            overlaps IK with simulation as the generator does (max of the two).
 
-Also, with --cli, the wall time of `just generate scene=cube n=50` (a subprocess; warm kernel cache).
+Render variants (`--variants`, see VARIANTS) share the planning, IK and physics timings. With --stream K, the
+`Generator` itself is timed end to end over K batches after a warm-up one (pipelined: planning and IK of the
+next batch in its thread, the next batch launched while this one is scored), frames rendered but not kept.
+With --cli, the wall time of `just generate scene=cube n=50` (a subprocess; warm kernel cache).
 
-  python bench/generate.py --device cuda --nworld 64 1024 4096
+  python bench/generate.py --device cuda --ik warp --nworld 8192 32768 --variants default flat
+  python bench/generate.py --device cuda --ik warp --nworld 32768 --skip-stages --stream 2 --variants flat
   python bench/generate.py --device cpu --nworld 16 --cli
 """
 
