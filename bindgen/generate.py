@@ -94,7 +94,9 @@ class GenerateConfig:
     def resolved_nworld(self, device: str, task: SceneTask | None = None, store_images: bool = True) -> int:
         """nworld, or by default: on the CPU one batch covering n at the expert's success rate; on a GPU
         as many worlds as 60% of the free device memory holds (see `bytes_per_world`), capped by host
-        memory when images come back to the host, by MAX_AUTO_NWORLD, and by what n needs."""
+        memory when images come back to the host (up to four batches of frames are there at once while
+        writing: the batch being written, its shared-memory copy, the next batch and its copy), by
+        MAX_AUTO_NWORLD, and by what n needs."""
         if self.nworld is not None:
             return int(self.nworld)
         need = int(np.ceil(self.n * 1.05)) + 2  # the expert succeeds in > 98% of episodes
@@ -104,8 +106,8 @@ class GenerateConfig:
 
         per_world = bytes_per_world(task, self.res, store_images)
         budget = 0.6 * wp.get_device(device).free_memory
-        if store_images:  # the dataset path copies a batch's images to the host
-            budget = min(budget, 0.4 * os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
+        if store_images:  # the dataset path copies a batch's images to the host (four batches at the peak)
+            budget = min(budget, 0.1 * os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
         fit = int(budget // per_world)
         return int(max(1, min(fit, MAX_AUTO_NWORLD, max(64, need))))
 
@@ -415,8 +417,9 @@ def generate(cfg: GenerateConfig, out, *, overwrite: bool = False, rerun: str | 
     logged = []
     bar = _progress(cfg.n, progress)
     try:
-        # Up to two batches encode while the next one simulates (a batch's frames wait in shared memory).
-        pending = 2 * nworld * procs if image_workers else None
+        # A batch encodes while the next one simulates (its frames wait in shared memory); `add` of the next
+        # batch blocks until the previous one is written, which bounds host memory (`resolved_nworld`).
+        pending = nworld * procs if image_workers else None
         with DatasetWriter(out, task, overwrite=overwrite, workers=image_workers, max_pending=pending,
                            config={"config": cfg.to_dict(), "sim_procs": procs, **(extra_meta or {})}) as writer:
             for batch in gen.batches():
