@@ -12,7 +12,8 @@ IK, simulate + render, copy back, score) and the stages are timed separately:
 Render variants (`--variants`, see VARIANTS) share the planning, IK and physics timings. With --stream K, the
 `Generator` itself is timed end to end over K batches after a warm-up one (pipelined: planning and IK of the
 next batch in its thread, the next batch launched while this one is scored), frames rendered but not kept.
-With --cli, the wall time of `just generate scene=cube n=50` (a subprocess; warm kernel cache).
+With --cli, the wall time of `just generate scene=cube n=50` (a subprocess; warm kernel cache); `--cli-n 4096
+--cli-args nworld=2048` times the on-disk path at scale instead (demos/min on disk, start-up included).
 
   python bench/generate.py --device cuda --ik warp --nworld 8192 32768 --variants default flat
   python bench/generate.py --device cuda --ik warp --nworld 32768 --skip-stages --stream 2 --variants flat
@@ -160,17 +161,18 @@ def bench_stream(task_name: str, device: str, nworld: int, res: int, variant: st
             "demos_per_min": 60 * ok / dt, "warmup_s": t_warm}
 
 
-def bench_cli(n: int = 50) -> dict:
+def bench_cli(n: int = 50, extra: tuple[str, ...] = ()) -> dict:
     out = Path(tempfile.mkdtemp()) / "cube"
     just = shutil.which("just")
-    cmd = [just, "generate", "scene=cube", f"n={n}", f"out={out}"] if just else \
-        [sys.executable, "-m", "bindgen.cli", "generate", "scene=cube", f"n={n}", f"out={out}"]
+    words = ["generate", "scene=cube", f"n={n}", *extra, f"out={out}"]
+    cmd = [just, *words] if just else [sys.executable, "-m", "bindgen.cli", *words]
     t = time.perf_counter()
     p = subprocess.run(cmd, capture_output=True, text=True, cwd=Path(__file__).resolve().parents[1])
     wall = time.perf_counter() - t
     shutil.rmtree(out.parent, ignore_errors=True)
     summary = json.loads(p.stdout.strip().splitlines()[-1])["summary"] if p.returncode == 0 else None
-    return {"bench": "just_generate", "command": " ".join(["just", *cmd[1:-1]]), "n": n, "wall_s": wall,
+    return {"bench": "just_generate", "command": " ".join(["just", *words[:-1]]), "n": n, "wall_s": wall,
+            "demos_per_min_on_disk": 60 * n / wall if p.returncode == 0 else None,
             "returncode": p.returncode, "summary": summary, "cpu_count": os.cpu_count(),
             **({"stderr_tail": p.stderr[-2000:]} if p.returncode else {})}
 
@@ -183,6 +185,8 @@ def main():
     ap.add_argument("--ik", default="mink")
     ap.add_argument("--ik-workers", type=int, default=max(1, (os.cpu_count() or 2) - 1))
     ap.add_argument("--cli", action="store_true", help="also time `just generate scene=cube n=50`")
+    ap.add_argument("--cli-n", type=int, default=50, help="demos of the --cli run")
+    ap.add_argument("--cli-args", nargs="*", default=[], help="extra key=value words of the --cli run")
     ap.add_argument("--scene", default="cube")
     ap.add_argument("--stream", type=int, default=0, metavar="K",
                     help="also time K batches of the Generator end to end (pipelined, in memory) per case")
@@ -215,7 +219,7 @@ def main():
             for v in args.variants:
                 emit(bench_stream(args.scene, device, nw, args.res, v, args.stream))
     if args.cli:
-        row = bench_cli()
+        row = bench_cli(args.cli_n, tuple(args.cli_args))
         print(json.dumps(row), flush=True)
     print(f"{'nworld':>7} {'variant':>12} {'demos/min':>10} {'steps/s':>10} {'img/s':>9} {'ik%':>5} {'phys%':>6} "
           f"{'rend%':>6}")
