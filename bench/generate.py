@@ -139,6 +139,8 @@ def bench_stream(task_name: str, device: str, nworld: int, res: int, variant: st
     """End to end in memory: the `Generator` (planning + IK of the next batch in its thread, simulation and
     rendering on the device, records to the host, scoring), `batches` batches after a warm-up one, images
     rendered on the device and not retained (`store_images=False`: what the throughput bound is)."""
+    import warp as wp
+
     from bindgen.generate import GenerateConfig, Generator
 
     cfg = GenerateConfig(scene=task_name, n=1, nworld=nworld, res=(res, res), device=device, cameras="wide",
@@ -153,8 +155,6 @@ def bench_stream(task_name: str, device: str, nworld: int, res: int, variant: st
         ok += int(next(it).accepted.sum())
     dt = time.perf_counter() - t0
     gen.close()
-    import warp as wp
-
     return {"bench": "generate_stream", "device": device, "device_name": wp.get_device(device).name,
             "nworld": nworld, "res": res, "variant": variant,
             "ik": gen.cfg.ik, "batches": batches, "accepted": ok, "episodes": batches * nworld, "seconds": dt,

@@ -395,10 +395,12 @@ class _SharedFrames:
             return False
         return sum(a.nbytes for a in images.values()) <= SHM_HEADROOM * st.f_bavail * st.f_frsize
 
-    def written_one(self) -> None:
+    def written_one(self) -> bool:
+        """Counts one episode written; removes the file after the last one (returns True then)."""
         self.remaining -= 1
         if self.remaining <= 0:
             self.unlink()
+        return self.remaining <= 0
 
     def unlink(self) -> None:
         try:
@@ -651,7 +653,8 @@ class DatasetWriter:
         if b == 0:
             return
         cols = self._numeric_columns(rollout)
-        cols.update(self._index_columns(b, next(iter(cols.values())).shape[1]))
+        t = next(iter(cols.values())).shape[1]
+        cols.update(self._index_columns(b, t))
         stats = {key: numeric_stats(col, batched=True) for key, col in cols.items()}
         metas = self._episode_meta(rollout, params, outcome)
         cams = [c for c in self.task.cameras.names if c in rollout.images]
@@ -672,7 +675,7 @@ class DatasetWriter:
             self._pending.append(_Pending({k: v[i] for k, v in cols.items()}, metas[i], job, shared,
                                           {k: {s: a[i] for s, a in st.items()} for k, st in stats.items()}))
         self._queued_episodes += b
-        self._queued_frames += b * next(iter(cols.values())).shape[1]
+        self._queued_frames += b * t
         self._drain(block=False)
         while len(self._pending) > self.max_pending:
             self._write_next()
@@ -814,7 +817,7 @@ class DatasetWriter:
             "timestamp": np.tile((frames / float(self.fps)).astype(np.float32), (b, 1)),
             "frame_index": np.tile(frames, (b, 1)),
             "episode_index": np.repeat(first[:, None], t, axis=1),
-            "index": self._queued_frames + (first - self._queued_episodes)[:, None] * t + frames,
+            "index": self._queued_frames + np.arange(b, dtype=np.int64)[:, None] * t + frames,
             "task_index": np.zeros((b, t), dtype=np.int64),
         }
 
@@ -854,10 +857,8 @@ class DatasetWriter:
         ep = self._pending.popleft()
         images = ep.images.result() if isinstance(ep.images, Future) else ep.images
         self._write_episode(ep.columns, ep.stats, ep.meta, images)
-        if ep.shared is not None:
-            ep.shared.written_one()
-            if ep.shared.remaining <= 0:
-                self._shared.discard(ep.shared)
+        if ep.shared is not None and ep.shared.written_one():
+            self._shared.discard(ep.shared)
 
     def _write_episode(self, cols: dict[str, np.ndarray], numeric: dict[str, dict[str, np.ndarray]],
                        meta: dict[str, Any], images: dict[str, tuple[list[bytes], dict]]) -> None:

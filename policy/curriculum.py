@@ -21,6 +21,8 @@ from bindgen.errors import ConfigError, choice
 from bindgen.randomize import WIDE, CameraMixture, cell_center, sample_episodes, viewpoint_cells
 
 CURRICULA = ("fixed", "wide", "linear", "adaptive")
+LINEAR_RAMP = 0.8
+"""Default fraction of training over which the linear curriculum widens to `wide`."""
 
 
 class Curriculum:
@@ -47,7 +49,7 @@ class Curriculum:
 
 
 class LinearCurriculum(Curriculum):
-    def __init__(self, task, steps: int, ramp: float = 0.8):
+    def __init__(self, task, steps: int, ramp: float = LINEAR_RAMP):
         if not 0.0 < ramp <= 1.0:
             raise ConfigError(f"linear curriculum ramp must be in (0, 1], got {ramp}")
         super().__init__("linear", None)

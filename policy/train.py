@@ -51,6 +51,7 @@ import torch
 
 from bindgen.errors import ConfigError, OutputExistsError, UnknownChoiceError, choice
 from policy.checkpoint import LAST, load_checkpoint, rng_state, save_checkpoint, set_rng_state, unwrap
+from policy.curriculum import LINEAR_RAMP
 
 AMP_MODES = ("auto", "bf16", "off")
 RUN_FILES = ("config.json", "metrics.jsonl", "summary.json", LAST)
@@ -361,8 +362,9 @@ def build_source(cfg: TrainConfig, dist: Dist, chunk: int, ckpt: dict | None, cu
                        camera_schedule=schedule if curriculum is not None else None)
 
 
-BUDGET_SPREAD = 0.8
-"""Fraction of training over which a demo budget arrives (the linear curriculum's ramp, `policy.curriculum`)."""
+BUDGET_SPREAD = LINEAR_RAMP
+"""Fraction of training over which a demo budget arrives: the linear curriculum's ramp, so its widest cameras
+shape the last demos."""
 
 
 def budget_nworld(budget: int, steps: int, refresh: int) -> int:
