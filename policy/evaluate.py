@@ -215,7 +215,9 @@ class EvalResult:
         outcome: stages (name -> (n,) bool), progress (n,) in [0, 100], success (n,) bool.
         diverged: (n,) bool, NaN/Inf in the physics state (scored 0).
         overflow: (n,) bool, contact/constraint overflow (scored 0).
-        ik_unreachable: (n,) bool, some commanded target was beyond the IK's tolerances (the IK saturated).
+        ik_unreachable: (n,) bool, the IK was still beyond its tolerances at the end of some executed
+            chunk (the arm could not reach where the policy pointed; transient lag after a jump at a chunk
+            boundary does not count).
         summary: JSON-safe aggregate: mean_progress, success_rate, stage_rates, n, timings, ...
         grid: (14, 14) mean progress per viewpoint cell [elevation row, azimuth column] (NaN: cell not
             evaluated), for cameras="grid"; else None.
@@ -644,7 +646,11 @@ class Evaluator:
                                             last=self.cfg.last_action, gripper_range=grip_range)
                 ik = self.ik.solve(EEFPlan(pos=tp, quat=tq, gripper=tg, phase=np.zeros(tg.shape, np.int8)), q_cmd)
                 q_cmd = ik.qpos[:, -1]
-                unreachable |= ~ik.reachable
+                # Unreachable = still off target at the end of the executed actions. Per-tick errors are
+                # not used: the first ticks after a chunk boundary lag a jump in the commanded position
+                # (the candidate grid is discrete) and catch up; that is tracking, not saturation.
+                tol = self.ik.settings
+                unreachable |= (ik.pos_err[:, -1] > tol.pos_tol) | (ik.rot_err[:, -1] > tol.rot_tol)
                 ctrl = plan_to_ctrl(task, EEFPlan(pos=tp, quat=tq, gripper=tg, phase=None), ik, sim.mjm)
                 chunk_frame = f
                 t2 = time.perf_counter()

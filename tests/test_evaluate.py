@@ -73,7 +73,7 @@ def test_expert_policy_scores_about_100(expert_result):
     assert s["n"] == N and len(expert_result.outcome.progress) == N
     assert s["mean_progress"] >= 95.0, expert_result.outcome.progress
     assert s["success_rate"] >= 0.9, expert_result.outcome.success
-    assert s["diverged"] == 0 and s["overflow"] == 0
+    assert s["diverged"] == 0 and s["overflow"] == 0 and s["ik_unreachable"] == 0
     np.testing.assert_array_equal(expert_result.params.index, np.arange(N))
     assert expert_result.params.seed == 10_000
 
@@ -115,6 +115,29 @@ def test_frozen_policy_scores_exactly_zero(ev):
     # The cube was never moved.
     np.testing.assert_allclose(r.rollout.object_pos, r.rollout.object_pos[:, :1].repeat(TASK.n_frames, 1),
                                atol=1e-3)
+
+
+class JumpingPolicy(FrozenPolicy):
+    """Holds the home pose, but every chunk it is asked for points `offset` [m] away from it, alternately."""
+
+    def __init__(self, task, offset):
+        super().__init__(task)
+        self.home, self.offset, self.calls = self.action.copy(), np.asarray(offset, np.float32), 0
+
+    def predict_action_chunk(self, obs):
+        self.action = self.home.copy()
+        self.action[:3] += self.offset * (self.calls % 2)
+        self.calls += 1
+        return super().predict_action_chunk(obs)
+
+
+def test_ik_unreachable_means_off_target_at_the_end_of_a_chunk(ev):
+    """A 10 cm jump at every chunk boundary exceeds the IK's per-tick tolerance on its first tick (11 mm) but is
+    reached within the chunk: not unreachable. A point 1.5 m away is never reached: unreachable."""
+    near = ev.run(JumpingPolicy(TASK, (0.0, 0.10, 0.0)))
+    assert near.summary["ik_unreachable"] == 0 and not near.ik_unreachable.any()
+    far = ev.run(JumpingPolicy(TASK, (1.5, 0.0, 0.0)))
+    assert far.ik_unreachable.all() and far.summary["ik_unreachable"] == N
 
 
 class Recorder:
