@@ -274,12 +274,20 @@ def sample_objects(task: SceneTask, seed: int, index: np.ndarray, split: str):
     choice("object split", split, OBJECT_SPLITS)
     region, mirror = task.object_region, task.mirror_y
     min_d = min_object_target_distance(task)
+    offset = task.target_offset
+    if offset is not None:
+        # The offset box's point nearest the object must keep the distance, so no draw is rejected.
+        near = np.hypot(max(0.0, offset.x[0], -offset.x[1]), max(0.0, offset.y[0], -offset.y[1]))
+        if near < min_d:
+            raise ConfigError(f"scene {task.name!r}: target_offset {offset} comes {near:.3f} m from the object; "
+                              f"it must keep at least {min_d:.3f} m")
     obj = np.zeros((len(index), 3))
     yaw = np.zeros(len(index))
     tgt = np.zeros((len(index), 3))
     for row, i in enumerate(np.asarray(index, dtype=np.int64)):
         rng = _rng(seed, i, _STREAM_OBJECT)
-        t_xy = _target_for(task, rng.random(2))
+        u_t = rng.random(2)
+        t_xy = _target_for(task, u_t) if offset is None else None
         # The target is drawn first and mirrored with the object, so `right` mirrors `left` exactly.
         for _attempt in range(1000):
             u = rng.random(3)
@@ -288,6 +296,10 @@ def sample_objects(task: SceneTask, seed: int, index: np.ndarray, split: str):
                 y = region.y[0] + (region.y[1] - region.y[0]) * u[1]
             else:  # left half, mirrored afterwards for `right`
                 y = mirror + (region.y[1] - mirror) * u[1]
+            if offset is not None:
+                t_xy = np.array([x + offset.x[0] + (offset.x[1] - offset.x[0]) * u_t[0],
+                                 y + offset.y[0] + (offset.y[1] - offset.y[0]) * u_t[1]])
+                break
             if np.hypot(x - t_xy[0], y - t_xy[1]) >= min_d:
                 break
         else:  # pragma: no cover - the task's regions leave no room

@@ -101,6 +101,23 @@ class SimConfig:
 # --------------------------------------------------------------------------------------------
 
 
+def _static_target_geoms(task: SceneTask, mjm: mujoco.MjModel, body: int) -> wp.array | None:
+    """Geoms of the target body when it is static (welded to the world, not mocap), else None.
+
+    The target's position is a per-world `body_pos`; a static body's geoms then need their world poses
+    written at reset (`_place_static_geoms`). Static child bodies would need the same and are refused.
+    """
+    if mjm.body_weldid[body] != 0 or mjm.body_mocapid[mjm.body_rootid[body]] != -1:
+        return None  # moving body: kinematics places its geoms
+    children = [b for b in range(mjm.nbody) if mjm.body_parentid[b] == body and mjm.body_geomnum[b] > 0]
+    if children:
+        names = [mujoco.mj_id2name(mjm, mujoco.mjtObj.mjOBJ_BODY, b) for b in children]
+        raise ConfigError(f"scene {task.name!r}: static target body {task.target_body!r} has child bodies with "
+                          f"geoms {names}; put the target's geoms on the body itself")
+    geoms = np.flatnonzero(mjm.geom_bodyid == body).astype(np.int32)
+    return wp.array(geoms, dtype=int) if len(geoms) else None
+
+
 @wp.kernel
 def _set_initial_qpos(
     # In:
@@ -110,6 +127,41 @@ def _set_initial_qpos(
 ):
     worldid, i = wp.tid()
     qpos_out[worldid, i] = qpos_init_in[worldid, i]
+
+
+@wp.func
+def _mat_from_wxyz(q: wp.quat) -> wp.mat33:
+    """Rotation matrix of a MuJoCo-order (w, x, y, z) quaternion stored in a wp.quat."""
+    w, x, y, z = q[0], q[1], q[2], q[3]
+    return wp.mat33(
+        1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - w * z), 2.0 * (x * z + w * y),
+        2.0 * (x * y + w * z), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - w * x),
+        2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y),
+    )
+
+
+@wp.kernel
+def _place_static_geoms(
+    # Model:
+    body_pos: wp.array2d[wp.vec3],
+    body_quat: wp.array2d[wp.quat],
+    geom_pos: wp.array2d[wp.vec3],
+    geom_quat: wp.array2d[wp.quat],
+    # In:
+    body_id: int,
+    geom_ids_in: wp.array[int],
+    # Data out:
+    geom_xpos_out: wp.array2d[wp.vec3],
+    geom_xmat_out: wp.array2d[wp.mat33],
+):
+    """World poses of a static body's geoms from its per-world body_pos (mujoco-warp sets static geom
+    poses once, in put_data, and kinematics never updates them)."""
+    worldid, k = wp.tid()
+    g = geom_ids_in[k]
+    rb = _mat_from_wxyz(body_quat[worldid % body_quat.shape[0], body_id])
+    p = body_pos[worldid % body_pos.shape[0], body_id]
+    geom_xpos_out[worldid, g] = p + rb * geom_pos[worldid % geom_pos.shape[0], g]
+    geom_xmat_out[worldid, g] = rb * _mat_from_wxyz(geom_quat[worldid % geom_quat.shape[0], g])
 
 
 @wp.kernel
@@ -338,6 +390,7 @@ class BatchSim:
             self.arm_qposadr = wp.array(self.idx.arm_qadr.astype(np.int32), dtype=int)
             self.finger_qposadr = wp.array(self.idx.finger_qadr.astype(np.int32), dtype=int)
             self.cam_ids = wp.array(self.idx.cams.astype(np.int32), dtype=int)
+            self._target_geoms = _static_target_geoms(task, mjm, self.idx.target_body)
             # Outputs (nworld, T, ...):
             T = self.n_frames
             self.out = dict(
@@ -379,6 +432,11 @@ class BatchSim:
         m, d = self.m, self.d
         mjw.reset_data(m, d)
         wp.launch(_set_initial_qpos, dim=(self.nworld, self.mjm.nq), inputs=[self.qpos_init], outputs=[d.qpos])
+        if self._target_geoms is not None:
+            wp.launch(_place_static_geoms, dim=(self.nworld, self._target_geoms.shape[0]),
+                      inputs=[m.body_pos, m.body_quat, m.geom_pos, m.geom_quat, self.idx.target_body,
+                              self._target_geoms],
+                      outputs=[d.geom_xpos, d.geom_xmat])
         mjw.forward(m, d)
         self.tick.zero_()
         self.flags.zero_()

@@ -105,6 +105,11 @@ class SceneTask:
         episode_ticks: Control ticks per episode (fixed, so batches are rectangular).
         expert: `expert(task, params) -> EEFPlan`, the scripted demonstration.
         evaluate: `evaluate(task, rollout) -> Outcome`, the progress and success predicates.
+        target_offset: None (default): the target is drawn from `target_region`. Otherwise the target
+            is placed relative to the object: target xy = object xy + an offset uniform in this region
+            [m] (`target_region` unused), so the carry from object to target has the same
+            distribution wherever the object starts; the OOD-object split then shifts the pick
+            position alone. Every offset must keep the minimum object-target distance.
     """
 
     name: str
@@ -134,6 +139,7 @@ class SceneTask:
     episode_ticks: int
     expert: Callable[[SceneTask, EpisodeParams], EEFPlan] = field(repr=False)
     evaluate: Callable[[SceneTask, Rollout], Outcome] = field(repr=False)
+    target_offset: Region | None = None
 
     @property
     def fps(self) -> float:

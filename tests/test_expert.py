@@ -49,6 +49,23 @@ def test_expert_succeeds_in_mujoco(episodes):
     np.testing.assert_allclose(final[:, 2], TASK.target_top_z + TASK.object_half_size, atol=2e-3)
 
 
+@pytest.mark.parametrize("split", ["left", "right"])
+def test_expert_succeeds_with_the_plate_relative_to_the_cube(split):
+    """cube_relative (plate = cube + offset) on both halves of the OOD-object split, plain MuJoCo."""
+    from bindgen.randomize import sample_episodes
+
+    task, n = scenes.get_scene("cube_relative"), 16
+    params = sample_episodes(task, 0, np.arange(n), split=split)
+    plan = task.expert(task, params)
+    sol = MinkIK(task).solve(plan, np.tile(task.home_qpos, (n, 1)))
+    assert sol.reachable.all()
+    rollout = rollout_mujoco(task, params, plan_to_ctrl(task, plan, sol), plan)
+    out = task.evaluate(task, rollout)
+    assert out.success.mean() >= SUCCESS_RATE, {k: int(v.sum()) for k, v in out.stages.items()}
+    final = rollout.object_pos[out.success, -1, :2]
+    assert np.linalg.norm(final - params.target_pos[out.success, :2], axis=1).max() < 0.02
+
+
 def test_ik_reaches_every_target(episodes):
     params, plan, sol, ctrl, rollout = episodes
     ik = MinkIK(TASK)

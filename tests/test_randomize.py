@@ -48,18 +48,20 @@ def test_factors_use_independent_streams():
     assert not np.allclose(a.cam_pos, b.cam_pos)
 
 
-def test_splits_and_mirror():
+@pytest.mark.parametrize("scene", ["cube", "cube_relative"])
+def test_splits_and_mirror(scene):
     n = 200
-    full = sample_episodes(TASK, 1, range(n), split="full")
-    left = sample_episodes(TASK, 1, range(n), split="left")
-    right = sample_episodes(TASK, 1, range(n), split="right")
-    r, m = TASK.object_region, TASK.mirror_y
+    task = get_scene(scene)
+    full = sample_episodes(task, 1, range(n), split="full")
+    left = sample_episodes(task, 1, range(n), split="left")
+    right = sample_episodes(task, 1, range(n), split="right")
+    r, m = task.object_region, task.mirror_y
     for p in (full, left, right):
         assert (p.object_pos[:, 0] >= r.x[0]).all() and (p.object_pos[:, 0] <= r.x[1]).all()
         assert (p.object_pos[:, 1] >= r.y[0]).all() and (p.object_pos[:, 1] <= r.y[1]).all()
         d = np.linalg.norm(p.object_pos[:, :2] - p.target_pos[:, :2], axis=1)
-        assert (d >= min_object_target_distance(TASK) - 1e-12).all()
-        np.testing.assert_allclose(p.object_pos[:, 2], TASK.object_half_size)
+        assert (d >= min_object_target_distance(task) - 1e-12).all()
+        np.testing.assert_allclose(p.object_pos[:, 2], task.object_half_size)
     assert (left.object_pos[:, 1] > m).all()
     assert (right.object_pos[:, 1] < m).all()
     assert (full.object_pos[:, 1] > m).any() and (full.object_pos[:, 1] < m).any()
@@ -67,6 +69,35 @@ def test_splits_and_mirror():
     np.testing.assert_allclose(right.object_pos[:, 0], left.object_pos[:, 0])
     np.testing.assert_allclose(right.object_yaw, -left.object_yaw)
     np.testing.assert_allclose(right.target_pos[:, 1], 2 * m - left.target_pos[:, 1])
+
+
+def test_relative_target_follows_the_object():
+    """cube_relative: target = object + an offset in target_offset, in every split; the plain cube scene
+    keeps its fixed plate, drawn from the same per-episode stream (its datasets do not change)."""
+    rel, cube = get_scene("cube_relative"), TASK
+    off = rel.target_offset
+    for split in ("full", "left", "right"):
+        p = sample_episodes(rel, 4, range(300), split=split)
+        d = p.target_pos[:, :2] - p.object_pos[:, :2]
+        if split == "right":  # mirrored with the object: the y offset flips sign
+            d[:, 1] *= -1
+        assert (d[:, 0] >= off.x[0]).all() and (d[:, 0] <= off.x[1]).all()
+        assert (d[:, 1] >= off.y[0]).all() and (d[:, 1] <= off.y[1]).all()
+        assert d[:, 0].std() > 0.005 and d[:, 1].std() > 0.01  # drawn, not constant
+        np.testing.assert_array_equal(p.target_pos[:, 2], 0.0)
+    q = sample_episodes(cube, 4, range(300), split="full")
+    np.testing.assert_array_equal(q.object_pos, sample_episodes(rel, 4, range(300), split="full").object_pos)
+    np.testing.assert_array_equal(q.target_pos[:, :2], np.tile([0.28, 0.0], (300, 1)))
+
+
+def test_relative_target_too_close_is_rejected():
+    import dataclasses
+
+    from bindgen.types import Region
+
+    bad = dataclasses.replace(get_scene("cube_relative"), target_offset=Region(x=(-0.05, 0.05), y=(0.0, 0.0)))
+    with pytest.raises(ConfigError, match=r"target_offset .* must keep at least 0\.108 m"):
+        sample_episodes(bad, 0, range(3))
 
 
 def _look_at_error(p):

@@ -31,7 +31,7 @@ def _id(model, kind, name):
 
 
 def test_registry():
-    assert "cube" in scenes.available_scenes()
+    assert {"cube", "cube_relative"} <= set(scenes.available_scenes())
     assert isinstance(TASK, SceneTask) and TASK.name == "cube"
     assert scenes.get_scene("cube") is TASK
     with pytest.raises(UnknownChoiceError) as err:

@@ -182,3 +182,44 @@ def test_mujoco_renderer_sees_what_the_warp_renderer_sees(batch4):
     assert _is_red(ref.images["scene"][0, 0, int(uv[1]), int(uv[0])])
     # The frames differ over time (the renderer follows the state, not a cached first frame).
     assert np.abs(ref.images["wrist"][0, 0].astype(float) - ref.images["wrist"][0, -1].astype(float)).mean() > 2.0
+
+
+def _is_green(px):
+    r, g, b = (int(c) for c in px)
+    return g > r + 60 and g > b + 40
+
+
+def test_target_is_placed_per_world_in_physics_and_images():
+    """mujoco-warp computes static geom poses once (put_data) and kinematics never updates them; the
+    plate, a static body moved per world through body_pos, must still collide and render where each
+    episode puts it. Reference: MuJoCo C's geom poses for the same body_pos."""
+    import mujoco
+
+    from bindgen.mjsim import load_model
+
+    task, n = get_scene("cube_relative"), 4
+    params = sample_episodes(task, 0, np.arange(n), split="right", cameras="fixed")
+    plan = task.expert(task, params)
+    ctrl = plan_to_ctrl(task, plan, MinkIK(task).solve(plan, np.tile(task.home_qpos, (n, 1))))
+    sim = BatchSim(task, SimConfig(nworld=n, device="cpu", res=RES))
+    sim.load(params, ctrl)
+    sim.simulate()
+    r = sim.rollout(plan)
+    model = load_model(task)
+    data = mujoco.MjData(model)
+    geoms = np.flatnonzero(model.geom_bodyid == sim.idx.target_body)
+    xpos, xmat = sim.d.geom_xpos.numpy()[:, geoms], sim.d.geom_xmat.numpy()[:, geoms]
+    assert np.ptp(xpos[:, 0, :2], axis=0).min() > 0.05  # the worlds' plates really are apart
+    for b in range(n):
+        model.body_pos[sim.idx.target_body] = params.target_pos[b]
+        mujoco.mj_forward(model, data)
+        np.testing.assert_allclose(xpos[b], data.geom_xpos[geoms], atol=1e-6)
+        np.testing.assert_allclose(xmat[b].reshape(len(geoms), 9), data.geom_xmat[geoms], atol=1e-6)
+    # The cube comes to rest on each world's plate, not on the table where the nominal plate would be.
+    assert task.evaluate(task, r).success.all()
+    np.testing.assert_allclose(r.object_pos[:, -1, 2], task.target_top_z + task.object_half_size, atol=2e-3)
+    # And each world renders its plate where it is: the projected plate center is plate-green in frame 0.
+    for b in range(n):
+        top = params.target_pos[b] + np.array([0.0, 0.0, task.target_top_z])
+        uv, _ = project(top, r.intrinsics[b, 0, 0].astype(float), r.extrinsics[b, 0, 0].astype(float))
+        assert _is_green(r.images["scene"][b, 0, int(uv[1]), int(uv[0])]), (b, uv)
