@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bindgen.cli import Option, boolean, parse_kv, positive_int
+from bindgen.cli import Option, _scene_name, boolean, parse_kv, positive_int
 from bindgen.errors import ConfigError, choice
 
 STUDIES = ("data-scaling", "viewpoint")
@@ -81,6 +81,7 @@ def _curricula():
 
 COMMON = {
     "out": Option(str, None, "study directory (default: runs/study-KIND)"),
+    "scene": Option(_scene_name, "cube", "scene of every cell (cube_relative: plate placed relative to the cube)"),
     "steps": Option(positive_int("steps"), 3000, "training steps per cell"),
     "batch": Option(positive_int("batch"), 64, "training batch size"),
     "eval_n": Option(positive_int("eval_n"), 100, "evaluation episodes per cell and split"),
@@ -129,6 +130,8 @@ class Cell:
 
 def _common_train(v: dict) -> list[str]:
     words = [f"steps={v['steps']}", f"batch={v['batch']}", f"res={v['res']}"]
+    if v["scene"] != "cube":  # the evaluations read the scene from the checkpoint
+        words.append(f"scene={v['scene']}")
     if v["device"] != "auto":
         words.append(f"device={v['device']}")
     return words

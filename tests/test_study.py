@@ -59,6 +59,15 @@ def test_viewpoint_study_end_to_end(tmp_path):
     assert "curriculum=linear" in cell["commands"]["train"] and "budget=2" in cell["commands"]["train"]
 
 
+def test_scene_reaches_every_training_command(capsys):
+    assert cmd_study(["data-scaling", "policies=bind", "demos=5", "seeds=0", "scene=cube_relative",
+                      "dry_run=true"]) == 0
+    trains = [line for line in capsys.readouterr().out.splitlines() if "just train" in line]
+    assert len(trains) == 2 and all("scene=cube_relative" in t for t in trains)  # full and left cells
+    with pytest.raises(ConfigError, match="unknown scene 'sphere'"):
+        cmd_study(["viewpoint", "scene=sphere"])
+
+
 def test_bad_study_options():
     with pytest.raises(ConfigError, match="valid choices: data-scaling, viewpoint"):
         cmd_study(["scaling"])
