@@ -105,15 +105,27 @@ def _static_target_geoms(task: SceneTask, mjm: mujoco.MjModel, body: int) -> wp.
     """Geoms of the target body when it is static (welded to the world, not mocap), else None.
 
     The target's position is a per-world `body_pos`; a static body's geoms then need their world poses
-    written at reset (`_place_static_geoms`). Static child bodies would need the same and are refused.
+    written at reset (`_place_static_geoms`), which handles a child of the world body with its own geoms;
+    a static target nested deeper, or with static descendants carrying geoms, is refused.
     """
     if mjm.body_weldid[body] != 0 or mjm.body_mocapid[mjm.body_rootid[body]] != -1:
         return None  # moving body: kinematics places its geoms
-    children = [b for b in range(mjm.nbody) if mjm.body_parentid[b] == body and mjm.body_geomnum[b] > 0]
-    if children:
-        names = [mujoco.mj_id2name(mjm, mujoco.mjtObj.mjOBJ_BODY, b) for b in children]
-        raise ConfigError(f"scene {task.name!r}: static target body {task.target_body!r} has child bodies with "
-                          f"geoms {names}; put the target's geoms on the body itself")
+    if mjm.body_parentid[body] != 0:
+        raise ConfigError(f"scene {task.name!r}: static target body {task.target_body!r} must be a child of the "
+                          f"world body (its body_pos is set as a world position)")
+
+    def below(b: int) -> bool:
+        while b > 0:
+            b = int(mjm.body_parentid[b])
+            if b == body:
+                return True
+        return False
+
+    nested = [b for b in range(mjm.nbody) if mjm.body_geomnum[b] > 0 and below(b)]
+    if nested:
+        names = [mujoco.mj_id2name(mjm, mujoco.mjtObj.mjOBJ_BODY, b) for b in nested]
+        raise ConfigError(f"scene {task.name!r}: static target body {task.target_body!r} has bodies with geoms "
+                          f"below it {names}; put the target's geoms on the body itself")
     geoms = np.flatnonzero(mjm.geom_bodyid == body).astype(np.int32)
     return wp.array(geoms, dtype=int) if len(geoms) else None
 

@@ -223,3 +223,30 @@ def test_target_is_placed_per_world_in_physics_and_images():
         top = params.target_pos[b] + np.array([0.0, 0.0, task.target_top_z])
         uv, _ = project(top, r.intrinsics[b, 0, 0].astype(float), r.extrinsics[b, 0, 0].astype(float))
         assert _is_green(r.images["scene"][b, 0, int(uv[1]), int(uv[0])]), (b, uv)
+
+
+def test_static_targets_that_cannot_be_placed_per_world_are_refused():
+    import mujoco
+
+    from bindgen.errors import ConfigError
+    from bindgen.sim import _static_target_geoms
+
+    def compiled(edit):
+        spec = mujoco.MjSpec.from_file(str(TASK.mjcf))
+        edit(spec)
+        m = spec.compile()
+        return m, mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "plate")
+
+    m, plate = compiled(lambda s: None)
+    np.testing.assert_array_equal(_static_target_geoms(TASK, m, plate).numpy(), np.flatnonzero(m.geom_bodyid == plate))
+    m, plate = compiled(lambda s: s.body("plate").add_body(name="rim").add_geom(
+        type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[0.01, 0, 0]))
+    with pytest.raises(ConfigError, match=r"bodies with geoms below it \['rim'\]"):
+        _static_target_geoms(TASK, m, plate)
+
+    def nest(s):  # the plate moved under a static stand body
+        stand = s.worldbody.add_body(name="stand", pos=[0.1, 0, 0])
+        stand.add_body(name="plate2").add_geom(type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[0.06, 0.005, 0])
+    m, _ = compiled(nest)
+    with pytest.raises(ConfigError, match="must be a child of the world body"):
+        _static_target_geoms(TASK, m, mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "plate2"))
