@@ -79,6 +79,27 @@ def _curricula():
     return CURRICULA
 
 
+STUDY_CONTROLLED = ("policy", "source", "pool", "seed", "split", "cameras", "steps", "batch", "res", "scene",
+                    "device", "out", "resume", "overwrite", "progress", "curriculum", "budget")
+"""Training keys a study sets itself for every cell; `train=` may not override them."""
+
+
+def _train_words(s: str) -> tuple[str, ...]:
+    """`train="grid=48 heights=48"`: extra `bindgen train` words for every cell (an ablation of the model)."""
+    from bindgen.cli import parse_kv
+    from policy.train import train_options
+
+    words = tuple(shlex.split(s))
+    table = {k: o for k, (o, _) in train_options().items()}
+    for w in words:
+        k = w.split("=", 1)[0]
+        if k in STUDY_CONTROLLED:
+            free = ", ".join(k for k in table if k not in STUDY_CONTROLLED)
+            raise ConfigError(f"train: {k!r} is set by the study for every cell; the keys train= may set: {free}")
+    parse_kv("train", list(words), table)  # unknown keys and bad values fail here, before any cell runs
+    return words
+
+
 COMMON = {
     "out": Option(str, None, "study directory (default: runs/study-KIND)"),
     "scene": Option(_scene_name, "cube", "scene of every cell (cube_relative: plate placed relative to the cube)"),
@@ -90,6 +111,7 @@ COMMON = {
     "res": Option(positive_int("res"), 128, "image size"),
     "dry_run": Option(boolean("dry_run"), False, "print the cells' commands and stop"),
     "grid_n": Option(positive_int("grid_n"), 196, "viewpoint-grid episodes per evaluation (196 = one per view)"),
+    "train": Option(_train_words, (), 'extra training words for every cell, e.g. train="grid=48 heights=48"'),
 }
 
 DATA_SCALING_OPTIONS = {
@@ -134,7 +156,7 @@ def _common_train(v: dict) -> list[str]:
         words.append(f"scene={v['scene']}")
     if v["device"] != "auto":
         words.append(f"device={v['device']}")
-    return words
+    return words + list(v["train"])
 
 
 def _eval_words(v: dict, n: int, **kw) -> list[str]:
@@ -183,6 +205,19 @@ def viewpoint_study_cells(v: dict) -> list[Cell]:
     return cells
 
 
+def _check_cells(cells: list[Cell]) -> None:
+    """Every cell's training words build a valid config (e.g. train=grid=48 with policies=act fails here)."""
+    from policy.config import config_from_dict
+    from policy.train import config_from_words
+
+    for pol in dict.fromkeys(c.meta["policy"] for c in cells):
+        try:
+            cfg = config_from_words(next(c.train for c in cells if c.meta["policy"] == pol))
+            config_from_dict(cfg.policy, cfg.overrides)
+        except ConfigError as e:
+            raise ConfigError(f"study cells of policy {pol!r}: {e}") from None
+
+
 def _cmd(words: list[str]) -> list[str]:
     return [sys.executable, "-m", "bindgen.cli", *words]
 
@@ -201,12 +236,17 @@ def run_cell(cell: Cell, root: Path, log) -> dict:
     """Trains and evaluates one cell unless its cell.json exists (then reads it back)."""
     cdir = root / "cells" / cell.name
     done = cdir / "cell.json"
-    if done.is_file():
-        return json.loads(done.read_text())
-    cdir.mkdir(parents=True, exist_ok=True)
     run = cdir / "run"
     train_words = ["train", *cell.train, f"out={run}", "resume=true", "progress=false"]
     commands = {"train": _shell("train", train_words[1:])}
+    if done.is_file():
+        record = json.loads(done.read_text())
+        if record["commands"]["train"] != commands["train"]:
+            raise ConfigError(f"cell {cell.name} in {root} was trained with other options:\n  "
+                              f"{record['commands']['train']}\nnot\n  {commands['train']}\n"
+                              f"give the study another out= directory")
+        return record
+    cdir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     _run(train_words, cdir / "train.log", cell.name)
     t_train = time.perf_counter() - t0
@@ -413,6 +453,7 @@ def cmd_study(words: list[str]) -> int:
     kind = choice("study", words[0], STUDIES)
     v = parse_kv(f"study {kind}", words[1:], DATA_SCALING_OPTIONS if kind == "data-scaling" else VIEWPOINT_OPTIONS)
     cells = data_scaling_cells(v) if kind == "data-scaling" else viewpoint_study_cells(v)
+    _check_cells(cells)
     root = Path(v["out"] or f"runs/study-{kind}")
     if v["dry_run"]:
         for c in cells:

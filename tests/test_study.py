@@ -77,3 +77,29 @@ def test_bad_study_options():
         cmd_study(["data-scaling", "policies=bind,diffusion"])
     with pytest.raises(ConfigError, match="comma-separated"):
         cmd_study(["viewpoint", "seeds=a,b"])
+
+
+def test_train_words_reach_every_cell_and_are_validated(capsys):
+    assert cmd_study(["data-scaling", "policies=bind", "demos=5", "seeds=0", "train=grid=48 heights=40",
+                      "dry_run=true"]) == 0
+    trains = [line for line in capsys.readouterr().out.splitlines() if "just train" in line]
+    assert len(trains) == 2 and all(t.endswith("grid=48 heights=40") for t in trains)
+    with pytest.raises(ConfigError, match="unknown key 'gird'"):
+        cmd_study(["viewpoint", "train=gird=48"])
+    with pytest.raises(ConfigError, match="'steps' is set by the study.*grid"):
+        cmd_study(["viewpoint", "train=steps=10"])
+    with pytest.raises(ConfigError, match="grid"):
+        cmd_study(["viewpoint", "train=grid=0"])
+    with pytest.raises(ConfigError, match="policy 'act'.*unknown ACTConfig field.*grid"):
+        cmd_study(["data-scaling", "policies=bind,act", "train=grid=48", "dry_run=true"])
+
+
+def test_finished_cell_with_other_options_is_refused(tmp_path):
+    from policy.study import Cell, run_cell
+
+    cell = Cell(name="bind-d5-s0", meta={}, train=["policy=bind", "grid=48"])
+    cdir = tmp_path / "cells" / cell.name
+    cdir.mkdir(parents=True)
+    (cdir / "cell.json").write_text(json.dumps({"commands": {"train": "just train policy=bind grid=32"}}))
+    with pytest.raises(ConfigError, match="(?s)trained with other options.*grid=32.*another out="):
+        run_cell(cell, tmp_path, print)
