@@ -156,8 +156,11 @@ def cmd_generate(words: list[str]) -> int:
     d = summary.as_dict()
     rej = ", ".join(f"{k} {n}" for k, n in d["rejected"].items())
     print(f"wrote {d['written']} demos to {out} ({d['simulated']} simulated; rejected: {rej})")
+    tm = summary.timing
     print(f"{d['seconds']:.1f} s: {d['demos_per_s']:.2f} demos/s, {d['images_per_s']:.0f} images/s "
-          f"(simulation {summary.sim_seconds:.1f} s, IK {summary.ik_seconds:.1f} s)")
+          f"(simulation {summary.sim_seconds:.1f} s, IK {summary.ik_seconds:.1f} s; main thread: start-up and "
+          f"first batch {tm['first_batch']:.1f} s, waiting for batches {tm['wait_batches']:.1f} s, writer "
+          f"{tm['write_add']:.1f} s + {tm['write_close']:.1f} s to finish)")
     if v["rerun"]:
         print(f"rerun log: {v['rerun']} (open with: rerun {v['rerun']})")
     print(json.dumps({"summary": d}))

@@ -161,6 +161,11 @@ class Summary:
     ik_seconds: float = 0.0
     images: int = 0
     out: str | None = None
+    timing: dict = field(default_factory=dict)
+    """Where the caller's wall time went [s]: "first_batch" (start-up: compile, capture, the first batch),
+    "wait_batches" (blocked on later batches), "write_add" (in `DatasetWriter.add`, which waits for the
+    previous batch's encoding), "write_close" (the last encodings, metadata, rename); plus "simulation" and
+    "ik", the simulator's own time (summed over simulator processes, overlapping the caller's)."""
 
     def as_dict(self) -> dict:
         return {
@@ -168,6 +173,7 @@ class Summary:
             "rejected": {r: int(self.rejected.get(r, 0)) for r in REJECT_REASONS},
             "seconds": round(self.seconds, 3), "demos_per_s": round(self.written / max(self.seconds, 1e-9), 3),
             "images_per_s": round(self.images / max(self.seconds, 1e-9), 1), "out": self.out,
+            **({"timing": {k: round(v, 3) for k, v in self.timing.items()}} if self.timing else {}),
         }
 
 
@@ -420,9 +426,12 @@ def generate(cfg: GenerateConfig, out, *, overwrite: bool = False, rerun: str | 
         # A batch encodes while the next one simulates (its frames wait in shared memory); `add` of the next
         # batch blocks until the previous one is written, which bounds host memory (`resolved_nworld`).
         pending = nworld * procs if image_workers else None
+        timing = dict.fromkeys(("first_batch", "wait_batches", "write_add", "write_close"), 0.0)
         with DatasetWriter(out, task, overwrite=overwrite, workers=image_workers, max_pending=pending,
                            config={"config": cfg.to_dict(), "sim_procs": procs, **(extra_meta or {})}) as writer:
-            for batch in gen.batches():
+            batches, t = gen.batches(), time.perf_counter()
+            for batch in batches:
+                timing["wait_batches" if summary.simulated else "first_batch"] += time.perf_counter() - t
                 acc = np.flatnonzero(batch.accepted)[: cfg.n - summary.written]
                 B = len(batch.reason)
                 summary.simulated += B
@@ -430,8 +439,10 @@ def generate(cfg: GenerateConfig, out, *, overwrite: bool = False, rerun: str | 
                 summary.images += B * task.n_frames * len(task.cameras.names)
                 if len(acc):
                     rows = slice(0, len(acc)) if np.array_equal(acc, np.arange(len(acc))) else acc  # views
+                    t = time.perf_counter()
                     writer.add(batch.rollout.take(rows), batch.params.take(rows), batch.outcome.take(rows),
                                copy=False)  # a batch's arrays are fresh and never reused
+                    timing["write_add"] += time.perf_counter() - t
                     if rerun is not None and not logged:
                         logged.append((batch.rollout.take(acc[:4]), batch.params.take(acc[:4]),
                                        batch.outcome.take(acc[:4])))
@@ -444,13 +455,18 @@ def generate(cfg: GenerateConfig, out, *, overwrite: bool = False, rerun: str | 
                     raise ConfigError(
                         f"only {summary.written} of n={cfg.n} demos succeeded after {summary.simulated} episodes "
                         f"(rejections: {dict(summary.rejected)}); nothing was written")
+                t = time.perf_counter()
             summary.seconds = time.perf_counter() - t_start
             writer.set_summary(summary.as_dict())
+            t = time.perf_counter()
+        timing["write_close"] = time.perf_counter() - t
+        summary.timing = timing
     finally:
         bar.close()
         gen.close()
     summary.seconds = time.perf_counter() - t_start
     summary.sim_seconds, summary.ik_seconds = gen.timing["sim"], gen.timing["ik"]
+    summary.timing.update(simulation=summary.sim_seconds, ik=summary.ik_seconds)  # summed over processes
     if rerun is not None and logged:
         from bindgen.viz import log_episodes
 

@@ -107,6 +107,10 @@ def test_generate_end_to_end(tmp_path):
     summary = json.loads(p.stdout.strip().splitlines()[-1])["summary"]
     assert summary["written"] == 3 and summary["simulated"] >= 3
     assert set(summary["rejected"]) == {"ik_unreachable", "diverged", "contact_overflow", "task_failed"}
+    tm = summary["timing"]  # where the wall time went: the caller's parts cannot exceed the run
+    assert set(tm) == {"first_batch", "wait_batches", "write_add", "write_close", "simulation", "ik"}
+    assert tm["first_batch"] > 0 and tm["simulation"] > 0 and tm["write_close"] > 0
+    assert tm["first_batch"] + tm["wait_batches"] + tm["write_add"] + tm["write_close"] <= summary["seconds"]
     assert _leftovers(tmp_path) == ["cube", "episodes.rrd"]
     for f in ["meta/info.json", "meta/stats.json", "meta/tasks.parquet", "meta/episodes/chunk-000/file-000.parquet",
               "data/chunk-000/file-000.parquet"]:
