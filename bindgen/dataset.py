@@ -42,6 +42,7 @@ from __future__ import annotations
 import collections
 import json
 import math
+import mmap
 import multiprocessing
 import os
 import shutil
@@ -386,27 +387,98 @@ class _SharedFrames:
         finally:
             os.close(fd)
         self.remaining = next(iter(images.values())).shape[0] if images else 0
+        self.reusable = False
+        self.images: dict[str, np.ndarray] = {}
+        self._mmap: mmap.mmap | None = None
+
+    @classmethod
+    def allocate(cls, shapes: Mapping[str, tuple[int, ...]], directory: str) -> _SharedFrames:
+        """An empty, writable, reusable batch of frames (uint8 arrays of `shapes`, keyed like `layout`).
+
+        The pages are allocated by the kernel (`posix_fallocate` on tmpfs) and mapped with their page tables
+        filled (`MAP_POPULATE`), so writing them later runs at memory speed instead of faulting page by page
+        (26 against 3 GB/s on the 2-core development machine).
+        """
+        self = cls.__new__(cls)
+        fd, self.path = tempfile.mkstemp(prefix="bindgen-frames-", dir=directory)
+        try:
+            self.layout, offset = {}, 0
+            for key, shape in shapes.items():
+                self.layout[key] = (offset, tuple(int(n) for n in shape))
+                offset += math.prod(shape)
+            size = max(offset, 1)
+            try:
+                os.posix_fallocate(fd, 0, size)
+            except (AttributeError, OSError):  # not Linux, or a file system without fallocate
+                os.ftruncate(fd, size)
+            self._mmap = mmap.mmap(fd, size, flags=mmap.MAP_SHARED | getattr(mmap, "MAP_POPULATE", 0))
+        except BaseException:
+            self.unlink()
+            raise
+        finally:
+            os.close(fd)
+        self.images = {key: np.ndarray(shape, np.uint8, buffer=self._mmap, offset=off)
+                       for key, (off, shape) in self.layout.items()}
+        self.remaining = 0
+        self.reusable = True
+        weakref.finalize(self, _remove_file, self.path)  # a buffer dropped without unlink() leaves no file
+        return self
 
     @staticmethod
     def fits(images: dict[str, np.ndarray], directory: str) -> bool:
+        return _SharedFrames.room_for(sum(a.nbytes for a in images.values()), directory)
+
+    @staticmethod
+    def room_for(nbytes: int, directory: str) -> bool:
         try:
             st = os.statvfs(directory)
         except OSError:
             return False
-        return sum(a.nbytes for a in images.values()) <= SHM_HEADROOM * st.f_bavail * st.f_frsize
+        return nbytes <= SHM_HEADROOM * st.f_bavail * st.f_frsize
 
     def written_one(self) -> bool:
-        """Counts one episode written; removes the file after the last one (returns True then)."""
+        """Counts one episode written; after the last one, removes the file unless the buffer is reusable
+        (returns True then)."""
         self.remaining -= 1
-        if self.remaining <= 0:
+        if self.remaining <= 0 and not self.reusable:
             self.unlink()
         return self.remaining <= 0
 
     def unlink(self) -> None:
-        try:
-            os.unlink(self.path)
-        except FileNotFoundError:
-            pass
+        self.images = {}
+        if self._mmap is not None:
+            try:
+                self._mmap.close()
+            except BufferError:  # a caller still holds a view; the mapping goes with the last one
+                pass
+            self._mmap = None
+        _remove_file(self.path)
+
+
+def _remove_file(path: str) -> None:
+    try:
+        os.unlink(path)
+    except FileNotFoundError:
+        pass
+
+
+class FrameBuffer:
+    """Writable frames of one batch in shared memory, from `DatasetWriter.frame_buffer`.
+
+    Fill `images[camera]` ((B, T, H, W, 3) uint8, e.g. straight from the simulator's device memory), then
+    pass the buffer to `DatasetWriter.add(..., frames=buffer, rows=...)`: the encoder processes read the
+    frames where they are, nothing is copied or pickled, and the buffer is reused for a later batch once its
+    episodes are written.
+    """
+
+    def __init__(self, shared: _SharedFrames, cameras: Sequence[str]):
+        self._shared = shared
+        self.images = {c: shared.images[image_key(c)] for c in cameras}
+
+    @property
+    def capacity(self) -> int:
+        """Episodes (rows) the buffer holds."""
+        return next(iter(self.images.values())).shape[0]
 
 
 _MAPPED: dict[str, np.memmap] = {}  # encoder process: the shared batches it has mapped
@@ -588,6 +660,11 @@ class DatasetWriter:
         self._schema: pa.Schema | None = None
         self._pending: collections.deque[_Pending] = collections.deque()
         self._shared: set[_SharedFrames] = set()  # shared-memory batches not fully written yet
+        self._free_frames: list[_SharedFrames] = []  # reusable frame buffers with no episode pending
+        self._lent: set[_SharedFrames] = set()  # frame buffers handed out by frame_buffer, not added yet
+        self._frame_limit = 2  # frame buffers beyond which frame_buffer waits for one to be written
+        self._preparing: collections.deque[Future] = collections.deque()  # frame buffers being allocated
+        self._prep_pool: ThreadPoolExecutor | None = None
         self._queued_episodes = 0  # episodes and frames added so far (written or pending)
         self._queued_frames = 0
         self._episode_rows: list[dict[str, Any]] = []
@@ -635,13 +712,93 @@ class DatasetWriter:
         """Records the generation summary (e.g. rejections by reason) in meta/bindgen.json."""
         self.summary = dict(summary)
 
-    def add(self, rollout: Rollout, params: EpisodeParams, outcome: Outcome, *, copy: bool = True) -> None:
+    @property
+    def shares_frames(self) -> bool:
+        """True where encoders read frames from shared memory (a process pool): `frame_buffer` can help."""
+        return isinstance(self._pool, ProcessPoolExecutor)
+
+    def reserve_frames(self, shapes: Mapping[str, tuple[int, ...]], count: int) -> None:
+        """Starts allocating `count` frame buffers of `shapes` (camera -> (B, T, H, W, 3)) in a background
+        thread (~0.2 s per GB), so that `frame_buffer` need not wait for them later (e.g. while the simulator
+        compiles). Does nothing where frames are not shared or there is no room for all of them."""
+        shapes = self._frame_shapes(shapes)
+        if not self.shares_frames or not _SharedFrames.room_for(count * sum(map(math.prod, shapes.values())),
+                                                                SHM_DIR):
+            return
+        self._frame_limit = max(self._frame_limit, count)
+        if self._prep_pool is None:
+            self._prep_pool = ThreadPoolExecutor(1, thread_name_prefix="bindgen-frames")
+        for _ in range(count):
+            self._preparing.append(self._prep_pool.submit(_SharedFrames.allocate, shapes, SHM_DIR))
+
+    def frame_buffer(self, shapes: Mapping[str, tuple[int, ...]]) -> FrameBuffer | None:
+        """A shared-memory buffer for the frames of the next batch (camera -> (B, T, H, W, 3) uint8).
+
+        Reuses a buffer whose episodes are all written, or one from `reserve_frames`, else allocates one; once
+        two buffers (or the count reserved) exist, it first writes pending episodes, oldest first, until one
+        is free, so shared memory holds a bounded number of batches whatever the acceptance rate.
+
+        Returns:
+            The buffer, or None where frames are not shared (no process pool) or shared memory has no room:
+            then pass the images in `rollout.images` as usual.
+        """
+        shapes = self._frame_shapes(shapes)
+        layout = {k: tuple(v) for k, v in shapes.items()}
+        while self._preparing:
+            try:
+                self._free_frames.append(self._preparing.popleft().result())
+            except OSError:  # no room after all: fall back to allocating below (or to no buffer)
+                pass
+        def free_match():
+            return [i for i, sf in enumerate(self._free_frames)
+                    if {k: shape for k, (_, shape) in sf.layout.items()} == layout]
+
+        match = free_match()
+        reusable = [sf for sf in self._shared if sf.reusable]
+        while not match and self._pending and len(reusable) + len(self._free_frames) + len(self._lent) >= \
+                self._frame_limit:  # back-pressure: write the oldest batch's episodes until its buffer frees
+            self._write_next()
+            match = free_match()
+        if match:
+            sf = self._free_frames.pop(match[0])
+        elif self.shares_frames and _SharedFrames.room_for(sum(map(math.prod, shapes.values())), SHM_DIR):
+            sf = _SharedFrames.allocate(shapes, SHM_DIR)
+        else:
+            return None
+        self._lent.add(sf)
+        return FrameBuffer(sf, self.task.cameras.names)
+
+    def release_frames(self, frames: FrameBuffer) -> None:
+        """Hands back a buffer from `frame_buffer` that no `add` used (e.g. a batch with no accepted episode)."""
+        if frames._shared not in self._lent:
+            raise BindgenError("this frame buffer is not lent out by this writer (already added or released)")
+        self._lent.discard(frames._shared)
+        self._free_frames.append(frames._shared)
+
+    def _frame_shapes(self, shapes: Mapping[str, tuple[int, ...]]) -> dict[str, tuple[int, ...]]:
+        cams = self.task.cameras.names
+        if set(shapes) != set(cams):
+            raise ShapeError(f"frame buffers need every camera {list(cams)}, got {sorted(shapes)}")
+        out = {}
+        for c in cams:
+            shape = tuple(int(n) for n in shapes[c])
+            if len(shape) != 5 or shape[-1] != 3 or min(shape) < 1:
+                raise ShapeError(f"frame buffer of {c!r} must be (B, T, H, W, 3), got {shape}")
+            out[image_key(c)] = shape
+        return out
+
+    def add(self, rollout: Rollout, params: EpisodeParams, outcome: Outcome, *, copy: bool = True,
+            frames: FrameBuffer | None = None, rows: np.ndarray | Sequence[int] | None = None) -> None:
         """Queues a batch of accepted episodes (episode indices increasing across calls).
 
         Args:
             rollout, params, outcome: The batch.
             copy: Copy the images, so the caller may reuse its buffers as soon as this returns. False: the
                 caller leaves `rollout.images` untouched until the episodes are written (`close`).
+            frames: The batch's images in a buffer from `frame_buffer` (then `rollout.images` must be empty):
+                episode i of the batch is row `rows[i]` of the buffer. The buffer is the writer's again once
+                its episodes are written; the caller must not touch it after this call.
+            rows: With `frames`: the buffer row of each episode, increasing (default 0 .. B-1).
 
         Raises:
             ShapeError: An array has the wrong shape or dtype, or a camera's images are missing.
@@ -649,8 +806,14 @@ class DatasetWriter:
         """
         if self._closed:
             raise BindgenError(f"dataset writer for {self.root} is closed")
-        b = self._validate(rollout, params, outcome)
+        if frames is not None:
+            rows = self._frame_rows(rollout, frames, rows)
+        elif rows is not None:
+            raise BindgenError("rows= goes with frames=; without a frame buffer pass a subset of the rollout")
+        b = self._validate(rollout, params, outcome, frames)
         if b == 0:
+            if frames is not None:
+                self.release_frames(frames)
             return
         cols = self._numeric_columns(rollout)
         t = next(iter(cols.values())).shape[1]
@@ -660,14 +823,20 @@ class DatasetWriter:
         cams = [c for c in self.task.cameras.names if c in rollout.images]
         fmt = (self.image_format, self.png_compress_level, self.jpeg_quality)
         shared = None
-        if isinstance(self._pool, ProcessPoolExecutor) and cams:
+        if frames is not None:
+            shared, cams = frames._shared, list(self.task.cameras.names)
+            shared.remaining = b
+            self._lent.discard(shared)
+            self._shared.add(shared)
+        elif isinstance(self._pool, ProcessPoolExecutor) and cams:
             batch = {image_key(c): rollout.images[c] for c in cams}
             if _SharedFrames.fits(batch, SHM_DIR):
                 shared = _SharedFrames(batch, SHM_DIR)
                 self._shared.add(shared)
         for i in range(b):
             if shared is not None:
-                job = self._pool.submit(_encode_shared, shared.path, shared.layout, i, *fmt)
+                job = self._pool.submit(_encode_shared, shared.path, shared.layout,
+                                        i if rows is None else int(rows[i]), *fmt)
             else:
                 imgs = {image_key(c): np.array(rollout.images[c][i], dtype=np.uint8, copy=copy) for c in cams}
                 job = self._pool.submit(_encode_images, imgs, *fmt) if self._pool is not None else \
@@ -697,6 +866,7 @@ class DatasetWriter:
             if self._pool is not None:
                 self._pool.shutdown(wait=True)
                 self._pool = None
+            self._unlink_frames()
             self._rename_into_place()
         except BaseException:
             self.abort()
@@ -711,9 +881,7 @@ class DatasetWriter:
             self._pool.shutdown(wait=False, cancel_futures=True)
             self._pool = None
         self._pending.clear()
-        for shared in self._shared:
-            shared.unlink()
-        self._shared.clear()
+        self._unlink_frames()
         try:
             if self._cursor.writer is not None:
                 self._cursor.writer.close()
@@ -730,7 +898,36 @@ class DatasetWriter:
 
     # -- validation -----------------------------------------------------------------------
 
-    def _validate(self, r: Rollout, params: EpisodeParams, outcome: Outcome) -> int:
+    def _unlink_frames(self) -> None:
+        """Removes every shared-memory file of frames (pending, free or still being allocated)."""
+        if self._prep_pool is not None:
+            self._prep_pool.shutdown(wait=True, cancel_futures=True)
+            self._prep_pool = None
+        for fut in self._preparing:
+            if fut.done() and not fut.cancelled() and fut.exception() is None:
+                self._free_frames.append(fut.result())
+        self._preparing.clear()
+        for shared in [*self._shared, *self._free_frames, *self._lent]:
+            shared.unlink()
+        self._shared.clear()
+        self._free_frames.clear()
+        self._lent.clear()
+
+    def _frame_rows(self, r: Rollout, frames: FrameBuffer, rows) -> np.ndarray:
+        if not isinstance(frames, FrameBuffer) or frames._shared not in self._lent:
+            raise BindgenError("frames must be a buffer from this writer's frame_buffer(), not yet added")
+        if r.images:
+            raise BindgenError("pass the images either in rollout.images or as frames=, not both")
+        b = len(r)
+        rows = np.arange(b) if rows is None else np.asarray(rows)
+        if rows.shape != (b,) or (b and (rows.min() < 0 or rows.max() >= frames.capacity)) or \
+                np.any(np.diff(rows) <= 0):
+            raise ShapeError(f"rows must be {b} increasing buffer rows in [0, {frames.capacity}), got "
+                             f"{rows.tolist()}")
+        return rows
+
+    def _validate(self, r: Rollout, params: EpisodeParams, outcome: Outcome,
+                  frames: FrameBuffer | None = None) -> int:
         task = self.task
         b = len(r)
         if r.tcp_pos.ndim != 3:
@@ -755,19 +952,22 @@ class DatasetWriter:
                              f"{np.shape(outcome.progress)} and {np.shape(outcome.success)}")
         if t < 1 and b > 0:
             raise ShapeError("episodes must have at least one frame")
-        extra = sorted(set(r.images) - set(cams))
+        given = r.images if frames is None else frames.images
+        extra = sorted(set(given) - set(cams))
         if extra:
             raise ShapeError(f"images of unknown cameras {extra}; the task's cameras are {list(cams)}")
         image_hw = {}
         for cam in cams:
-            if cam not in r.images:
+            if cam not in given:
                 continue
-            img = r.images[cam]
-            if img.dtype != np.uint8 or img.ndim != 5 or img.shape[:2] != (b, t) or img.shape[-1] != 3:
-                raise ShapeError(f"images[{cam!r}] must be uint8 ({b}, {t}, H, W, 3), got {img.dtype} {img.shape}")
+            img = given[cam]
+            lead = (b, t) if frames is None else (frames.capacity, t)
+            if img.dtype != np.uint8 or img.ndim != 5 or img.shape[:2] != lead or img.shape[-1] != 3:
+                raise ShapeError(f"images[{cam!r}] must be uint8 ({lead[0]}, {t}, H, W, 3), got {img.dtype} "
+                                 f"{img.shape}")
             image_hw[cam] = img.shape[2:4]
         if self.features is None:
-            if r.images and set(r.images) != set(cams):
+            if given and set(given) != set(cams):
                 raise ShapeError(f"images must cover every camera {list(cams)} or none, got {sorted(r.images)}")
             self.features = build_features(task, image_hw)
             self._schema = data_schema(self.features)
@@ -859,6 +1059,8 @@ class DatasetWriter:
         self._write_episode(ep.columns, ep.stats, ep.meta, images)
         if ep.shared is not None and ep.shared.written_one():
             self._shared.discard(ep.shared)
+            if ep.shared.reusable:
+                self._free_frames.append(ep.shared)
 
     def _write_episode(self, cols: dict[str, np.ndarray], numeric: dict[str, dict[str, np.ndarray]],
                        meta: dict[str, Any], images: dict[str, tuple[list[bytes], dict]]) -> None:

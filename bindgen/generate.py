@@ -12,6 +12,8 @@ simulates.
 
 from __future__ import annotations
 
+import collections
+import dataclasses
 import logging
 import os
 import time
@@ -275,9 +277,9 @@ class Generator:
         """
         return self._score(*self._collect(host_images))
 
-    def _collect(self, host_images: bool):
+    def _collect(self, host_images: bool, image_out=None):
         params, plan, ik = self._inflight
-        rollout = self.sim.rollout(plan, with_images=host_images)
+        rollout = self.sim.rollout(plan, with_images=host_images, image_out=image_out() if image_out else None)
         t_sim = time.perf_counter() - self._t_launch
         self.timing["sim"] += t_sim
         return params, plan, ik, rollout, {"ik": self._t_ik, "sim": t_sim}
@@ -286,7 +288,7 @@ class Generator:
         outcome = self.task.evaluate(self.task, rollout)
         return Batch(params, plan, ik, rollout, outcome, reject_reasons(ik, rollout, outcome), timing)
 
-    def batches(self) -> Iterator[Batch]:
+    def batches(self, image_out=None) -> Iterator[Batch]:
         """Endless iterator over simulated batches (episode indices increase), images on the host.
 
         With `prefetch` (default on CUDA): as soon as a batch's records and images are on the host, the next
@@ -294,13 +296,17 @@ class Generator:
         simulation once the device's launch queue is full), so the device simulates it while the caller
         scores and consumes (writes) this one. Without, batches are made one at a time, when asked for.
         The batches are the same either way.
+
+        Args:
+            image_out: Called once per batch, just before its images come to the host, in order: returns
+                where they go (see `BatchSim.rollout`: camera -> (>= nworld, T, H, W, 3) uint8) or None.
         """
         self.launch()
         launched = None
         while True:
             if launched is not None:
                 launched.result()
-            collected = self._collect(host_images=True)
+            collected = self._collect(host_images=True, image_out=image_out)
             if self.prefetch:
                 launched = self._launcher.submit(self._launch_on_device)
             yield self._score(*collected)
@@ -319,8 +325,6 @@ class Generator:
         The batch already being planned keeps its cameras; episode identity (seed, index) and the object
         placement are unaffected (independent random streams).
         """
-        import dataclasses
-
         if not isinstance(cameras, (CameraDistribution, CameraMixture)):
             choice("cameras", cameras, CAMERA_DISTRIBUTIONS)
         self.cfg = dataclasses.replace(self.cfg, cameras=cameras)
@@ -336,8 +340,6 @@ class Generator:
 
 def _batch_worker(cfg: GenerateConfig, nworld: int, rank: int, procs: int, queue) -> None:
     """Process `rank` of `procs`: simulates batches rank, rank + procs, ... and queues them."""
-    import dataclasses
-
     try:
         gen = Generator(dataclasses.replace(cfg, first_index=cfg.first_index + rank * nworld), nworld=nworld,
                         stride=procs * nworld)
@@ -429,23 +431,42 @@ def generate(cfg: GenerateConfig, out, *, overwrite: bool = False, rerun: str | 
         timing = dict.fromkeys(("first_batch", "wait_batches", "write_add", "write_close"), 0.0)
         with DatasetWriter(out, task, overwrite=overwrite, workers=image_workers, max_pending=pending,
                            config={"config": cfg.to_dict(), "sim_procs": procs, **(extra_meta or {})}) as writer:
-            batches, t = gen.batches(), time.perf_counter()
+            # One simulator process with encoder processes (GPU hosts): frames go from the device straight
+            # into the writer's shared memory, which the encoders read; two buffers are allocated while the
+            # simulator compiles and are reused from then on (batch k encodes while batch k + 1 fills).
+            buffers: collections.deque = collections.deque()
+            image_out = None
+            if procs == 1 and writer.shares_frames:
+                H, W = cfg.res[1], cfg.res[0]
+                shapes = {c: (nworld, task.n_frames, H, W, 3) for c in task.cameras.names}
+                writer.reserve_frames(shapes, count=2)
+
+                def image_out():
+                    buffers.append(writer.frame_buffer(shapes))
+                    return None if buffers[-1] is None else buffers[-1].images
+
+            batches, t = (gen.batches(image_out=image_out) if image_out else gen.batches()), time.perf_counter()
             for batch in batches:
                 timing["wait_batches" if summary.simulated else "first_batch"] += time.perf_counter() - t
+                frames = buffers.popleft() if image_out else None
                 acc = np.flatnonzero(batch.accepted)[: cfg.n - summary.written]
                 B = len(batch.reason)
                 summary.simulated += B
                 summary.rejected.update(r for r in batch.reason if r is not None)
                 summary.images += B * task.n_frames * len(task.cameras.names)
-                if len(acc):
+                if rerun is not None and not logged and len(acc):
+                    logged.append((batch.rollout.take(acc[:4]), batch.params.take(acc[:4]),
+                                   batch.outcome.take(acc[:4])))  # copies (fancy indexing)
+                t = time.perf_counter()
+                if frames is not None:
+                    no_images = dataclasses.replace(batch.rollout, images={})
+                    writer.add(no_images.take(acc), batch.params.take(acc), batch.outcome.take(acc),
+                               frames=frames, rows=acc)  # no accepted episode: the buffer goes back
+                elif len(acc):
                     rows = slice(0, len(acc)) if np.array_equal(acc, np.arange(len(acc))) else acc  # views
-                    t = time.perf_counter()
                     writer.add(batch.rollout.take(rows), batch.params.take(rows), batch.outcome.take(rows),
                                copy=False)  # a batch's arrays are fresh and never reused
-                    timing["write_add"] += time.perf_counter() - t
-                    if rerun is not None and not logged:
-                        logged.append((batch.rollout.take(acc[:4]), batch.params.take(acc[:4]),
-                                       batch.outcome.take(acc[:4])))
+                timing["write_add"] += time.perf_counter() - t
                 summary.written += len(acc)
                 bar.update(len(acc))
                 bar.set_postfix(simulated=summary.simulated, rejected=sum(summary.rejected.values()))

@@ -30,7 +30,7 @@ import numpy as np
 import warp as wp
 
 from bindgen.camera import intrinsics_from_fovy
-from bindgen.errors import ConfigError
+from bindgen.errors import ConfigError, ShapeError
 from bindgen.expert import plan_action
 from bindgen.mjsim import SceneIndex, initial_qpos, load_model
 from bindgen.rotation import mat_to_quat
@@ -608,11 +608,19 @@ class BatchSim:
             v["images"] = wp.to_torch(self.images).view(torch.uint8).reshape(ncam, B, T, H, W, 3)
         return v
 
-    def rollout(self, plan: EEFPlan | None = None, with_images: bool = True) -> Rollout:
+    def rollout(self, plan: EEFPlan | None = None, with_images: bool = True,
+                image_out: dict[str, np.ndarray] | None = None) -> Rollout:
         """Copies the finished batch to the host as a `Rollout` of the B active episodes.
 
         The arrays are copies (on Warp's CPU device `.numpy()` would alias the simulator's buffers,
         which the next batch overwrites); images are copied once, device to host, for the B active worlds only.
+
+        Args:
+            plan: The batch's plan (for the recorded actions).
+            with_images: Copy the images too.
+            image_out: Where the images go (camera -> uint8 (>= B, T, H, W, 3), C-contiguous; e.g. a
+                `DatasetWriter.frame_buffer`'s shared memory): copied there straight from the device, and
+                `rollout.images` are views of its first B rows. None: fresh arrays.
         """
         B, T = self.n_active, self.n_frames
         o = {k: np.array(v.numpy()[:B]) for k, v in self.out.items()}
@@ -623,8 +631,22 @@ class BatchSim:
             W, H = self.cfg.res
             nw, alias = self.nworld, self.device.is_cpu
             for c, name in enumerate(self.task.cameras.names):
-                im = self.images[c * nw:c * nw + B].numpy().reshape(B, T, H, W, 3)
-                images[name] = np.array(im) if alias else im
+                src = self.images[c * nw:c * nw + B]
+                if image_out is None:
+                    im = src.numpy().reshape(B, T, H, W, 3)
+                    images[name] = np.array(im) if alias else im
+                    continue
+                dst = image_out.get(name)
+                if dst is None or dst.dtype != np.uint8 or dst.shape[0] < B or dst.shape[1:] != (T, H, W, 3) \
+                        or not dst.flags.c_contiguous or not dst.flags.writeable:
+                    got = None if dst is None else (dst.dtype, dst.shape)
+                    raise ShapeError(f"image_out[{name!r}] must be a writable C-contiguous uint8 array of shape "
+                                     f"(>= {B}, {T}, {H}, {W}, 3), got {got}")
+                view = dst[:B]
+                wp.copy(wp.array(view.reshape(B, T, H * W, 3), dtype=wp.uint8, device="cpu", copy=False), src)
+                images[name] = view
+            if image_out is not None:
+                wp.synchronize_device(self.device)
         K = camera_intrinsics(self.mjm, self.idx, self.params, self.cfg.res)
         action = (plan_action(plan, self.task.record_every, T) if plan is not None
                   else np.zeros((B, T, 10), np.float32))

@@ -8,6 +8,7 @@ its loader reads (huggingface/lerobot `src/lerobot/datasets/`: `utils.py` get_hf
 
 from __future__ import annotations
 
+import dataclasses
 import glob
 import json
 import os
@@ -517,6 +518,77 @@ def test_shared_memory_batches_are_removed_when_written_or_aborted(tmp_path, tas
             raise KeyboardInterrupt
     assert _shm_files() == before
     assert leftovers(tmp_path) == ["ok"]
+
+
+def _frames_batch(task, index, capacity, rows, seed):
+    """A batch of `len(rows)` episodes whose frames are rows `rows` of a (capacity, ...) frame array, plus
+    that array and the same batch with its images inline (the reference)."""
+    full = make_batch(task, list(range(1000 * seed, 1000 * seed + capacity)))
+    ref = (full[0].take(rows), full[1].take(rows), full[2].take(rows))
+    ref = (ref[0], dataclasses.replace(ref[1], index=np.asarray(index)), ref[2])
+    return full[0].images, ref
+
+
+def test_frame_buffers_write_the_same_dataset_and_are_reused(tmp_path, task):
+    """Frames handed over in the writer's shared-memory buffers (rows chosen out of a larger batch, as the
+    generator does with its accepted episodes) give the same bytes as frames passed inline, and the buffers
+    are reused: two buffers serve four batches, and none is left afterwards."""
+    rows_per_batch = [np.array([0, 2, 3]), np.array([1]), np.array([], dtype=int), np.array([0, 1, 2, 3])]
+    batches, frames, start = [], [], 0
+    for k, rows in enumerate(rows_per_batch):
+        imgs, ref = _frames_batch(task, list(range(start, start + len(rows))), 4, rows, seed=k + 1)
+        start += len(rows)
+        batches.append(ref)
+        frames.append(imgs)
+    a = write(tmp_path / "a", task, [b for b in batches if len(b[0])], workers=0)
+    before = _shm_files()
+    shapes = {c: frames[0][c].shape for c in task.cameras.names}
+    with DatasetWriter(tmp_path / "b", task, workers=2, max_pending=3) as w:
+        assert w.shares_frames
+        w.reserve_frames(shapes, count=2)
+        paths = set()
+        for (rollout, params, outcome), imgs, rows in zip(batches, frames, rows_per_batch, strict=True):
+            buf = w.frame_buffer(shapes)
+            assert buf is not None and buf.capacity == 4
+            paths.add(buf._shared.path)
+            for c in task.cameras.names:
+                buf.images[c][:] = imgs[c]
+            w.add(dataclasses.replace(rollout, images={}), params, outcome, frames=buf, rows=rows)
+        assert len(paths) == 2 and len(_shm_files() - before) == 2  # reused, never more than two
+        w.set_summary({"written": start, "rejected": {"task_failed": 3}})  # as `write` records
+    assert _shm_files() == before
+    tb, ta = tree_bytes(tmp_path / "b"), tree_bytes(a)
+    assert ta.keys() == tb.keys() and [k for k in ta if ta[k] != tb[k]] == []
+
+
+def test_frame_buffer_misuse_and_cleanup(tmp_path, task, batches):
+    before = _shm_files()
+    imgs, (rollout, params, outcome) = _frames_batch(task, [0, 1], 3, np.array([0, 2]), seed=1)
+    shapes = {c: imgs[c].shape for c in task.cameras.names}
+    with DatasetWriter(tmp_path / "none", task, workers=0) as w:  # no process pool: nothing to share
+        assert not w.shares_frames and w.frame_buffer(shapes) is None
+        w.reserve_frames(shapes, count=2)
+        w.add(*batches[0])
+    with pytest.raises(ShapeError, match="every camera"):
+        with DatasetWriter(tmp_path / "x", task, workers=2) as w:
+            w.frame_buffer({"scene": shapes["scene"]})
+    with pytest.raises(KeyboardInterrupt):  # buffers lent out, reserved or pending: all removed on abort
+        with DatasetWriter(tmp_path / "y", task, workers=2) as w:
+            w.reserve_frames(shapes, count=1)
+            buf = w.frame_buffer(shapes)
+            with pytest.raises(BindgenError, match="either in rollout.images or as frames="):
+                w.add(rollout, params, outcome, frames=buf, rows=[0, 2])
+            with pytest.raises(ShapeError, match="increasing buffer rows in \\[0, 3\\)"):
+                w.add(dataclasses.replace(rollout, images={}), params, outcome, frames=buf, rows=[0, 3])
+            with pytest.raises(BindgenError, match="rows= goes with frames="):
+                w.add(rollout, params, outcome, rows=[0, 1])
+            w.frame_buffer(shapes)  # a second one, lent and never added
+            w.add(dataclasses.replace(rollout, images={}), params, outcome, frames=buf, rows=[0, 2])
+            with pytest.raises(BindgenError, match="not yet added"):
+                w.add(dataclasses.replace(rollout, images={}), params, outcome, frames=buf, rows=[0, 2])
+            raise KeyboardInterrupt
+    assert _shm_files() == before
+    assert leftovers(tmp_path) == ["none"]
 
 
 def test_missing_parents_are_created_and_removed_on_abort(tmp_path, task, batches):

@@ -1,0 +1,34 @@
+"""`generate`: frames handed from the simulator straight into the writer's shared memory give the same dataset."""
+
+import glob
+import os
+
+import numpy as np
+import pytest
+
+import bindgen.dataset as dataset_mod
+from bindgen.dataset import DatasetWriter, load_dataset
+from bindgen.generate import GenerateConfig, generate
+
+
+@pytest.mark.slow
+def test_frames_straight_to_shared_memory_write_the_same_dataset(tmp_path, monkeypatch):
+    cfg = GenerateConfig(n=3, seed=5, nworld=4, device="cpu", res=(16, 16))  # 3 of a batch of 4: a row subset
+    ref = generate(cfg, tmp_path / "inline", progress=False, image_workers=0, sim_procs=1)
+    lent = []
+    real = DatasetWriter.frame_buffer
+    monkeypatch.setattr(DatasetWriter, "frame_buffer", lambda self, shapes: lent.append(real(self, shapes)) or lent[-1])
+    before = set(glob.glob(os.path.join(dataset_mod.SHM_DIR, "bindgen-frames-*")))
+    got = generate(cfg, tmp_path / "shared", progress=False, image_workers=2, sim_procs=1)
+    assert lent and all(b is not None for b in lent)  # the frames did go through the writer's buffers
+    assert set(glob.glob(os.path.join(dataset_mod.SHM_DIR, "bindgen-frames-*"))) == before
+    assert got.written == ref.written == 3 and got.timing["write_close"] > 0
+    a, b = load_dataset(tmp_path / "inline"), load_dataset(tmp_path / "shared")
+    np.testing.assert_array_equal(a.episodes["bindgen/episode_seed_index"], b.episodes["bindgen/episode_seed_index"])
+    for key in ("observation.state", "action"):
+        np.testing.assert_array_equal(a.data[key], b.data[key], err_msg=key)
+    for cam in ("scene", "wrist"):
+        for e in range(3):
+            frames = np.arange(a.lengths[e])
+            np.testing.assert_array_equal(a.images(cam, e, frames), b.images(cam, e, frames), err_msg=f"{cam} {e}")
+    assert a.images("scene", 0, np.arange(2)).std() > 1  # real rendered frames, not an all-zero buffer
