@@ -749,22 +749,27 @@ class DatasetWriter:
                 self._free_frames.append(self._preparing.popleft().result())
             except OSError:  # no room after all: fall back to allocating below (or to no buffer)
                 pass
+
         def free_match():
             return [i for i, sf in enumerate(self._free_frames)
                     if {k: shape for k, (_, shape) in sf.layout.items()} == layout]
 
+        def buffers():
+            return sum(sf.reusable for sf in self._shared) + len(self._free_frames) + len(self._lent)
+
         match = free_match()
-        reusable = [sf for sf in self._shared if sf.reusable]
-        while not match and self._pending and len(reusable) + len(self._free_frames) + len(self._lent) >= \
-                self._frame_limit:  # back-pressure: write the oldest batch's episodes until its buffer frees
-            self._write_next()
+        while not match and self._pending and buffers() >= self._frame_limit:
+            self._write_next()  # back-pressure: write the oldest batch's episodes until its buffer frees
             match = free_match()
         if match:
             sf = self._free_frames.pop(match[0])
-        elif self.shares_frames and _SharedFrames.room_for(sum(map(math.prod, shapes.values())), SHM_DIR):
-            sf = _SharedFrames.allocate(shapes, SHM_DIR)
         else:
-            return None
+            for other in self._free_frames:  # free buffers of another layout: their memory goes first
+                other.unlink()
+            self._free_frames.clear()
+            if not (self.shares_frames and _SharedFrames.room_for(sum(map(math.prod, shapes.values())), SHM_DIR)):
+                return None
+            sf = _SharedFrames.allocate(shapes, SHM_DIR)
         self._lent.add(sf)
         return FrameBuffer(sf, self.task.cameras.names)
 

@@ -571,6 +571,12 @@ def test_frame_buffer_misuse_and_cleanup(tmp_path, task, batches):
         w.add(*batches[0])
     with pytest.raises(ShapeError, match="every camera"):
         with DatasetWriter(tmp_path / "x", task, workers=2) as w:
+            buf = w.frame_buffer(shapes)
+            w.release_frames(buf)
+            with pytest.raises(BindgenError, match="not lent out"):
+                w.release_frames(buf)
+            bigger = w.frame_buffer({c: (5, *shp[1:]) for c, shp in shapes.items()})
+            assert bigger.capacity == 5 and len(_shm_files() - before) == 1  # the free one of 3 rows went first
             w.frame_buffer({"scene": shapes["scene"]})
     with pytest.raises(KeyboardInterrupt):  # buffers lent out, reserved or pending: all removed on abort
         with DatasetWriter(tmp_path / "y", task, workers=2) as w:
