@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import sys
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -44,6 +45,29 @@ def positive_int(what: str) -> Callable[[str], int]:
 
 def nonneg_int(what: str) -> Callable[[str], int]:
     return _int_at_least(what, 0, "non-negative")
+
+
+def _float_at_least(what: str, lo: float, strict: bool) -> Callable[[str], float]:
+    rel = ">" if strict else ">="
+
+    def parse(s: str) -> float:
+        try:
+            v = float(s)
+        except ValueError:
+            v = math.nan
+        if not (math.isfinite(v) and (v > lo if strict else v >= lo)):
+            raise ConfigError(f"{what} must be a number {rel} {lo:g}, got {s!r}")
+        return v
+
+    return parse
+
+
+def positive_float(what: str) -> Callable[[str], float]:
+    return _float_at_least(what, 0.0, strict=True)
+
+
+def nonneg_float(what: str) -> Callable[[str], float]:
+    return _float_at_least(what, 0.0, strict=False)
 
 
 def boolean(what: str) -> Callable[[str], bool]:

@@ -53,6 +53,7 @@ import contextlib
 import dataclasses
 import json
 import logging
+import math
 import os
 import tempfile
 import time
@@ -121,6 +122,9 @@ class EvalConfig:
         last_action: "hold" or "extrapolate" the chunk's last action over its ticks (module docstring).
         rerun: Write a rerun log (.rrd) of the first episodes here.
         max_rerun_episodes: Episodes logged to `rerun`.
+        episode_s: Episode length [s], rounded to whole recorded frames; None = the scene's (the length of
+            its demos, whose expert finishes 0.7-2.3 s before the end). Longer gives a slower policy time to
+            finish; the stages are scored on the whole episode and success on its last frame.
     """
 
     scene: str = "cube"
@@ -138,6 +142,7 @@ class EvalConfig:
     last_action: str = "extrapolate"
     rerun: str | None = None
     max_rerun_episodes: int = 4
+    episode_s: float | None = None
 
     def __post_init__(self):
         from scenes import get_scene
@@ -158,6 +163,13 @@ class EvalConfig:
         if not _is_int(self.max_rerun_episodes, 1):
             raise ConfigError(f"EvalConfig.max_rerun_episodes must be a positive integer, got "
                               f"{self.max_rerun_episodes!r}")
+        if self.episode_s is not None:
+            ok = isinstance(self.episode_s, (int, float)) and not isinstance(self.episode_s, bool)
+            task = get_scene(self.scene)
+            frame_s = task.control_dt * task.record_every
+            if not (ok and math.isfinite(self.episode_s) and self.episode_s >= 2 * frame_s):
+                raise ConfigError(f"EvalConfig.episode_s must be a number of seconds >= {2 * frame_s:g} (two "
+                                  f"recorded frames of {self.scene!r}) or None, got {self.episode_s!r}")
         choice("last_action", self.last_action, LAST_ACTION)
         if self.res is not None:
             ok = isinstance(self.res, tuple) and len(self.res) == 2 and all(_is_int(r, 8) for r in self.res)
@@ -176,6 +188,16 @@ class EvalConfig:
             raise ConfigError(f"EvalConfig.device must be cpu, cuda, cuda:N or None, got {self.device!r}")
         if self.rerun is not None and Path(self.rerun).suffix != ".rrd":
             raise ConfigError(f"rerun must be a path ending in .rrd, got {self.rerun!r}")
+
+    def scene_task(self) -> SceneTask:
+        """The scene, with `episode_s` applied (episode_ticks a whole number of recorded frames)."""
+        from scenes import get_scene
+
+        task = get_scene(self.scene)
+        if self.episode_s is None:
+            return task
+        frames = round(self.episode_s / (task.control_dt * task.record_every))
+        return dataclasses.replace(task, episode_ticks=frames * task.record_every)
 
     @property
     def is_grid(self) -> bool:
@@ -448,10 +470,9 @@ class Evaluator:
 
     def __init__(self, cfg: EvalConfig, res: tuple[int, int] | None = None):
         from bindgen.sim import BatchSim, SimConfig, default_device
-        from scenes import get_scene
 
         self.cfg = cfg
-        self.task = task = get_scene(cfg.scene)
+        self.task = task = cfg.scene_task()
         self.device = cfg.device or default_device()
         n = cfg.n_episodes
         cap = MAX_NWORLD["cpu" if self.device == "cpu" else "cuda"]
@@ -750,6 +771,7 @@ def _summary(ev: Evaluator, policy, params, outcome, diverged, overflow, unreach
         "stage_rates": {st: _rate(outcome.stages[st]) for st in STAGES},
         "diverged": int(diverged.sum()), "overflow": int(overflow.sum()), "ik_unreachable": int(unreachable.sum()),
         "chunk": chunk, "n_action_steps": n_act, "last_action": cfg.last_action,
+        "episode_s": round(task.episode_ticks * task.control_dt, 6),
         "nworld": ev.nworld, "device": ev.device, "res": list(ev.res),
         "ik": cfg.ik if isinstance(cfg.ik, str) else type(cfg.ik).__name__,
         "seconds": round(timing["seconds"], 3), "episodes_per_s": round(n / max(timing["seconds"], 1e-9), 3),
@@ -913,7 +935,17 @@ def _write_rerun(path: str, task: SceneTask, logged: list) -> Path:
 
 
 def _eval_options():
-    from bindgen.cli import Option, _cameras, _scene_name, _split, device_name, nonneg_int, one_of, positive_int
+    from bindgen.cli import (
+        Option,
+        _cameras,
+        _scene_name,
+        _split,
+        device_name,
+        nonneg_int,
+        one_of,
+        positive_float,
+        positive_int,
+    )
 
     return {
         "ckpt": Option(str, None, "checkpoint file or run directory (required)"),
@@ -932,6 +964,8 @@ def _eval_options():
                               "extrapolate"),
         "ik": Option(one_of("ik", IK_CHOICES), "mink", "IK solver: mink or warp"),
         "ik_workers": Option(positive_int("ik_workers"), 1, "mink IK processes"),
+        "episode_s": Option(positive_float("episode_s"), None, "episode length [s] (default: the scene's, as "
+                            "its demos)"),
     }
 
 
@@ -987,7 +1021,8 @@ def cmd_eval(words: list[str]) -> int:
     scene = v["scene"] or train_setting(meta, "scene") or "cube"
     cfg = EvalConfig(scene=scene, split=split, cameras=cameras, n=v["n"], seed=v["seed"], nworld=v["nworld"],
                      device=device, ik=v["ik"], ik_workers=v["ik_workers"], n_action_steps=v["n_action_steps"],
-                     last_action=v["last_action"], rerun=v["rerun"], max_rerun_episodes=v["rerun_episodes"])
+                     last_action=v["last_action"], rerun=v["rerun"], max_rerun_episodes=v["rerun_episodes"],
+                     episode_s=v["episode_s"])
     run_dir = meta.get("run_dir")
     base = Path(run_dir) if isinstance(run_dir, str) and Path(run_dir).is_dir() else \
         (ckpt if ckpt.is_dir() else ckpt.parent)

@@ -679,32 +679,6 @@ def train(cfg: TrainConfig, source=None) -> Path:
 # -------------------------------------------------------------------------------------------------
 
 
-def _positive_float(what: str):
-    def parse(s: str) -> float:
-        try:
-            v = float(s)
-        except ValueError:
-            raise ConfigError(f"{what} must be a number > 0, got {s!r}") from None
-        if not (v > 0 and math.isfinite(v)):
-            raise ConfigError(f"{what} must be a number > 0, got {s!r}")
-        return v
-
-    return parse
-
-
-def _nonneg_float(what: str):
-    def parse(s: str) -> float:
-        try:
-            v = float(s)
-        except ValueError:
-            raise ConfigError(f"{what} must be a number >= 0, got {s!r}") from None
-        if not (v >= 0 and math.isfinite(v)):
-            raise ConfigError(f"{what} must be a number >= 0, got {s!r}")
-        return v
-
-    return parse
-
-
 def _resume(s: str) -> bool | str:
     t = s.strip().lower()
     if t in ("1", "true", "yes", "on"):
@@ -731,7 +705,17 @@ def _views(s: str) -> tuple[str, ...]:
 
 def train_options() -> dict:
     """The `bindgen train` keys: (option, where it goes: a TrainConfig field or an override path)."""
-    from bindgen.cli import Option, boolean, device_name, nonneg_int, one_of, positive_int, resolution
+    from bindgen.cli import (
+        Option,
+        boolean,
+        device_name,
+        nonneg_float,
+        nonneg_int,
+        one_of,
+        positive_float,
+        positive_int,
+        resolution,
+    )
     from bindgen.randomize import CAMERA_DISTRIBUTIONS, OBJECT_SPLITS
     from policy import POLICIES
     from policy.config import BACKBONES, BIND_BACKENDS, NORMALIZATIONS, QUERY_CONDITIONS
@@ -742,10 +726,10 @@ def train_options() -> dict:
         "source": (Option(_source, "stream", "stream or a dataset directory"), "source"),
         "steps": (Option(positive_int("steps"), 20000, "optimizer steps in total"), "steps"),
         "batch": (Option(positive_int("batch"), 64, "samples per step and rank"), "batch_size"),
-        "lr": (Option(_positive_float("lr"), 3e-4, "peak learning rate"), "lr"),
-        "weight_decay": (Option(_nonneg_float("weight_decay"), 0.01, "AdamW weight decay"), "weight_decay"),
+        "lr": (Option(positive_float("lr"), 3e-4, "peak learning rate"), "lr"),
+        "weight_decay": (Option(nonneg_float("weight_decay"), 0.01, "AdamW weight decay"), "weight_decay"),
         "warmup": (Option(nonneg_int("warmup"), 500, "linear warmup steps"), "warmup"),
-        "grad_clip": (Option(_nonneg_float("grad_clip"), 1.0, "max grad norm (0: off)"), "grad_clip"),
+        "grad_clip": (Option(nonneg_float("grad_clip"), 1.0, "max grad norm (0: off)"), "grad_clip"),
         "seed": (Option(nonneg_int("seed"), 0, "seed"), "seed"),
         "out": (Option(str, None, "run directory (default runs/POLICY-SOURCE-seedSEED)"), "out"),
         "device": (Option(device_name, None, "auto, cpu, cuda, cuda:N"), "device"),

@@ -155,6 +155,30 @@ class Recorder:
         return self.inner.predict_action_chunk(obs)
 
 
+class Late:
+    """The expert, `delay` frames late: at frame f it acts as the expert does at frame f - delay."""
+
+    def __init__(self, inner, delay: int):
+        self.inner, self.config, self.name, self.delay = inner, inner.config, "late", delay
+
+    def predict_action_chunk(self, obs):
+        return self.inner.predict_action_chunk({**obs, "frame": (obs["frame"] - self.delay).clamp_min(0)})
+
+
+@pytest.mark.slow
+def test_longer_episodes_let_a_slow_policy_finish(ev):
+    """The expert 3 s late releases the cube 8.1-9.6 s in: past the scene's 8 s, so it never places it; with
+    episode_s=11 the same policy finishes (the expert's plan holds still after its last phase)."""
+    late = Late(ExpertPolicy(TASK, ev.episodes()), delay=30)
+    short = ev.run(late, keep_rollout=True)
+    assert short.summary["episode_s"] == 8.0 and short.rollout.tcp_pos.shape[1] == TASK.n_frames
+    assert short.summary["success_rate"] == 0.0 and not short.outcome.stages["placed"].any()
+    with Evaluator(EvalConfig(n=N, device="cpu", res=RES, episode_s=11.0)) as e11:
+        long = e11.run(late, keep_rollout=True)
+    assert long.summary["episode_s"] == 11.0 and long.rollout.tcp_pos.shape[1] == 110
+    assert long.summary["mean_progress"] >= 95.0 and long.summary["success_rate"] >= 0.9, long.outcome.progress
+
+
 def test_batches_give_the_same_episodes(ev, expert_result):
     """6 episodes in batches of 4 + 2 (the last one padded) = the same episodes in one batch of 6."""
     rec = Recorder(ExpertPolicy(TASK, ev.episodes()))
@@ -497,6 +521,7 @@ def test_candidate_subsample_keeps_the_mass():
     (dict(device="tpu"), "EvalConfig.device must be cpu, cuda, cuda:N or None, got 'tpu'"),
     (dict(rerun="x.txt"), "rerun must be a path ending in .rrd, got 'x.txt'"),
     (dict(max_rerun_episodes=0), "EvalConfig.max_rerun_episodes must be a positive integer, got 0"),
+    (dict(episode_s=float("inf")), "EvalConfig.episode_s must be a number of seconds >= 0.2"),
 ])
 def test_bad_config(kw, message):
     with pytest.raises(ConfigError) as e:
@@ -552,6 +577,7 @@ def _fake_checkpoint(monkeypatch, meta):
     (["ckpt=CKPT", "device=tpu"], "device must be one of auto, cpu, cuda, cuda:N; got 'tpu'"),
     (["ckpt=CKPT", "ik=ikfast"], "unknown ik 'ikfast'; valid choices: mink, warp"),
     (["ckpt=CKPT", "n_action_steps=0"], "n_action_steps must be a positive integer, got '0'"),
+    (["ckpt=CKPT", "episode_s=long"], "episode_s must be a number > 0, got 'long'"),
     (["ckpt=CKPT", "last_action=coast"], "unknown last_action 'coast'"),
     (["ckpt=CKPT", "rerun=log.txt"], "rerun must be a path ending in .rrd"),
     (["ckpt=CKPT", "colour=red"], "unknown key 'colour'; valid keys: ckpt, scene, split"),
