@@ -84,20 +84,37 @@ STUDY_CONTROLLED = ("policy", "source", "pool", "seed", "split", "cameras", "ste
 """Training keys a study sets itself for every cell; `train=` may not override them."""
 
 
-def _train_words(s: str) -> tuple[str, ...]:
-    """`train="grid=48 heights=48"`: extra `bindgen train` words for every cell (an ablation of the model)."""
+EVAL_CONTROLLED = ("ckpt", "out", "n", "seed", "split", "cameras", "device")
+"""Evaluation keys a study sets itself for every cell; `eval=` may not override them."""
+
+
+def _extra_words(command: str, s: str, table: dict, controlled: tuple[str, ...]) -> tuple[str, ...]:
+    """Extra `bindgen COMMAND` words for every cell, checked against the command's keys."""
     from bindgen.cli import parse_kv
-    from policy.train import train_options
 
     words = tuple(shlex.split(s))
-    table = {k: o for k, (o, _) in train_options().items()}
     for w in words:
         k = w.split("=", 1)[0]
-        if k in STUDY_CONTROLLED:
-            free = ", ".join(k for k in table if k not in STUDY_CONTROLLED)
-            raise ConfigError(f"train: {k!r} is set by the study for every cell; the keys train= may set: {free}")
-    parse_kv("train", list(words), table)  # unknown keys and bad values fail here, before any cell runs
+        if k in controlled:
+            free = ", ".join(k for k in table if k not in controlled)
+            raise ConfigError(f"{command}: {k!r} is set by the study for every cell; the keys {command}= may set: "
+                              f"{free}")
+    parse_kv(command, list(words), table)  # unknown keys and bad values fail here, before any cell runs
     return words
+
+
+def _eval_extra(s: str) -> tuple[str, ...]:
+    """`eval="episode_s=12"`: extra `bindgen eval` words for every evaluation of every cell."""
+    from policy.evaluate import _eval_options
+
+    return _extra_words("eval", s, _eval_options(), EVAL_CONTROLLED)
+
+
+def _train_words(s: str) -> tuple[str, ...]:
+    """`train="grid=48 heights=48"`: extra `bindgen train` words for every cell (an ablation of the model)."""
+    from policy.train import train_options
+
+    return _extra_words("train", s, {k: o for k, (o, _) in train_options().items()}, STUDY_CONTROLLED)
 
 
 COMMON = {
@@ -112,6 +129,7 @@ COMMON = {
     "dry_run": Option(boolean("dry_run"), False, "print the cells' commands and stop"),
     "grid_n": Option(positive_int("grid_n"), 196, "viewpoint-grid episodes per evaluation (196 = one per view)"),
     "train": Option(_train_words, (), 'extra training words for every cell, e.g. train="grid=48 heights=48"'),
+    "eval": Option(_eval_extra, (), 'extra evaluation words for every evaluation, e.g. eval="episode_s=12"'),
 }
 
 DATA_SCALING_OPTIONS = {
@@ -163,6 +181,7 @@ def _eval_words(v: dict, n: int, **kw) -> list[str]:
     words = [f"n={n}", f"seed={EVAL_SEED}"] + [f"{k}={x}" for k, x in kw.items()]
     if v["device"] != "auto":
         words.append(f"device={v['device']}")
+    words += list(v["eval"])
     return words
 
 
@@ -239,27 +258,34 @@ def run_cell(cell: Cell, root: Path, log) -> dict:
     run = cdir / "run"
     train_words = ["train", *cell.train, f"out={run}", "resume=true", "progress=false"]
     commands = {"train": _shell("train", train_words[1:])}
-    if done.is_file():
-        record = json.loads(done.read_text())
-        if record["commands"]["train"] != commands["train"]:
-            raise ConfigError(f"cell {cell.name} in {root} was trained with other options:\n  "
-                              f"{record['commands']['train']}\nnot\n  {commands['train']}\n"
-                              f"give the study another out= directory")
-        return record
+    eval_words = {name: ["eval", f"ckpt={run / 'last.pt'}", f"out={cdir / f'eval-{name}'}", *words]
+                  for name, words in cell.evals.items()}
+    commands.update({f"eval_{name}": _shell("eval", ew[1:]) for name, ew in eval_words.items()})
+    old = json.loads(done.read_text()) if done.is_file() else None
+    if old is not None and old["commands"]["train"] != commands["train"]:
+        raise ConfigError(f"cell {cell.name} in {root} was trained with other options:\n  "
+                          f"{old['commands']['train']}\nnot\n  {commands['train']}\n"
+                          f"give the study another out= directory")
+    if old is not None and old["commands"] == commands:
+        return old
+    # New, or trained with these options but evaluated otherwise (e.g. eval= or view_eval= changed): the
+    # training is kept (resume=true finds it finished) and only the evaluations not made yet are run.
     cdir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     _run(train_words, cdir / "train.log", cell.name)
     t_train = time.perf_counter() - t0
     results = {}
-    for name, words in cell.evals.items():
-        out = cdir / f"eval-{name}"
-        ew = ["eval", f"ckpt={run / 'last.pt'}", f"out={out}", *words]
-        commands[f"eval_{name}"] = _shell("eval", ew[1:])
+    for name, ew in eval_words.items():
+        key = f"eval_{name}"
+        if old is not None and old["commands"].get(key) == commands[key] and name in old["results"]:
+            results[name] = old["results"][name]
+            continue
         _run(ew, cdir / f"eval-{name}.log", cell.name)
-        doc = json.loads((out / "summary.json").read_text())
+        doc = json.loads((cdir / f"eval-{name}" / "summary.json").read_text())
         results[name] = {**doc["summary"], "grid": doc.get("grid", {}).get("progress")}
     record = {"name": cell.name, "meta": cell.meta, "commands": commands, "results": results,
-              "seconds": {"train": t_train, "total": time.perf_counter() - t0}}
+              "seconds": {"train": t_train if old is None else old["seconds"]["train"],
+                          "total": time.perf_counter() - t0 + (0.0 if old is None else old["seconds"]["total"])}}
     train_summary = run / "summary.json"
     if train_summary.is_file():
         record["train"] = json.loads(train_summary.read_text())

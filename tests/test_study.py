@@ -42,6 +42,15 @@ def test_data_scaling_study_end_to_end_and_resume(tmp_path):
     assert (out / "cells" / "act-d2-s1" / "cell.json").is_file()
     assert {p: m for p, m in logs.items() if "act-d2-s1" not in str(p)} == \
         {p: p.stat().st_mtime_ns for p in out.glob("cells/*/train.log") if "act-d2-s1" not in str(p)}
+    # Other evaluation options on finished cells: the trainings are kept, only the evaluations run again.
+    logs = {p: len(p.read_text()) for p in out.glob("cells/*/train.log")}
+    assert cmd_study([*words, "eval=episode_s=9"]) == 0
+    res = json.loads((out / "results.json").read_text())
+    for c in res["cells"]:
+        assert all(s["episode_s"] == 9.0 for s in c["results"].values()), c["name"]
+        assert all(cmd.endswith("episode_s=9") for k, cmd in c["commands"].items() if k.startswith("eval_"))
+    for p in out.glob("cells/*/train.log"):  # resume=true found each run finished and trained no further
+        assert "nothing to do" in p.read_text()[logs[p]:], p
 
 
 @pytest.mark.slow
@@ -92,6 +101,16 @@ def test_train_words_reach_every_cell_and_are_validated(capsys):
         cmd_study(["viewpoint", "train=grid=0"])
     with pytest.raises(ConfigError, match="policy 'act'.*unknown ACTConfig field.*grid"):
         cmd_study(["data-scaling", "policies=bind,act", "train=grid=48", "dry_run=true"])
+
+
+def test_eval_words_reach_every_evaluation_and_are_validated(capsys):
+    assert cmd_study(["viewpoint", "policies=act", "curricula=fixed", "eval=episode_s=12", "dry_run=true"]) == 0
+    evals = [line for line in capsys.readouterr().out.splitlines() if "just eval" in line]
+    assert len(evals) == 2 and all(e.endswith("episode_s=12") for e in evals)  # grid and held-out
+    with pytest.raises(ConfigError, match="'seed' is set by the study.*episode_s"):
+        cmd_study(["viewpoint", "eval=seed=3"])
+    with pytest.raises(ConfigError, match="episode_s must be a number > 0"):
+        cmd_study(["viewpoint", "eval=episode_s=-1"])
 
 
 def test_finished_cell_with_other_options_is_refused(tmp_path):
