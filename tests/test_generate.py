@@ -32,3 +32,22 @@ def test_frames_straight_to_shared_memory_write_the_same_dataset(tmp_path, monke
             frames = np.arange(a.lengths[e])
             np.testing.assert_array_equal(a.images(cam, e, frames), b.images(cam, e, frames), err_msg=f"{cam} {e}")
     assert a.images("scene", 0, np.arange(2)).std() > 1  # real rendered frames, not an all-zero buffer
+
+
+@pytest.mark.slow
+def test_a_failed_run_leaves_no_dataset_and_no_shared_memory(tmp_path, monkeypatch):
+    """Every episode rejected (the task's predicates patched to fail): generate gives up with a clear error,
+    and neither the output nor any of the writer's frame buffers (reserved, lent, released) is left."""
+    import bindgen.generate as gen_mod
+    from bindgen.errors import ConfigError
+
+    def reject_all(ik, rollout, outcome):
+        return np.array(["task_failed"] * len(rollout.tcp_pos), dtype=object)
+
+    monkeypatch.setattr(gen_mod, "reject_reasons", reject_all)
+    before = set(glob.glob(os.path.join(dataset_mod.SHM_DIR, "bindgen-frames-*")))
+    cfg = GenerateConfig(n=2, seed=5, nworld=2, device="cpu", res=(16, 16), max_episodes=4)
+    with pytest.raises(ConfigError, match="only 0 of n=2 demos succeeded after 4 episodes"):
+        generate(cfg, tmp_path / "out", progress=False, image_workers=2, sim_procs=1)
+    assert set(glob.glob(os.path.join(dataset_mod.SHM_DIR, "bindgen-frames-*"))) == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == []
