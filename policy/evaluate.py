@@ -122,6 +122,9 @@ class EvalConfig:
         last_action: "hold" or "extrapolate" the chunk's last action over its ticks (module docstring).
         rerun: Write a rerun log (.rrd) of the first episodes here.
         max_rerun_episodes: Episodes logged to `rerun`.
+        temporal_ensemble: ACT's temporal ensembling with weight decay m (`TemporalEnsemble`): a chunk is
+            predicted every frame and each frame's target averages all chunks covering it; None = off
+            (chunks executed `n_action_steps` at a time). Needs n_action_steps None or 1.
         episode_s: Episode length [s], rounded to whole recorded frames; None = the scene's (the length of
             its demos, whose expert finishes 0.7-2.3 s before the end). Longer gives a slower policy time to
             finish; the stages are scored on the whole episode and success on its last frame.
@@ -142,6 +145,7 @@ class EvalConfig:
     last_action: str = "extrapolate"
     rerun: str | None = None
     max_rerun_episodes: int = 4
+    temporal_ensemble: float | None = None
     episode_s: float | None = None
 
     def __post_init__(self):
@@ -170,6 +174,11 @@ class EvalConfig:
             if not (ok and math.isfinite(self.episode_s) and self.episode_s >= 2 * frame_s):
                 raise ConfigError(f"EvalConfig.episode_s must be a number of seconds >= {2 * frame_s:g} (two "
                                   f"recorded frames of {self.scene!r}) or None, got {self.episode_s!r}")
+        if self.temporal_ensemble is not None:
+            TemporalEnsemble(self.temporal_ensemble, 1)  # validates m
+            if self.n_action_steps not in (None, 1):
+                raise ConfigError(f"temporal_ensemble predicts a chunk every frame: n_action_steps must be 1 or "
+                                  f"None with it, got {self.n_action_steps}")
         choice("last_action", self.last_action, LAST_ACTION)
         if self.res is not None:
             ok = isinstance(self.res, tuple) and len(self.res) == 2 and all(_is_int(r, 8) for r in self.res)
@@ -436,6 +445,50 @@ def chunk_to_ticks(pos: np.ndarray, quat: np.ndarray, gripper: np.ndarray, n_ste
     return p, q, g
 
 
+class TemporalEnsemble:
+    """ACT's temporal ensembling: a chunk is predicted at every frame and the target of frame t is the
+    weighted mean of what every chunk still covering t predicted for it.
+
+    The chunk predicted at frame g covers frames g .. g + T - 1 (action k is frame g + k). Chunk weights are
+    exp(-m i), i = 0 for the oldest covering chunk (ACT's convention: m = 0.01 weighs them nearly equally,
+    larger m favors the oldest). Positions and gripper commands are averaged linearly, orientations as
+    sign-aligned quaternions (to the newest chunk's), then normalized.
+
+    Args:
+        m: The weight decay (>= 0).
+        chunk: T, actions per chunk.
+    """
+
+    def __init__(self, m: float, chunk: int):
+        if not (isinstance(m, (int, float)) and not isinstance(m, bool) and math.isfinite(m) and m >= 0):
+            raise ConfigError(f"temporal_ensemble must be a number >= 0, got {m!r}")
+        self.m, self.T = float(m), int(chunk)
+        self.chunks: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}  # frame g -> (pos, quat, grip)
+
+    def add(self, g: int, pos: np.ndarray, quat: np.ndarray, gripper: np.ndarray) -> None:
+        """Records the chunk predicted at frame g: pos (B, T, 3), quat (B, T, 4) wxyz, gripper (B, T)."""
+        self.chunks[g] = (np.asarray(pos, np.float64), np.asarray(quat, np.float64), np.asarray(gripper, np.float64))
+        for old in [k for k in self.chunks if k <= g - self.T]:  # covers no frame >= g any more
+            del self.chunks[old]
+
+    def target(self, t: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The ensembled (pos (B, 3), quat (B, 4), gripper (B,)) of frame t from the chunks recorded so far."""
+        gs = sorted(g for g in self.chunks if g <= t < g + self.T)
+        if not gs:
+            raise ConfigError(f"no recorded chunk covers frame {t}")
+        w = np.exp(-self.m * np.arange(len(gs)))
+        w = w / w.sum()
+        pos = sum(wi * self.chunks[g][0][:, t - g] for wi, g in zip(w, gs, strict=True))
+        grip = sum(wi * self.chunks[g][2][:, t - g] for wi, g in zip(w, gs, strict=True))
+        ref = self.chunks[gs[-1]][1][:, t - gs[-1]]
+        quat = np.zeros_like(ref)
+        for wi, g in zip(w, gs, strict=True):
+            q = self.chunks[g][1][:, t - g]
+            quat += wi * np.where(np.sum(q * ref, -1, keepdims=True) < 0, -q, q)
+        quat /= np.linalg.norm(quat, axis=-1, keepdims=True)
+        return pos, quat, grip
+
+
 # --------------------------------------------------------------------------------------------
 # Evaluator
 # --------------------------------------------------------------------------------------------
@@ -526,7 +579,7 @@ class Evaluator:
         if size is not None and tuple(size) != (H, W):
             raise ConfigError(f"the policy takes {size[0]} x {size[1]} (H x W) images but the evaluator renders "
                               f"{H} x {W}; set res=({size[1]}, {size[0]})")
-        n_act = self.cfg.n_action_steps or chunk
+        n_act = 1 if self.cfg.temporal_ensemble is not None else (self.cfg.n_action_steps or chunk)
         if n_act > chunk:
             raise ConfigError(f"n_action_steps={n_act} exceeds the policy's chunk of {chunk} actions")
         params = [p for p in getattr(policy, "parameters", lambda: [])()]
@@ -646,6 +699,10 @@ class Evaluator:
         preds = []  # (frame, pos (L, T, 3), candidates (L, v, 3) or None, probs (L, v) or None) of logged rows
         ctrl = None
         chunk_frame = 0
+        ensemble = TemporalEnsemble(self.cfg.temporal_ensemble, chunk) if self.cfg.temporal_ensemble is not None \
+            else None
+        if ensemble is not None and chunk < 2:
+            raise ConfigError("temporal_ensemble needs chunks of at least 2 actions (frame f and f + 1)")
         for f in range(F):
             t0 = time.perf_counter()
             sim.observe()
@@ -663,8 +720,13 @@ class Evaluator:
                 if log_rows:
                     preds.append(_prediction_record(f, out, pos, log_rows))
                 t1 = time.perf_counter()
-                tp, tq, tg = chunk_to_ticks(pos, mat_to_quat(rot6d_to_mat(rot6d)), grip, n_act, R,
-                                            last=self.cfg.last_action, gripper_range=grip_range)
+                quat = mat_to_quat(rot6d_to_mat(rot6d))
+                if ensemble is not None:  # this frame's ticks go from the ensembled target of f to that of f + 1
+                    ensemble.add(f, pos, quat, grip)
+                    pos, quat, grip = (np.stack(x, 1) for x in zip(ensemble.target(f), ensemble.target(f + 1),
+                                                                   strict=True))
+                tp, tq, tg = chunk_to_ticks(pos, quat, grip, n_act, R, last=self.cfg.last_action,
+                                            gripper_range=grip_range)
                 ik = self.ik.solve(EEFPlan(pos=tp, quat=tq, gripper=tg, phase=np.zeros(tg.shape, np.int8)), q_cmd)
                 q_cmd = ik.qpos[:, -1]
                 # Unreachable = still off target at the end of the executed actions. Per-tick errors are
@@ -771,6 +833,7 @@ def _summary(ev: Evaluator, policy, params, outcome, diverged, overflow, unreach
         "stage_rates": {st: _rate(outcome.stages[st]) for st in STAGES},
         "diverged": int(diverged.sum()), "overflow": int(overflow.sum()), "ik_unreachable": int(unreachable.sum()),
         "chunk": chunk, "n_action_steps": n_act, "last_action": cfg.last_action,
+        "temporal_ensemble": cfg.temporal_ensemble,
         "episode_s": round(task.episode_ticks * task.control_dt, 6),
         "nworld": ev.nworld, "device": ev.device, "res": list(ev.res),
         "ik": cfg.ik if isinstance(cfg.ik, str) else type(cfg.ik).__name__,
@@ -941,6 +1004,7 @@ def _eval_options():
         _scene_name,
         _split,
         device_name,
+        nonneg_float,
         nonneg_int,
         one_of,
         positive_float,
@@ -966,6 +1030,8 @@ def _eval_options():
         "ik_workers": Option(positive_int("ik_workers"), 1, "mink IK processes"),
         "episode_s": Option(positive_float("episode_s"), None, "episode length [s] (default: the scene's, as "
                             "its demos)"),
+        "temporal_ensemble": Option(nonneg_float("temporal_ensemble"), None, "ACT temporal ensembling with "
+                                    "weight decay m, e.g. 0.01 (a chunk every frame; default off)"),
     }
 
 
@@ -1022,7 +1088,7 @@ def cmd_eval(words: list[str]) -> int:
     cfg = EvalConfig(scene=scene, split=split, cameras=cameras, n=v["n"], seed=v["seed"], nworld=v["nworld"],
                      device=device, ik=v["ik"], ik_workers=v["ik_workers"], n_action_steps=v["n_action_steps"],
                      last_action=v["last_action"], rerun=v["rerun"], max_rerun_episodes=v["rerun_episodes"],
-                     episode_s=v["episode_s"])
+                     episode_s=v["episode_s"], temporal_ensemble=v["temporal_ensemble"])
     run_dir = meta.get("run_dir")
     base = Path(run_dir) if isinstance(run_dir, str) and Path(run_dir).is_dir() else \
         (ckpt if ckpt.is_dir() else ckpt.parent)

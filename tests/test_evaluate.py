@@ -28,6 +28,7 @@ from policy.evaluate import (
     Evaluator,
     ExpertPolicy,
     FrozenPolicy,
+    TemporalEnsemble,
     chunk_to_ticks,
     evaluate,
     grid_axes,
@@ -100,6 +101,59 @@ def test_expert_replay_matches_open_loop_rollout(ev):
     assert obj < REPLAY_OBJECT_TOL, f"cube deviates {obj * 1e3:.2f} mm from the open loop"
     assert r.summary["n_action_steps"] == chunk - 1
     np.testing.assert_array_equal(r.outcome.progress, TASK.evaluate(TASK, ref).progress)
+
+
+# [m] The ensemble of identical predictions is the prediction up to float64 rounding of the weighted mean,
+# which can move a float32 target of the simulator by one ulp (6e-8 m at 0.5 m; measured 6e-8).
+ENSEMBLE_TOL = 1e-6
+
+
+def test_temporal_ensemble_matches_a_brute_force_average():
+    """Each frame's target is the exp(-m i)-weighted mean (i = 0: oldest) of what every chunk covering it
+    predicted, quaternions sign-aligned; chunks that no longer cover any frame are dropped."""
+    rng = np.random.default_rng()
+    B, T, m, F = 3, 4, 0.3, 9
+    ens = TemporalEnsemble(m, T)
+    chunks = {}
+    for g in range(F):
+        pos, grip = rng.normal(size=(B, T, 3)), rng.uniform(0, 1, (B, T))
+        quat = quat_mul(yaw_quat(rng.uniform(-0.3, 0.3, (B, T))), np.array([0.0, 1.0, 0.0, 0.0]))
+        quat = quat * rng.choice([-1.0, 1.0], (B, T, 1))  # q and -q are the same rotation
+        chunks[g] = (pos, quat, grip)
+        ens.add(g, pos, quat, grip)
+        for t in (g, g + 1):
+            gs = [h for h in range(g + 1) if h <= t < h + T]
+            w = np.exp(-m * np.arange(len(gs)))
+            w /= w.sum()
+            p_ref = sum(wi * chunks[h][0][:, t - h] for wi, h in zip(w, gs, strict=True))
+            g_ref = sum(wi * chunks[h][2][:, t - h] for wi, h in zip(w, gs, strict=True))
+            ref = chunks[gs[-1]][1][:, t - gs[-1]]
+            q_ref = sum(wi * chunks[h][1][:, t - h] * np.sign(np.sum(chunks[h][1][:, t - h] * ref, -1))[:, None]
+                        for wi, h in zip(w, gs, strict=True))
+            q_ref /= np.linalg.norm(q_ref, axis=-1, keepdims=True)
+            p, q, gr = ens.target(t)
+            np.testing.assert_allclose(p, p_ref, rtol=0, atol=1e-12)
+            np.testing.assert_allclose(gr, g_ref, rtol=0, atol=1e-12)
+            np.testing.assert_allclose(q, q_ref, rtol=0, atol=1e-12)
+        assert set(ens.chunks) == set(range(max(0, g - T + 1), g + 1))
+    with pytest.raises(ConfigError, match="no recorded chunk covers frame 20"):
+        ens.target(20)
+
+
+def test_temporal_ensemble_of_the_expert_is_the_expert(ev):
+    """The expert's chunks all agree on every frame's target, so ensembling them (any m) executes exactly what
+    predicting every frame without ensembling does."""
+    ev_cfg = ev.cfg
+    try:
+        ev.cfg = dataclasses.replace(ev_cfg, n_action_steps=1)
+        plain = ev.run(ExpertPolicy(TASK, ev.episodes()), keep_rollout=True)
+        ev.cfg = dataclasses.replace(ev_cfg, temporal_ensemble=0.5)
+        ens = ev.run(ExpertPolicy(TASK, ev.episodes()), keep_rollout=True)
+    finally:
+        ev.cfg = ev_cfg
+    assert ens.summary["temporal_ensemble"] == 0.5 and ens.summary["n_action_steps"] == 1
+    assert np.abs(ens.rollout.tcp_pos - plain.rollout.tcp_pos).max() < ENSEMBLE_TOL
+    assert ens.summary["mean_progress"] >= 95.0
 
 
 def test_frozen_policy_scores_exactly_zero(ev):
@@ -522,6 +576,8 @@ def test_candidate_subsample_keeps_the_mass():
     (dict(rerun="x.txt"), "rerun must be a path ending in .rrd, got 'x.txt'"),
     (dict(max_rerun_episodes=0), "EvalConfig.max_rerun_episodes must be a positive integer, got 0"),
     (dict(episode_s=float("inf")), "EvalConfig.episode_s must be a number of seconds >= 0.2"),
+    (dict(temporal_ensemble=-0.1), "temporal_ensemble must be a number >= 0, got -0.1"),
+    (dict(temporal_ensemble=0.01, n_action_steps=4), "n_action_steps must be 1 or None with it, got 4"),
 ])
 def test_bad_config(kw, message):
     with pytest.raises(ConfigError) as e:
@@ -578,6 +634,7 @@ def _fake_checkpoint(monkeypatch, meta):
     (["ckpt=CKPT", "ik=ikfast"], "unknown ik 'ikfast'; valid choices: mink, warp"),
     (["ckpt=CKPT", "n_action_steps=0"], "n_action_steps must be a positive integer, got '0'"),
     (["ckpt=CKPT", "episode_s=long"], "episode_s must be a number > 0, got 'long'"),
+    (["ckpt=CKPT", "temporal_ensemble=-1"], "temporal_ensemble must be a number >= 0, got '-1'"),
     (["ckpt=CKPT", "last_action=coast"], "unknown last_action 'coast'"),
     (["ckpt=CKPT", "rerun=log.txt"], "rerun must be a path ending in .rrd"),
     (["ckpt=CKPT", "colour=red"], "unknown key 'colour'; valid keys: ckpt, scene, split"),
