@@ -177,11 +177,16 @@ class BindPolicy(Policy):
             logs["loss_offset"] = loss_off.detach()
 
         with torch.no_grad():
-            pred = _gather(points, logits.argmax(-1))
+            pred_idx = logits.argmax(-1)
+            pred = _gather(points, pred_idx)
             logs["pos_err"] = masked_mean((pred - action[..., :3]).norm(dim=-1), mask)
             logs["quant_err"] = masked_mean((p_tgt - action[..., :3]).norm(dim=-1), mask)
             if off is not None:
                 logs["quant_err_offset"] = masked_mean((p_tgt + off - action[..., :3]).norm(dim=-1), mask)
+                # What inference executes: the argmax candidate plus the offset predicted there.
+                _, phi_pred = self._phi_at(pred_idx, points, z, feats, K, T_w2c)
+                off_pred = self._heads(phi_pred)[2]
+                logs["pos_err_offset"] = masked_mean((pred + off_pred - action[..., :3]).norm(dim=-1), mask)
             logs["rot_acc"] = masked_mean((self.rot_bins.argmax(rot_logits) == rot_tgt).all(-1).float(), mask)
             rot_q = rotation_angle(rot6d_to_mat(self.rot_bins.decode(rot_tgt)), rot6d_to_mat(action[..., 3:9]))
             logs["rot_quant_err"] = masked_mean(rot_q, mask)

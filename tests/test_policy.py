@@ -660,7 +660,10 @@ def test_bind_overfits_two_consistent_demos(offset):
     spacing = (cfg_z := pol.config.z_range)[1] - cfg_z[0]
     if offset:
         assert err.max() < 0.5 * quant.max() and err.mean() < 0.5 * quant.mean()
+        # The training log of the executed error (argmax candidate + its offset) is what inference does.
+        np.testing.assert_allclose(logs["pos_err_offset"].item(), err.mean().item(), rtol=1e-5)
     else:
+        assert "pos_err_offset" not in logs
         np.testing.assert_allclose(err.numpy(), quant.numpy(), atol=1e-6)
     assert err.max() < spacing / pol.config.n_heights
     torch.testing.assert_close(out["rot6d"], pol.rot_bins.decode(pol.rot_bins.encode(b["action"][..., 3:9])))
