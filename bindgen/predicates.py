@@ -113,11 +113,13 @@ def pick_place_outcome(task: SceneTask, rollout: Rollout,
         if flag is not None:
             ok &= ~np.asarray(flag, dtype=bool)
     stages: dict[str, np.ndarray] = {}
+    first: dict[str, np.ndarray] = {}
     progress = np.zeros(B)
     prev = np.ones((B, T), dtype=bool)
     for name in STAGES:
         frames = _reached_after(conds[name], prev)
         stages[name] = frames.any(axis=1) & ok
+        first[name] = np.where(stages[name], frames.argmax(axis=1), -1)
         progress = np.where(stages[name], STAGE_CREDIT[name], progress)
         prev = frames
 
@@ -126,4 +128,4 @@ def pick_place_outcome(task: SceneTask, rollout: Rollout,
     with np.errstate(invalid="ignore"):
         success = (on_target[last] & (dxy[last] < success_tol) & (speed[last] < tol.rest_speed) & ~touch[last]
                    & ok)
-    return Outcome(stages=stages, progress=progress, success=success)
+    return Outcome(stages=stages, progress=progress, success=success, first_frame=first)

@@ -320,15 +320,19 @@ class Outcome:
         stages: stage name -> (B,) bool, the stage was reached at some frame.
         progress: (B,) float in [0, 100].
         success: (B,) bool, object resting on the target within tolerance at the end.
+        first_frame: stage name -> (B,) int, the first recorded frame at which the stage was reached
+            (-1: never); empty where the scene's predicates do not say.
     """
 
     stages: dict[str, np.ndarray]
     progress: np.ndarray
     success: np.ndarray
+    first_frame: dict[str, np.ndarray] = field(default_factory=dict)
 
     def take(self, rows: np.ndarray | slice) -> Outcome:
         """The outcomes of a subset of rows."""
-        return Outcome({k: v[rows] for k, v in self.stages.items()}, self.progress[rows], self.success[rows])
+        return Outcome({k: v[rows] for k, v in self.stages.items()}, self.progress[rows], self.success[rows],
+                       {k: v[rows] for k, v in self.first_frame.items()})
 
 
 REJECT_REASONS = ("ik_unreachable", "diverged", "contact_overflow", "task_failed")

@@ -273,11 +273,15 @@ class EvalResult:
         """One JSON-safe record per episode (what episodes.jsonl holds)."""
         p, o = self.params, self.outcome
         az, el = grid_viewpoints() if self.grid is not None else (None, None)
+        task = self.config.scene_task()
+        frame_s = task.control_dt * task.record_every
         rows = []
         for i in range(len(p)):
             r = {
                 "index": int(p.index[i]), "progress": float(o.progress[i]), "success": bool(o.success[i]),
                 "stages": {s: bool(o.stages[s][i]) for s in STAGES},
+                **({"stage_s": {s: (round(float(f[i]) * frame_s, 3) if f[i] >= 0 else None)
+                                for s, f in o.first_frame.items()}} if o.first_frame else {}),
                 "diverged": bool(self.diverged[i]), "overflow": bool(self.overflow[i]),
                 "ik_unreachable": bool(self.ik_unreachable[i]),
                 "object_pos": p.object_pos[i].round(5).tolist(), "object_yaw": round(float(p.object_yaw[i]), 5),
@@ -632,7 +636,9 @@ class Evaluator:
                 policy.train()
         outcome = Outcome(stages={s: np.concatenate([o.stages[s] for o in outcomes]) for s in STAGES},
                           progress=np.concatenate([o.progress for o in outcomes]),
-                          success=np.concatenate([o.success for o in outcomes]))
+                          success=np.concatenate([o.success for o in outcomes]),
+                          first_frame={s: np.concatenate([o.first_frame[s] for o in outcomes])
+                                       for s in outcomes[0].first_frame})
         diverged, overflow, unreachable = (np.concatenate([f[k] for f in flags]) for k in range(3))
         timing["seconds"] = time.perf_counter() - t_start
         grid = count = None
@@ -831,6 +837,8 @@ def _summary(ev: Evaluator, policy, params, outcome, diverged, overflow, unreach
         "progress_std": round(float(np.std(outcome.progress)), 3),
         "success_rate": _rate(outcome.success),
         "stage_rates": {st: _rate(outcome.stages[st]) for st in STAGES},
+        "stage_median_s": {st: (round(float(np.median(f[f >= 0])) * task.control_dt * task.record_every, 3)
+                                if (f >= 0).any() else None) for st, f in outcome.first_frame.items()},
         "diverged": int(diverged.sum()), "overflow": int(overflow.sum()), "ik_unreachable": int(unreachable.sum()),
         "chunk": chunk, "n_action_steps": n_act, "last_action": cfg.last_action,
         "temporal_ensemble": cfg.temporal_ensemble,

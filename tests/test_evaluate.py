@@ -79,6 +79,24 @@ def test_expert_policy_scores_about_100(expert_result):
     assert expert_result.params.seed == 10_000
 
 
+def test_stage_times_follow_the_expert(expert_result, tmp_path):
+    """Each stage is first reached no earlier than the one before it, and the expert's cube reaches the plate
+    during its lowering (4.8-6.1 s at speeds 0.9-1.15); times are in the summary and per episode."""
+    first = expert_result.outcome.first_frame
+    assert set(first) == set(STAGES)
+    for a, b in zip(STAGES, STAGES[1:]):
+        assert np.all(first[b][first[b] >= 0] >= first[a][first[b] >= 0]), (a, b)
+    for s in STAGES:
+        np.testing.assert_array_equal(first[s] >= 0, expert_result.outcome.stages[s])
+    frame_s = TASK.control_dt * TASK.record_every
+    placed_s = first["placed"] * frame_s
+    assert np.all((placed_s >= 4.0) & (placed_s <= 7.0)), placed_s
+    write_summary(expert_result, tmp_path)
+    rows = [json.loads(line) for line in (tmp_path / "episodes.jsonl").read_text().splitlines()]
+    assert [r["stage_s"]["placed"] for r in rows] == pytest.approx(placed_s.tolist())
+    assert expert_result.summary["stage_median_s"]["placed"] == pytest.approx(np.median(placed_s))
+
+
 def test_expert_replay_matches_open_loop_rollout(ev):
     """Reference: the generator's open-loop path (plan -> IK over all ticks -> ctrl table) in the same simulator."""
     params = ev.episodes()
