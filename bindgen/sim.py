@@ -143,13 +143,8 @@ def _set_initial_qpos(
 
 @wp.func
 def _mat_from_wxyz(q: wp.quat) -> wp.mat33:
-    """Rotation matrix of a MuJoCo-order (w, x, y, z) quaternion stored in a wp.quat."""
-    w, x, y, z = q[0], q[1], q[2], q[3]
-    return wp.mat33(
-        1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - w * z), 2.0 * (x * z + w * y),
-        2.0 * (x * y + w * z), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - w * x),
-        2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y),
-    )
+    """Rotation matrix of a MuJoCo-order (w, x, y, z) quaternion stored in a wp.quat (Warp's order is xyzw)."""
+    return wp.quat_to_matrix(wp.quat(q[1], q[2], q[3], q[0]))
 
 
 @wp.kernel

@@ -130,6 +130,13 @@ class BindPolicy(Policy):
             phi = self.scorer.features_at(p_sel, z_sel, feats, K, T_w2c, self.config.image_size)
         return p_sel, phi
 
+    def _execute(self, idx, points, z, feats, K, T_w2c) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """What the policy commands at the candidates idx (B, T): positions (B, T, 3) [m] (plus the predicted
+        offsets, if any), rotation logits (B, T, n_rot) and gripper logits (B, T, n_grip) from phi there."""
+        pos, phi = self._phi_at(idx, points, z, feats, K, T_w2c)
+        rot_logits, grip_logits, off = self._heads(phi)
+        return (pos if off is None else pos + off), rot_logits, grip_logits
+
     def _scorer_precision(self, points: torch.Tensor):
         """Autocast context of the scorer. The torch scorer projects candidates with einsum, which autocast
         would run in bf16 (pixel coordinates off by up to ~0.5 px at 128 px), and the fused Warp kernel
@@ -183,10 +190,8 @@ class BindPolicy(Policy):
             logs["quant_err"] = masked_mean((p_tgt - action[..., :3]).norm(dim=-1), mask)
             if off is not None:
                 logs["quant_err_offset"] = masked_mean((p_tgt + off - action[..., :3]).norm(dim=-1), mask)
-                # What inference executes: the argmax candidate plus the offset predicted there.
-                _, phi_pred = self._phi_at(pred_idx, points, z, feats, K, T_w2c)
-                off_pred = self._heads(phi_pred)[2]
-                logs["pos_err_offset"] = masked_mean((pred + off_pred - action[..., :3]).norm(dim=-1), mask)
+                executed = self._execute(pred_idx, points, z, feats, K, T_w2c)[0]  # what inference commands
+                logs["pos_err_offset"] = masked_mean((executed - action[..., :3]).norm(dim=-1), mask)
             logs["rot_acc"] = masked_mean((self.rot_bins.argmax(rot_logits) == rot_tgt).all(-1).float(), mask)
             rot_q = rotation_angle(rot6d_to_mat(self.rot_bins.decode(rot_tgt)), rot6d_to_mat(action[..., 3:9]))
             logs["rot_quant_err"] = masked_mean(rot_q, mask)
@@ -207,10 +212,7 @@ class BindPolicy(Policy):
         self.check_batch(obs, train=False)
         feats, K, T_w2c, points, z, valid, logits = self._score(obs)
         idx = logits.argmax(-1)
-        pos, phi = self._phi_at(idx, points, z, feats, K, T_w2c)
-        rot_logits, grip_logits, off = self._heads(phi)
-        if off is not None:
-            pos = pos + off
+        pos, rot_logits, grip_logits = self._execute(idx, points, z, feats, K, T_w2c)
         return {
             "pos": pos,
             "rot6d": self.rot_bins.decode(self.rot_bins.argmax(rot_logits)),

@@ -151,7 +151,7 @@ class EvalConfig:
     def __post_init__(self):
         from scenes import get_scene
 
-        get_scene(self.scene)  # UnknownChoiceError listing the scenes
+        task = get_scene(self.scene)  # UnknownChoiceError listing the scenes
         choice("split", self.split, OBJECT_SPLITS)
         if not isinstance(self.cameras, CameraDistribution):
             choice("cameras", self.cameras, CAMERA_DISTRIBUTIONS)
@@ -169,7 +169,6 @@ class EvalConfig:
                               f"{self.max_rerun_episodes!r}")
         if self.episode_s is not None:
             ok = isinstance(self.episode_s, (int, float)) and not isinstance(self.episode_s, bool)
-            task = get_scene(self.scene)
             frame_s = task.control_dt * task.record_every
             if not (ok and math.isfinite(self.episode_s) and self.episode_s >= 2 * frame_s):
                 raise ConfigError(f"EvalConfig.episode_s must be a number of seconds >= {2 * frame_s:g} (two "

@@ -90,8 +90,6 @@ EVAL_CONTROLLED = ("ckpt", "out", "n", "seed", "split", "cameras", "device")
 
 def _extra_words(command: str, s: str, table: dict, controlled: tuple[str, ...]) -> tuple[str, ...]:
     """Extra `bindgen COMMAND` words for every cell, checked against the command's keys."""
-    from bindgen.cli import parse_kv
-
     words = tuple(shlex.split(s))
     for w in words:
         k = w.split("=", 1)[0]

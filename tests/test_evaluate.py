@@ -84,7 +84,7 @@ def test_stage_times_follow_the_expert(expert_result, tmp_path):
     during its lowering (4.8-6.1 s at speeds 0.9-1.15); times are in the summary and per episode."""
     first = expert_result.outcome.first_frame
     assert set(first) == set(STAGES)
-    for a, b in zip(STAGES, STAGES[1:]):
+    for a, b in zip(STAGES[:-1], STAGES[1:], strict=True):
         assert np.all(first[b][first[b] >= 0] >= first[a][first[b] >= 0]), (a, b)
     for s in STAGES:
         np.testing.assert_array_equal(first[s] >= 0, expert_result.outcome.stages[s])
