@@ -7,12 +7,18 @@ content).
 
     PYTHONPATH=$PWD python bench/policy_speed.py                 # all policies, B = 64
     PYTHONPATH=$PWD python bench/policy_speed.py --batch 32 128 --policies bind --backend torch warp fused
+    PYTHONPATH=$PWD python bench/policy_speed.py --policies bind --profile 3   # + where a step's time goes
+
+`--profile N` records N more training steps with torch.profiler and adds the ops with the most self time
+(device time on CUDA, CPU time on CPU) to the JSON line as `top_ops` [ms per step], and writes the whole table
+to $OUT/profile-POLICY-BACKEND-bB.txt when OUT is set.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 
 import numpy as np
@@ -53,7 +59,25 @@ def synthetic_batch(B: int, cfg, device) -> dict[str, torch.Tensor]:
     }
 
 
-def bench(name: str, B: int, backend: str, device: torch.device, steps: int, warmup: int) -> dict:
+def profile_steps(step, n: int, cuda: bool, top: int = 12) -> tuple[list[dict], str]:
+    """Runs `step` n times under torch.profiler -> the `top` ops by self time [ms per step] and the full table."""
+    from torch.profiler import ProfilerActivity, profile
+
+    acts = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if cuda else [])
+    with profile(activities=acts) as prof:
+        for _ in range(n):
+            step()
+        if cuda:
+            torch.cuda.synchronize()
+    ev = prof.key_averages()
+    attr = "self_device_time_total" if cuda else "self_cpu_time_total"
+    sort = "self_cuda_time_total" if cuda else "self_cpu_time_total"
+    rows = sorted(ev, key=lambda e: getattr(e, attr), reverse=True)[:top]
+    ops = [{"op": e.key[:80], "ms": round(getattr(e, attr) / 1e3 / n, 3), "calls": e.count // n} for e in rows]
+    return ops, ev.table(sort_by=sort, row_limit=40)
+
+
+def bench(name: str, B: int, backend: str, device: torch.device, steps: int, warmup: int, profile_n: int = 0) -> dict:
     cfg = {"backend": backend} if name == "bind" else {}
     pol = make_policy(name, cfg).to(device)
     batch = synthetic_batch(B, pol.config, device)
@@ -91,6 +115,13 @@ def bench(name: str, B: int, backend: str, device: torch.device, steps: int, war
         if cuda:
             torch.cuda.synchronize()
     dt_inf = (time.perf_counter() - t1) / max(1, steps // 2)
+    extra = {}
+    if profile_n:
+        pol.train()
+        extra["top_ops"], table = profile_steps(step, profile_n, cuda)
+        if os.environ.get("OUT"):
+            with open(os.path.join(os.environ["OUT"], f"profile-{name}-{backend}-b{B}.txt"), "w") as f:
+                f.write(table)
     return {
         "policy": name, "backend": backend if name == "bind" else "-", "batch": B, "device": str(device),
         "train_step_ms": round(dt * 1e3, 2), "train_samples_per_s": round(B / dt, 1),
@@ -98,6 +129,7 @@ def bench(name: str, B: int, backend: str, device: torch.device, steps: int, war
         "peak_GiB": round(torch.cuda.max_memory_allocated() / 2**30, 2) if cuda else None,
         "params": sum(p.numel() for p in pol.parameters()),
         "candidates": pol.config.n_candidates if name == "bind" else None,
+        **extra,
     }
 
 
@@ -108,13 +140,14 @@ def main():
     ap.add_argument("--backend", nargs="+", default=["torch"], help="BIND scorer backends to time")
     ap.add_argument("--steps", type=int, default=20)
     ap.add_argument("--warmup", type=int, default=3)
+    ap.add_argument("--profile", type=int, default=0, metavar="N", help="profile N more steps (top ops in the JSON)")
     args = ap.parse_args()
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     for name in args.policies:
         for backend in args.backend if name == "bind" else ["torch"]:
             for B in args.batch:
                 try:
-                    print(json.dumps(bench(name, B, backend, device, args.steps, args.warmup)), flush=True)
+                    print(json.dumps(bench(name, B, backend, device, args.steps, args.warmup, args.profile)), flush=True)
                 except Exception as e:  # one failing case (e.g. OOM, missing Warp) must not hide the others
                     print(json.dumps({"policy": name, "backend": backend, "batch": B, "error": repr(e)[:300]}),
                           flush=True)
