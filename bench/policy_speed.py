@@ -147,7 +147,8 @@ def main():
         for backend in args.backend if name == "bind" else ["torch"]:
             for B in args.batch:
                 try:
-                    print(json.dumps(bench(name, B, backend, device, args.steps, args.warmup, args.profile)), flush=True)
+                    rec = bench(name, B, backend, device, args.steps, args.warmup, args.profile)
+                    print(json.dumps(rec), flush=True)
                 except Exception as e:  # one failing case (e.g. OOM, missing Warp) must not hide the others
                     print(json.dumps({"policy": name, "backend": backend, "batch": B, "error": repr(e)[:300]}),
                           flush=True)
