@@ -7,6 +7,7 @@ content).
 
     PYTHONPATH=$PWD python bench/policy_speed.py                 # all policies, B = 64
     PYTHONPATH=$PWD python bench/policy_speed.py --batch 32 128 --policies bind --backend torch warp fused
+    PYTHONPATH=$PWD python bench/policy_speed.py --policies bind --backend torch torch+amp   # scorer_amp
     PYTHONPATH=$PWD python bench/policy_speed.py --policies bind --profile 3   # + where a step's time goes
 
 `--profile N` records N more training steps with torch.profiler and adds the ops with the most self time
@@ -78,7 +79,8 @@ def profile_steps(step, n: int, cuda: bool, top: int = 12) -> tuple[list[dict], 
 
 
 def bench(name: str, B: int, backend: str, device: torch.device, steps: int, warmup: int, profile_n: int = 0) -> dict:
-    cfg = {"backend": backend} if name == "bind" else {}
+    be, _, amp = backend.partition("+")
+    cfg = {"backend": be, "scorer_amp": amp == "amp"} if name == "bind" else {}
     pol = make_policy(name, cfg).to(device)
     batch = synthetic_batch(B, pol.config, device)
     pol.processor.set_stats(compute_stats(batch["state"], batch["action"]))
@@ -137,7 +139,8 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--policies", nargs="+", default=["bind", "act", "motion_tracks"])
     ap.add_argument("--batch", nargs="+", type=int, default=[64])
-    ap.add_argument("--backend", nargs="+", default=["torch"], help="BIND scorer backends to time")
+    ap.add_argument("--backend", nargs="+", default=["torch"],
+                    help="BIND scorer backends to time; BACKEND+amp runs its candidate MLP in bf16 (scorer_amp)")
     ap.add_argument("--steps", type=int, default=20)
     ap.add_argument("--warmup", type=int, default=3)
     ap.add_argument("--profile", type=int, default=0, metavar="N", help="profile N more steps (top ops in the JSON)")

@@ -138,13 +138,11 @@ class BindPolicy(Policy):
         return (pos if off is None else pos + off), rot_logits, grip_logits
 
     def _scorer_precision(self, points: torch.Tensor):
-        """Autocast context of the scorer. The torch scorer projects candidates with einsum, which autocast
-        would run in bf16 (pixel coordinates off by up to ~0.5 px at 128 px), and the fused Warp kernel
-        takes float32 maps only: both run in float32. "warp" projects in float32 kernels and keeps the
-        trainer's autocast for its MLP."""
-        if self.config.backend != "warp":
-            return torch.autocast(points.device.type, enabled=False)
-        return contextlib.nullcontext()
+        """Autocast context of the scorer: the trainer's (for its MLP) with `scorer_amp`, else float32
+        throughout. The scorer itself keeps projection, sampling and the query dot product in float32."""
+        if self.config.scorer_amp:
+            return contextlib.nullcontext()
+        return torch.autocast(points.device.type, enabled=False)
 
     # ---------------------------------------------------------------------------------------
     # Training / inference

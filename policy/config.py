@@ -220,6 +220,10 @@ class BindConfig(PolicyConfig):
         gripper_weight: Weight of the gripper cross-entropy in the loss.
         offset_weight: Weight of the offset L1 loss.
         backend: Gather/score backend of `policy.ops.CandidateScorer`: "torch", "warp" or "fused".
+        scorer_amp: Run the per-candidate MLP under the trainer's autocast (bf16 on CUDA) instead of
+            float32. Projection, sampling, the height encoding and the final query dot product stay
+            float32 either way (bf16 pixel coordinates would be off by up to ~0.5 px at 128 px).
+            Not available with backend "fused" (float32 kernels).
     """
 
     grid: int = 32
@@ -242,6 +246,7 @@ class BindConfig(PolicyConfig):
     gripper_weight: float = 1.0
     offset_weight: float = 1.0
     backend: str = "torch"
+    scorer_amp: bool = False
 
     def __post_init__(self):
         super().__post_init__()
@@ -285,6 +290,11 @@ class BindConfig(PolicyConfig):
         _check_choice(c, "backend", self.backend, BIND_BACKENDS)
         if self.backend == "fused" and len(self.scorer_hidden) != 2:
             raise _fail(c, "scorer_hidden", self.scorer_hidden, "backend 'fused' needs exactly 2 hidden layers")
+        if not isinstance(self.scorer_amp, bool):
+            raise _fail(c, "scorer_amp", self.scorer_amp, "expected True or False")
+        if self.scorer_amp and self.backend == "fused":
+            raise _fail(c, "scorer_amp", self.scorer_amp,
+                        "backend 'fused' runs in float32 only; use backend 'torch' or 'warp' with scorer_amp")
 
     @property
     def n_candidates(self) -> int:

@@ -730,12 +730,15 @@ class CandidateScorer(torch.nn.Module):
         return dt, dev
 
     def _phi(self, points, z, feats, K, T_w2c, image_size):
+        """phi (B, V, out_dim). Geometry and sampling run in the inputs' dtype whatever the autocast state;
+        only the MLP follows an enclosing autocast (its output may then be bf16)."""
         backend = "torch" if self.backend == "torch" or points.dtype != torch.float32 else "warp"
-        samples, _ = gather_features(
-            points, feats, K, T_w2c, image_size, backend=backend, deterministic=self.deterministic
-        )
-        pe = height_encoding(z, self.z_lo, self.z_hi, self.pe_dim)
-        return self.mlp(torch.cat([samples, pe], dim=-1))
+        with torch.autocast(points.device.type, enabled=False):
+            samples, _ = gather_features(
+                points, feats, K, T_w2c, image_size, backend=backend, deterministic=self.deterministic
+            )
+            x = torch.cat([samples, height_encoding(z, self.z_lo, self.z_hi, self.pe_dim)], dim=-1)
+        return self.mlp(x)
 
     def forward(
         self,
@@ -788,7 +791,8 @@ class CandidateScorer(torch.nn.Module):
                 self.deterministic,
             )
         phi = self._phi(points, z, feats, K, T_w2c, image_size)
-        logits = torch.einsum("btc,bvc->btv", queries, phi)
+        with torch.autocast(points.device.type, enabled=False):
+            logits = torch.einsum("btc,bvc->btv", queries, phi.to(queries.dtype))
         return logits.masked_fill(~valid[:, None, :], INVALID_LOGIT)
 
     def features_at(

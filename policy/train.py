@@ -766,6 +766,8 @@ def train_options() -> dict:
         "query_cond": (Option(one_of("query_cond", QUERY_CONDITIONS), None, "bind: query conditioning"),
                        ("query_cond",)),
         "offset": (Option(boolean("offset"), None, "bind: sub-candidate offset regression"), ("offset",)),
+        "scorer_amp": (Option(boolean("scorer_amp"), None, "bind: candidate MLP under autocast (bf16 on CUDA)"),
+                       ("scorer_amp",)),
     }
     return t
 

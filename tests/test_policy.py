@@ -82,6 +82,8 @@ def stats(batch):
         (BindConfig, dict(pe_dim=15), "pe_dim"),
         (BindConfig, dict(gripper_bins=1), "gripper_bins"),
         (BindConfig, dict(backend="fused", scorer_hidden=(64,)), "scorer_hidden"),
+        (BindConfig, dict(backend="fused", scorer_amp=True), "scorer_amp"),
+        (BindConfig, dict(scorer_amp="yes"), "scorer_amp"),
         (BindConfig, dict(image_size=(130, 128)), "image_size"),
         (ACTConfig, dict(dropout=1.5), "dropout"),
         (ACTConfig, dict(loss="huber"), "loss"),
@@ -691,6 +693,36 @@ def test_bf16_autocast_keeps_geometry_and_bins_in_float32(batch, stats):
     assert pos.dtype == torch.float32 and (pos - ref_mt).abs().max() < 1e-6
     torch.testing.assert_close(r6, bind.rot_bins.decode(bind.rot_bins.encode(batch["action"][..., 3:9])))
     assert r6.dtype == torch.float32
+
+
+@pytest.mark.parametrize("backend", ["torch", "warp"])
+def test_scorer_amp_runs_only_the_candidate_mlp_in_bf16(batch, stats, backend):
+    """scorer_amp: under autocast the candidate MLP computes in bf16 while the sampled features (projection)
+    and the logits stay float32 and close to the float32 model's; without it the whole scorer is float32."""
+    if backend == "warp" and not _warp_ok():
+        pytest.skip("Warp kernels (bindgen.kernels) not importable")
+    seen = {}
+
+    def run(amp: bool):
+        torch.manual_seed(0)
+        pol = make_policy("bind", tiny("bind", backend=backend, scorer_amp=amp), stats=stats).eval()
+        first, last = pol.scorer.mlp[0], pol.scorer.mlp[-1]
+        hooks = [first.register_forward_hook(lambda m, i, o: seen.update(x=i[0].dtype)),
+                 last.register_forward_hook(lambda m, i, o: seen.update(y=o.dtype))]
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            feats, K, Tw, points, z, valid, logits = pol._score(obs_of(batch))
+        for h in hooks:
+            h.remove()
+        return dict(seen), logits
+
+    (d32, ref), (d16, lg) = run(False), run(True)
+    assert d32 == {"x": torch.float32, "y": torch.float32}
+    assert d16 == {"x": torch.float32, "y": torch.bfloat16}  # float32 features in, bf16 MLP out
+    assert lg.dtype == torch.float32
+    ok = ref > ops.INVALID_LOGIT / 2
+    assert torch.equal(ok, lg > ops.INVALID_LOGIT / 2)
+    err = (lg[ok] - ref[ok]).abs().max() / ref[ok].abs().max()
+    assert 0 < err < 0.05, err  # bf16 rounding, not float32's exactness and not a different computation
 
 
 def _warp_ok() -> bool:
