@@ -29,6 +29,7 @@ import subprocess
 import sys
 import time
 import warnings
+from collections import Counter
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -249,8 +250,11 @@ def _atomic_json(path: Path, obj) -> None:
     os.replace(tmp, path)
 
 
-def run_cell(cell: Cell, root: Path, log) -> dict:
-    """Trains and evaluates one cell unless its cell.json exists (then reads it back)."""
+def run_cell(cell: Cell, root: Path, log, device: str = "") -> dict:
+    """Trains and evaluates one cell unless its cell.json exists (then reads it back).
+
+    `device` (the card's name) is recorded with the cell, so a study whose cells were run on different
+    machines (its cells/*/cell.json carried from one to the next) says which card produced each."""
     cdir = root / "cells" / cell.name
     done = cdir / "cell.json"
     run = cdir / "run"
@@ -281,7 +285,8 @@ def run_cell(cell: Cell, root: Path, log) -> dict:
         _run(ew, cdir / f"eval-{name}.log", cell.name)
         doc = json.loads((cdir / f"eval-{name}" / "summary.json").read_text())
         results[name] = {**doc["summary"], "grid": doc.get("grid", {}).get("progress")}
-    record = {"name": cell.name, "meta": cell.meta, "commands": commands, "results": results,
+    record = {"name": cell.name, "meta": cell.meta, "device": device if old is None else old.get("device", device),
+              "commands": commands, "results": results,
               "seconds": {"train": t_train if old is None else old["seconds"]["train"],
                           "total": time.perf_counter() - t0 + (0.0 if old is None else old["seconds"]["total"])}}
     train_summary = run / "summary.json"
@@ -490,13 +495,15 @@ def cmd_study(words: list[str]) -> int:
         print(f"[study {kind} {time.perf_counter() - t0:7.0f} s] {msg}", flush=True)
 
     log(f"{len(cells)} cells, {v['jobs']} at a time, in {root}")
-    with ThreadPoolExecutor(max_workers=v["jobs"]) as pool:
-        records = list(pool.map(lambda c: run_cell(c, root, log), cells))
-    wall = time.perf_counter() - t0
     device = _device_name(v["device"])
-    header = (f"# Study: {kind}\n\nRun on {device}; {len(cells)} cells, {v['jobs']} at a time; "
-              f"this invocation took {wall:.0f} s (cells finished earlier were read back, not recomputed).\n\n"
-              f"Reproduce: `just study {kind} {' '.join(words[1:])}`")
+    with ThreadPoolExecutor(max_workers=v["jobs"]) as pool:
+        records = list(pool.map(lambda c: run_cell(c, root, log, device), cells))
+    wall = time.perf_counter() - t0
+    cards = Counter(r.get("device") or "unrecorded" for r in records)
+    ran_on = "; ".join(f"{n} cells on {d}" for d, n in cards.most_common())
+    header = (f"# Study: {kind}\n\nThis invocation ran on {device}; {len(cells)} cells, {v['jobs']} at a time; "
+              f"it took {wall:.0f} s (cells finished earlier were read back, not recomputed). Cells: {ran_on}."
+              f"\n\nReproduce: `just study {kind} {' '.join(words[1:])}`")
     agg = aggregate_data_scaling(records) if kind == "data-scaling" else aggregate_viewpoint(records)
     _atomic_json(root / "results.json", {"study": kind, "options": {k: v[k] for k in v}, "device": device,
                                          "wall_s": wall, "results": agg, "cells": records})

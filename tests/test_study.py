@@ -30,7 +30,7 @@ def test_data_scaling_study_end_to_end_and_resume(tmp_path):
         "commands"]
     assert res["results"]["ood_viewpoint"]["act"]["seeds"] == 2
     md = (out / "results.md").read_text()
-    assert "| 1 |" in md and "OOD object position" in md and "OOD viewpoint" in md and "Run on" in md
+    assert "| 1 |" in md and "OOD object position" in md and "OOD viewpoint" in md and "ran on CPU" in md
     assert (out / "data_scaling.png").stat().st_size > 1000
     # A second run reads every finished cell back instead of recomputing it.
     logs = {p: p.stat().st_mtime_ns for p in out.glob("cells/*/train.log")}
@@ -51,6 +51,18 @@ def test_data_scaling_study_end_to_end_and_resume(tmp_path):
         assert all(cmd.endswith("episode_s=9") for k, cmd in c["commands"].items() if k.startswith("eval_"))
     for p in out.glob("cells/*/train.log"):  # resume=true found each run finished and trained no further
         assert "nothing to do" in p.read_text()[logs[p]:], p
+    # Cells carried from another machine (cell.json alone, no checkpoint) are read back with their card.
+    import shutil
+
+    carried = out / "cells" / "act-d1-s0"
+    shutil.rmtree(carried / "run")
+    rec = json.loads((carried / "cell.json").read_text())
+    assert rec["device"].startswith("CPU")
+    (carried / "cell.json").write_text(json.dumps({**rec, "device": "Carried card"}))
+    assert cmd_study([*words, "eval=episode_s=9"]) == 0
+    assert not (carried / "run").exists()
+    md = (out / "results.md").read_text()
+    assert "5 cells on CPU" in md and "1 cells on Carried card" in md
 
 
 @pytest.mark.slow
