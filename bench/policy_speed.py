@@ -8,7 +8,6 @@ content).
     PYTHONPATH=$PWD python bench/policy_speed.py                 # all policies, B = 64
     PYTHONPATH=$PWD python bench/policy_speed.py --batch 32 128 --policies bind --backend torch warp fused
     PYTHONPATH=$PWD python bench/policy_speed.py --policies bind --backend torch torch+amp   # scorer_amp
-    PYTHONPATH=$PWD python bench/policy_speed.py --policies bind --backend torch+generic torch  # forward_volume
     PYTHONPATH=$PWD python bench/policy_speed.py --policies bind --profile 3   # + where a step's time goes
 
 `--profile N` records N more training steps with torch.profiler and adds the ops with the most self time
@@ -80,11 +79,9 @@ def profile_steps(step, n: int, cuda: bool, top: int = 12) -> tuple[list[dict], 
 
 
 def bench(name: str, B: int, backend: str, device: torch.device, steps: int, warmup: int, profile_n: int = 0) -> dict:
-    be, *flags = backend.split("+")
-    cfg = {"backend": be, "scorer_amp": "amp" in flags} if name == "bind" else {}
+    be, _, amp = backend.partition("+")
+    cfg = {"backend": be, "scorer_amp": amp == "amp"} if name == "bind" else {}
     pol = make_policy(name, cfg).to(device)
-    if "generic" in flags:  # the baseline of CandidateScorer.forward_volume: the generic per-candidate path
-        pol.scorer.forward_volume = lambda *args, grid: pol.scorer(*args)
     batch = synthetic_batch(B, pol.config, device)
     pol.processor.set_stats(compute_stats(batch["state"], batch["action"]))
     opt = torch.optim.AdamW(pol.parameters(), lr=1e-4)
@@ -143,9 +140,7 @@ def main():
     ap.add_argument("--policies", nargs="+", default=["bind", "act", "motion_tracks"])
     ap.add_argument("--batch", nargs="+", type=int, default=[64])
     ap.add_argument("--backend", nargs="+", default=["torch"],
-                    help="BIND scorer backends to time; BACKEND+amp runs its candidate MLP in bf16 (scorer_amp), "
-                         "BACKEND+generic scores the volume with the generic CandidateScorer.forward (baseline of "
-                         "forward_volume)")
+                    help="BIND scorer backends to time; BACKEND+amp runs its candidate MLP in bf16 (scorer_amp)")
     ap.add_argument("--steps", type=int, default=20)
     ap.add_argument("--warmup", type=int, default=3)
     ap.add_argument("--profile", type=int, default=0, metavar="N", help="profile N more steps (top ops in the JSON)")

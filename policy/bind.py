@@ -120,8 +120,7 @@ class BindPolicy(Policy):
         q = self.queries(token, batch["state"]).float()
         # Invalid candidates get ops.INVALID_LOGIT (finite), so they are never chosen nor take mass.
         with self._scorer_precision(points):
-            logits = self.scorer.forward_volume(points, z, valid, feats, K, T_w2c, self.config.image_size, q,
-                                                grid=self.config.grid).float()
+            logits = self.scorer(points, z, valid, feats, K, T_w2c, self.config.image_size, q).float()
         return feats, K, T_w2c, points, z, valid, logits
 
     def _phi_at(self, idx, points, z, feats, K, T_w2c) -> tuple[torch.Tensor, torch.Tensor]:

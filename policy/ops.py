@@ -38,9 +38,6 @@ Public API:
   erf) between layers, logits l[b, t, v] = <q[b, t], phi(x_v)>.
   ``forward(points, z, valid, feats, K, T_w2c, image_size, queries)`` -> logits (B, T, V), where invalid
   candidates (``valid`` False) get ``INVALID_LOGIT`` (-1e9, finite so a softmax never sees all -inf).
-  ``forward_volume(..., queries, grid)``: the same logits for the volume ``candidate_volume`` built (BIND's
-  path): each view's own samples once per pixel, the height encoding once per plane, only the other views
-  sampled per candidate.
   ``features_at(points_sel (B, T, 3), z_sel (B, T), feats, K, T_w2c, image_size)`` -> phi (B, T, out_dim).
   Backends: "torch" (the reference path), "warp" (Warp gather + torch MLP), "fused" (one Warp kernel per pass,
   exactly two hidden layers; activations recomputed in the backward). `self.mlp` holds the layers in every case.
@@ -794,80 +791,6 @@ class CandidateScorer(torch.nn.Module):
                 self.deterministic,
             )
         phi = self._phi(points, z, feats, K, T_w2c, image_size)
-        with torch.autocast(points.device.type, enabled=False):
-            logits = torch.einsum("btc,bvc->btv", queries, phi.to(queries.dtype))
-        return logits.masked_fill(~valid[:, None, :], INVALID_LOGIT)
-
-    def forward_volume(
-        self,
-        points: torch.Tensor,
-        z: torch.Tensor,
-        valid: torch.Tensor,
-        feats: torch.Tensor,
-        K: torch.Tensor,
-        T_w2c: torch.Tensor,
-        image_size: tuple[int, int],
-        queries: torch.Tensor,
-        grid: int,
-    ) -> torch.Tensor:
-        """`forward` for the volume `candidate_volume(K, T_w2c, image_size, grid, D, ...)` built, using its structure.
-
-        A candidate of view n's P x P grid lies on the ray through one of view n's pixel centers, so it samples
-        view n at that pixel at every one of the D heights, and its height encoding is that of its (view,
-        height) plane. The first layer is linear, so it splits into W1_n F_n(pixel) (once per pixel),
-        W1_pe pe(z) + b1 (once per plane) and W1_k F_k(u_k) for the other views k != n (per candidate, the
-        only sampling left): half the per-candidate sampling and a first-layer matmul over C instead of N * C +
-        pe_dim inputs for N = 2, and no (B, V, N * C + pe_dim) concatenation. The logits equal `forward`'s on
-        valid candidates up to float rounding; invalid ones get INVALID_LOGIT in both. The "fused" backend runs
-        its own kernel (`forward`).
-
-        Args:
-            points, z, valid, feats, K, T_w2c, image_size, queries: As in `forward`, with V = N * D * P * P in
-                `candidate_volume`'s order (view, height, row, column) and z constant over each (view, height).
-            grid: P.
-
-        Returns:
-            logits (B, T, V).
-        """
-        if self.backend == "fused":
-            return self.forward(points, z, valid, feats, K, T_w2c, image_size, queries)
-        H, W = _check_image_size(image_size)
-        dims: dict[str, int] = {}
-        dt, dev = self._check_inputs(points, feats, K, T_w2c, dims)
-        _check("z", z, ("B", "V"), dims, dtype=dt, device=dev)
-        _check("valid", valid, ("B", "V"), dims, dtype=torch.bool, device=dev)
-        dims["D_out"] = self.out_dim
-        _check("queries", queries, ("B", "T", "D_out"), dims, dtype=dt, device=dev)
-        B, V, N, C, P = points.shape[0], points.shape[1], self.n_views, self.feat_dim, int(grid)
-        if P < 1 or V % (N * P * P):
-            raise ShapeError(f"forward_volume: V = {V} candidates is not N * D * P * P for N = {N}, P = {P} "
-                             f"(expected the output of candidate_volume with grid={P})")
-        D, PP = V // (N * P * P), P * P
-        backend = "torch" if self.backend == "torch" or points.dtype != torch.float32 else "warp"
-        lin1 = self.mlp[0]
-        phis = []
-        for n in range(N):
-            others = [k for k in range(N) if k != n]
-            sl = slice(n * D * PP, (n + 1) * D * PP)
-            with torch.autocast(points.device.type, enabled=False):
-                # View n at its own P x P pixel centers (the same sample grid_sample takes there in `forward`).
-                pix = _pixel_grid(P, H, W, points.dtype, points.device)
-                g = torch.stack([2.0 * pix[..., 0] / W - 1.0, 2.0 * pix[..., 1] / H - 1.0], -1)
-                own = F.grid_sample(feats[:, n], g.expand(B, P, P, 2), mode="bilinear", padding_mode="zeros",
-                                    align_corners=False).flatten(2).transpose(1, 2)  # (B, P*P, C)
-                pe = height_encoding(z[:, sl].view(B, D, PP)[..., 0], self.z_lo, self.z_hi, self.pe_dim)
-                rest = None
-                if others:
-                    rest, _ = gather_features(points[:, sl], feats[:, others], K[:, others], T_w2c[:, others],
-                                              image_size, backend=backend, deterministic=self.deterministic)
-            w_own = lin1.weight[:, n * C:(n + 1) * C]
-            w_pe = lin1.weight[:, N * C:]
-            h = (F.linear(own, w_own)[:, None] + F.linear(pe, w_pe, lin1.bias)[:, :, None])  # (B, D, P*P, H1)
-            if rest is not None:
-                w_rest = torch.cat([lin1.weight[:, k * C:(k + 1) * C] for k in others], dim=1)
-                h = h + F.linear(rest, w_rest).view(B, D, PP, -1)
-            phis.append(self.mlp[1:](h.view(B, D * PP, -1)))
-        phi = torch.cat(phis, dim=1)
         with torch.autocast(points.device.type, enabled=False):
             logits = torch.einsum("btc,bvc->btv", queries, phi.to(queries.dtype))
         return logits.masked_fill(~valid[:, None, :], INVALID_LOGIT)

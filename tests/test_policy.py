@@ -500,14 +500,7 @@ def _record_features_at(pol):
 
     pol.scorer.features_at = rec
     logits = []
-    score = pol.scorer.forward_volume
-
-    def rec_logits(*args, **kw):
-        out = score(*args, **kw)
-        logits.append(out.detach().clone())
-        return out
-
-    pol.scorer.forward_volume = rec_logits
+    pol.scorer.register_forward_hook(lambda mod, inp, out: logits.append(out.detach().clone()))
     return seen, logits
 
 
@@ -703,45 +696,9 @@ def test_bf16_autocast_keeps_geometry_and_bins_in_float32(batch, stats):
 
 
 @pytest.mark.parametrize("backend", ["torch", "warp"])
-@pytest.mark.parametrize("grid", [4, 6])
-def test_forward_volume_matches_forward_and_its_gradients(batch, stats, backend, grid):
-    """The structured scorer (own view sampled once per pixel, height encoding once per plane) gives the
-    generic path's logits on valid candidates and the same gradients to the feature maps and every weight;
-    grid 6 on 8 x 8 maps puts pixel centers between feature cells and next to the zero-padded border."""
-    if backend == "warp" and not _warp_ok():
-        pytest.skip("Warp kernels (bindgen.kernels) not importable")
-    torch.manual_seed(0)
-    pol = make_policy("bind", tiny("bind", backend=backend, grid=grid), stats=stats)
-    K, Tw = pol.cameras(batch)
-    feats0 = pol.encode(batch)[0].detach().float()
-    points, z, valid = pol.volume(K, Tw)
-    q = torch.randn(points.shape[0], T, pol.config.phi_dim)
-    w = torch.randn(points.shape[0], T, points.shape[1]) * valid[:, None]  # weights of the valid logits
-    assert valid.any()
-    out = {}
-    for name in ("forward", "forward_volume"):
-        pol.zero_grad()
-        feats = feats0.clone().requires_grad_(True)
-        args = (points, z, valid, feats, K, Tw, pol.config.image_size, q)
-        logits = pol.scorer(*args) if name == "forward" else pol.scorer.forward_volume(*args, grid=grid)
-        torch.testing.assert_close(logits[~valid[:, None].expand_as(logits)],
-                                   torch.full_like(logits[~valid[:, None].expand_as(logits)], ops.INVALID_LOGIT))
-        (logits * w).sum().backward()
-        out[name] = (logits, feats.grad.clone(), [p.grad.clone() for p in pol.scorer.parameters()])
-    (l0, g0, p0), (l1, g1, p1) = out["forward"], out["forward_volume"]
-    ok = valid[:, None].expand_as(l0)
-    torch.testing.assert_close(l1[ok], l0[ok], atol=1e-5, rtol=1e-5)
-    torch.testing.assert_close(g1, g0, atol=1e-5, rtol=1e-4)
-    for a, b in zip(p1, p0, strict=True):
-        torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-4)
-    with pytest.raises(ShapeError, match="forward_volume.*grid=5"):
-        pol.scorer.forward_volume(points, z, valid, feats0, K, Tw, pol.config.image_size, q, grid=5)
-
-
-@pytest.mark.parametrize("backend", ["torch", "warp"])
 def test_scorer_amp_runs_only_the_candidate_mlp_in_bf16(batch, stats, backend):
-    """scorer_amp: under autocast the candidate MLP computes in bf16 while the logits stay float32 and close to
-    the float32 model's (projection and sampling in float32); without it the whole scorer is float32."""
+    """scorer_amp: under autocast the candidate MLP computes in bf16 while the sampled features (projection)
+    and the logits stay float32 and close to the float32 model's; without it the whole scorer is float32."""
     if backend == "warp" and not _warp_ok():
         pytest.skip("Warp kernels (bindgen.kernels) not importable")
     seen = {}
@@ -749,8 +706,8 @@ def test_scorer_amp_runs_only_the_candidate_mlp_in_bf16(batch, stats, backend):
     def run(amp: bool):
         torch.manual_seed(0)
         pol = make_policy("bind", tiny("bind", backend=backend, scorer_amp=amp), stats=stats).eval()
-        act, last = pol.scorer.mlp[1], pol.scorer.mlp[-1]
-        hooks = [act.register_forward_hook(lambda m, i, o: seen.update(x=i[0].dtype)),
+        first, last = pol.scorer.mlp[0], pol.scorer.mlp[-1]
+        hooks = [first.register_forward_hook(lambda m, i, o: seen.update(x=i[0].dtype)),
                  last.register_forward_hook(lambda m, i, o: seen.update(y=o.dtype))]
         with torch.autocast("cpu", dtype=torch.bfloat16):
             feats, K, Tw, points, z, valid, logits = pol._score(obs_of(batch))
@@ -760,7 +717,7 @@ def test_scorer_amp_runs_only_the_candidate_mlp_in_bf16(batch, stats, backend):
 
     (d32, ref), (d16, lg) = run(False), run(True)
     assert d32 == {"x": torch.float32, "y": torch.float32}
-    assert d16 == {"x": torch.bfloat16, "y": torch.bfloat16}  # first hidden layer and output in bf16
+    assert d16 == {"x": torch.float32, "y": torch.bfloat16}  # float32 features in, bf16 MLP out
     assert lg.dtype == torch.float32
     ok = ref > ops.INVALID_LOGIT / 2
     assert torch.equal(ok, lg > ops.INVALID_LOGIT / 2)
