@@ -117,10 +117,11 @@ def test_invalid_candidates_take_no_gradient(device, backend):
     scorer = make(device, backend)
     _, grads1 = run(scorer, *data, g1, device)
     _, grads2 = run(scorer, *data, g2, device)
-    # Not bitwise: torch's CUDA backward (atomic scatter) is not run-to-run deterministic (seen on an H200).
+    # Not bitwise: the CUDA backward (atomic scatter) is not run-to-run deterministic, and the maps' gradients
+    # accumulate in float32 there (on an H100 two runs differed by up to 6e-8 absolute, 1e-5 relative).
     # A leak of the 1e3 gradients would be many orders of magnitude above this tolerance.
     for a, b in zip(grads1, grads2, strict=True):
-        torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-9)
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
 
 
 @pytest.mark.parametrize("device", devices())
