@@ -32,6 +32,12 @@ import time
 from pathlib import Path
 
 
+def _usable_cpus() -> int:
+    from bindgen.generate import usable_cpus  # affinity and the container's CPU quota
+
+    return usable_cpus()
+
+
 def simulate_batch(batch: int, res: int, device: str):
     """One generated batch with its frames on the host: (rollout, params, outcome) of accepted episodes."""
     import numpy as np
@@ -96,7 +102,7 @@ def time_writer(task, rollout, params, outcome, workers: int, repeat: int, hando
             "main_ms_per_demo": 1e3 * (t_handoff + t_add + t_close) / demos,
             "main_cpu_ms_per_demo": 1e3 * cpu / demos, "demos_per_min": 60.0 * demos / wall,
             "demos_per_min_per_worker": 60.0 * demos / wall / max(workers, 1),
-            "bytes_per_demo": size / demos, "cpu_count": os.cpu_count()}
+            "bytes_per_demo": size / demos, "cpu_count": os.cpu_count(), "usable_cpus": _usable_cpus()}
 
 
 def main():

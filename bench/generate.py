@@ -35,6 +35,12 @@ from pathlib import Path
 import numpy as np
 
 
+def _usable_cpus() -> int:
+    from bindgen.generate import usable_cpus  # affinity and the container's CPU quota
+
+    return usable_cpus()
+
+
 def _sync():
     import warp as wp
 
@@ -173,7 +179,7 @@ def bench_cli(n: int = 50, extra: tuple[str, ...] = ()) -> dict:
     summary = json.loads(p.stdout.strip().splitlines()[-1])["summary"] if p.returncode == 0 else None
     return {"bench": "just_generate", "command": " ".join(["just", *words[:-1]]), "n": n, "wall_s": wall,
             "demos_per_min_on_disk": 60 * n / wall if p.returncode == 0 else None,
-            "returncode": p.returncode, "summary": summary, "cpu_count": os.cpu_count(),
+            "returncode": p.returncode, "summary": summary, "cpu_count": os.cpu_count(), "usable_cpus": _usable_cpus(),
             **({"stderr_tail": p.stderr[-2000:]} if p.returncode else {})}
 
 

@@ -15,6 +15,7 @@ from __future__ import annotations
 import collections
 import dataclasses
 import logging
+import math
 import os
 import time
 from collections import Counter
@@ -383,10 +384,31 @@ class ParallelBatches:
             w.join(timeout=5)
 
 
+CGROUP_CPU_MAX = "/sys/fs/cgroup/cpu.max"
+"""cgroup v2 CPU quota file ("QUOTA PERIOD" in microseconds, or "max PERIOD" without a limit)."""
+
+
+def usable_cpus(cpu_max: str = CGROUP_CPU_MAX) -> int:
+    """CPUs this process may actually use: the cores it may run on (affinity), capped by a container's CPU
+    quota (cgroup v2 `cpu.max`, rounded up). `os.cpu_count()` reports the host's cores, which in a container
+    limited to fewer would start more encoder processes than there are CPUs to run them."""
+    try:
+        n = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):  # not Linux
+        n = os.cpu_count() or 1
+    try:
+        quota, period = open(cpu_max).read().split()[:2]
+        if quota != "max":
+            n = min(n, max(1, math.ceil(int(quota) / int(period))))
+    except (OSError, ValueError):  # no cgroup v2 quota file, or an unreadable one
+        pass
+    return max(1, n)
+
+
 def default_sim_procs(device: str) -> int:
     """Simulator processes: one per core (at most 2) on the CPU, where Warp runs a launch on one core; one
     on a GPU."""
-    return max(1, min(2, os.cpu_count() or 1)) if device == "cpu" else 1
+    return max(1, min(2, usable_cpus())) if device == "cpu" else 1
 
 
 def generate(cfg: GenerateConfig, out, *, overwrite: bool = False, rerun: str | None = None,
@@ -420,7 +442,7 @@ def generate(cfg: GenerateConfig, out, *, overwrite: bool = False, rerun: str | 
         gen = Generator(cfg)
         nworld = gen.nworld
     if image_workers is None:  # PNG encoding in parallel only where cores are plentiful (GPU hosts)
-        image_workers = 0 if device == "cpu" else max(0, (os.cpu_count() or 1) - 2)
+        image_workers = 0 if device == "cpu" else max(0, usable_cpus() - 2)
     max_episodes = cfg.max_episodes or 4 * cfg.n + procs * nworld
     logged = []
     bar = _progress(cfg.n, progress)

@@ -51,3 +51,22 @@ def test_a_failed_run_leaves_no_dataset_and_no_shared_memory(tmp_path, monkeypat
         generate(cfg, tmp_path / "out", progress=False, image_workers=2, sim_procs=1)
     assert set(glob.glob(os.path.join(dataset_mod.SHM_DIR, "bindgen-frames-*"))) == before
     assert sorted(p.name for p in tmp_path.iterdir()) == []
+
+
+def test_usable_cpus_follows_the_container_quota(tmp_path):
+    """A cgroup CPU quota below the affinity mask caps the workers; no quota or no file leaves the mask."""
+    import os
+
+    from bindgen.generate import usable_cpus
+
+    mask = len(os.sched_getaffinity(0))
+    f = tmp_path / "cpu.max"
+    f.write_text("150000 100000\n")  # 1.5 CPUs -> 2
+    assert usable_cpus(str(f)) == min(mask, 2)
+    f.write_text("50000 100000\n")  # half a CPU -> still 1
+    assert usable_cpus(str(f)) == 1
+    f.write_text("max 100000\n")
+    assert usable_cpus(str(f)) == mask
+    assert usable_cpus(str(tmp_path / "missing")) == mask
+    f.write_text("garbage\n")
+    assert usable_cpus(str(f)) == mask
