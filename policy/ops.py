@@ -22,19 +22,20 @@ Public API:
   ``valid=False`` and the placeholder point (cam_x, cam_y, z_d) (finite).
 * ``height_encoding(z, z_lo, z_hi, dim=16)`` -> (..., dim): ``[sin(pi 2^k zn), cos(pi 2^k zn)]`` for
   k < dim / 2, ``zn = (z - z_lo) / (z_hi - z_lo)`` (sin block first, then cos block; the reference's layout).
-* ``gather_features(points, feats, K, T_w2c, image_size, *, backend="auto", deterministic=False)`` ->
+* ``gather_features(points, feats, K, T_w2c, image_size, *, backend="auto", deterministic=True)`` ->
   ``(samples (B, V, N * C), valid (B, V, N) bool)``. ``feats`` is (B, N, C, h, w); its memory may be
   channel-first (contiguous) or channel-last (``feats_cl.permute(0, 1, 4, 2, 3)`` of a contiguous
   (B, N, h, w, C) tensor); the Warp kernels read any strides, and channel-last is the faster layout (see
   docs/kernels.md). ``valid[b, v, n]``: depth > ``MIN_DEPTH`` and 0 <= u < W, 0 <= v < H. Samples follow
   grid_sample exactly (a point just outside the image still gets its zero-padded partial sample), points
-  behind the camera sample zero. Gradients flow to ``feats`` only. ``deterministic=True`` makes the Warp
-  backward bit-reproducible run to run (sort-based gather instead of atomics).
+  behind the camera sample zero. Gradients flow to ``feats`` only. ``deterministic=True`` (the default) makes
+  the Warp backward bit-reproducible run to run (sort-based gather instead of atomics); on an H100 it is also
+  the faster one (docs/kernels.md), on the CPU ~20 % slower than ``False``'s shared-memory scatter.
 * ``nearest_candidate(points, targets, valid=None, *, backend="auto")`` -> (B, T) int64: index of the nearest
   (Euclidean) valid candidate, the lowest index among exact ties, -1 where a sample has no valid candidate.
   Never materializes (B, T, V, 3).
 * ``CandidateScorer(n_views, feat_dim, hidden=(64, 64), out_dim=32, pe_dim=16, z_lo=0.0, z_hi=0.5,
-  backend="torch", deterministic=False)``: phi(x) = MLP([F_1(u_1) | ... | F_N(u_N) | pe(z)]) with GELU (exact
+  backend="torch", deterministic=True)``: phi(x) = MLP([F_1(u_1) | ... | F_N(u_N) | pe(z)]) with GELU (exact
   erf) between layers, logits l[b, t, v] = <q[b, t], phi(x_v)>.
   ``forward(points, z, valid, feats, K, T_w2c, image_size, queries)`` -> logits (B, T, V), where invalid
   candidates (``valid`` False) get ``INVALID_LOGIT`` (-1e9, finite so a softmax never sees all -inf).
@@ -348,7 +349,7 @@ def gather_features(
     image_size: tuple[int, int],
     *,
     backend: str = "auto",
-    deterministic: bool = False,
+    deterministic: bool = True,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Projects points into every view and bilinearly samples its feature map.
 
@@ -359,7 +360,8 @@ def gather_features(
         T_w2c: World->camera extrinsics (B, N, 4, 4).
         image_size: (H, W) [px] of the images the feature maps were computed from.
         backend: "auto", "torch" or "warp".
-        deterministic: Warp only: bit-reproducible backward (sort-based gather, no float atomics).
+        deterministic: Warp only: bit-reproducible backward (sort-based gather, no float atomics; the default,
+            and the faster one on a GPU). False: the shared-memory atomic scatter.
 
     Returns:
         samples (B, V, N * C) (view-major: [F_1 | ... | F_N]) and valid (B, V, N) bool.
@@ -682,7 +684,7 @@ class CandidateScorer(torch.nn.Module):
         z_lo: Height-encoding range bottom [m].
         z_hi: Height-encoding range top [m].
         backend: "torch", "warp" or "fused".
-        deterministic: Bit-reproducible backward for the Warp paths.
+        deterministic: Bit-reproducible backward for the Warp paths (default; also the faster one on an H100).
     """
 
     def __init__(
@@ -695,7 +697,7 @@ class CandidateScorer(torch.nn.Module):
         z_lo: float = 0.0,
         z_hi: float = 0.5,
         backend: str = "torch",
-        deterministic: bool = False,
+        deterministic: bool = True,
     ):
         super().__init__()
         if backend not in SCORER_BACKENDS:
