@@ -156,13 +156,13 @@ def bench_shape(name, B, N, P, D, C, hw, device, timer, out_path, quick):
         f = channel_last(feats) if layout == "cl" else feats.detach().clone().requires_grad_()
         fwd = lambda f=f: ops.gather_features(points, f, K, T, IMAGE, backend="warp")
         rec = dict(case=f"gather/warp_{layout}", **shape, fwd_ms=timer(fwd), bytes=gather_bytes)
-        if layout == "cl":  # the forward variant with two quads (8 channels) per thread
+        if layout == "cl":  # the forward variant with one quad (4 channels) per thread (default: two)
             from bindgen.kernels import gather as gather_kernels
 
-            gather_kernels.VEC_QUADS = 2
-            rec["fwd_2quads_ms"] = timer(fwd)
-            rec["frac_bw_2quads"] = frac(gather_bytes, rec["fwd_2quads_ms"])
-            gather_kernels.VEC_QUADS = 1
+            default_quads, gather_kernels.VEC_QUADS = gather_kernels.VEC_QUADS, 1
+            rec["fwd_1quad_ms"] = timer(fwd)
+            rec["frac_bw_1quad"] = frac(gather_bytes, rec["fwd_1quad_ms"])
+            gather_kernels.VEC_QUADS = default_quads
         for det in (False, True):
             g = torch.ones(B, V, N * C, device=device)
 
@@ -436,11 +436,11 @@ def table() -> None:
             speed = g_ref["bwd_ms"] / max(g_cl["bwd_ms"], 1e-9)
             speed_det = g_ref["bwd_ms"] / max(g_cl["bwd_det_ms"], 1e-9)
             frac_bw = g_cl.get("frac_bw") or float("nan")
-            frac_2q = g_cl.get("frac_bw_2quads") or float("nan")
+            frac_1q = g_cl.get("frac_bw_1quad") or float("nan")
             print(
                 f"[{shape}] gather backward {speed:.2f}x (atomic) / {speed_det:.2f}x (deterministic) faster than "
-                f"grid_sample's (target 5x); gather forward at {frac_bw:.2f} of copy bandwidth ({frac_2q:.2f} with "
-                f"two quads per thread; target >= 0.5)"
+                f"grid_sample's (target 5x); gather forward at {frac_bw:.2f} of copy bandwidth ({frac_1q:.2f} with "
+                f"one quad per thread; target >= 0.5)"
             )
 
 

@@ -49,11 +49,12 @@ def test_gather_forward_matches_grid_sample(device, backend, channel_last, C):
 
 
 @pytest.mark.parametrize("device", devices())
-def test_gather_forward_two_quads_per_thread(device, monkeypatch):
-    """The vectorized forward variant with 8 channels per thread (two strided quads) matches grid_sample."""
+def test_gather_forward_one_quad_per_thread(device, monkeypatch):
+    """The vectorized forward variant with 4 channels per thread (one quad; the default is two) matches
+    grid_sample."""
     from bindgen.kernels import gather
 
-    monkeypatch.setattr(gather, "VEC_QUADS", 2)
+    monkeypatch.setattr(gather, "VEC_QUADS", 1)
     pts, feats, K, T = scene(C=16, device=device)
     ref, valid_ref = ref_gather(*[x.cpu() for x in (pts, feats, K, T)], IMAGE)
     out, valid = ops.gather_features(*f32(pts, feats, K, T), IMAGE, backend="warp")

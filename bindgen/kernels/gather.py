@@ -38,7 +38,8 @@ from bindgen.kernels.geometry import bilinear_weights, corner_inside, load_mat33
 
 GROUP = 4  # channels per thread in the generic (strided) forward
 VEC_RUN = wp.constant(8)  # candidates per thread in the vectorized forward
-VEC_QUADS = 1  # quads of 4 channels per thread in the vectorized forward (2: half the projections per output)
+VEC_QUADS = 2  # quads of 4 channels per thread in the vectorized forward (half the projections per output of 1;
+# on an H100 0.80 vs 0.90 ms at the reference shape, 5.96 vs 7.10 ms at B64 P64 C64: bench/kernels.py)
 
 SCATTER_BLOCK = 256  # threads per block of the shared-memory scatter on CUDA
 SCATTER_SMEM_BYTES = 100 * 1024  # largest shared map tile of the scatter: 2 blocks fit an H100/H200 SM (227 KB)
