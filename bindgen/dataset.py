@@ -278,6 +278,32 @@ def _sorted_value_at(cum_counts: np.ndarray, k: np.ndarray) -> np.ndarray:
     return np.searchsorted(cum_counts, k, side="right").astype(np.float64)
 
 
+_PAIR_CHANNELS = ((0, 1), (2, 0), (1, 2))
+"""Channels of the low and high byte of each little-endian uint16 of a 6-byte (two-pixel) RGB group."""
+
+
+def channel_histograms(images: np.ndarray) -> np.ndarray:
+    """(3, 256) int64 counts of each value of each channel of uint8 RGB pixels (..., 3).
+
+    Equal to ``[np.bincount(images[..., c].ravel(), minlength=256) for c in range(3)]`` and about twice as
+    fast: the bytes are counted two at a time (one 65,536-bin bincount per uint16 column of the two-pixel
+    groups, then the 256 x 256 table summed along each byte), half as many elements as three strided
+    bincounts. It is 28 % of a PNG encoder's CPU time otherwise (docs/benchmarks.md).
+    """
+    b = np.ascontiguousarray(images).reshape(-1)
+    n6 = b.size // 6 * 6
+    out = np.zeros((3, 256), np.int64)
+    pairs = b[:n6].view("<u2").reshape(-1, 3)
+    for j, (lo, hi) in enumerate(_PAIR_CHANNELS):
+        h = np.bincount(pairs[:, j], minlength=65536).reshape(256, 256)  # [high byte, low byte]
+        out[lo] += h.sum(axis=0)
+        out[hi] += h.sum(axis=1)
+    rest = b[n6:].reshape(-1, 3)  # one pixel left over when the pixel count is odd
+    for c in range(3):
+        out[c] += np.bincount(rest[:, c], minlength=256)
+    return out
+
+
 def image_stats(images: np.ndarray) -> dict[str, np.ndarray]:
     """Per-channel stats of uint8 images (T, H, W, 3) normalized to [0, 1], shape (3, 1, 1).
 
@@ -286,12 +312,12 @@ def image_stats(images: np.ndarray) -> dict[str, np.ndarray]:
     imgs = np.asarray(images)
     if imgs.dtype != np.uint8 or imgs.ndim != 4 or imgs.shape[-1] != 3:
         raise ShapeError(f"images must be uint8 (T, H, W, 3), got {imgs.dtype} {imgs.shape}")
-    flat = imgs.reshape(-1, 3)
-    n = flat.shape[0]
+    n = imgs.size // 3
     stats: dict[str, list] = {k: [] for k in STAT_KEYS if k != "count"}
     levels = np.arange(256, dtype=np.float64)
+    hist = channel_histograms(imgs).astype(np.float64)
     for c in range(3):
-        counts = np.bincount(flat[:, c], minlength=256).astype(np.float64)
+        counts = hist[c]
         mean = (counts * levels).sum() / n
         var = (counts * (levels - mean) ** 2).sum() / n
         nz = np.nonzero(counts)[0]

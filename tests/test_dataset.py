@@ -737,3 +737,15 @@ def test_lerobot_loader(tmp_path, task, batches):
     np.testing.assert_array_equal(item["action"].numpy(), ref["action"][2, [4, 5, 5, 5]].astype(np.float32))
     np.testing.assert_array_equal(item["action_is_pad"].numpy(), [False, False, True, True])
     assert ds.meta.stats["observation.state"]["mean"].shape == (10,)
+
+
+@pytest.mark.parametrize("shape", [(3, 5, 7, 3), (2, 4, 4, 3), (1, 1, 1, 3)])  # odd, even, one pixel
+def test_channel_histograms_equal_per_channel_bincounts(shape):
+    from bindgen.dataset import channel_histograms
+
+    rng = np.random.default_rng(sum(shape))
+    imgs = rng.integers(0, 256, shape, dtype=np.uint8)
+    imgs.reshape(-1, 3)[0] = (0, 255, 7)  # extremes in every byte position of the first pair
+    for x in (imgs, imgs[:, ::-1]):  # contiguous and not
+        ref = np.stack([np.bincount(x[..., c].ravel(), minlength=256) for c in range(3)])
+        np.testing.assert_array_equal(channel_histograms(x), ref)
