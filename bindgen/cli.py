@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from bindgen.errors import BindgenError, ConfigError
+from bindgen.types import IMAGE_FORMATS
 
 
 @dataclass(frozen=True)
@@ -45,6 +46,19 @@ def positive_int(what: str) -> Callable[[str], int]:
 
 def nonneg_int(what: str) -> Callable[[str], int]:
     return _int_at_least(what, 0, "non-negative")
+
+
+def int_in(what: str, lo: int, hi: int) -> Callable[[str], int]:
+    def parse(s: str) -> int:
+        try:
+            v = int(s)
+        except ValueError:
+            v = lo - 1
+        if not lo <= v <= hi:
+            raise ConfigError(f"{what} must be an integer in [{lo}, {hi}], got {s!r}")
+        return v
+
+    return parse
 
 
 def _float_at_least(what: str, lo: float, strict: bool) -> Callable[[str], float]:
@@ -163,6 +177,9 @@ GENERATE_OPTIONS = {
     "deterministic": Option(boolean("deterministic"), False, "mujoco-warp deterministic mode"),
     "textures": Option(boolean("textures"), True, "render the scene's textures"),
     "specular": Option(boolean("specular"), False, "render specular highlights (slower)"),
+    "image_format": Option(one_of("image_format", IMAGE_FORMATS), "png",
+                           "frames: png (lossless) or jpeg (lossy, ~2.7x cheaper to encode)"),
+    "jpeg_quality": Option(int_in("jpeg_quality", 1, 95), 95, "JPEG quality 1..95 (image_format=jpeg)"),
 }
 
 
@@ -176,7 +193,8 @@ def cmd_generate(words: list[str]) -> int:
         res=v["res"], device=v["device"], ik=v["ik"], ik_workers=v["ik_workers"], deterministic=v["deterministic"],
         textures=v["textures"], specular=v["specular"],
     )
-    summary = generate(cfg, out, overwrite=v["overwrite"], rerun=v["rerun"])
+    summary = generate(cfg, out, overwrite=v["overwrite"], rerun=v["rerun"], image_format=v["image_format"],
+                       jpeg_quality=v["jpeg_quality"])
     d = summary.as_dict()
     rej = ", ".join(f"{k} {n}" for k, n in d["rejected"].items())
     print(f"wrote {d['written']} demos to {out} ({d['simulated']} simulated; rejected: {rej})")

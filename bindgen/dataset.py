@@ -61,7 +61,7 @@ import pyarrow.parquet as pq
 
 from bindgen.errors import BindgenError, OutputExistsError, ShapeError, choice
 from bindgen.rotation import mat_to_rot6d, quat_to_mat
-from bindgen.types import STAGES, EpisodeParams, Outcome, Rollout, SceneTask, as_path
+from bindgen.types import IMAGE_FORMATS, STAGES, EpisodeParams, Outcome, Rollout, SceneTask, as_path
 
 # --------------------------------------------------------------------------------------------
 # Format constants (LeRobot v3.0, `src/lerobot/datasets/utils.py`)
@@ -94,7 +94,6 @@ QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)
 QUANTILE_KEYS = tuple(f"q{round(q * 100):02d}" for q in QUANTILES)
 STAT_KEYS = ("min", "max", "mean", "std", "count") + QUANTILE_KEYS
 
-IMAGE_FORMATS = ("png", "jpeg")
 IMAGE_LOADING = ("lazy", "eager", "none")
 START_METHODS = ("spawn", "forkserver", "fork")
 POOLS = ("thread", "process")

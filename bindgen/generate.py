@@ -33,7 +33,7 @@ from bindgen.randomize import (
     CameraMixture,
     sample_episodes,
 )
-from bindgen.types import REJECT_REASONS, EEFPlan, EpisodeParams, IKResult, Outcome, Rollout, SceneTask
+from bindgen.types import IMAGE_FORMATS, REJECT_REASONS, EEFPlan, EpisodeParams, IKResult, Outcome, Rollout, SceneTask
 
 log = logging.getLogger(__name__)
 
@@ -413,7 +413,7 @@ def default_sim_procs(device: str) -> int:
 
 def generate(cfg: GenerateConfig, out, *, overwrite: bool = False, rerun: str | None = None,
              progress: bool = True, image_workers: int | None = None, sim_procs: int | None = None,
-             extra_meta: dict | None = None) -> Summary:
+             extra_meta: dict | None = None, image_format: str = "png", jpeg_quality: int = 95) -> Summary:
     """Generates `cfg.n` accepted demonstrations into a LeRobot v3 dataset at `out`.
 
     Nothing is left at `out` unless the run completes (the writer renames a temp directory).
@@ -421,10 +421,14 @@ def generate(cfg: GenerateConfig, out, *, overwrite: bool = False, rerun: str | 
     Args:
         image_workers: PNG encoder processes (default: 0 on the CPU, all cores but two on GPU hosts).
         sim_procs: Simulator processes (default `default_sim_procs`); the written set is the same.
+        image_format: "png" (lossless) or "jpeg" (lossy; about 2.7x less encoder CPU a demo, which bounds
+            the on-disk rate on GPU hosts: docs/benchmarks.md).
+        jpeg_quality: JPEG quality 1..95.
     """
     from bindgen.dataset import DatasetWriter, check_output
 
     check_output(out, overwrite)
+    choice("image_format", image_format, IMAGE_FORMATS)
     if rerun is not None:
         _check_rrd_path(rerun)
     from bindgen.sim import default_device
@@ -452,6 +456,7 @@ def generate(cfg: GenerateConfig, out, *, overwrite: bool = False, rerun: str | 
         pending = nworld * procs if image_workers else None
         timing = dict.fromkeys(("first_batch", "wait_batches", "write_add", "write_close"), 0.0)
         with DatasetWriter(out, task, overwrite=overwrite, workers=image_workers, max_pending=pending,
+                           image_format=image_format, jpeg_quality=jpeg_quality,
                            config={"config": cfg.to_dict(), "sim_procs": procs, **(extra_meta or {})}) as writer:
             # One simulator process with encoder processes (GPU hosts): frames go from the device straight
             # into the writer's shared memory, which the encoders read; two buffers are allocated while the

@@ -335,6 +335,9 @@ class Outcome:
                        {k: v[rows] for k, v in self.first_frame.items()})
 
 
+IMAGE_FORMATS = ("png", "jpeg")
+"""Frame encodings of a written dataset: PNG (lossless, the default) or JPEG (lossy, cheaper to encode)."""
+
 REJECT_REASONS = ("ik_unreachable", "diverged", "contact_overflow", "task_failed")
 """Why an episode was not written, as counted in the generation summary."""
 

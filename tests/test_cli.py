@@ -41,6 +41,8 @@ def _leftovers(parent: Path) -> list[str]:
         (["n"], "expected key=value, got 'n'"),
         (["n=2", "n=3"], "key 'n' given twice"),
         (["rerun=episodes.txt"], "rerun must be a path ending in .rrd"),
+        (["image_format=webp"], "unknown image_format 'webp'; valid choices: jpeg, png"),
+        (["jpeg_quality=100"], "jpeg_quality must be an integer in [1, 95], got '100'"),
     ],
 )
 def test_bad_input_one_line_nonzero_nothing_written(tmp_path, capsys, words, message):

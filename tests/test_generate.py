@@ -32,6 +32,12 @@ def test_frames_straight_to_shared_memory_write_the_same_dataset(tmp_path, monke
             frames = np.arange(a.lengths[e])
             np.testing.assert_array_equal(a.images(cam, e, frames), b.images(cam, e, frames), err_msg=f"{cam} {e}")
     assert a.images("scene", 0, np.arange(2)).std() > 1  # real rendered frames, not an all-zero buffer
+    # image_format=jpeg: the same episodes, frames within JPEG's rounding of the lossless ones.
+    jp = load_dataset(generate(cfg, tmp_path / "jpeg", progress=False, image_workers=2, sim_procs=1,
+                               image_format="jpeg", jpeg_quality=95).out)
+    np.testing.assert_array_equal(jp.data["action"], a.data["action"])
+    x, y = (d.images("scene", 0, np.arange(a.lengths[0])).astype(np.float64) for d in (a, jp))
+    assert 0 < np.abs(x - y).mean() < 4.0  # lossy (not the PNG bytes again) and close
 
 
 @pytest.mark.slow
