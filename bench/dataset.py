@@ -18,6 +18,7 @@ main thread's time (hand-off + `add` + `close`, waiting for encoders included) p
 
   python bench/dataset.py                               # workers 1 and cpu_count - 1, both hand-offs
   python bench/dataset.py --workers 1 2 4 8 14 --repeat 32
+  python bench/dataset.py --workers 2 --handoff shared --image-format png jpeg
 """
 
 from __future__ import annotations
@@ -56,7 +57,8 @@ def simulate_batch(batch: int, res: int, device: str):
     return b.rollout.take(rows), b.params.take(rows), b.outcome.take(rows)
 
 
-def time_writer(task, rollout, params, outcome, workers: int, repeat: int, handoff: str) -> dict | None:
+def time_writer(task, rollout, params, outcome, workers: int, repeat: int, handoff: str,
+                image_format: str = "png") -> dict | None:
     import numpy as np
 
     from bindgen.dataset import DatasetWriter
@@ -67,7 +69,7 @@ def time_writer(task, rollout, params, outcome, workers: int, repeat: int, hando
     shapes = {c: a.shape for c, a in images.items()}
     t_add = t_handoff = 0.0
     t0, cpu0 = time.perf_counter(), time.thread_time()
-    with DatasetWriter(root / "ds", task, workers=workers) as w:
+    with DatasetWriter(root / "ds", task, workers=workers, image_format=image_format) as w:
         if handoff == "shared":
             if not w.shares_frames:
                 w.abort()
@@ -96,7 +98,8 @@ def time_writer(task, rollout, params, outcome, workers: int, repeat: int, hando
     size = sum(f.stat().st_size for f in (root / "ds").rglob("*") if f.is_file())
     shutil.rmtree(root, ignore_errors=True)
     demos = b * repeat
-    return {"bench": "dataset_writer", "handoff": handoff, "workers": workers, "demos": demos,
+    return {"bench": "dataset_writer", "handoff": handoff, "image_format": image_format, "workers": workers,
+            "demos": demos,
             "frames": demos * rollout.tcp_pos.shape[1], "images": demos * rollout.tcp_pos.shape[1] * len(images),
             "wall_s": wall, "handoff_s": t_handoff, "add_s": t_add, "close_s": t_close,
             "main_ms_per_demo": 1e3 * (t_handoff + t_add + t_close) / demos,
@@ -115,6 +118,8 @@ def main():
     ap.add_argument("--device", default="cpu", help="warp device simulating the batch")
     ap.add_argument("--handoff", nargs="+", default=["inline", "shared"], choices=["inline", "shared"],
                     help="how the frames reach the writer (see above)")
+    ap.add_argument("--image-format", nargs="+", default=["png"], choices=["png", "jpeg"],
+                    help="frame encodings to time (jpeg: generate's image_format=jpeg)")
     a = ap.parse_args()
     for name in ("batch", "repeat", "res"):
         if getattr(a, name) < 1:
@@ -130,10 +135,11 @@ def main():
     sim_s = time.perf_counter() - t
     for w in workers:
         for handoff in a.handoff:
-            row = time_writer(task, rollout, params, outcome, w, a.repeat, handoff)
-            if row is not None:
-                print(json.dumps({**row, "res": a.res, "accepted_in_batch": len(params), "simulate_s": sim_s}),
-                      flush=True)
+            for fmt in a.image_format:
+                row = time_writer(task, rollout, params, outcome, w, a.repeat, handoff, fmt)
+                if row is not None:
+                    print(json.dumps({**row, "res": a.res, "accepted_in_batch": len(params), "simulate_s": sim_s}),
+                          flush=True)
 
 
 if __name__ == "__main__":
