@@ -303,18 +303,27 @@ def channel_histograms(images: np.ndarray) -> np.ndarray:
     return out
 
 
-def image_stats(images: np.ndarray) -> dict[str, np.ndarray]:
+def image_stats(images: np.ndarray, hist: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """Per-channel stats of uint8 images (T, H, W, 3) normalized to [0, 1], shape (3, 1, 1).
 
     Quantiles are exact (numpy's linear interpolation) via 256-bin counts.
+
+    Args:
+        images: The episode's frames (T, H, W, 3) uint8.
+        hist: Their per-channel value counts (3, 256) if already known (`channel_histograms`, or computed on
+            the device by `BatchSim.rollout(image_hist=True)`); then the frames are not read.
     """
     imgs = np.asarray(images)
     if imgs.dtype != np.uint8 or imgs.ndim != 4 or imgs.shape[-1] != 3:
         raise ShapeError(f"images must be uint8 (T, H, W, 3), got {imgs.dtype} {imgs.shape}")
     n = imgs.size // 3
+    if hist is None:
+        hist = channel_histograms(imgs)
+    elif np.shape(hist) != (3, 256) or int(np.asarray(hist).sum()) != 3 * n:
+        raise ShapeError(f"hist must be (3, 256) counts summing to 3 x {n} pixels, got {np.shape(hist)}")
     stats: dict[str, list] = {k: [] for k in STAT_KEYS if k != "count"}
     levels = np.arange(256, dtype=np.float64)
-    hist = channel_histograms(imgs).astype(np.float64)
+    hist = np.asarray(hist, dtype=np.float64)
     for c in range(3):
         counts = hist[c]
         mean = (counts * levels).sum() / n
@@ -367,8 +376,10 @@ def aggregate_stats(stats_list: Sequence[Mapping[str, Mapping[str, np.ndarray]]]
 
 
 def _encode_images(images: dict[str, np.ndarray], image_format: str, png_compress_level: int,
-                   jpeg_quality: int) -> dict[str, tuple[list[bytes], dict[str, np.ndarray]]]:
-    """Encodes one episode's frames per camera; returns key -> (encoded frames, image stats)."""
+                   jpeg_quality: int, hists: dict[str, np.ndarray] | None = None
+                   ) -> dict[str, tuple[list[bytes], dict[str, np.ndarray]]]:
+    """Encodes one episode's frames per camera; returns key -> (encoded frames, image stats). `hists`: key ->
+    the frames' (3, 256) value counts where known (the stats then come from them)."""
     from PIL import Image
 
     out = {}
@@ -381,7 +392,7 @@ def _encode_images(images: dict[str, np.ndarray], image_format: str, png_compres
             else:
                 Image.fromarray(frame, mode="RGB").save(buf, format="JPEG", quality=jpeg_quality)
             blobs.append(buf.getvalue())
-        out[key] = (blobs, image_stats(frames))
+        out[key] = (blobs, image_stats(frames, None if hists is None else hists[key]))
     return out
 
 
@@ -510,7 +521,7 @@ _MAPPED: dict[str, np.memmap] = {}  # encoder process: the shared batches it has
 
 
 def _encode_shared(path: str, layout: dict[str, tuple[int, tuple[int, ...]]], row: int, image_format: str,
-                   png_compress_level: int, jpeg_quality: int):
+                   png_compress_level: int, jpeg_quality: int, hists: dict[str, np.ndarray] | None = None):
     """`_encode_images` of episode `row` of a `_SharedFrames` batch (runs in an encoder process)."""
     for old in [p for p in _MAPPED if p != path and not os.path.exists(p)]:  # batches done: release them
         del _MAPPED[old]
@@ -518,7 +529,7 @@ def _encode_shared(path: str, layout: dict[str, tuple[int, tuple[int, ...]]], ro
         _MAPPED[path] = np.memmap(path, dtype=np.uint8, mode="r")
     mm = _MAPPED[path]
     images = {key: np.ndarray(shape, np.uint8, buffer=mm, offset=off)[row] for key, (off, shape) in layout.items()}
-    return _encode_images(images, image_format, png_compress_level, jpeg_quality)
+    return _encode_images(images, image_format, png_compress_level, jpeg_quality, hists)
 
 
 def decode_image(data: bytes) -> np.ndarray:
@@ -864,13 +875,14 @@ class DatasetWriter:
                 shared = _SharedFrames(batch, SHM_DIR)
                 self._shared.add(shared)
         for i in range(b):
+            hists = {image_key(c): rollout.image_hist[c][i] for c in cams} if rollout.image_hist else None
             if shared is not None:
                 job = self._pool.submit(_encode_shared, shared.path, shared.layout,
-                                        i if rows is None else int(rows[i]), *fmt)
+                                        i if rows is None else int(rows[i]), *fmt, hists)
             else:
                 imgs = {image_key(c): np.array(rollout.images[c][i], dtype=np.uint8, copy=copy) for c in cams}
-                job = self._pool.submit(_encode_images, imgs, *fmt) if self._pool is not None else \
-                    _encode_images(imgs, *fmt)
+                job = self._pool.submit(_encode_images, imgs, *fmt, hists) if self._pool is not None else \
+                    _encode_images(imgs, *fmt, hists)
             self._pending.append(_Pending({k: v[i] for k, v in cols.items()}, metas[i], job, shared,
                                           {k: {s: a[i] for s, a in st.items()} for k, st in stats.items()}))
         self._queued_episodes += b
@@ -986,6 +998,10 @@ class DatasetWriter:
         extra = sorted(set(given) - set(cams))
         if extra:
             raise ShapeError(f"images of unknown cameras {extra}; the task's cameras are {list(cams)}")
+        if r.image_hist and (set(r.image_hist) != set(given) or
+                             any(np.shape(h) != (b, 3, 256) for h in r.image_hist.values())):
+            raise ShapeError(f"image_hist must hold ({b}, 3, 256) counts for each camera with images "
+                             f"{sorted(given)}, got { {k: np.shape(h) for k, h in r.image_hist.items()} }")
         image_hw = {}
         for cam in cams:
             if cam not in given:

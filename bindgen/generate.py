@@ -278,9 +278,10 @@ class Generator:
         """
         return self._score(*self._collect(host_images))
 
-    def _collect(self, host_images: bool, image_out=None):
+    def _collect(self, host_images: bool, image_out=None, image_hist: bool = False):
         params, plan, ik = self._inflight
-        rollout = self.sim.rollout(plan, with_images=host_images, image_out=image_out() if image_out else None)
+        rollout = self.sim.rollout(plan, with_images=host_images, image_out=image_out() if image_out else None,
+                                   image_hist=image_hist)
         t_sim = time.perf_counter() - self._t_launch
         self.timing["sim"] += t_sim
         return params, plan, ik, rollout, {"ik": self._t_ik, "sim": t_sim}
@@ -289,7 +290,7 @@ class Generator:
         outcome = self.task.evaluate(self.task, rollout)
         return Batch(params, plan, ik, rollout, outcome, reject_reasons(ik, rollout, outcome), timing)
 
-    def batches(self, image_out=None) -> Iterator[Batch]:
+    def batches(self, image_out=None, image_hist: bool = False) -> Iterator[Batch]:
         """Endless iterator over simulated batches (episode indices increase), images on the host.
 
         With `prefetch` (default on CUDA): as soon as a batch's records and images are on the host, the next
@@ -301,13 +302,14 @@ class Generator:
         Args:
             image_out: Called once per batch, just before its images come to the host, in order: returns
                 where they go (see `BatchSim.rollout`: camera -> (>= nworld, T, H, W, 3) uint8) or None.
+            image_hist: Count each episode's pixel values on the device too (`Rollout.image_hist`).
         """
         self.launch()
         launched = None
         while True:
             if launched is not None:
                 launched.result()
-            collected = self._collect(host_images=True, image_out=image_out)
+            collected = self._collect(host_images=True, image_out=image_out, image_hist=image_hist)
             if self.prefetch:
                 launched = self._launcher.submit(self._launch_on_device)
             yield self._score(*collected)
@@ -413,7 +415,8 @@ def default_sim_procs(device: str) -> int:
 
 def generate(cfg: GenerateConfig, out, *, overwrite: bool = False, rerun: str | None = None,
              progress: bool = True, image_workers: int | None = None, sim_procs: int | None = None,
-             extra_meta: dict | None = None, image_format: str = "png", jpeg_quality: int = 95) -> Summary:
+             extra_meta: dict | None = None, image_format: str = "png", jpeg_quality: int = 95,
+             image_hist: bool | None = None) -> Summary:
     """Generates `cfg.n` accepted demonstrations into a LeRobot v3 dataset at `out`.
 
     Nothing is left at `out` unless the run completes (the writer renames a temp directory).
@@ -424,6 +427,9 @@ def generate(cfg: GenerateConfig, out, *, overwrite: bool = False, rerun: str | 
         image_format: "png" (lossless) or "jpeg" (lossy; about 2.7x less encoder CPU a demo, which bounds
             the on-disk rate on GPU hosts: docs/benchmarks.md).
         jpeg_quality: JPEG quality 1..95.
+        image_hist: Count the frames' pixel values for the image stats on the simulator's device instead of in
+            the encoders (default: on a GPU, where it costs a few ms a batch and takes 7 ms a demo off every
+            encoder; the stats are the same exact counts either way). One simulator process only.
     """
     from bindgen.dataset import DatasetWriter, check_output
 
@@ -472,7 +478,10 @@ def generate(cfg: GenerateConfig, out, *, overwrite: bool = False, rerun: str | 
                     buffers.append(writer.frame_buffer(shapes))
                     return None if buffers[-1] is None else buffers[-1].images
 
-            batches, t = (gen.batches(image_out=image_out) if image_out else gen.batches()), time.perf_counter()
+            if image_hist is None:
+                image_hist = not str(device).startswith("cpu")
+            batches = gen.batches(image_out=image_out, image_hist=image_hist) if procs == 1 else gen.batches()
+            t = time.perf_counter()
             for batch in batches:
                 timing["wait_batches" if summary.simulated else "first_batch"] += time.perf_counter() - t
                 frames = buffers.popleft() if image_out else None

@@ -333,6 +333,58 @@ def _pack_images(
     images_out[row, slot, pix, 2] = wp.uint8(val & wp.uint32(0xFF))
 
 
+@wp.func
+def _flush_run(hist_out: wp.array4d[int], cam: int, b: int, ch: int, value: int, count: int):
+    if count > 0:
+        wp.atomic_add(hist_out, cam, b, ch, value, count)
+
+
+@wp.kernel
+def _image_histograms(
+    # In:
+    images_in: wp.array4d[wp.uint8],
+    nworld: int,
+    width: int,
+    height: int,
+    # Out:
+    hist_out: wp.array4d[int],
+):
+    """hist_out[cam, b, ch, v] += pixels of value v in channel ch over every frame of episode b; one thread per
+    image row, counting runs of equal values so a row of background costs one atomic add, not 128."""
+    cam, b, row = wp.tid()  # row over T * height
+    t = row / height
+    base = (row - t * height) * width
+    k = cam * nworld + b
+    v0 = int(images_in[k, t, base, 0])
+    v1 = int(images_in[k, t, base, 1])
+    v2 = int(images_in[k, t, base, 2])
+    n0 = wp.int32(0)
+    n1 = wp.int32(0)
+    n2 = wp.int32(0)
+    for x in range(width):
+        a0 = int(images_in[k, t, base + x, 0])
+        a1 = int(images_in[k, t, base + x, 1])
+        a2 = int(images_in[k, t, base + x, 2])
+        if a0 != v0:
+            _flush_run(hist_out, cam, b, 0, v0, n0)
+            v0 = a0
+            n0 = 0
+        if a1 != v1:
+            _flush_run(hist_out, cam, b, 1, v1, n1)
+            v1 = a1
+            n1 = 0
+        if a2 != v2:
+            _flush_run(hist_out, cam, b, 2, v2, n2)
+            v2 = a2
+            n2 = 0
+        n0 += 1
+        n1 += 1
+        n2 += 1
+    _flush_run(hist_out, cam, b, 0, v0, n0)
+    _flush_run(hist_out, cam, b, 1, v1, n1)
+    _flush_run(hist_out, cam, b, 2, v2, n2)
+
+
 # --------------------------------------------------------------------------------------------
 # Host side
 # --------------------------------------------------------------------------------------------
@@ -604,7 +656,7 @@ class BatchSim:
         return v
 
     def rollout(self, plan: EEFPlan | None = None, with_images: bool = True,
-                image_out: dict[str, np.ndarray] | None = None) -> Rollout:
+                image_out: dict[str, np.ndarray] | None = None, image_hist: bool = False) -> Rollout:
         """Copies the finished batch to the host as a `Rollout` of the B active episodes.
 
         The arrays are copies (on Warp's CPU device `.numpy()` would alias the simulator's buffers,
@@ -616,6 +668,9 @@ class BatchSim:
             image_out: Where the images go (camera -> uint8 (>= B, T, H, W, 3), C-contiguous; e.g. a
                 `DatasetWriter.frame_buffer`'s shared memory): copied there straight from the device, and
                 `rollout.images` are views of its first B rows. None: fresh arrays.
+            image_hist: Also count each episode's pixel values per channel on the device
+                (`Rollout.image_hist`, (B, 3, 256) per camera: what the dataset writer's image stats need, so
+                its encoders do not recount them on the host).
         """
         B, T = self.n_active, self.n_frames
         o = {k: np.array(v.numpy()[:B]) for k, v in self.out.items()}
@@ -642,6 +697,15 @@ class BatchSim:
                 images[name] = view
             if image_out is not None:
                 wp.synchronize_device(self.device)
+        hists = {}
+        if with_images and image_hist and self.images is not None and self.cfg.store_images and B:
+            W, H = self.cfg.res
+            ncam_img = len(self.task.cameras.names)
+            h = wp.zeros((ncam_img, B, 3, 256), dtype=int, device=self.device)
+            wp.launch(_image_histograms, dim=(ncam_img, B, T * H), inputs=[self.images, self.nworld, W, H],
+                      outputs=[h], device=self.device)
+            hn = h.numpy().astype(np.int64)
+            hists = {name: hn[c] for c, name in enumerate(self.task.cameras.names)}
         K = camera_intrinsics(self.mjm, self.idx, self.params, self.cfg.res)
         action = (plan_action(plan, self.task.record_every, T) if plan is not None
                   else np.zeros((B, T, 10), np.float32))
@@ -659,6 +723,7 @@ class BatchSim:
             intrinsics=np.broadcast_to(K[:, None], (B, T, ncam, 3, 3)).astype(np.float32),
             extrinsics=o["extrinsics"].reshape(B, T, ncam, 4, 4).astype(np.float32),
             images=images,
+            image_hist=hists,
             diverged=(o["bad"] & 1).astype(bool),
             overflow=(o["bad"] & 2).astype(bool),
         )

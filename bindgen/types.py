@@ -267,6 +267,9 @@ class Rollout:
         intrinsics: (B, T, ncam, 3, 3) [px] per camera.
         extrinsics: (B, T, ncam, 4, 4) world-to-camera (OpenCV) per camera.
         images: camera name -> (B, T, H, W, 3) uint8, or empty when not rendered.
+        image_hist: camera name -> (B, 3, 256) int64, each episode's count of every value of every channel
+            over its frames, when computed with the images (on the device, `BatchSim.rollout(image_hist=True)`;
+            the dataset writer then takes its image stats from them), else empty.
         diverged: (B,) bool, NaN/Inf in the state during the episode (None: not checked).
         overflow: (B,) bool, contact or constraint capacity overflow during the episode.
     """
@@ -284,6 +287,7 @@ class Rollout:
     intrinsics: np.ndarray
     extrinsics: np.ndarray
     images: dict[str, np.ndarray] = field(default_factory=dict)
+    image_hist: dict[str, np.ndarray] = field(default_factory=dict)
     diverged: np.ndarray | None = None
     overflow: np.ndarray | None = None
 

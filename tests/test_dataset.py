@@ -749,3 +749,26 @@ def test_channel_histograms_equal_per_channel_bincounts(shape):
     for x in (imgs, imgs[:, ::-1]):  # contiguous and not
         ref = np.stack([np.bincount(x[..., c].ravel(), minlength=256) for c in range(3)])
         np.testing.assert_array_equal(channel_histograms(x), ref)
+
+
+def test_writer_takes_image_stats_from_given_histograms(task, tmp_path):
+    """With `Rollout.image_hist` the episode image stats come from those counts (here deliberately not the
+    frames'), and counts of the wrong shape are refused by name."""
+    rollout, params, outcome = make_batch(task, [0, 1])
+    cams = task.cameras.names
+    fake = np.zeros((2, 3, 256), np.int64)
+    t, h, w = rollout.images[cams[0]].shape[1:4]
+    fake[:, :, 7] = t * h * w  # every pixel 7 in every channel
+    hist = {c: fake.copy() for c in cams}
+    store = load_dataset(write(tmp_path / "ds", task, [(dataclasses.replace(rollout, image_hist=hist), params,
+                                                        outcome)]))
+    for c in cams:
+        s = store.episode_stats[image_key(c)]
+        np.testing.assert_allclose(s["min"].reshape(2, 3), 7 / 255)
+        np.testing.assert_allclose(s["max"].reshape(2, 3), 7 / 255)
+    real = load_dataset(write(tmp_path / "ds2", task, [(rollout, params, outcome)]))
+    assert real.episode_stats[image_key(cams[0])]["max"].max() > 200 / 255  # the frames' own stats differ
+    bad = {c: fake[:, :, :128] for c in cams}
+    with pytest.raises(ShapeError, match=r"image_hist must hold \(2, 3, 256\)"):
+        write(tmp_path / "ds3", task, [(dataclasses.replace(rollout, image_hist=bad), params, outcome)])
+    assert not (tmp_path / "ds3").exists()

@@ -38,6 +38,13 @@ def test_frames_straight_to_shared_memory_write_the_same_dataset(tmp_path, monke
     np.testing.assert_array_equal(jp.data["action"], a.data["action"])
     x, y = (d.images("scene", 0, np.arange(a.lengths[0])).astype(np.float64) for d in (a, jp))
     assert 0 < np.abs(x - y).mean() < 4.0  # lossy (not the PNG bytes again) and close
+    # Image stats from the simulator's device histograms (image_hist=True, the default on a GPU): the same.
+    hs = generate(cfg, tmp_path / "hist", progress=False, image_workers=2, sim_procs=1, image_hist=True)
+    ref_stats = (tmp_path / "inline" / "meta" / "stats.json").read_text()
+    assert (tmp_path / "hist" / "meta" / "stats.json").read_text() == ref_stats
+    assert "observation.images.scene" in ref_stats
+    frames = np.arange(3)
+    np.testing.assert_array_equal(load_dataset(hs.out).images("wrist", 1, frames), a.images("wrist", 1, frames))
 
 
 @pytest.mark.slow

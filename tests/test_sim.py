@@ -250,3 +250,22 @@ def test_static_targets_that_cannot_be_placed_per_world_are_refused():
     m, _ = compiled(nest)
     with pytest.raises(ConfigError, match="must be a child of the world body"):
         _static_target_geoms(TASK, m, mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "plate2"))
+
+
+def test_device_image_histograms_equal_the_host_counts(sim4):
+    """rollout(image_hist=True): the per-episode, per-channel value counts the kernel makes on the device are
+    exactly those of the frames that come to the host (what the dataset writer's image stats count)."""
+    from bindgen.dataset import channel_histograms
+
+    params, plan, ctrl = _episodes(range(20, 24))
+    sim4.load(params, ctrl)
+    sim4.simulate()
+    r = sim4.rollout(plan, image_hist=True)
+    assert set(r.image_hist) == set(r.images) == set(TASK.cameras.names)
+    for cam, frames in r.images.items():
+        h = r.image_hist[cam]
+        assert h.shape == (4, 3, 256) and h.dtype == np.int64
+        for b in range(4):
+            np.testing.assert_array_equal(h[b], channel_histograms(frames[b]), err_msg=f"{cam} {b}")
+        assert (h > 0).sum() > 4 * 3 * 8  # real frames: many distinct values, not one background run
+    assert sim4.rollout(plan).image_hist == {}  # off by default
