@@ -27,38 +27,29 @@ class Option:
     help: str
 
 
-def _int_at_least(what: str, lo: int, kind: str) -> Callable[[str], int]:
-    def parse(s: str) -> int:
-        try:
-            v = int(s)
-        except ValueError:
-            v = lo - 1
-        if v < lo:
-            raise ConfigError(f"{what} must be a {kind} integer, got {s!r}")
-        return v
-
-    return parse
-
-
-def positive_int(what: str) -> Callable[[str], int]:
-    return _int_at_least(what, 1, "positive")
-
-
-def nonneg_int(what: str) -> Callable[[str], int]:
-    return _int_at_least(what, 0, "non-negative")
-
-
-def int_in(what: str, lo: int, hi: int) -> Callable[[str], int]:
+def _int_in(what: str, lo: int, hi: float, expected: str) -> Callable[[str], int]:
     def parse(s: str) -> int:
         try:
             v = int(s)
         except ValueError:
             v = lo - 1
         if not lo <= v <= hi:
-            raise ConfigError(f"{what} must be an integer in [{lo}, {hi}], got {s!r}")
+            raise ConfigError(f"{what} must be {expected}, got {s!r}")
         return v
 
     return parse
+
+
+def positive_int(what: str) -> Callable[[str], int]:
+    return _int_in(what, 1, math.inf, "a positive integer")
+
+
+def nonneg_int(what: str) -> Callable[[str], int]:
+    return _int_in(what, 0, math.inf, "a non-negative integer")
+
+
+def int_in(what: str, lo: int, hi: int) -> Callable[[str], int]:
+    return _int_in(what, lo, hi, f"an integer in [{lo}, {hi}]")
 
 
 def _float_at_least(what: str, lo: float, strict: bool) -> Callable[[str], float]:
