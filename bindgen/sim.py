@@ -466,6 +466,8 @@ class BatchSim:
             )
             nslot = T if cfg.store_images else 1
             self.images = wp.zeros((ncam * nw, nslot, H * W, 3), dtype=wp.uint8) if cfg.render else None
+            # Per-episode pixel-value counts of the stored images (`rollout(image_hist=True)`), zeroed per use.
+            self._hist = wp.zeros((ncam, nw, 3, 256), dtype=int) if cfg.render and cfg.store_images else None
 
             # Warm up (compiles and loads every kernel), then capture.
             self._reset_ops()
@@ -698,13 +700,12 @@ class BatchSim:
             if image_out is not None:
                 wp.synchronize_device(self.device)
         hists = {}
-        if with_images and image_hist and self.images is not None and self.cfg.store_images and B:
+        if with_images and image_hist and self._hist is not None and B:
             W, H = self.cfg.res
-            ncam_img = len(self.task.cameras.names)
-            h = wp.zeros((ncam_img, B, 3, 256), dtype=int, device=self.device)
-            wp.launch(_image_histograms, dim=(ncam_img, B, T * H), inputs=[self.images, self.nworld, W, H],
-                      outputs=[h], device=self.device)
-            hn = h.numpy().astype(np.int64)
+            self._hist.zero_()
+            wp.launch(_image_histograms, dim=(self._hist.shape[0], B, T * H),
+                      inputs=[self.images, self.nworld, W, H], outputs=[self._hist], device=self.device)
+            hn = self._hist.numpy()[:, :B].astype(np.int64)  # a copy (the buffer is reused)
             hists = {name: hn[c] for c, name in enumerate(self.task.cameras.names)}
         K = camera_intrinsics(self.mjm, self.idx, self.params, self.cfg.res)
         action = (plan_action(plan, self.task.record_every, T) if plan is not None
