@@ -252,11 +252,20 @@ def test_static_targets_that_cannot_be_placed_per_world_are_refused():
         _static_target_geoms(TASK, m, mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "plate2"))
 
 
-def test_device_image_histograms_equal_the_host_counts(sim4):
+def _cuda() -> bool:
+    import warp as wp
+
+    return wp.get_cuda_device_count() > 0
+
+
+@pytest.mark.parametrize("device", ["cpu"] + (["cuda"] if _cuda() else []))
+def test_device_image_histograms_equal_the_host_counts(sim4, device):
     """rollout(image_hist=True): the per-episode, per-channel value counts the kernel makes on the device are
     exactly those of the frames that come to the host (what the dataset writer's image stats count)."""
     from bindgen.dataset import channel_histograms
 
+    if device != "cpu":
+        sim4 = BatchSim(TASK, SimConfig(nworld=4, device=device, res=RES))
     params, plan, ctrl = _episodes(range(20, 24))
     sim4.load(params, ctrl)
     sim4.simulate()
