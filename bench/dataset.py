@@ -33,12 +33,6 @@ import time
 from pathlib import Path
 
 
-def _usable_cpus() -> int:
-    from bindgen.generate import usable_cpus  # affinity and the container's CPU quota
-
-    return usable_cpus()
-
-
 def simulate_batch(batch: int, res: int, device: str):
     """One generated batch with its frames on the host: (rollout, params, outcome) of accepted episodes."""
     import numpy as np
@@ -62,6 +56,7 @@ def time_writer(task, rollout, params, outcome, workers: int, repeat: int, hando
     import numpy as np
 
     from bindgen.dataset import DatasetWriter
+    from bindgen.generate import usable_cpus  # affinity, capped by the container's CPU quota
 
     root = Path(tempfile.mkdtemp(prefix="bindgen-bench-ds-"))
     b = len(params)
@@ -105,7 +100,7 @@ def time_writer(task, rollout, params, outcome, workers: int, repeat: int, hando
             "main_ms_per_demo": 1e3 * (t_handoff + t_add + t_close) / demos,
             "main_cpu_ms_per_demo": 1e3 * cpu / demos, "demos_per_min": 60.0 * demos / wall,
             "demos_per_min_per_worker": 60.0 * demos / wall / max(workers, 1),
-            "bytes_per_demo": size / demos, "cpu_count": os.cpu_count(), "usable_cpus": _usable_cpus()}
+            "bytes_per_demo": size / demos, "cpu_count": os.cpu_count(), "usable_cpus": usable_cpus()}
 
 
 def main():

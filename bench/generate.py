@@ -35,12 +35,6 @@ from pathlib import Path
 import numpy as np
 
 
-def _usable_cpus() -> int:
-    from bindgen.generate import usable_cpus  # affinity and the container's CPU quota
-
-    return usable_cpus()
-
-
 def _sync():
     import warp as wp
 
@@ -168,6 +162,8 @@ def bench_stream(task_name: str, device: str, nworld: int, res: int, variant: st
 
 
 def bench_cli(n: int = 50, extra: tuple[str, ...] = ()) -> dict:
+    from bindgen.generate import usable_cpus  # affinity, capped by the container's CPU quota
+
     out = Path(tempfile.mkdtemp()) / "cube"
     just = shutil.which("just")
     words = ["generate", "scene=cube", f"n={n}", *extra, f"out={out}"]
@@ -179,7 +175,7 @@ def bench_cli(n: int = 50, extra: tuple[str, ...] = ()) -> dict:
     summary = json.loads(p.stdout.strip().splitlines()[-1])["summary"] if p.returncode == 0 else None
     return {"bench": "just_generate", "command": " ".join(["just", *words[:-1]]), "n": n, "wall_s": wall,
             "demos_per_min_on_disk": 60 * n / wall if p.returncode == 0 else None,
-            "returncode": p.returncode, "summary": summary, "cpu_count": os.cpu_count(), "usable_cpus": _usable_cpus(),
+            "returncode": p.returncode, "summary": summary, "cpu_count": os.cpu_count(), "usable_cpus": usable_cpus(),
             **({"stderr_tail": p.stderr[-2000:]} if p.returncode else {})}
 
 

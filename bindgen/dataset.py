@@ -869,7 +869,7 @@ class DatasetWriter:
             shared.remaining = b
             self._lent.discard(shared)
             self._shared.add(shared)
-        elif isinstance(self._pool, ProcessPoolExecutor) and cams:
+        elif self.shares_frames and cams:
             batch = {image_key(c): rollout.images[c] for c in cams}
             if _SharedFrames.fits(batch, SHM_DIR):
                 shared = _SharedFrames(batch, SHM_DIR)

@@ -453,6 +453,8 @@ def generate(cfg: GenerateConfig, out, *, overwrite: bool = False, rerun: str | 
         nworld = gen.nworld
     if image_workers is None:  # PNG encoding in parallel only where cores are plentiful (GPU hosts)
         image_workers = 0 if device == "cpu" else max(0, usable_cpus() - 2)
+    if image_hist is None:  # on a GPU the encoders' pixel counts are made on the device
+        image_hist = not str(device).startswith("cpu")
     max_episodes = cfg.max_episodes or 4 * cfg.n + procs * nworld
     logged = []
     bar = _progress(cfg.n, progress)
@@ -478,8 +480,6 @@ def generate(cfg: GenerateConfig, out, *, overwrite: bool = False, rerun: str | 
                     buffers.append(writer.frame_buffer(shapes))
                     return None if buffers[-1] is None else buffers[-1].images
 
-            if image_hist is None:
-                image_hist = not str(device).startswith("cpu")
             batches = gen.batches(image_out=image_out, image_hist=image_hist) if procs == 1 else gen.batches()
             t = time.perf_counter()
             for batch in batches:

@@ -333,12 +333,6 @@ def _pack_images(
     images_out[row, slot, pix, 2] = wp.uint8(val & wp.uint32(0xFF))
 
 
-@wp.func
-def _flush_run(hist_out: wp.array4d[int], cam: int, b: int, ch: int, value: int, count: int):
-    if count > 0:
-        wp.atomic_add(hist_out, cam, b, ch, value, count)
-
-
 @wp.kernel
 def _image_histograms(
     # In:
@@ -355,34 +349,17 @@ def _image_histograms(
     t = row / height
     base = (row - t * height) * width
     k = cam * nworld + b
-    v0 = int(images_in[k, t, base, 0])
-    v1 = int(images_in[k, t, base, 1])
-    v2 = int(images_in[k, t, base, 2])
-    n0 = wp.int32(0)
-    n1 = wp.int32(0)
-    n2 = wp.int32(0)
-    for x in range(width):
-        a0 = int(images_in[k, t, base + x, 0])
-        a1 = int(images_in[k, t, base + x, 1])
-        a2 = int(images_in[k, t, base + x, 2])
-        if a0 != v0:
-            _flush_run(hist_out, cam, b, 0, v0, n0)
-            v0 = a0
-            n0 = 0
-        if a1 != v1:
-            _flush_run(hist_out, cam, b, 1, v1, n1)
-            v1 = a1
-            n1 = 0
-        if a2 != v2:
-            _flush_run(hist_out, cam, b, 2, v2, n2)
-            v2 = a2
-            n2 = 0
-        n0 += 1
-        n1 += 1
-        n2 += 1
-    _flush_run(hist_out, cam, b, 0, v0, n0)
-    _flush_run(hist_out, cam, b, 1, v1, n1)
-    _flush_run(hist_out, cam, b, 2, v2, n2)
+    for ch in range(3):
+        run = int(images_in[k, t, base, ch])
+        count = wp.int32(0)
+        for x in range(width):
+            v = int(images_in[k, t, base + x, ch])
+            if v != run:
+                wp.atomic_add(hist_out, cam, b, ch, run, count)
+                run = v
+                count = 0
+            count += 1
+        wp.atomic_add(hist_out, cam, b, ch, run, count)
 
 
 # --------------------------------------------------------------------------------------------

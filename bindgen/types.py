@@ -142,9 +142,14 @@ class SceneTask:
     target_offset: Region | None = None
 
     @property
+    def frame_dt(self) -> float:
+        """Time between recorded frames [s]."""
+        return self.control_dt * self.record_every
+
+    @property
     def fps(self) -> float:
         """Recorded frames per second."""
-        return 1.0 / (self.control_dt * self.record_every)
+        return 1.0 / self.frame_dt
 
     @property
     def n_frames(self) -> int:

@@ -169,9 +169,8 @@ class EvalConfig:
                               f"{self.max_rerun_episodes!r}")
         if self.episode_s is not None:
             ok = isinstance(self.episode_s, (int, float)) and not isinstance(self.episode_s, bool)
-            frame_s = task.control_dt * task.record_every
-            if not (ok and math.isfinite(self.episode_s) and self.episode_s >= 2 * frame_s):
-                raise ConfigError(f"EvalConfig.episode_s must be a number of seconds >= {2 * frame_s:g} (two "
+            if not (ok and math.isfinite(self.episode_s) and self.episode_s >= 2 * task.frame_dt):
+                raise ConfigError(f"EvalConfig.episode_s must be a number of seconds >= {2 * task.frame_dt:g} (two "
                                   f"recorded frames of {self.scene!r}) or None, got {self.episode_s!r}")
         if self.temporal_ensemble is not None:
             TemporalEnsemble(self.temporal_ensemble, 1)  # validates m
@@ -204,7 +203,7 @@ class EvalConfig:
         task = get_scene(self.scene)
         if self.episode_s is None:
             return task
-        frames = round(self.episode_s / (task.control_dt * task.record_every))
+        frames = round(self.episode_s / task.frame_dt)
         return dataclasses.replace(task, episode_ticks=frames * task.record_every)
 
     @property
@@ -272,8 +271,7 @@ class EvalResult:
         """One JSON-safe record per episode (what episodes.jsonl holds)."""
         p, o = self.params, self.outcome
         az, el = grid_viewpoints() if self.grid is not None else (None, None)
-        task = self.config.scene_task()
-        frame_s = task.control_dt * task.record_every
+        frame_s = self.config.scene_task().frame_dt
         rows = []
         for i in range(len(p)):
             r = {
@@ -836,7 +834,7 @@ def _summary(ev: Evaluator, policy, params, outcome, diverged, overflow, unreach
         "progress_std": round(float(np.std(outcome.progress)), 3),
         "success_rate": _rate(outcome.success),
         "stage_rates": {st: _rate(outcome.stages[st]) for st in STAGES},
-        "stage_median_s": {st: (round(float(np.median(f[f >= 0])) * task.control_dt * task.record_every, 3)
+        "stage_median_s": {st: (round(float(np.median(f[f >= 0])) * task.frame_dt, 3)
                                 if (f >= 0).any() else None) for st, f in outcome.first_frame.items()},
         "diverged": int(diverged.sum()), "overflow": int(overflow.sum()), "ik_unreachable": int(unreachable.sum()),
         "chunk": chunk, "n_action_steps": n_act, "last_action": cfg.last_action,
