@@ -14,7 +14,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from bindgen.errors import BindgenError, ConfigError
+from bindgen.errors import BindgenError, ConfigError, Interrupted
 from bindgen.types import IMAGE_FORMATS
 
 
@@ -263,6 +263,9 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     try:
         return COMMANDS[cmd](words)
+    except Interrupted as e:
+        print(f"interrupted: {e}", file=sys.stderr)
+        return 128 + e.signum
     except BindgenError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

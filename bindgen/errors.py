@@ -35,6 +35,18 @@ class ShapeError(BindgenError, ValueError):
     """A tensor or array has the wrong shape, dtype or device."""
 
 
+class Interrupted(BindgenError):
+    """A run was stopped by a signal after saving what it needs to resume.
+
+    Attributes:
+        signum: The signal (SIGTERM = 15, SIGINT = 2); the CLI exits with 128 + signum.
+    """
+
+    def __init__(self, message: str, signum: int):
+        self.signum = int(signum)
+        super().__init__(message)
+
+
 def choice(what: str, value: str, choices: Iterable[str]) -> str:
     """Returns `value` if it is one of `choices`, else raises `UnknownChoiceError`."""
     choices = list(choices)

@@ -25,8 +25,10 @@ from __future__ import annotations
 import json
 import os
 import shlex
+import signal
 import subprocess
 import sys
+import threading
 import time
 import warnings
 from collections import Counter
@@ -37,7 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from bindgen.cli import Option, _scene_name, boolean, parse_kv, positive_int
-from bindgen.errors import ConfigError, choice
+from bindgen.errors import ConfigError, Interrupted, choice
 
 STUDIES = ("data-scaling", "viewpoint")
 PAPER_DEMOS = (3, 5, 10, 20, 30, 40, 50, 60, 70)
@@ -297,12 +299,51 @@ def run_cell(cell: Cell, root: Path, log, device: str = "") -> dict:
     return record
 
 
+class _Children:
+    """The cells' running processes, so that a signal to the study reaches each of them exactly once.
+
+    Cells run in their own sessions (a Ctrl-C or `timeout` hits the study alone, not its cells directly);
+    the study forwards the signal, each training saves its current step and exits, and nothing new starts.
+    """
+
+    def __init__(self):
+        self.lock = threading.Lock()
+        self.procs: set[subprocess.Popen] = set()
+        self.signum: int | None = None
+
+    def forward(self, signum: int) -> None:
+        with self.lock:
+            self.signum = signum
+            for p in self.procs:
+                p.send_signal(signum)
+
+    def check(self, name: str) -> None:
+        if self.signum is not None:
+            raise Interrupted(f"{signal.Signals(self.signum).name}: cell {name} stopped (trainings keep their last "
+                              f"step); the same command resumes the study", self.signum)
+
+    def run(self, cmd: list[str], log_file) -> int:
+        with self.lock:
+            self.check("not started")
+            p = subprocess.Popen(cmd, stdout=log_file, stderr=subprocess.STDOUT, start_new_session=True)
+            self.procs.add(p)
+        try:
+            return p.wait()
+        finally:
+            with self.lock:
+                self.procs.discard(p)
+
+
+CHILDREN = _Children()
+
+
 def _run(words: list[str], log_path: Path, name: str) -> None:
     with open(log_path, "a") as f:
-        p = subprocess.run(_cmd(words), stdout=f, stderr=subprocess.STDOUT)
-    if p.returncode != 0:
+        rc = CHILDREN.run(_cmd(words), f)
+    CHILDREN.check(name)
+    if rc != 0:
         tail = log_path.read_text()[-1500:]
-        raise ConfigError(f"cell {name}: `bindgen {' '.join(words[:1])}` failed (exit {p.returncode}); "
+        raise ConfigError(f"cell {name}: `bindgen {' '.join(words[:1])}` failed (exit {rc}); "
                           f"log {log_path}:\n{tail}")
 
 
@@ -496,7 +537,9 @@ def cmd_study(words: list[str]) -> int:
 
     log(f"{len(cells)} cells, {v['jobs']} at a time, in {root}")
     device = _device_name(v["device"])
-    with ThreadPoolExecutor(max_workers=v["jobs"]) as pool:
+    from policy.train import StopSignal
+
+    with StopSignal(on_signal=CHILDREN.forward), ThreadPoolExecutor(max_workers=v["jobs"]) as pool:
         records = list(pool.map(lambda c: run_cell(c, root, log, device), cells))
     wall = time.perf_counter() - t0
     cards = Counter(r.get("device") or "unrecorded" for r in records)

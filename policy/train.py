@@ -23,6 +23,11 @@ Run directory: config.json (train + policy config), metrics.jsonl (one JSON line
 last.pt (latest checkpoint, see `policy.checkpoint`), summary.json (final metrics and, per rank, steps
 taken, data shard and a parameter fingerprint).
 
+SIGTERM or Ctrl-C (SIGINT) stops the run after the current step with a checkpoint of that step (a
+second signal stops at once): a preempted or timed-out run loses nothing, and `resume=true` goes on.
+The command exits with 128 + the signal's number. Under DDP the ranks agree on stopping at a log
+step (the window's all-reduce carries the flag), so a stop waits at most `log_every` steps.
+
 Resume (`resume=True` or a checkpoint path) restores the step count, model, optimizer, scheduler,
 RNG and sampler states: k steps + resume to 2k give the same parameters as 2k straight (dataset and
 fixed-pool sources). An endless stream resumes on fresh episodes (after the ones already simulated).
@@ -40,7 +45,9 @@ import hashlib
 import json
 import math
 import os
+import signal
 import tempfile
+import threading
 import time
 from contextlib import nullcontext
 from dataclasses import dataclass, field
@@ -49,7 +56,7 @@ from typing import Any
 
 import torch
 
-from bindgen.errors import ConfigError, OutputExistsError, UnknownChoiceError, choice
+from bindgen.errors import ConfigError, Interrupted, OutputExistsError, UnknownChoiceError, choice
 from policy.checkpoint import LAST, load_checkpoint, rng_state, save_checkpoint, set_rng_state, unwrap
 from policy.curriculum import LINEAR_RAMP
 
@@ -508,6 +515,42 @@ def _trim_metrics(path: Path, step: int) -> None:
 # -------------------------------------------------------------------------------------------------
 
 
+class StopSignal:
+    """Turns SIGTERM and SIGINT into a flag the training loop reads between steps.
+
+    Installed only in the main thread (signal handlers cannot be set elsewhere); the previous handlers
+    come back on exit. A second signal while the flag is set raises `KeyboardInterrupt` at once.
+
+    Args:
+        on_signal: Called with the signal's number on the first signal (the study forwards it to its
+            cells' processes).
+    """
+
+    SIGNALS = (signal.SIGTERM, signal.SIGINT)
+
+    def __init__(self, on_signal=None):
+        self.signum: int | None = None
+        self.on_signal = on_signal
+        self._old: dict[int, Any] = {}
+
+    def _handle(self, signum, frame) -> None:
+        if self.signum is not None:
+            raise KeyboardInterrupt
+        self.signum = signum
+        if self.on_signal is not None:
+            self.on_signal(signum)
+
+    def __enter__(self) -> StopSignal:
+        if threading.current_thread() is threading.main_thread():
+            self._old = {s: signal.signal(s, self._handle) for s in self.SIGNALS}
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for s, h in self._old.items():
+            signal.signal(s, h)
+        self._old = {}
+
+
 def train(cfg: TrainConfig, source=None) -> Path:
     """Trains `cfg.policy` on `cfg.source` (see module docstring); returns the run directory.
 
@@ -524,7 +567,9 @@ def train(cfg: TrainConfig, source=None) -> Path:
     if isinstance(cfg.resume, str) and not cfg.out:
         run_dir = Path(cfg.resume) if Path(cfg.resume).is_dir() else Path(cfg.resume).parent
     own_source = source is None
+    stop = StopSignal()
     try:
+        stop.__enter__()
         # ---- resume? ----------------------------------------------------------------------------
         ckpt_path = find_resume(cfg, run_dir)
         ckpt = load_checkpoint(ckpt_path, map_location="cpu") if ckpt_path is not None else None
@@ -634,10 +679,15 @@ def train(cfg: TrainConfig, source=None) -> Path:
             done = step + 1
             if bar is not None:
                 bar.update(1)
+            stopping = stop.signum is not None and not dist.enabled  # DDP: decided below, at a log step
             if done % cfg.log_every == 0 or done == cfg.steps:
                 if dist.enabled:
-                    torch.distributed.all_reduce(window)
-                    window = window / dist.world_size
+                    flag = torch.tensor([float(stop.signum or 0)], device=window.device)
+                    window = torch.cat([window, flag])
+                    torch.distributed.all_reduce(window)  # the flag sums to > 0 if any rank was signalled
+                    window, flag = window[:-1] / dist.world_size, window[-1:]
+                    stopping = bool(flag.item() > 0)
+                    stop.signum = stop.signum or (signal.SIGTERM if stopping else None)
                 means = (window / n_window).tolist()  # the one host sync of the window
                 now = time.perf_counter()
                 last = {"step": done, **{k: v for k, v in zip(keys, means, strict=True)},
@@ -652,9 +702,16 @@ def train(cfg: TrainConfig, source=None) -> Path:
             if curriculum is not None and curriculum.wants_update(done):
                 update_curriculum(done)
                 t_window = time.perf_counter() if n_window == 0 else t_window
-            if (cfg.ckpt_every and done % cfg.ckpt_every == 0) or done == cfg.steps:
+            if (cfg.ckpt_every and done % cfg.ckpt_every == 0) or done == cfg.steps or stopping:
                 checkpoint(done)
                 t_window = time.perf_counter() if n_window == 0 else t_window
+            if stopping and done < cfg.steps:
+                for f in (bar, metrics_file):
+                    if f is not None:
+                        f.close()
+                name = signal.Signals(stop.signum).name
+                raise Interrupted(f"{name} at step {done} of {cfg.steps}; checkpoint {run_dir / LAST} saved; "
+                                  f"the same command with resume=true goes on from there", stop.signum)
         if bar is not None:
             bar.close()
         if metrics_file is not None:
@@ -668,6 +725,7 @@ def train(cfg: TrainConfig, source=None) -> Path:
             _atomic_text(run_dir / "summary.json", json.dumps(_json_safe(summary)) + "\n")
         return run_dir
     finally:
+        stop.__exit__()
         if own_source and source is not None:
             source.close()
         if dist.enabled and torch.distributed.is_initialized():
@@ -817,7 +875,7 @@ def main(argv: list[str] | None = None) -> int:
     return bindgen_main(["train", *(sys.argv[1:] if argv is None else argv)])
 
 
-__all__ = ["TrainConfig", "train", "cmd_train", "config_from_words", "lr_factor", "main"]
+__all__ = ["StopSignal", "TrainConfig", "train", "cmd_train", "config_from_words", "lr_factor", "main"]
 
 if __name__ == "__main__":
     raise SystemExit(main())

@@ -1,11 +1,15 @@
 """Studies: cells run through the real train/eval commands, results are aggregated, finished cells resume."""
 
 import json
+import signal
+import sys
+import threading
+import time
 
 import pytest
 
-from bindgen.errors import ConfigError
-from policy.study import cmd_study
+from bindgen.errors import ConfigError, Interrupted
+from policy.study import _Children, cmd_study
 
 TINY = ["steps=3", "batch=4", "res=16", "jobs=2", "device=cpu"]
 
@@ -134,3 +138,36 @@ def test_finished_cell_with_other_options_is_refused(tmp_path):
     (cdir / "cell.json").write_text(json.dumps({"commands": {"train": "just train policy=bind grid=32"}}))
     with pytest.raises(ConfigError, match="(?s)trained with other options.*grid=32.*another out="):
         run_cell(cell, tmp_path, print)
+
+
+def test_a_signal_to_the_study_reaches_each_cell_once_and_nothing_new_starts(tmp_path):
+    """The cells run in their own sessions; the study forwards the signal once and refuses new cells."""
+    script = ("import signal, sys, time\n"
+              "n = []\n"
+              "signal.signal(signal.SIGTERM, lambda s, f: n.append(s))\n"
+              "open(sys.argv[1], 'w').write('up')\n"
+              "t = time.time()\n"
+              "while not n and time.time() - t < 30: time.sleep(0.01)\n"
+              "time.sleep(0.3)\n"
+              "open(sys.argv[1], 'w').write(str(len(n)))\n"
+              "sys.exit(128 + 15)\n")
+    children = _Children()
+    marks = [tmp_path / f"c{i}" for i in range(2)]
+    rcs = {}
+    with open(tmp_path / "log", "w") as log:
+        threads = [threading.Thread(target=lambda m=m: rcs.update({m.name: children.run(
+            [sys.executable, "-c", script, str(m)], log)})) for m in marks]
+        for t in threads:
+            t.start()
+        deadline = time.time() + 30
+        while not all(m.is_file() for m in marks) and time.time() < deadline:
+            time.sleep(0.02)
+        assert len(children.procs) == 2
+        children.forward(signal.SIGTERM)
+        for t in threads:
+            t.join()
+        assert rcs == {"c0": 143, "c1": 143} and [m.read_text() for m in marks] == ["1", "1"]
+        assert not children.procs
+        with pytest.raises(Interrupted, match="SIGTERM") as err:
+            children.run([sys.executable, "-c", "open('never', 'w')"], log)
+        assert err.value.signum == signal.SIGTERM

@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -16,13 +17,14 @@ from pathlib import Path
 import pytest
 import torch
 
+import policy.train as train_module
 from bindgen import cli
-from bindgen.errors import ConfigError, OutputExistsError
+from bindgen.errors import ConfigError, Interrupted, OutputExistsError
 from bindgen.generate import GenerateConfig
 from policy import make_policy
 from policy.checkpoint import LAST, load_checkpoint, load_policy, save_checkpoint
 from policy.data import make_source
-from policy.train import TrainConfig, config_from_words, lr_factor, train
+from policy.train import StopSignal, TrainConfig, config_from_words, lr_factor, train
 
 REPO = Path(__file__).resolve().parents[1]
 RES = (32, 32)
@@ -182,6 +184,53 @@ def test_resume_continues_step_optimizer_and_schedule(tmp_path, dataset, name):
     before = (resumed / LAST).stat().st_mtime_ns, (resumed / "metrics.jsonl").read_text()
     assert train(tiny_cfg(tmp_path / "split", name, steps=6, resume=True, **common)) == resumed
     assert before == ((resumed / LAST).stat().st_mtime_ns, (resumed / "metrics.jsonl").read_text())
+
+
+def test_stop_signal_sets_a_flag_then_interrupts_and_restores_handlers():
+    before = signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)
+    seen = []
+    with StopSignal(on_signal=seen.append) as stop:
+        assert stop.signum is None
+        os.kill(os.getpid(), signal.SIGTERM)
+        assert stop.signum == signal.SIGTERM and seen == [signal.SIGTERM]
+        with pytest.raises(KeyboardInterrupt):  # a second signal does not wait
+            os.kill(os.getpid(), signal.SIGINT)
+    assert (signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)) == before
+
+
+def test_sigterm_saves_the_current_step_and_resume_matches_a_straight_run(tmp_path, dataset, monkeypatch):
+    """A SIGTERM during step 3 ends the run after step 3 with its checkpoint (ckpt_every=0: none otherwise);
+    resuming gives the parameters of the uninterrupted run."""
+    common = dict(source=str(dataset), warmup=10, log_every=2, ckpt_every=0)
+    straight = train(tiny_cfg(tmp_path / "straight", "act", steps=6, **common))
+    build = train_module.build_source
+
+    class SignalOnThirdBatch:
+        def __init__(self, src):
+            self._src, self._n = src, 0
+
+        def __getattr__(self, k):
+            return getattr(self._src, k)
+
+        def __next__(self):
+            self._n += 1
+            if self._n == 3:
+                os.kill(os.getpid(), signal.SIGTERM)
+            return next(self._src)
+
+    monkeypatch.setattr(train_module, "build_source", lambda *a, **k: SignalOnThirdBatch(build(*a, **k)))
+    handler = signal.getsignal(signal.SIGTERM)
+    with pytest.raises(Interrupted, match=r"SIGTERM at step 3 of 6.*resume=true") as err:
+        train(tiny_cfg(tmp_path / "split", "act", steps=6, **common))
+    assert err.value.signum == signal.SIGTERM and signal.getsignal(signal.SIGTERM) == handler
+    assert load_checkpoint(tmp_path / "split")["step"] == 3
+    assert not (tmp_path / "split" / "summary.json").exists()
+    monkeypatch.setattr(train_module, "build_source", build)
+    resumed = train(tiny_cfg(tmp_path / "split", "act", steps=6, resume=True, **common))
+    a, b = load_checkpoint(straight), load_checkpoint(resumed)
+    assert a["step"] == b["step"] == 6
+    for k, v in a["model"].items():
+        torch.testing.assert_close(b["model"][k], v, rtol=1e-5, atol=1e-6, msg=k)
 
 
 def test_resume_refuses_other_configs_and_fresh_runs_refuse_to_clobber(tmp_path, dataset):
