@@ -180,6 +180,11 @@ def bench_shape(name, B, N, P, D, C, hw, device, timer, out_path, quick):
         emit(out_path, **rec)
         del f
     release(device)
+    try:  # (on CPU Warp's activity timing records nothing: every stage is untimed)
+        binned_stages(shape, points, channel_last(feats_cf), K, T, timer, out_path)
+    except Exception as e:  # a diagnostic case: report it and go on with the rest of the bench
+        emit(out_path, case="gather/binned_stages", **shape, error=repr(e))
+    release(device)
 
     # ---- determinism of the backward ------------------------------------------------------------------------------
     f = channel_last(feats_cf)
@@ -287,6 +292,29 @@ def bench_shape(name, B, N, P, D, C, hw, device, timer, out_path, quick):
         release(device)
     del unfused, f, logits_u, grads_u
     release(device)
+
+
+def binned_stages(shape, points, f, K, T, timer, out_path, reps: int = 10) -> None:
+    """Device time of each launch of the deterministic (binned) gather backward, from Warp's activity timing
+    (CUDA events around every kernel, memset and memcpy); `untimed_ms` is the rest of the backward's time
+    (the radix sort's CUB kernels, which Warp's timing does not see, and launch gaps)."""
+    import warp as wp
+
+    B, V = points.shape[:2]
+    g = torch.ones(B, V, f.shape[1] * f.shape[2], device=points.device)
+
+    def bwd():
+        ops._scatter_to_maps(points, K, T, g, f.shape[2], IMAGE, tuple(f.shape), f.stride(), True)
+
+    total = timer(bwd)
+    wp.timing_begin(cuda_filter=wp.TIMING_ALL)
+    for _ in range(reps):
+        bwd()
+    stages: dict[str, float] = {}
+    for r in wp.timing_end():
+        stages[r.name] = stages.get(r.name, 0.0) + r.elapsed / reps
+    emit(out_path, case="gather/binned_stages", **shape, total_ms=total,
+         stages_ms={k: round(v, 4) for k, v in stages.items()}, untimed_ms=total - sum(stages.values()))  # fmt: skip
 
 
 def fused_parts(shape, points, z, valid, feats, K, T, queries, device, timer, out_path) -> None:
