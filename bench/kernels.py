@@ -306,15 +306,24 @@ def binned_stages(shape, points, f, K, T, timer, out_path, reps: int = 10) -> No
     def bwd():
         ops._scatter_to_maps(points, K, T, g, f.shape[2], IMAGE, tuple(f.shape), f.stride(), True)
 
-    total = timer(bwd)
-    wp.timing_begin(cuda_filter=wp.TIMING_ALL)
-    for _ in range(reps):
-        bwd()
-    stages: dict[str, float] = {}
-    for r in wp.timing_end():
-        stages[r.name] = stages.get(r.name, 0.0) + r.elapsed / reps
-    emit(out_path, case="gather/binned_stages", **shape, total_ms=total,
-         stages_ms={k: round(v, 4) for k, v in stages.items()}, untimed_ms=total - sum(stages.values()))  # fmt: skip
+    from bindgen.kernels import gather as gather_kernels
+
+    default = gather_kernels.CELL_UNROLL
+    try:
+        for unroll in (1, 4):  # samples loaded per step of the walk over a cell (bit-identical results)
+            gather_kernels.CELL_UNROLL = unroll
+            total = timer(bwd)
+            wp.timing_begin(cuda_filter=wp.TIMING_ALL)
+            for _ in range(reps):
+                bwd()
+            stages: dict[str, float] = {}
+            for r in wp.timing_end():
+                stages[r.name] = stages.get(r.name, 0.0) + r.elapsed / reps
+            emit(out_path, case="gather/binned_stages", **shape, cell_unroll=unroll, total_ms=total,
+                 stages_ms={k: round(v, 4) for k, v in stages.items()},
+                 untimed_ms=total - sum(stages.values()))  # fmt: skip
+    finally:
+        gather_kernels.CELL_UNROLL = default
 
 
 def fused_parts(shape, points, z, valid, feats, K, T, queries, device, timer, out_path) -> None:

@@ -41,6 +41,9 @@ VEC_RUN = wp.constant(8)  # candidates per thread in the vectorized forward
 VEC_QUADS = 2  # quads of 4 channels per thread in the vectorized forward (half the projections per output of 1;
 # on an H100 0.80 vs 0.90 ms at the reference shape, 5.96 vs 7.10 ms at B64 P64 C64: bench/kernels.py)
 
+CELL_UNROLL = 1  # samples loaded per step of the binned backward's walk over a cell: 1 or 4 (bit-identical results;
+# bench/kernels.py times both, `gather/binned_stages`, until a GPU run picks the default)
+
 SCATTER_BLOCK = 256  # threads per block of the shared-memory scatter on CUDA
 SCATTER_SMEM_BYTES = 100 * 1024  # largest shared map tile of the scatter: 2 blocks fit an H100/H200 SM (227 KB)
 SCATTER_GROUPS = (8, 4, 2, 1)  # channels per shared tile, largest first
@@ -498,6 +501,22 @@ def cell_ranges_kernel(
             end_out[k] = i + 1
 
 
+@wp.func
+def _cell_term(
+    grad_in: wp.array3d(dtype=float),
+    weights_in: wp.array(dtype=wp.vec4),
+    q: int,
+    c: int,
+    n_views: int,
+    n_points: int,
+    view_stride: int,
+):
+    n = q % n_views
+    v = (q // n_views) % n_points
+    b = q // (n_views * n_points)
+    return weights_in[q] * grad_in[b, v, n * view_stride + c]
+
+
 @wp.kernel
 def cell_accumulate_kernel(
     # In:
@@ -515,11 +534,50 @@ def cell_accumulate_kernel(
     cell, c = wp.tid()
     acc = wp.vec4(0.0)
     for i in range(start_in[cell], end_in[cell]):
-        q = values_in[i]
-        n = q % n_views
-        v = (q // n_views) % n_points
-        b = q // (n_views * n_points)
-        acc += weights_in[q] * grad_in[b, v, n * view_stride + c]
+        acc += _cell_term(grad_in, weights_in, int(values_in[i]), c, n_views, n_points, view_stride)
+    partial_out[cell, 0, c] = acc[0]
+    partial_out[cell, 1, c] = acc[1]
+    partial_out[cell, 2, c] = acc[2]
+    partial_out[cell, 3, c] = acc[3]
+
+
+@wp.kernel
+def cell_accumulate_unroll4_kernel(
+    # In:
+    grad_in: wp.array3d(dtype=float),
+    values_in: wp.array(dtype=wp.int32),
+    weights_in: wp.array(dtype=wp.vec4),
+    start_in: wp.array(dtype=wp.int32),
+    end_in: wp.array(dtype=wp.int32),
+    n_views: int,
+    n_points: int,
+    view_stride: int,
+    # Out:
+    partial_out: wp.array3d(dtype=float),
+):
+    """`cell_accumulate_kernel` loading four samples before adding them (same order: bit-identical sums), so
+    four loads per lane are in flight instead of one (the walk is a chain of dependent loads)."""
+    cell, c = wp.tid()
+    acc = wp.vec4(0.0)
+    i = start_in[cell]
+    end = end_in[cell]
+    while i + 4 <= end:
+        q0 = int(values_in[i])
+        q1 = int(values_in[i + 1])
+        q2 = int(values_in[i + 2])
+        q3 = int(values_in[i + 3])
+        t0 = _cell_term(grad_in, weights_in, q0, c, n_views, n_points, view_stride)
+        t1 = _cell_term(grad_in, weights_in, q1, c, n_views, n_points, view_stride)
+        t2 = _cell_term(grad_in, weights_in, q2, c, n_views, n_points, view_stride)
+        t3 = _cell_term(grad_in, weights_in, q3, c, n_views, n_points, view_stride)
+        acc += t0
+        acc += t1
+        acc += t2
+        acc += t3
+        i += 4
+    while i < end:
+        acc += _cell_term(grad_in, weights_in, int(values_in[i]), c, n_views, n_points, view_stride)
+        i += 1
     partial_out[cell, 0, c] = acc[0]
     partial_out[cell, 1, c] = acc[1]
     partial_out[cell, 2, c] = acc[2]
@@ -752,7 +810,7 @@ def gather_backward_binned(
     wp.utils.radix_sort_pairs(keys, values, count, 0, max(1, n_cells.bit_length()))
     wp.launch(cell_ranges_kernel, dim=count, inputs=[keys, count, n_cells], outputs=[start, end], device=device)
     wp.launch(
-        cell_accumulate_kernel,
+        cell_accumulate_unroll4_kernel if CELL_UNROLL == 4 else cell_accumulate_kernel,
         dim=(n_cells, C),
         inputs=[grad, values, weights, start, end, N, V, view_stride],
         outputs=[partial],
