@@ -517,6 +517,12 @@ def _cell_term(
     return weights_in[q] * grad_in[b, v, n * view_stride + c]
 
 
+@wp.func
+def _store_corners(partial_out: wp.array3d(dtype=float), cell: int, c: int, acc: wp.vec4):
+    for k in range(4):
+        partial_out[cell, k, c] = acc[k]
+
+
 @wp.kernel
 def cell_accumulate_kernel(
     # In:
@@ -535,10 +541,7 @@ def cell_accumulate_kernel(
     acc = wp.vec4(0.0)
     for i in range(start_in[cell], end_in[cell]):
         acc += _cell_term(grad_in, weights_in, int(values_in[i]), c, n_views, n_points, view_stride)
-    partial_out[cell, 0, c] = acc[0]
-    partial_out[cell, 1, c] = acc[1]
-    partial_out[cell, 2, c] = acc[2]
-    partial_out[cell, 3, c] = acc[3]
+    _store_corners(partial_out, cell, c, acc)
 
 
 @wp.kernel
@@ -578,10 +581,7 @@ def cell_accumulate_unroll4_kernel(
     while i < end:
         acc += _cell_term(grad_in, weights_in, int(values_in[i]), c, n_views, n_points, view_stride)
         i += 1
-    partial_out[cell, 0, c] = acc[0]
-    partial_out[cell, 1, c] = acc[1]
-    partial_out[cell, 2, c] = acc[2]
-    partial_out[cell, 3, c] = acc[3]
+    _store_corners(partial_out, cell, c, acc)
 
 
 @wp.kernel
