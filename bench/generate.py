@@ -173,8 +173,14 @@ def bench_cli(n: int = 50, extra: tuple[str, ...] = ()) -> dict:
     wall = time.perf_counter() - t
     shutil.rmtree(out.parent, ignore_errors=True)
     summary = json.loads(p.stdout.strip().splitlines()[-1])["summary"] if p.returncode == 0 else None
+    # After the first batch is in, every demo (the first batch's too) still has to be written: the rate of that
+    # part is what the pipeline sustains once filled, the figure a much longer run approaches if the simulator
+    # keeps up (a diagnostic; the target is the end-to-end rate above it).
+    first = (summary or {}).get("timing", {}).get("first_batch")
+    after_first = 60 * n / (summary["seconds"] - first) if first is not None and summary["seconds"] > first else None
     return {"bench": "just_generate", "command": " ".join(["just", *words[:-1]]), "n": n, "wall_s": wall,
             "demos_per_min_on_disk": 60 * n / wall if p.returncode == 0 else None,
+            "demos_per_min_after_first_batch": after_first,
             "returncode": p.returncode, "summary": summary, "cpu_count": os.cpu_count(), "usable_cpus": usable_cpus(),
             **({"stderr_tail": p.stderr[-2000:]} if p.returncode else {})}
 
