@@ -9,6 +9,8 @@ from __future__ import annotations
 import json
 import logging
 import math
+import os
+import signal
 import sys
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -274,8 +276,32 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
+PARENT_ENV = "BINDGEN_PARENT_PID"
+"""Set by a study for its cells' processes (they run in their own sessions, out of reach of a signal to the
+study's process group): such a process gets SIGTERM when the study dies, also by SIGKILL."""
+
+
+def follow_parent() -> None:
+    """With `PARENT_ENV` set (to the parent's pid), asks Linux for SIGTERM when the parent dies
+    (`PR_SET_PDEATHSIG`), so no cell outlives its study; a training then saves its step as on any SIGTERM.
+    Elsewhere (not Linux, no libc) a no-op."""
+    pid = os.environ.get(PARENT_ENV)
+    if not pid or not sys.platform.startswith("linux"):
+        return
+    import ctypes
+
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGTERM))  # 1 = PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        return
+    if os.getppid() != int(pid):  # the parent died before the request: too late for the kernel to tell
+        os.kill(os.getpid(), signal.SIGTERM)
+
+
 if __name__ == "__main__":
     # Run the imported module's main, not __main__'s: plugins register into `bindgen.cli`.
+    from bindgen.cli import follow_parent as _follow_parent
     from bindgen.cli import main as _main
 
+    _follow_parent()
     sys.exit(_main())

@@ -38,7 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bindgen.cli import Option, _scene_name, boolean, parse_kv, positive_int
+from bindgen.cli import PARENT_ENV, Option, _scene_name, boolean, parse_kv, positive_int
 from bindgen.errors import ConfigError, Interrupted, choice
 
 STUDIES = ("data-scaling", "viewpoint")
@@ -304,6 +304,8 @@ class _Children:
 
     Cells run in their own sessions (a Ctrl-C or `timeout` hits the study alone, not its cells directly);
     the study forwards the signal, each training saves its current step and exits, and nothing new starts.
+    A study killed outright (SIGKILL) takes its cells with it: they get SIGTERM from Linux
+    (`bindgen.cli.follow_parent`).
     """
 
     def __init__(self):
@@ -325,7 +327,8 @@ class _Children:
     def run(self, cmd: list[str], log_file) -> int:
         with self.lock:
             self.check("not started")
-            p = subprocess.Popen(cmd, stdout=log_file, stderr=subprocess.STDOUT, start_new_session=True)
+            p = subprocess.Popen(cmd, stdout=log_file, stderr=subprocess.STDOUT, start_new_session=True,
+                                 env={**os.environ, PARENT_ENV: str(os.getpid())})
             self.procs.add(p)
         try:
             return p.wait()

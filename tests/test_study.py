@@ -171,3 +171,36 @@ def test_a_signal_to_the_study_reaches_each_cell_once_and_nothing_new_starts(tmp
         with pytest.raises(Interrupted, match="SIGTERM") as err:
             children.run([sys.executable, "-c", "open('never', 'w')"], log)
         assert err.value.signum == signal.SIGTERM
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux's")
+def test_a_cell_gets_sigterm_when_its_study_is_killed(tmp_path):
+    """A study killed by SIGKILL cannot forward anything; its cells (own sessions) get SIGTERM from the kernel."""
+    mark = tmp_path / "child"
+    child = ("import signal, sys, time\n"
+             "got = []\n"
+             "signal.signal(signal.SIGTERM, lambda s, f: got.append(s))\n"
+             "from bindgen.cli import follow_parent\n"
+             "follow_parent()\n"
+             "open(sys.argv[1], 'w').write('up')\n"
+             "t = time.time()\n"
+             "while not got and time.time() - t < 30: time.sleep(0.02)\n"
+             "open(sys.argv[1], 'w').write(str(got))\n")
+    parent = ("import sys, threading, time\n"
+              "from policy.study import _Children\n"
+              "c = _Children()\n"
+              "threading.Thread(target=c.run, args=([sys.executable, '-c', sys.argv[1], sys.argv[2]],\n"
+              "                 open(sys.argv[3], 'w')), daemon=True).start()\n"
+              "time.sleep(60)\n")
+    import subprocess
+
+    p = subprocess.Popen([sys.executable, "-c", parent, child, str(mark), str(tmp_path / "log")])
+    deadline = time.time() + 60
+    while not (mark.is_file() and mark.read_text() == "up") and time.time() < deadline:
+        time.sleep(0.02)
+    assert mark.read_text() == "up"
+    p.kill()
+    p.wait()
+    while mark.read_text() == "up" and time.time() < deadline:
+        time.sleep(0.02)
+    assert mark.read_text() == f"[{int(signal.SIGTERM)}]"
