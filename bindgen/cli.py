@@ -284,7 +284,8 @@ study's process group): such a process gets SIGTERM when the study dies, also by
 def follow_parent() -> None:
     """With `PARENT_ENV` set (to the parent's pid), asks Linux for SIGTERM when the parent dies
     (`PR_SET_PDEATHSIG`), so no cell outlives its study; a training then saves its step as on any SIGTERM.
-    Elsewhere (not Linux, no libc) a no-op."""
+    Linux sends it each time the thread that is the parent exits, so a multi-threaded parent dying can
+    deliver it more than once. Elsewhere (not Linux, no libc) a no-op."""
     pid = os.environ.get(PARENT_ENV)
     if not pid or not sys.platform.startswith("linux"):
         return

@@ -24,7 +24,8 @@ last.pt (latest checkpoint, see `policy.checkpoint`), summary.json (final metric
 taken, data shard and a parameter fingerprint).
 
 SIGTERM or Ctrl-C (SIGINT) stops the run after the current step with a checkpoint of that step (a
-second signal stops at once): a preempted or timed-out run loses nothing, and `resume=true` goes on.
+second Ctrl-C stops at once; repeated SIGTERMs do not): a preempted or timed-out run loses nothing, and
+`resume=true` goes on.
 The command exits with 128 + the signal's number. Under DDP the ranks agree on stopping at a log
 step (the window's all-reduce carries the flag), so a stop waits at most `log_every` steps.
 
@@ -519,7 +520,9 @@ class StopSignal:
     """Turns SIGTERM and SIGINT into a flag the training loop reads between steps.
 
     Installed only in the main thread (signal handlers cannot be set elsewhere); the previous handlers
-    come back on exit. A second signal while the flag is set raises `KeyboardInterrupt` at once.
+    come back on exit. A second Ctrl-C (SIGINT) while the flag is set raises `KeyboardInterrupt` at once;
+    further SIGTERMs change nothing (a dying study's threads can deliver its cells several, see
+    `bindgen.cli.follow_parent`, and the step must still be saved).
 
     Args:
         on_signal: Called with the signal's number on the first signal (the study forwards it to its
@@ -535,7 +538,9 @@ class StopSignal:
 
     def _handle(self, signum, frame) -> None:
         if self.signum is not None:
-            raise KeyboardInterrupt
+            if signum == signal.SIGINT:
+                raise KeyboardInterrupt
+            return
         self.signum = signum
         if self.on_signal is not None:
             self.on_signal(signum)

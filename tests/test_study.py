@@ -185,6 +185,7 @@ def test_a_cell_gets_sigterm_when_its_study_is_killed(tmp_path):
              "open(sys.argv[1], 'w').write('up')\n"
              "t = time.time()\n"
              "while not got and time.time() - t < 30: time.sleep(0.02)\n"
+             "time.sleep(0.3)\n"
              "open(sys.argv[1], 'w').write(str(got))\n")
     parent = ("import sys, threading, time\n"
               "from policy.study import _Children\n"
@@ -203,4 +204,5 @@ def test_a_cell_gets_sigterm_when_its_study_is_killed(tmp_path):
     p.wait()
     while mark.read_text() == "up" and time.time() < deadline:
         time.sleep(0.02)
-    assert mark.read_text() == f"[{int(signal.SIGTERM)}]"
+    got = json.loads(mark.read_text())  # one SIGTERM per exiting parent thread: once or twice here
+    assert got and set(got) == {int(signal.SIGTERM)}

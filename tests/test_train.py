@@ -193,7 +193,9 @@ def test_stop_signal_sets_a_flag_then_interrupts_and_restores_handlers():
         assert stop.signum is None
         os.kill(os.getpid(), signal.SIGTERM)
         assert stop.signum == signal.SIGTERM and seen == [signal.SIGTERM]
-        with pytest.raises(KeyboardInterrupt):  # a second signal does not wait
+        os.kill(os.getpid(), signal.SIGTERM)  # repeated SIGTERMs (a dying study's threads) change nothing
+        assert stop.signum == signal.SIGTERM and seen == [signal.SIGTERM]
+        with pytest.raises(KeyboardInterrupt):  # a second Ctrl-C does not wait
             os.kill(os.getpid(), signal.SIGINT)
     assert (signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)) == before
 
