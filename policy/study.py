@@ -324,9 +324,9 @@ class _Children:
             raise Interrupted(f"{signal.Signals(self.signum).name}: cell {name} stopped (trainings keep their last "
                               f"step); the same command resumes the study", self.signum)
 
-    def run(self, cmd: list[str], log_file) -> int:
+    def run(self, cmd: list[str], log_file, name: str = "new") -> int:
         with self.lock:
-            self.check("not started")
+            self.check(name)
             p = subprocess.Popen(cmd, stdout=log_file, stderr=subprocess.STDOUT, start_new_session=True,
                                  env={**os.environ, PARENT_ENV: str(os.getpid())})
             self.procs.add(p)
@@ -342,7 +342,7 @@ CHILDREN = _Children()
 
 def _run(words: list[str], log_path: Path, name: str) -> None:
     with open(log_path, "a") as f:
-        rc = CHILDREN.run(_cmd(words), f)
+        rc = CHILDREN.run(_cmd(words), f, name)
     CHILDREN.check(name)
     if rc != 0:
         tail = log_path.read_text()[-1500:]

@@ -686,14 +686,15 @@ def train(cfg: TrainConfig, source=None) -> Path:
                 bar.update(1)
             stopping = stop.signum is not None and not dist.enabled  # DDP: decided below, at a log step
             if done % cfg.log_every == 0 or done == cfg.steps:
+                # the stop flag rides along (under DDP > 0 after the sum if any rank was signalled)
+                window = torch.cat([window, window.new_tensor([float(stop.signum is not None)])])
                 if dist.enabled:
-                    flag = torch.tensor([float(stop.signum or 0)], device=window.device)
-                    window = torch.cat([window, flag])
-                    torch.distributed.all_reduce(window)  # the flag sums to > 0 if any rank was signalled
-                    window, flag = window[:-1] / dist.world_size, window[-1:]
-                    stopping = bool(flag.item() > 0)
-                    stop.signum = stop.signum or (signal.SIGTERM if stopping else None)
-                means = (window / n_window).tolist()  # the one host sync of the window
+                    torch.distributed.all_reduce(window)
+                    window = window / dist.world_size
+                *means, n_stop = (window / n_window).tolist()  # the one host sync of the window
+                if n_stop > 0:
+                    stopping = True
+                    stop.signum = stop.signum or signal.SIGTERM
                 now = time.perf_counter()
                 last = {"step": done, **{k: v for k, v in zip(keys, means, strict=True)},
                         "lr": cfg.lr * lr_factor(done - 1, cfg),  # the LR of this step
@@ -710,17 +711,16 @@ def train(cfg: TrainConfig, source=None) -> Path:
             if (cfg.ckpt_every and done % cfg.ckpt_every == 0) or done == cfg.steps or stopping:
                 checkpoint(done)
                 t_window = time.perf_counter() if n_window == 0 else t_window
-            if stopping and done < cfg.steps:
-                for f in (bar, metrics_file):
-                    if f is not None:
-                        f.close()
-                name = signal.Signals(stop.signum).name
-                raise Interrupted(f"{name} at step {done} of {cfg.steps}; checkpoint {run_dir / LAST} saved; "
-                                  f"the same command with resume=true goes on from there", stop.signum)
+            if stopping:
+                break
         if bar is not None:
             bar.close()
         if metrics_file is not None:
             metrics_file.close()
+        if done < cfg.steps:
+            raise Interrupted(f"{signal.Signals(stop.signum).name} at step {done} of {cfg.steps}; checkpoint "
+                              f"{run_dir / LAST} saved; the same command with resume=true goes on from there",
+                              stop.signum)
 
         # ---- summary -------------------------------------------------------------------------------
         ranks = _all_gather(_shard_info(source, dist, done, policy), dist)

@@ -517,12 +517,6 @@ def _cell_term(
     return weights_in[q] * grad_in[b, v, n * view_stride + c]
 
 
-@wp.func
-def _store_corners(partial_out: wp.array3d(dtype=float), cell: int, c: int, acc: wp.vec4):
-    for k in range(4):
-        partial_out[cell, k, c] = acc[k]
-
-
 @wp.kernel
 def cell_accumulate_kernel(
     # In:
@@ -534,54 +528,33 @@ def cell_accumulate_kernel(
     n_views: int,
     n_points: int,
     view_stride: int,
+    unroll: int,
     # Out:
     partial_out: wp.array3d(dtype=float),
 ):
-    cell, c = wp.tid()
-    acc = wp.vec4(0.0)
-    for i in range(start_in[cell], end_in[cell]):
-        acc += _cell_term(grad_in, weights_in, int(values_in[i]), c, n_views, n_points, view_stride)
-    _store_corners(partial_out, cell, c, acc)
-
-
-@wp.kernel
-def cell_accumulate_unroll4_kernel(
-    # In:
-    grad_in: wp.array3d(dtype=float),
-    values_in: wp.array(dtype=wp.int32),
-    weights_in: wp.array(dtype=wp.vec4),
-    start_in: wp.array(dtype=wp.int32),
-    end_in: wp.array(dtype=wp.int32),
-    n_views: int,
-    n_points: int,
-    view_stride: int,
-    # Out:
-    partial_out: wp.array3d(dtype=float),
-):
-    """`cell_accumulate_kernel` loading four samples before adding them (same order: bit-identical sums), so
-    four loads per lane are in flight instead of one (the walk is a chain of dependent loads)."""
+    """Sums a cell's samples in sorted order. `unroll` = 4 loads four samples before adding them (same order:
+    bit-identical sums), so four loads per lane are in flight instead of one (the walk is a chain of
+    dependent loads); any other value walks one sample at a time."""
     cell, c = wp.tid()
     acc = wp.vec4(0.0)
     i = start_in[cell]
     end = end_in[cell]
-    while i + 4 <= end:
-        q0 = int(values_in[i])
-        q1 = int(values_in[i + 1])
-        q2 = int(values_in[i + 2])
-        q3 = int(values_in[i + 3])
-        t0 = _cell_term(grad_in, weights_in, q0, c, n_views, n_points, view_stride)
-        t1 = _cell_term(grad_in, weights_in, q1, c, n_views, n_points, view_stride)
-        t2 = _cell_term(grad_in, weights_in, q2, c, n_views, n_points, view_stride)
-        t3 = _cell_term(grad_in, weights_in, q3, c, n_views, n_points, view_stride)
-        acc += t0
-        acc += t1
-        acc += t2
-        acc += t3
-        i += 4
+    if unroll == 4:
+        while i + 4 <= end:
+            t0 = _cell_term(grad_in, weights_in, int(values_in[i]), c, n_views, n_points, view_stride)
+            t1 = _cell_term(grad_in, weights_in, int(values_in[i + 1]), c, n_views, n_points, view_stride)
+            t2 = _cell_term(grad_in, weights_in, int(values_in[i + 2]), c, n_views, n_points, view_stride)
+            t3 = _cell_term(grad_in, weights_in, int(values_in[i + 3]), c, n_views, n_points, view_stride)
+            acc += t0
+            acc += t1
+            acc += t2
+            acc += t3
+            i += 4
     while i < end:
         acc += _cell_term(grad_in, weights_in, int(values_in[i]), c, n_views, n_points, view_stride)
         i += 1
-    _store_corners(partial_out, cell, c, acc)
+    for k in range(4):
+        partial_out[cell, k, c] = acc[k]
 
 
 @wp.kernel
@@ -810,9 +783,9 @@ def gather_backward_binned(
     wp.utils.radix_sort_pairs(keys, values, count, 0, max(1, n_cells.bit_length()))
     wp.launch(cell_ranges_kernel, dim=count, inputs=[keys, count, n_cells], outputs=[start, end], device=device)
     wp.launch(
-        cell_accumulate_unroll4_kernel if CELL_UNROLL == 4 else cell_accumulate_kernel,
+        cell_accumulate_kernel,
         dim=(n_cells, C),
-        inputs=[grad, values, weights, start, end, N, V, view_stride],
+        inputs=[grad, values, weights, start, end, N, V, view_stride, CELL_UNROLL],
         outputs=[partial],
         device=device,
     )
