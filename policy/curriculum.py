@@ -117,7 +117,8 @@ class AdaptiveCurriculum(Curriculum):
             res = evaluate(policy, cfg, params=params)
         finally:
             policy.train(was_training)
-        prog = np.asarray(res.progress, dtype=np.float64).reshape(len(self.cells), self.episodes_per_cell).mean(1)
+        k = self.episodes_per_cell
+        prog = np.asarray(res.outcome.progress, dtype=np.float64).reshape(len(self.cells), k).mean(1)
         self.progress = prog
         self.weights = self.floor + (100.0 - prog)
         rec = {"step": int(step), "cell_progress": prog.round(1).tolist(),

@@ -9,6 +9,7 @@ from bindgen.errors import ConfigError
 from bindgen.generate import GenerateConfig
 from policy.curriculum import AdaptiveCurriculum, LinearCurriculum, make_curriculum
 from policy.data import DatasetSource, EpisodeBuffer, StreamSource, make_source
+from policy.evaluate import ExpertPolicy, FrozenPolicy
 from scenes import get_scene
 
 TASK = get_scene("cube")
@@ -86,6 +87,48 @@ def test_curricula():
     assert make_curriculum("fixed", TASK, 10).cameras(5) == "fixed"
     with pytest.raises(ConfigError, match="adaptive, fixed, linear, wide"):
         make_curriculum("spiral", TASK, 10)
+
+
+class _CellMix:
+    """The expert on the episodes of `good` curriculum cells, the frozen arm on the others (a policy that has
+    learnt some viewpoints and not the rest), with a torch module's train/eval switches."""
+
+    def __init__(self, params, good_index):
+        self.expert, self.frozen = ExpertPolicy(TASK, params), FrozenPolicy(TASK)
+        self.name, self.config, self.good, self.training = "mix", self.expert.config, set(good_index), True
+
+    def train(self, mode=True):
+        self.training = mode
+
+    def eval(self):
+        self.train(False)
+
+    def reset(self):
+        pass
+
+    def predict_action_chunk(self, obs):
+        a, f = self.expert.predict_action_chunk(obs), self.frozen.predict_action_chunk(obs)
+        good = torch.tensor([int(i) in self.good for i in obs["episode_index"].cpu()])
+        return {k: torch.where(good.view(-1, *([1] * (a[k].dim() - 1))), a[k], f[k]) for k in a}
+
+
+@pytest.mark.slow
+def test_adaptive_curriculum_weights_the_cells_the_policy_fails():
+    """A closed-loop re-evaluation through the real evaluator: the cells where the policy fails gain weight,
+    solved ones keep the floor, and the policy's train/eval mode is restored."""
+    ad = AdaptiveCurriculum(TASK, steps=100, rows=2, cols=2, every=10, episodes_per_cell=1, floor=10.0,
+                            eval_kwargs={"device": "cpu", "res": (32, 32)})
+    params = ad.evaluation_params()
+    pol = _CellMix(params, good_index=params.index[[0, 3]])
+    rec = ad.update(pol, step=10)
+    prog = np.asarray(rec["cell_progress"])
+    assert prog[0] > 90 and prog[3] > 90 and prog[1] == 0 and prog[2] == 0, prog
+    w = np.asarray(rec["weights"])
+    np.testing.assert_allclose(w.sum(), 1.0, atol=1e-3)
+    assert w[1] == w[2] and w[1] > 5 * w[0], w  # (10 + 100) vs (10 + ~0)
+    assert pol.training and ad.history == [rec]
+    mix = ad.cameras(11)
+    np.testing.assert_allclose(np.asarray(mix.weights) / sum(mix.weights), w, atol=1e-3)
 
 
 def test_bad_sources(tmp_path):
