@@ -549,7 +549,7 @@ def cmd_study(words: list[str]) -> int:
     ran_on = "; ".join(f"{n} cells on {d}" for d, n in cards.most_common())
     header = (f"# Study: {kind}\n\nThis invocation ran on {device}; {len(cells)} cells, {v['jobs']} at a time; "
               f"it took {wall:.0f} s (cells finished earlier were read back, not recomputed). Cells: {ran_on}."
-              f"\n\nReproduce: `just study {kind} {' '.join(words[1:])}`")
+              f"\n\nReproduce: `{_shell('study', list(words))}`")
     agg = aggregate_data_scaling(records) if kind == "data-scaling" else aggregate_viewpoint(records)
     _atomic_json(root / "results.json", {"study": kind, "options": {k: v[k] for k in v}, "device": device,
                                          "wall_s": wall, "results": agg, "cells": records})

@@ -1,6 +1,7 @@
 """Studies: cells run through the real train/eval commands, results are aggregated, finished cells resume."""
 
 import json
+import shlex
 import signal
 import sys
 import threading
@@ -18,7 +19,7 @@ TINY = ["steps=3", "batch=4", "res=16", "jobs=2", "device=cpu"]
 def test_data_scaling_study_end_to_end_and_resume(tmp_path):
     out = tmp_path / "ds"
     words = ["data-scaling", "policies=act", "demos=1,2", "seeds=0,1", "eval_n=2", "ood=true", "ood_demos=1",
-             "grid_n=3", f"out={out}", *TINY]
+             "grid_n=3", f"out={out}", "train=ckpt_every=100 log_every=1", *TINY]
     assert cmd_study(words) == 0
     res = json.loads((out / "results.json").read_text())
     cells = {c["name"]: c for c in res["cells"]}
@@ -35,6 +36,9 @@ def test_data_scaling_study_end_to_end_and_resume(tmp_path):
     assert res["results"]["ood_viewpoint"]["act"]["seeds"] == 2
     md = (out / "results.md").read_text()
     assert "| 1 |" in md and "OOD object position" in md and "OOD viewpoint" in md and "ran on CPU" in md
+    # The reproduce line is a shell command that gives back these exact words (a value with a space quoted).
+    line = next(ln for ln in md.splitlines() if ln.startswith("Reproduce: "))
+    assert shlex.split(line.removeprefix("Reproduce: ").strip("`")) == ["just", "study", *words]
     assert (out / "data_scaling.png").stat().st_size > 1000
     # A second run reads every finished cell back instead of recomputing it.
     logs = {p: p.stat().st_mtime_ns for p in out.glob("cells/*/train.log")}
