@@ -181,16 +181,21 @@ def test_a_signal_to_the_study_reaches_each_cell_once_and_nothing_new_starts(tmp
 def test_a_cell_gets_sigterm_when_its_study_is_killed(tmp_path):
     """A study killed by SIGKILL cannot forward anything; its cells (own sessions) get SIGTERM from the kernel."""
     mark = tmp_path / "child"
-    child = ("import signal, sys, time\n"
+    # The mark is replaced atomically: the test polls it, and a plain open(..., "w") shows it empty between
+    # the truncate and the write (CI once read that empty file and failed to parse it).
+    child = ("import os, signal, sys, time\n"
              "got = []\n"
              "signal.signal(signal.SIGTERM, lambda s, f: got.append(s))\n"
+             "def put(text):\n"
+             "    open(sys.argv[1] + '.tmp', 'w').write(text)\n"
+             "    os.replace(sys.argv[1] + '.tmp', sys.argv[1])\n"
              "from bindgen.cli import follow_parent\n"
              "follow_parent()\n"
-             "open(sys.argv[1], 'w').write('up')\n"
+             "put('up')\n"
              "t = time.time()\n"
              "while not got and time.time() - t < 30: time.sleep(0.02)\n"
              "time.sleep(0.3)\n"
-             "open(sys.argv[1], 'w').write(str(got))\n")
+             "put(str(got))\n")
     parent = ("import sys, threading, time\n"
               "from policy.study import _Children\n"
               "c = _Children()\n"
