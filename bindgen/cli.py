@@ -116,6 +116,22 @@ def device_name(s: str) -> str | None:
     raise ConfigError(f"device must be one of auto, cpu, cuda, cuda:N; got {s!r}")
 
 
+HELP_WORDS = ("-h", "--help", "help")
+
+
+def wants_help(words: list[str]) -> bool:
+    """Whether a command's words ask for its help (the first word is -h, --help or help)."""
+    return bool(words) and words[0] in HELP_WORDS
+
+
+def print_options(usage: str, options: dict[str, Option]) -> int:
+    """Prints a command's usage line, then each key with its default and what it does; returns 0."""
+    print(f"usage: {usage}")
+    for k, o in options.items():
+        print(f"  {k}={o.default!r}: {o.help}")
+    return 0
+
+
 def parse_kv(command: str, words: list[str], options: dict[str, Option]) -> dict[str, object]:
     """Parses `key=value` words against `options`; returns every option (defaults filled)."""
     values: dict[str, object] = {k: o.default for k, o in options.items()}
@@ -177,6 +193,8 @@ GENERATE_OPTIONS = {
 
 
 def cmd_generate(words: list[str]) -> int:
+    if wants_help(words):
+        return print_options("bindgen generate key=value ...", GENERATE_OPTIONS)
     from bindgen.generate import GenerateConfig, generate
 
     v = parse_kv("generate", words, GENERATE_OPTIONS)
@@ -213,19 +231,28 @@ VIEW_OPTIONS = {
 def cmd_view(words: list[str]) -> int:
     import subprocess
 
+    if wants_help(words):
+        return print_options("bindgen view path=DIR|FILE.rrd [key=value ...]", VIEW_OPTIONS)
     v = parse_kv("view", words, VIEW_OPTIONS)
     if v["path"] is None:
         raise ConfigError("view: path=... is required (a dataset directory or a .rrd file)")
+    if v["rrd"] is not None and Path(v["rrd"]).suffix != ".rrd":
+        raise ConfigError(f"view: rrd must be a path ending in .rrd, got {v['rrd']!r}")
     path = Path(v["path"])
     if not path.exists():
         raise ConfigError(f"view: {str(path)!r} does not exist")
     rrd = path
     if path.is_dir():
+        from bindgen.dataset import load_dataset
         from bindgen.viz import log_dataset
 
         rrd = Path(v["rrd"] or path / "episodes.rrd")
         log_dataset(path, rrd, max_episodes=v["episodes"])
-        print(f"logged {v['episodes']} episodes to {rrd}")
+        print(f"logged {min(v['episodes'], len(load_dataset(path)))} episodes to {rrd}")
+    elif path.suffix != ".rrd":
+        raise ConfigError(f"view: path must be a dataset directory or a .rrd file, got {str(path)!r}")
+    elif v["rrd"] is not None:
+        raise ConfigError(f"view: rrd= names where a dataset's log goes; {str(path)!r} is already a .rrd file")
     if v["spawn"]:
         subprocess.run([sys.executable, "-m", "rerun", str(rrd)], check=False)
     return 0
@@ -251,18 +278,14 @@ def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     _load_plugins()
-    if not argv or argv[0] in ("-h", "--help", "help"):
-        print(f"usage: bindgen COMMAND key=value ...\ncommands: {', '.join(COMMANDS)}")
+    if not argv or argv[0] in HELP_WORDS:
+        print(f"usage: bindgen COMMAND key=value ...   (bindgen COMMAND --help lists its keys)\n"
+              f"commands: {', '.join(COMMANDS)}")
         return 0 if argv else 2
     cmd, words = argv[0], argv[1:]
     if cmd not in COMMANDS:
         print(f"error: unknown command {cmd!r}; valid commands: {', '.join(COMMANDS)}", file=sys.stderr)
         return 2
-    if words and words[0] in ("-h", "--help", "help"):
-        opts = {"generate": GENERATE_OPTIONS, "view": VIEW_OPTIONS}.get(cmd, {})
-        for k, o in opts.items():
-            print(f"  {k}={o.default!r}: {o.help}")
-        return 0
     try:
         return COMMANDS[cmd](words)
     except Interrupted as e:

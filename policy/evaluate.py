@@ -1063,8 +1063,10 @@ def _check_writable(out: Path) -> None:
 
 def cmd_eval(words: list[str]) -> int:
     """`bindgen eval ckpt=PATH [split= cameras= n= seed= nworld= device= out= rerun= n_action_steps= ik=]`."""
-    from bindgen.cli import parse_kv
+    from bindgen.cli import parse_kv, print_options, wants_help
 
+    if wants_help(words):
+        return print_options("bindgen eval ckpt=PATH [key=value ...]", _eval_options())
     v = parse_kv("eval", words, _eval_options())
     if v["ckpt"] is None:
         raise ConfigError("eval: ckpt=PATH is required (a checkpoint written by `just train`)")

@@ -38,7 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bindgen.cli import PARENT_ENV, Option, _scene_name, boolean, parse_kv, positive_int
+from bindgen.cli import PARENT_ENV, Option, _scene_name, boolean, parse_kv, positive_int, print_options, wants_help
 from bindgen.errors import ConfigError, Interrupted, choice
 
 STUDIES = ("data-scaling", "viewpoint")
@@ -521,9 +521,16 @@ def _plot_heatmaps(path: Path, agg: dict) -> None:
 
 
 def cmd_study(words: list[str]) -> int:
+    if wants_help(words):
+        print(f"usage: bindgen study {{{','.join(STUDIES)}}} key=value ...\n"
+              "  (bindgen study KIND --help lists the keys of that study)")
+        return 0
     if not words or "=" in words[0]:
         raise ConfigError(f"study: first word must be the study, one of {', '.join(STUDIES)}")
     kind = choice("study", words[0], STUDIES)
+    if wants_help(words[1:]):
+        return print_options(f"bindgen study {kind} key=value ...",
+                             DATA_SCALING_OPTIONS if kind == "data-scaling" else VIEWPOINT_OPTIONS)
     v = parse_kv(f"study {kind}", words[1:], DATA_SCALING_OPTIONS if kind == "data-scaling" else VIEWPOINT_OPTIONS)
     cells = data_scaling_cells(v) if kind == "data-scaling" else viewpoint_study_cells(v)
     _check_cells(cells)

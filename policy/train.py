@@ -857,10 +857,10 @@ def config_from_words(words: list[str]) -> TrainConfig:
 
 def cmd_train(words: list[str]) -> int:
     """`bindgen train key=value ...`: trains, prints the run directory and the final metrics as one JSON line."""
-    if words and words[0] in ("-h", "--help", "help"):
-        for k, (o, _) in train_options().items():
-            print(f"  {k}={o.default!r}: {o.help}")
-        return 0
+    from bindgen.cli import print_options, wants_help
+
+    if wants_help(words):
+        return print_options("bindgen train key=value ...", {k: o for k, (o, _) in train_options().items()})
     cfg = config_from_words(words)
     run_dir = train(cfg)
     if int(os.environ.get("RANK", "0")) == 0:

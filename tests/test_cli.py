@@ -140,3 +140,88 @@ def test_generate_end_to_end(tmp_path):
     p3 = _run("generate", "n=1", "nworld=2", "res=32", "device=cpu", f"out={out2}", "overwrite=true", "seed=9")
     assert p3.returncode == 0, p3.stderr[-3000:]
     assert load_dataset(out2).info["total_episodes"] == 1
+
+
+def _options_listed(out: str) -> list[str]:
+    return [line.split("=", 1)[0].strip() for line in out.splitlines()[1:] if line.startswith("  ") and "=" in line]
+
+
+def test_every_command_lists_its_keys_on_help(capsys):
+    from bindgen.cli import VIEW_OPTIONS
+    from policy.evaluate import _eval_options
+    from policy.study import DATA_SCALING_OPTIONS, STUDIES, VIEWPOINT_OPTIONS
+    from policy.train import train_options
+
+    expected = {("generate",): GENERATE_OPTIONS, ("view",): VIEW_OPTIONS, ("train",): train_options(),
+                ("eval",): _eval_options(), ("study", "data-scaling"): DATA_SCALING_OPTIONS,
+                ("study", "viewpoint"): VIEWPOINT_OPTIONS}
+    for words, options in expected.items():
+        for flag in ("--help", "-h", "help"):
+            assert main([*words, flag]) == 0
+            out = capsys.readouterr().out
+            assert out.startswith(f"usage: bindgen {' '.join(words)} ")
+            assert _options_listed(out) == list(options), (words, flag)
+    assert main(["study", "--help"]) == 0
+    out = capsys.readouterr().out
+    assert all(s in out for s in STUDIES)
+
+
+def test_top_level_usage_and_unknown_command(capsys):
+    assert main([]) == 2
+    assert capsys.readouterr().out.startswith("usage: bindgen COMMAND")
+    assert main(["--help"]) == 0
+    assert "commands: generate, view, train, eval, study" in capsys.readouterr().out
+    assert main(["generat", "n=1"]) == 2
+    err = capsys.readouterr().err
+    assert err.strip() == "error: unknown command 'generat'; valid commands: generate, view, train, eval, study"
+
+
+def _small_dataset(root: Path) -> Path:
+    sys.path.insert(0, str(Path(__file__).parent))
+    from test_dataset import make_batch, make_task, write
+
+    task = make_task()
+    return write(root, task, [make_batch(task, [2, 5], t=4), make_batch(task, [6], t=4)])
+
+
+def test_view_logs_a_dataset_then_opens_the_viewer(tmp_path, capsys, monkeypatch):
+    from bindgen.viz import rrd_entity_paths
+
+    root = _small_dataset(tmp_path / "ds")
+    spawned, run = [], subprocess.run
+    monkeypatch.setattr(subprocess, "run", lambda argv, **kw: spawned.append(argv) if argv[1:3] == ["-m", "rerun"]
+                        else run(argv, **kw))  # the viewer is not started; the rerun CLI that reads logs is
+    assert main(["view", f"path={root}", "episodes=2"]) == 0
+    rrd = root / "episodes.rrd"
+    assert capsys.readouterr().out.strip() == f"logged 2 episodes to {rrd}"
+    assert spawned == [[sys.executable, "-m", "rerun", str(rrd)]]
+    ents = set(rrd_entity_paths(rrd))
+    assert "world/episode_000005/object/box" in ents and not any("episode_000006" in e for e in ents)
+
+    other = tmp_path / "all.rrd"
+    assert main(["view", f"path={root}", f"rrd={other}", "episodes=10", "spawn=false"]) == 0
+    assert capsys.readouterr().out.strip() == f"logged 3 episodes to {other}"  # the dataset holds 3
+    assert any("episode_000006" in e for e in rrd_entity_paths(other))
+    assert main(["view", f"path={other}"]) == 0  # a .rrd opens as it is
+    assert spawned[-1] == [sys.executable, "-m", "rerun", str(other)] and len(spawned) == 2
+
+
+@pytest.mark.parametrize("words, message", [
+    ([], "view: path=... is required"),
+    (["path={tmp}/missing"], "does not exist"),
+    (["path={tmp}/notes.txt"], "path must be a dataset directory or a .rrd file, got '{tmp}/notes.txt'"),
+    (["path={tmp}/old.rrd", "rrd={tmp}/new.rrd"], "rrd= names where a dataset's log goes"),
+    (["path={tmp}", "rrd={tmp}/x.txt", "spawn=false"], "view: rrd must be a path ending in .rrd, got '{tmp}/x.txt'"),
+    (["path={tmp}", "episodes=0"], "episodes must be a positive integer"),
+    (["path={tmp}", "open=yes"], "view: unknown key 'open'; valid keys: path, rrd, episodes, spawn"),
+])
+def test_view_bad_input_one_line_nonzero_nothing_written(tmp_path, capsys, monkeypatch, words, message):
+    (tmp_path / "notes.txt").write_text("x")
+    (tmp_path / "old.rrd").write_bytes(b"")
+    spawned = []
+    monkeypatch.setattr(subprocess, "run", lambda argv, **kw: spawned.append(argv))
+    before = _leftovers(tmp_path)
+    assert main(["view", *(w.format(tmp=tmp_path) for w in words)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and err.startswith("error: ") and message.format(tmp=tmp_path) in err
+    assert _leftovers(tmp_path) == before and not spawned
