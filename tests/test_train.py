@@ -320,6 +320,44 @@ def test_curriculum_drives_stream_cameras_from_the_resumed_step():
         src.close()
 
 
+@pytest.mark.slow
+def test_adaptive_curriculum_re_evaluates_inside_the_training_loop_and_resumes(tmp_path, monkeypatch):
+    """curriculum=adaptive through `train`: the closed-loop re-evaluation runs at its steps (the policy back in
+    train mode after it), its record lands in metrics.jsonl and the checkpoint, and a resumed run keeps the
+    history and goes on re-evaluating. (The weighting itself: test_data's test with a policy that solves some
+    cells.)"""
+    import policy.curriculum as curriculum_module
+
+    seen_modes = []
+    real_update = curriculum_module.AdaptiveCurriculum.update
+
+    def update(self, policy, step):
+        rec = real_update(self, policy, step)
+        seen_modes.append(policy.training)  # restored by update itself; the loop then calls model.train()
+        return rec
+
+    def small(name, task, steps, **kw):  # 2 cells, 1 episode each, every 2 steps: 2 CPU episodes an update
+        assert name == "adaptive" and kw["eval_kwargs"] == {"device": "cpu"}
+        return curriculum_module.AdaptiveCurriculum(task, steps, rows=1, cols=2, every=2, episodes_per_cell=1,
+                                                    eval_kwargs={**kw["eval_kwargs"], "res": RES})
+
+    monkeypatch.setattr(curriculum_module, "make_curriculum", small)
+    monkeypatch.setattr(curriculum_module.AdaptiveCurriculum, "update", update)
+    run = tmp_path / "run"
+    train(tiny_cfg(run, steps=3, curriculum="adaptive", ckpt_every=0, **STREAM))
+    recs = [m["curriculum"] for m in metrics(run) if "curriculum" in m]
+    assert [r["step"] for r in recs] == [2] and len(recs[0]["cell_progress"]) == 2
+    assert math.isclose(sum(recs[0]["weights"]), 1.0, abs_tol=1e-3)
+    state = load_checkpoint(run)["extra"]["curriculum"]
+    assert state["name"] == "adaptive" and [h["step"] for h in state["history"]] == [2]
+
+    train(tiny_cfg(run, steps=5, curriculum="adaptive", ckpt_every=0, resume=True, **STREAM))
+    state = load_checkpoint(run)["extra"]["curriculum"]
+    assert [h["step"] for h in state["history"]] == [2, 4]  # restored from the checkpoint, then one more
+    assert [r["curriculum"]["step"] for r in metrics(run) if "curriculum" in r] == [2, 4]
+    assert seen_modes == [True, True]
+
+
 # ------------------------------------------------------------------------------------------------
 # (d) DDP: 2 gloo processes under torchrun
 # ------------------------------------------------------------------------------------------------
