@@ -215,3 +215,18 @@ def test_a_cell_gets_sigterm_when_its_study_is_killed(tmp_path):
         time.sleep(0.02)
     got = json.loads(mark.read_text())  # one SIGTERM per exiting parent thread: once or twice here
     assert got and set(got) == {int(signal.SIGTERM)}
+
+
+def test_a_failing_cell_names_itself_its_exit_status_and_its_log(tmp_path, monkeypatch):
+    """A cell whose training exits non-zero stops with its name, the command, the status and the log's tail,
+    and leaves no cell.json (so the next invocation runs it again)."""
+    import policy.study as study
+    from policy.study import Cell, run_cell
+
+    monkeypatch.setattr(study, "_cmd", lambda words: [sys.executable, "-c",
+                                                      "import sys; print('CUDA out of memory'); sys.exit(3)"])
+    cell = Cell(name="bind-d5-s0", meta={}, train=["policy=bind"], evals={"full": ["split=full"]})
+    with pytest.raises(ConfigError, match=r"(?s)cell bind-d5-s0: `bindgen train` failed \(exit 3\); "
+                                          r"log .*train\.log:\nCUDA out of memory"):
+        run_cell(cell, tmp_path, print)
+    assert not (tmp_path / "cells" / "bind-d5-s0" / "cell.json").exists()
