@@ -228,6 +228,15 @@ def test_frame_access_and_chunks(tmp_path, task, batches):
     assert image_key("scene") not in none.episode(0)
     with pytest.raises(DatasetError, match="images='none'"):
         none.images("scene", 0)
+    # A torch DataLoader worker gets a pickled copy: it reads the same frames with a cache of its own.
+    import pickle
+
+    store.images("scene", 2)
+    assert len(store._cache) > 0
+    copy = pickle.loads(pickle.dumps(store))
+    assert len(copy._cache) == 0 and len(store._cache) > 0
+    np.testing.assert_array_equal(copy.images("scene", 2), ref["images"]["scene"][2])
+    np.testing.assert_array_equal(copy.data["action"], store.data["action"])
 
 
 def test_jpeg_round_trip_is_close(tmp_path, task):
