@@ -247,8 +247,9 @@ def cmd_view(words: list[str]) -> int:
         from bindgen.viz import log_dataset
 
         rrd = Path(v["rrd"] or path / "episodes.rrd")
-        log_dataset(path, rrd, max_episodes=v["episodes"])
-        print(f"logged {min(v['episodes'], len(load_dataset(path)))} episodes to {rrd}")
+        store = load_dataset(path)
+        log_dataset(store, rrd, max_episodes=v["episodes"])
+        print(f"logged {min(v['episodes'], len(store))} episodes to {rrd}")
     elif path.suffix != ".rrd":
         raise ConfigError(f"view: path must be a dataset directory or a .rrd file, got {str(path)!r}")
     elif v["rrd"] is not None:

@@ -39,6 +39,8 @@ from bindgen.types import EpisodeParams, Outcome, Rollout, SceneTask, as_path
 if TYPE_CHECKING:
     import rerun as rr
 
+    from bindgen.dataset import EpisodeStore
+
 WORLD = "world"
 POLICY = "world/policy"
 
@@ -261,21 +263,21 @@ def log_episodes(path: str | Path, task: SceneTask, rollout: Rollout, params: Ep
     return _write_rrd(path, f"bindgen_{task.name}", fill)
 
 
-def log_dataset(root: str | Path, path: str | Path, max_episodes: int = 4, *, episodes: Sequence[int] | None = None,
-                jpeg_quality: int | None = None) -> Path:
+def log_dataset(root: str | Path | EpisodeStore, path: str | Path, max_episodes: int = 4, *,
+                episodes: Sequence[int] | None = None, jpeg_quality: int | None = None) -> Path:
     """Writes episodes of a saved dataset (see `bindgen.dataset`) to a .rrd file.
 
     Args:
-        root: Dataset directory.
+        root: Dataset directory, or a store already loaded by `bindgen.dataset.load_dataset`.
         path: Output .rrd file.
         max_episodes: Most episodes to log (the first ones, unless `episodes` is given).
         episodes: Dataset episode indices to log.
         jpeg_quality: JPEG-compress images (None: raw).
     """
-    from bindgen.dataset import extrinsics_key, image_key, intrinsics_key, load_dataset
+    from bindgen.dataset import EpisodeStore, extrinsics_key, image_key, intrinsics_key, load_dataset
 
     _check_max_episodes(max_episodes)
-    store = load_dataset(root)
+    store = root if isinstance(root, EpisodeStore) else load_dataset(root)
     sel = list(range(len(store))) if episodes is None else [int(e) for e in episodes]
     for e in sel:
         if not 0 <= e < len(store):

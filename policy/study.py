@@ -528,10 +528,10 @@ def cmd_study(words: list[str]) -> int:
     if not words or "=" in words[0]:
         raise ConfigError(f"study: first word must be the study, one of {', '.join(STUDIES)}")
     kind = choice("study", words[0], STUDIES)
+    options = DATA_SCALING_OPTIONS if kind == "data-scaling" else VIEWPOINT_OPTIONS
     if wants_help(words[1:]):
-        return print_options(f"bindgen study {kind} key=value ...",
-                             DATA_SCALING_OPTIONS if kind == "data-scaling" else VIEWPOINT_OPTIONS)
-    v = parse_kv(f"study {kind}", words[1:], DATA_SCALING_OPTIONS if kind == "data-scaling" else VIEWPOINT_OPTIONS)
+        return print_options(f"bindgen study {kind} key=value ...", options)
+    v = parse_kv(f"study {kind}", words[1:], options)
     cells = data_scaling_cells(v) if kind == "data-scaling" else viewpoint_study_cells(v)
     _check_cells(cells)
     root = Path(v["out"] or f"runs/study-{kind}")
