@@ -14,7 +14,7 @@ import importlib
 from typing import Any
 
 from bindgen.errors import UnknownChoiceError
-from policy.config import CONFIGS, PolicyConfig, config_from_dict
+from policy.config import CONFIGS, PolicyConfig, config_from_dict, height_range, with_height_range
 
 POLICIES: dict[str, str] = {
     "bind": "policy.bind:BindPolicy",
@@ -40,14 +40,19 @@ def make_policy(name: str, config: PolicyConfig | dict[str, Any] | None = None, 
     Args:
         name: One of `POLICIES`.
         config: The policy's config (see `policy.config`).
-        stats: Optional dataset stats (`policy.processing.compute_stats`) for the normalization.
+        stats: Optional dataset stats (`policy.processing.compute_stats`) for the normalization; a config
+            that leaves its height range to the data (BIND's default z_range None) takes it from them
+            (`policy.config.height_range`).
 
     Raises:
         UnknownChoiceError: unknown policy name (the message lists the choices).
-        ConfigError: bad config field.
+        ConfigError: bad config field, or a height range left to the data without stats.
     """
     cls = policy_class(name)
-    pol = cls(config_from_dict(name, config))
+    config = config_from_dict(name, config)
+    if stats is not None:
+        config = with_height_range(config, height_range(stats))
+    pol = cls(config)
     if stats is not None:
         pol.processor.set_stats(stats)
     return pol

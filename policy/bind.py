@@ -19,7 +19,10 @@ Forward pass (paper, Sec. 3):
 Queries q_t (`BindConfig.query_cond`): a learned embedding per chunk step, plus (unless "none") an
 MLP of the conditioning inputs (gripper opening, normalized state and/or global token) whose last
 layer starts at zero. The default "gripper" gives the head the grasp phase while staying invariant
-to object position and camera viewpoint (which the paper's OOD studies rely on).
+to object position and camera viewpoint (which the paper's OOD studies rely on). "tcp_global" is the
+BIND reference's: no per-step embedding; an MLP maps [every view's feature map sampled at the current
+TCP's projection (`policy.ops.gather_features`, as the candidates), the views' visibility flags of the
+TCP, the global token, the gripper opening] to the T queries, so the queries see what the hand is at.
 
 Rotation bins: Euler angles of R R_ref^T (see `policy.processing.RotationBins`); by default only yaw
 about world z is binned (72 bins of 5 deg over the full turn), roll/pitch fixed at the top-down
@@ -34,6 +37,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from bindgen.errors import ConfigError
 from policy import ops
 from policy.base import Policy, masked_mean, mlp
 from policy.config import BindConfig
@@ -56,16 +60,26 @@ class BindPolicy(Policy):
     uses_maps = True
 
     def __init__(self, config: BindConfig):
-        self.uses_token = config.query_cond.startswith("global")
+        if config.z_range is None:
+            raise ConfigError("BindConfig.z_range = None (the height range from the training data) must be resolved "
+                              "before the policy is built: give make_policy the data's stats, or an explicit z_range")
+        self.uses_token = config.query_cond.startswith("global") or config.query_cond == "tcp_global"
         super().__init__(config)
         T, P = config.chunk, config.phi_dim
         self.scorer = ops.CandidateScorer(
             n_views=config.n_views, feat_dim=self.backbone.feature_dim, hidden=config.scorer_hidden, out_dim=P,
             pe_dim=config.pe_dim, z_lo=config.z_range[0], z_hi=config.z_range[1], backend=config.backend)
-        self.query_embed = nn.Parameter(torch.randn(T, P) / P ** 0.5)
-        cond = {"none": 0, "gripper": 1, "state": config.state_dim, "global": self.backbone.token_dim,
-                "global_state": self.backbone.token_dim + config.state_dim}[config.query_cond]
-        self.query_mlp = mlp(cond, (config.query_hidden,), T * P, zero_last=True) if cond else None
+        N, C, D = config.n_views, self.backbone.feature_dim, self.backbone.token_dim
+        if config.query_cond == "tcp_global":
+            # The reference's queries: an MLP's output, no per-step embedding (and no zero-initialized last
+            # layer: there is nothing for it to start as a residual on).
+            self.query_embed = None
+            self.query_mlp = mlp(N * C + N + D + 1, (config.query_hidden,) * 2, T * P)
+        else:
+            self.query_embed = nn.Parameter(torch.randn(T, P) / P ** 0.5)
+            cond = {"none": 0, "gripper": 1, "state": config.state_dim, "global": D,
+                    "global_state": D + config.state_dim}[config.query_cond]
+            self.query_mlp = mlp(cond, (config.query_hidden,), T * P, zero_last=True) if cond else None
         self.rot_bins = RotationBins(config.rot_bins, config.rot_range_deg, config.rot_reference)
         self.grip_bins = GripperBins(config.gripper_bins, config.gripper_values)
         self._n_rot, self._n_grip = self.rot_bins.n_logits, config.gripper_bins
@@ -85,20 +99,49 @@ class BindPolicy(Policy):
         return ops.candidate_volume(K, T_w2c, c.image_size, c.grid, c.n_heights, c.z_range[0], c.z_range[1],
                                     cam_margin=c.cam_margin, backend=self._ops_backend)
 
-    def queries(self, token: torch.Tensor | None, state: torch.Tensor) -> torch.Tensor:
-        """(B, T, phi_dim) per-step queries (see module docstring); token is None unless query_cond uses it."""
+    def tcp_features(self, state: torch.Tensor, feats: torch.Tensor, K: torch.Tensor,
+                     T_w2c: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Every view's feature map at the projection of the current TCP position, with the candidates' code.
+
+        Args:
+            state: (B, 10) proprio state; state[:, :3] is the TCP position [m], world frame.
+            feats: (B, N, C, h, w) float feature maps.
+            K, T_w2c: (B, N, 3, 3) intrinsics [px], (B, N, 4, 4) world -> camera extrinsics.
+
+        Returns:
+            samples (B, N * C) (view-major, bilinear; zeros where the TCP is outside a view) and
+            valid (B, N) bool (the TCP projects inside the view, in front of the camera).
+        """
+        samples, valid = fp32(ops.gather_features)(state[:, None, :3].float(), feats, K, T_w2c,
+                                                   self.config.image_size, backend=self._ops_backend)
+        return samples[:, 0], valid[:, 0]
+
+    def queries(self, token: torch.Tensor | None, state: torch.Tensor, feats: torch.Tensor | None = None,
+                K: torch.Tensor | None = None, T_w2c: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, T, phi_dim) per-step queries (see module docstring); token is None unless query_cond uses it;
+        feats (B, N, C, h, w) and the cameras K (B, N, 3, 3), T_w2c (B, N, 4, 4) are needed by "tcp_global"."""
         B = state.shape[0]
+        cond = self.config.query_cond
+
+        def grip():
+            return self.processor.normalize("state", state[:, 9:10].float(), dims=slice(9, 10))
+
+        if cond == "tcp_global":
+            if feats is None or K is None or T_w2c is None:
+                raise ValueError("query_cond 'tcp_global' needs the feature maps and the cameras")
+            samples, valid = self.tcp_features(state, feats, K, T_w2c)
+            x = torch.cat([samples, valid.to(samples.dtype), token.float(), grip()], -1)
+            return self.query_mlp(x).unflatten(-1, (self.config.chunk, self.config.phi_dim))
         q = self.query_embed.expand(B, -1, -1)
         if self.query_mlp is None:
             return q
-        cond = self.config.query_cond
         parts = []
         if cond.startswith("global"):
             parts.append(token)
         if cond in ("state", "global_state"):
             parts.append(self.processor.normalize("state", state.float()))
         if cond == "gripper":
-            parts.append(self.processor.normalize("state", state[:, 9:10].float(), dims=slice(9, 10)))
+            parts.append(grip())
         return q + self.query_mlp(torch.cat(parts, -1)).unflatten(-1, q.shape[1:])
 
     def _heads(self, phi: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
@@ -117,7 +160,7 @@ class BindPolicy(Policy):
         feats, token = self.encode(batch)
         feats = feats.float()  # the ops take one float dtype (autocast may give bf16 maps)
         points, z, valid = self.volume(K, T_w2c)
-        q = self.queries(token, batch["state"]).float()
+        q = self.queries(token, batch["state"], feats, K, T_w2c).float()
         # Invalid candidates get ops.INVALID_LOGIT (finite), so they are never chosen nor take mass.
         with self._scorer_precision(points):
             logits = self.scorer(points, z, valid, feats, K, T_w2c, self.config.image_size, q).float()

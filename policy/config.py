@@ -4,8 +4,9 @@ Every dataclass checks itself in `__post_init__` and raises `bindgen.errors.Conf
 field, the bad value and what is valid, so a bad command line fails before any tensor is built.
 Configs round-trip through plain dicts (`config_to_dict` / `config_from_dict`) for checkpoints.
 
-Defaults target 128 x 128 images of the cube scene: two views ("scene", "wrist"), workspace heights
-z in [0, 0.45] m, a chunk of T = 8 actions at 10 Hz.
+Defaults target 128 x 128 images of the cube scene: two views ("scene", "wrist"), a chunk of T = 8
+actions at 10 Hz. BIND's candidate heights come from the training data by default (`z_range = None`,
+resolved by `height_range` / `with_height_range` before the policy is built, as the BIND reference does).
 """
 
 from __future__ import annotations
@@ -20,7 +21,12 @@ from bindgen.errors import ConfigError, UnknownChoiceError
 BACKBONES = ("cnn", "vit")
 NORMALIZATIONS = ("mean_std", "min_max")
 BIND_BACKENDS = ("torch", "warp", "fused")
-QUERY_CONDITIONS = ("none", "gripper", "state", "global", "global_state")
+QUERY_CONDITIONS = ("none", "gripper", "state", "global", "global_state", "tcp_global")
+Z_PAD = 0.05
+"""Padding of the data-driven height range on each side, as a fraction of the TCP z span (the BIND reference's
+`compute_dataset_stats`: min/max of the EEF z over all frames, +- 5 % of max - min)."""
+Z_ROUND = 1e-4
+"""The data-driven height range is rounded outwards to this step [m] (readable configs, same coverage)."""
 
 # Top-down tool orientation of the cube scene's home pose: tool x along world -x, tool y (finger
 # axis) along world +y, tool z (approach) pointing down.
@@ -191,8 +197,12 @@ class BindConfig(PolicyConfig):
     Attributes:
         grid: P, the low-res P x P pixel grid of each view that is unprojected into candidate rays.
         n_heights: D, the candidate heights per ray, evenly spaced over `z_range`.
-        z_range: (lo, hi) world heights [m] of the candidate volume.
-        cam_margin: Candidates closer than this to a camera's image plane (depth [m]) are invalid.
+        z_range: (lo, hi) world heights [m] of the candidate volume, or None (default): from the training
+            data, the TCP z range of its frames +- Z_PAD of the span (`height_range`), resolved by the trainer
+            before the policy is built, so a checkpoint always holds the concrete numbers. A policy cannot
+            be built while it is None (`policy.make_policy` resolves it from the stats it is given).
+        cam_margin: Each view's highest candidate plane stays this far [m] below its camera (the per-view cap
+            min(z_hi, cam_z - cam_margin); 0.01 m as the BIND reference; 0.05 before the data-driven range).
         pe_dim: Size of the sin/cos height encoding (16 in the paper).
         scorer_hidden: Hidden widths of the per-candidate MLP.
         phi_dim: Size of the per-candidate feature phi (the MLP's output, dotted with the queries).
@@ -200,7 +210,10 @@ class BindConfig(PolicyConfig):
             embedding per timestep: "none" (paper: fixed learned vectors), "gripper" (the measured
             gripper opening: phase information that is invariant to object position and viewpoint),
             "state" (the full normalized proprio state), "global" (the backbone's global token) or
-            "global_state" (both).
+            "global_state" (both). "tcp_global" is the BIND reference's: no per-step embedding, the T queries
+            are the output of an MLP (two hidden layers) of [every view's feature map sampled (bilinear,
+            the candidates' projection) at the current TCP position state[:, :3], the views' visibility flags
+            of that point, the global token, the normalized gripper opening].
         query_hidden: Hidden width of the query-conditioning MLP.
         rot_bins: Bins of the rotation relative to `rot_reference` as Euler angles (roll, pitch, yaw)
             with R = Rz(yaw) Ry(pitch) Rx(roll) R_ref (world-frame axes). An axis with 1 bin is fixed
@@ -228,8 +241,8 @@ class BindConfig(PolicyConfig):
 
     grid: int = 32
     n_heights: int = 32
-    z_range: tuple[float, float] = (0.0, 0.45)
-    cam_margin: float = 0.05
+    z_range: tuple[float, float] | None = None
+    cam_margin: float = 0.01
     pe_dim: int = 16
     scorer_hidden: tuple[int, ...] = (64, 64)
     phi_dim: int = 32
@@ -254,7 +267,8 @@ class BindConfig(PolicyConfig):
         _tuplify(self, "z_range", "scorer_hidden", "rot_bins", "rot_range_deg", "rot_reference", "head_hidden")
         _check_int(c, "grid", self.grid, lo=2)
         _check_int(c, "n_heights", self.n_heights)
-        _check_range(c, "z_range", self.z_range, strict=self.n_heights > 1)
+        if self.z_range is not None:
+            _check_range(c, "z_range", self.z_range, strict=self.n_heights > 1)
         _check_nonneg(c, "cam_margin", self.cam_margin)
         _check_int(c, "pe_dim", self.pe_dim, lo=2)
         if self.pe_dim % 2:
@@ -387,6 +401,41 @@ def config_from_dict(name: str, data: dict[str, Any] | PolicyConfig | None) -> P
             raise ConfigError(f"unknown BackboneConfig field(s) {bunknown}; valid fields: {', '.join(sorted(bvalid))}")
         data["backbone"] = BackboneConfig(**data["backbone"])
     return cls(**data)
+
+
+def height_range(stats: dict[str, Any], pad: float = Z_PAD) -> tuple[float, float]:
+    """The data-driven height range (lo, hi) [m]: min and max of the TCP z (dim 2) of the state and of the
+    action over the stats' frames, each moved out by `pad` * (max - min) (at least 1 mm, so constant heights
+    still give a range), rounded outwards to Z_ROUND.
+
+    Args:
+        stats: Data stats as `policy.processing.compute_stats` / `EpisodeBuffer.stats` give them
+            ({"state" | "action": {"min": (10,), "max": (10,), ...}}), over every valid frame of the demos.
+        pad: Fraction of the span added on each side.
+    """
+    try:
+        zs = [float(stats[k][f][2]) for k in ("state", "action") for f in ("min", "max")]
+    except (KeyError, IndexError, TypeError) as e:
+        raise ConfigError(f"data stats lack the TCP z (state/action min/max, dim 2): {e!r}") from None
+    if not all(math.isfinite(z) for z in zs):
+        raise ConfigError(f"data stats have non-finite TCP heights {zs}; cannot derive the height range")
+    lo, hi = min(zs), max(zs)
+    margin = max(pad * (hi - lo), 1e-3)
+    # round(., 6) only drops float noise of the multiplication (the step is 1e-4, far above it)
+    return (round(math.floor((lo - margin) / Z_ROUND) * Z_ROUND, 6),
+            round(math.ceil((hi + margin) / Z_ROUND) * Z_ROUND, 6))
+
+
+def needs_height_range(config: PolicyConfig) -> bool:
+    """Whether `config` leaves its height range to the data (BIND's z_range None)."""
+    return isinstance(config, BindConfig) and config.z_range is None
+
+
+def with_height_range(config: PolicyConfig, z_range: tuple[float, float]) -> PolicyConfig:
+    """`config` with `z_range` (lo, hi) [m] where it leaves the height range to the data; other configs as is."""
+    if not needs_height_range(config):
+        return config
+    return dataclasses.replace(config, z_range=(float(z_range[0]), float(z_range[1])))
 
 
 def with_task(config: PolicyConfig, task) -> PolicyConfig:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 
 import numpy as np
@@ -41,7 +42,10 @@ from policy.processing import rot6d_to_mat as rot6d_to_mat_t  # noqa: E402
 
 TINY_BACKBONE = dict(name="cnn", feature_dim=8, widths=(8, 16, 16), norm_groups=4, token_dim=16, stride=4)
 TINY = {
-    "bind": dict(grid=4, n_heights=4, scorer_hidden=(16,), phi_dim=8, head_hidden=(16,), query_hidden=16),
+    # a fixed height range and camera margin (the defaults before the data-driven range): the tests below were
+    # set on this geometry (the tiny volume has near-ties that float noise breaks differently per backend)
+    "bind": dict(grid=4, n_heights=4, scorer_hidden=(16,), phi_dim=8, head_hidden=(16,), query_hidden=16,
+                 z_range=(0.0, 0.45), cam_margin=0.05),
     "act": dict(hidden=(32,)),
     "motion_tracks": dict(hidden=(32,)),
 }
@@ -353,6 +357,7 @@ def test_vit_errors_name_the_problem(tmp_path):
     ("bind", {}),
     ("bind", dict(query_cond="global_state", offset=True, rot_bins=(3, 3, 12))),
     ("bind", dict(query_cond="none")),
+    ("bind", dict(query_cond="tcp_global")),
     ("act", {}),
     ("act", dict(use_state=False, loss="mse")),
     ("motion_tracks", {}),
@@ -431,6 +436,80 @@ def test_policy_needs_stats_when_it_normalizes(batch):
     pol = make_policy("bind", tiny("bind", query_cond="none"))  # BIND without state conditioning needs none
     loss, _ = pol(batch)
     assert torch.isfinite(loss)
+
+
+def _bruteforce_tcp_samples(state, feats, K, T_w2c, H, W):
+    """(B, N, C) bilinear samples of every view's map at the TCP, by hand: x_cam = R p + t, (u, v) = K x_cam / z,
+    then F.grid_sample at (2u/W - 1, 2v/H - 1) (pixel centers at i + 0.5, align_corners=False); 0 behind a camera."""
+    B, N, C = feats.shape[:3]
+    out = torch.zeros(B, N, C, dtype=torch.float64)
+    inside = torch.zeros(B, N, dtype=torch.bool)
+    for b in range(B):
+        p = state[b, :3].double()
+        for n in range(N):
+            R, t = T_w2c[b, n, :3, :3].double(), T_w2c[b, n, :3, 3].double()
+            x = R @ p + t
+            if x[2] <= 0:
+                continue
+            uvw = K[b, n].double() @ x
+            u, v = (uvw[0] / uvw[2]).item(), (uvw[1] / uvw[2]).item()
+            inside[b, n] = 0 <= u < W and 0 <= v < H
+            grid = torch.tensor([[[[2 * u / W - 1, 2 * v / H - 1]]]], dtype=torch.float64)
+            out[b, n] = torch.nn.functional.grid_sample(feats[b, n][None].double(), grid, mode="bilinear",
+                                                        padding_mode="zeros", align_corners=False)[0, :, 0, 0]
+    return out, inside
+
+
+@pytest.mark.parametrize("backend", ["torch", "warp"])
+def test_tcp_global_queries_sample_the_tcp_projection(batch, stats, backend):
+    """query_cond="tcp_global": the MLP's input is every view's map sampled at the TCP's projection (equal to a
+    projection and grid_sample by hand), and the queries' gradient reaches the maps only around that point."""
+    if backend == "warp" and not _warp_ok():
+        pytest.skip("Warp kernels (bindgen.kernels) not importable")
+    torch.manual_seed(0)
+    pol = make_policy("bind", tiny("bind", query_cond="tcp_global", backend=backend), stats=stats)
+    assert pol.uses_token and pol.query_embed is None and pol.backbone.token is not None
+    K, Tw = pol.cameras(batch)
+    state = batch["state"].clone()
+    state[1, :3] = torch.tensor([0.45, 0.6, 0.1])  # outside the scene view: zero sample, flag False
+    B, N, C, h, w = 2, 2, pol.backbone.feature_dim, H // 4, W // 4
+    feats = torch.randn(B, N, C, h, w, requires_grad=True)
+    samples, valid = pol.tcp_features(state, feats, K, Tw)
+    want, inside = _bruteforce_tcp_samples(state, feats.detach(), K, Tw, H, W)
+    assert samples.shape == (B, N * C) and valid.shape == (B, N)
+    torch.testing.assert_close(samples.double(), want.reshape(B, N * C), atol=1e-5, rtol=1e-5)
+    assert valid.tolist() == inside.tolist() and inside[0].all() and not inside[1, 0]
+    assert want[0].abs().sum() > 0 and want[1, 0].abs().sum() == 0
+    # The queries are (B, T, phi_dim) and differentiable in the maps: only the texels around the TCP get a gradient.
+    token = torch.randn(B, pol.backbone.token_dim)
+    q = pol.queries(token, state, feats, K, Tw)
+    assert q.shape == (B, T, pol.config.phi_dim) and torch.isfinite(q).all()
+    q.square().sum().backward()
+    g = feats.grad.abs().sum(2)  # (B, N, h, w)
+    assert g[0, 0].sum() > 0 and g[0, 1].sum() > 0 and g[1, 0].sum() == 0
+    assert ((g[0] > 0).flatten(1).sum(1) <= 4).all()  # bilinear: at most the 4 neighbouring texels
+    # The queries move with what the map shows at the TCP (not a fixed per-step vector).
+    with torch.no_grad():
+        f2 = feats.detach().clone()
+        f2[0, 0] += 1.0
+        assert (pol.queries(token, state, f2, K, Tw)[0] - q[0]).abs().max() > 1e-6
+        torch.testing.assert_close(pol.queries(token, state, f2, K, Tw)[1], q[1])
+
+
+def test_old_style_bind_config_dict_loads_unchanged(batch, stats):
+    """A checkpoint's policy config from before the data-driven height range (explicit z_range, cam_margin 0.05,
+    query_cond "gripper", as lists from JSON) builds the same module and keeps its numbers."""
+    old = config_to_dict(BindConfig(**tiny("bind", query_cond="gripper")))
+    old = json.loads(json.dumps(old))  # as stored: lists, not tuples
+    assert old["z_range"] == [0.0, 0.45] and old["cam_margin"] == 0.05
+    torch.manual_seed(0)
+    a = make_policy("bind", old, stats=stats).eval()
+    assert a.config.z_range == (0.0, 0.45) and a.config.cam_margin == 0.05 and a.config.query_cond == "gripper"
+    assert "query_embed" in a.state_dict() and a.scorer.z_lo == 0.0 and a.scorer.z_hi == 0.45
+    b = make_policy("bind", config_from_dict("bind", old)).eval()
+    b.load_state_dict(a.state_dict())  # the same parameter names and shapes
+    pa, pb = a.predict_action_chunk(obs_of(batch)), b.predict_action_chunk(obs_of(batch))
+    torch.testing.assert_close(pb["probs"], pa["probs"])
 
 
 def test_checkpoint_round_trip_same_predictions(batch, stats):
@@ -545,7 +624,7 @@ def test_candidate_volume_quantization_on_realistic_cameras(capsys):
     a few mm from a candidate (median); the scene grid alone is ~1 cm (its rays are ~2.6 cm apart
     at 1 m). The bounds guard against a volume that loses the wrist candidates or the geometry.
     """
-    cfg = BindConfig()
+    cfg = BindConfig(z_range=(0.0, 0.45))  # the targets below reach 0.3 m
     rng = np.random.default_rng(0)
     Hc, Wc = cfg.image_size
     errs, errs_scene = [], []
@@ -619,11 +698,15 @@ def test_act_targets_decode_to_ground_truth(batch, stats):
     torch.testing.assert_close(out["rot6d"], batch["action"][..., 3:9], atol=1e-5, rtol=0)
 
 
-def test_default_configs_build():
+def test_default_configs_build(batch, stats):
     for name in POLICIES:
-        pol = make_policy(name)
+        pol = make_policy(name, stats=stats)
         assert sum(p.numel() for p in pol.parameters()) > 1e5
     assert dataclasses.asdict(BindConfig())["grid"] == 32
+    # BIND's default height range comes from the data: without stats it cannot be built, and says why
+    assert BindConfig().z_range is None
+    with pytest.raises(ConfigError, match="z_range = None.*stats"):
+        make_policy("bind")
 
 
 @pytest.mark.parametrize("offset", [False, True])
@@ -638,7 +721,8 @@ def test_bind_overfits_two_consistent_demos(offset):
     b = make_batch(2, 2, H, W, seed=3, pad_last=False)
     cfg = dict(backbone=dict(name="cnn", feature_dim=16, widths=(16, 32, 32), norm_groups=4, token_dim=16, stride=4),
                image_size=(H, W), chunk=2, grid=8, n_heights=8, scorer_hidden=(32, 32), phi_dim=16,
-               head_hidden=(32,), query_cond="none", rot_bins=(1, 1, 36), offset=offset)
+               head_hidden=(32,), query_cond="none", rot_bins=(1, 1, 36), offset=offset, z_range=(0.0, 0.45),
+               cam_margin=0.05)
     pol = make_policy("bind", cfg)
     opt = torch.optim.Adam(pol.parameters(), lr=3e-3)
     first = None
