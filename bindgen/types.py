@@ -110,6 +110,9 @@ class SceneTask:
             [m] (`target_region` unused), so the carry from object to target has the same
             distribution wherever the object starts; the OOD-object split then shifts the pick
             position alone. Every offset must keep the minimum object-target distance.
+        z_range: None (default), or the scene's TCP height range (lo, hi) [m], world frame: what an endless
+            training stream of this scene gives BIND's candidate volume when its config leaves the range to
+            the data (`policy.train.resolve_height_range`; a dataset or a fixed pool uses its own demos).
     """
 
     name: str
@@ -140,6 +143,7 @@ class SceneTask:
     expert: Callable[[SceneTask, EpisodeParams], EEFPlan] = field(repr=False)
     evaluate: Callable[[SceneTask, Rollout], Outcome] = field(repr=False)
     target_offset: Region | None = None
+    z_range: tuple[float, float] | None = None
 
     @property
     def frame_dt(self) -> float:

@@ -435,6 +435,42 @@ def adapt_policy_config(cfg: TrainConfig, source):
     return dataclasses.replace(pcfg, **updates)
 
 
+def resolve_height_range(cfg: TrainConfig, pcfg, source, stats: dict, ckpt: dict | None):
+    """The policy config with a concrete height range, and where it came from (for config.json).
+
+    A config that leaves BIND's `z_range` to the data (None, the default) takes, in this order: the checkpoint's
+    (resume: the same range whatever the stream simulates next), the scene's `SceneTask.z_range` (an endless
+    stream of a scene that defines one), else `policy.config.height_range` of the data's stats: the TCP z of
+    state and action over every frame of the demos the run trains on (a dataset's episodes, a stream's pool,
+    an endless stream's first simulated batch; under DDP rank 0's, as the normalization stats), +- 5 % of the
+    span. An explicit z_range (`z_range=LO,HI`) is kept.
+
+    Returns:
+        (config, {"z_range": [lo, hi] [m], "from": str}) ; the info is None for a policy without a height range.
+    """
+    from policy.config import height_range, needs_height_range, with_height_range
+
+    if not needs_height_range(pcfg):
+        z = getattr(pcfg, "z_range", None)
+        if z is None:
+            return pcfg, None
+        given = "z_range" in cfg.overrides
+        return pcfg, {"z_range": list(z), "from": "z_range= (given)" if given else f"{type(pcfg).__name__} default"}
+    saved = ((ckpt or {}).get("policy_config") or {}).get("z_range")
+    task_range = getattr(getattr(source, "task", None), "z_range", None) if cfg.stream and cfg.pool is None else None
+    if saved is not None:
+        z, origin = tuple(saved), "the checkpoint resumed from"
+    elif task_range is not None:
+        z, origin = tuple(task_range), f"scene {cfg.scene!r} (SceneTask.z_range)"
+    else:
+        z = height_range(stats)
+        what = ("its pool of demos" if cfg.pool is not None else "its first simulated batch") if cfg.stream \
+            else "every episode used"
+        origin = f"data: TCP z of state and action over all frames of {what}, +-5 % of the span"
+    pcfg = with_height_range(pcfg, z)
+    return pcfg, {"z_range": list(pcfg.z_range), "from": origin}
+
+
 def make_optimizer(policy: torch.nn.Module, cfg: TrainConfig) -> torch.optim.AdamW:
     """AdamW with weight decay on >= 2-d weights only (nanoGPT's split); fused on CUDA."""
     params = [p for p in policy.parameters() if p.requires_grad]
@@ -602,10 +638,11 @@ def train(cfg: TrainConfig, source=None) -> Path:
         elif source.chunk != chunk:
             raise ConfigError(f"the given source yields chunks of {source.chunk} actions, the policy predicts {chunk}")
         pcfg = adapt_policy_config(cfg, source)
+        stats = _broadcast(source.stats(), dist)  # every rank normalizes with rank 0's shard stats
+        pcfg, height_info = resolve_height_range(cfg, pcfg, source, stats, ckpt)
         if ckpt is not None and _json_safe(ckpt["policy_config"]) != _json_safe(config_to_dict(pcfg)):
             raise ConfigError(f"cannot resume from {ckpt_path}: its policy config differs from this data's "
                               f"({ckpt['policy_config']} vs {config_to_dict(pcfg)})")
-        stats = _broadcast(source.stats(), dist)  # every rank normalizes with rank 0's shard stats
         policy = make_policy(cfg.policy, pcfg, stats=stats).to(dist.device)
         if ckpt is not None:
             policy.load_state_dict(ckpt["model"])
@@ -628,7 +665,8 @@ def train(cfg: TrainConfig, source=None) -> Path:
         if dist.main:
             _atomic_text(run_dir / "config.json", json.dumps(_json_safe(
                 {"train": train_dict, "policy": cfg.policy, "policy_config": config_to_dict(pcfg),
-                 "source": source.describe(), "world_size": dist.world_size}), indent=2) + "\n")
+                 "source": source.describe(), "height_range": height_info, "world_size": dist.world_size}),
+                indent=2) + "\n")
 
         def curriculum_state():
             return _json_safe(curriculum.state_dict()) if curriculum is not None else None
@@ -766,6 +804,18 @@ def _views(s: str) -> tuple[str, ...]:
     return v
 
 
+def _z_range(s: str) -> tuple[float, float]:
+    parts = s.split(",")
+    try:
+        lo, hi = (float(p) for p in parts) if len(parts) == 2 else (None, None)
+    except ValueError:
+        lo = hi = None
+    if lo is None or not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+        raise ConfigError(f"z_range must be LO,HI in meters with LO < HI (e.g. 0,0.45), got {s!r}; "
+                          "leave it out for the training data's range")
+    return (lo, hi)
+
+
 def train_options() -> dict:
     """The `bindgen train` keys: (option, where it goes: a TrainConfig field or an override path)."""
     from bindgen.cli import (
@@ -828,6 +878,10 @@ def train_options() -> dict:
         "backend": (Option(one_of("backend", BIND_BACKENDS), None, "bind: torch, warp, fused"), ("backend",)),
         "query_cond": (Option(one_of("query_cond", QUERY_CONDITIONS), None, "bind: query conditioning"),
                        ("query_cond",)),
+        "z_range": (Option(_z_range, None, "bind: candidate heights LO,HI [m] (default: the data's TCP z +-5 %)"),
+                    ("z_range",)),
+        "cam_margin": (Option(nonneg_float("cam_margin"), None, "bind: top plane this far below each camera [m]"),
+                       ("cam_margin",)),
         "offset": (Option(boolean("offset"), None, "bind: sub-candidate offset regression"), ("offset",)),
         "scorer_amp": (Option(boolean("scorer_amp"), None, "bind: candidate MLP under autocast (bf16 on CUDA)"),
                        ("scorer_amp",)),

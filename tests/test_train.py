@@ -98,6 +98,8 @@ def test_bind_overfits_two_streamed_demos(tmp_path):
     pol, meta = load_policy(run)
     assert meta["step"] == 300 and meta["policy"] == "bind" and meta["source"]["accepted"] == 2
     assert meta["data"]["split"] == "full" and meta["data"]["cameras"] == "fixed"
+    assert json.loads((run / "config.json").read_text())["height_range"]["from"].endswith(
+        "all frames of its pool of demos, +-5 % of the span")
     assert tuple(pol.config.image_size) == RES and pol.config.views == ("scene", "wrist")
     # The same 2 demos again (a fixed pool is a pure function of the seed).
     src = make_source("stream", batch_size=1, chunk=pol.config.chunk, seed=0, pool=2,
@@ -271,6 +273,8 @@ def test_resume_refuses_other_configs_and_fresh_runs_refuse_to_clobber(tmp_path,
     (["curriculum=linear", "pool=5"], "curriculum and budget apply to the endless stream"),
     (["curriculum=linear", "cameras=wide"], "give either cameras=wide or curriculum=linear"),
     (["curriculum=spiral"], "unknown curriculum 'spiral'"),
+    (["z_range=0.4,0.1"], "z_range must be LO,HI"),
+    (["z_range=auto"], "z_range must be LO,HI"),
 ])
 def test_bad_options_exit_2_with_one_line(capsys, words, needle):
     assert cli.main(["train", *words]) == 2
@@ -289,6 +293,12 @@ def test_cli_words_map_to_train_config():
                              "backbone=vit", "res=64x48", "pool=50", "resume=false", "amp=off"])
     assert (cfg.steps, cfg.batch_size, cfg.res, cfg.pool, cfg.resume, cfg.amp) == (10, 4, (64, 48), 50, False, "off")
     assert cfg.overrides == {"grid": 16, "n_heights": 12, "chunk": 6, "backbone": {"name": "vit"}}
+
+
+def test_cli_height_range_words():
+    cfg = config_from_words(["z_range=0,0.45", "cam_margin=0.05", "query_cond=tcp_global"])
+    assert cfg.overrides == {"z_range": (0.0, 0.45), "cam_margin": 0.05, "query_cond": "tcp_global"}
+    assert config_from_words([]).overrides == {}  # the default: the data's range
 
 
 def test_cli_process_exit_status():
@@ -422,6 +432,67 @@ def test_train_from_generated_dataset(tmp_path, dataset, name, capsys):
     assert out[-2] == f"run directory: {tmp_path / 'cli'}"
     final = json.loads(out[-1])
     assert final["final"]["step"] == 4 and math.isfinite(final["final"]["loss"])
+
+
+# ------------------------------------------------------------------------------------------------
+# (f) BIND's height range from the training data
+# ------------------------------------------------------------------------------------------------
+
+
+def test_data_height_range_covers_every_demo_frame():
+    """An EpisodeBuffer built by hand: the range holds the TCP z of every valid frame (state and action), padded by
+    5 % of the span, and ignores the frames past each episode's length."""
+    from policy.config import Z_PAD, height_range
+    from policy.data import EpisodeBuffer
+
+    g = torch.Generator().manual_seed(0)
+    lengths = [6, 4, 5]
+    buf = EpisodeBuffer.empty(3, 2, 6, (8, 8), "cpu")
+    buf.state[..., 2], buf.action[..., 2] = 5.0, -5.0  # past every length: must not count
+    for e, L in enumerate(lengths):
+        buf.state[e, :L, 2] = 0.03 + 0.2 * torch.rand(L, generator=g)
+        buf.action[e, :L, 2] = 0.015 + 0.25 * torch.rand(L, generator=g)
+        buf.length[e] = L
+    lo, hi = height_range(buf.stats())
+    zs = torch.cat([torch.cat([buf.state[e, :L, 2], buf.action[e, :L, 2]]) for e, L in enumerate(lengths)]).double()
+    zmin, zmax = zs.min().item(), zs.max().item()
+    assert lo < zmin and zmax < hi
+    assert lo == pytest.approx(zmin - Z_PAD * (zmax - zmin), abs=1.01e-4)  # rounded outwards to 0.1 mm
+    assert hi == pytest.approx(zmax + Z_PAD * (zmax - zmin), abs=1.01e-4)
+    # the action's own extremes count too (the classification targets), not only the state's
+    buf.action[0, 0, 2] = 0.4
+    assert height_range(buf.stats())[1] > 0.4
+
+
+def test_bind_height_range_from_the_dataset_in_the_checkpoint(tmp_path, dataset):
+    """Default BIND config on a generated dataset: the trainer resolves z_range from every frame of the episodes
+    it trains on before the policy is built; the checkpoint and config.json hold the numbers, resume keeps them,
+    an explicit z_range (and the old fixed one) is kept as given."""
+    from policy.config import height_range
+
+    run = train(tiny_cfg(tmp_path / "run", source=str(dataset), steps=2, batch_size=4, ckpt_every=2))
+    src = make_source(str(dataset), batch_size=1, chunk=4, seed=0)
+    lo, hi = height_range(src.stats())
+    pol, meta = load_policy(run)
+    assert pol.config.z_range == (lo, hi) and tuple(meta["policy_config"]["z_range"]) == (lo, hi)
+    assert pol.config.cam_margin == 0.01
+    info = json.loads((run / "config.json").read_text())["height_range"]
+    assert info["z_range"] == [lo, hi] and info["from"].startswith("data: TCP z of state and action")
+    buf = src.buffer
+    for e in range(buf.capacity):
+        L = int(buf.length[e])
+        z = torch.cat([buf.state[e, :L, 2], buf.action[e, :L, 2]])
+        assert lo < z.min() and z.max() < hi, (e, z.min(), z.max(), lo, hi)
+    assert 0.0 < lo < 0.03 and 0.2 < hi < 0.3  # the cube task: grasp near the table, home at 0.25 m
+    # resume: the same range, and the config check passes
+    again = train(tiny_cfg(tmp_path / "run", source=str(dataset), steps=4, batch_size=4, resume=True))
+    assert load_policy(again)[0].config.z_range == (lo, hi)
+    # explicit: kept as given (the ablation's old fixed volume)
+    fixed = train(tiny_cfg(tmp_path / "fixed", source=str(dataset), steps=1, batch_size=4,
+                           overrides={**TINY["bind"], "z_range": (0.0, 0.45), "cam_margin": 0.05}))
+    pf, _ = load_policy(fixed)
+    assert pf.config.z_range == (0.0, 0.45) and pf.config.cam_margin == 0.05
+    assert json.loads((fixed / "config.json").read_text())["height_range"]["from"] == "z_range= (given)"
 
 
 def test_budget_arrives_spread_over_training_and_before_its_end():

@@ -56,4 +56,7 @@ TASK = SceneTask(
     episode_ticks=400,
     expert=pick_place_expert,
     evaluate=pick_place_outcome,
+    # TCP heights of an endless training stream's candidate volume: the expert's commanded TCP z over episodes
+    # 0-1999 of seed 0 spans 0.020 (grasp) - 0.250 m (home), +- 5 % of that span, rounded outwards to 5 mm.
+    z_range=(0.005, 0.265),
 )
