@@ -28,6 +28,7 @@ import torch
 from bindgen.camera import extrinsics_from_mujoco, intrinsics_from_fovy, look_at_quat
 from bindgen.rotation import quat_to_mat
 from policy import make_policy
+from policy.config import config_from_dict
 from policy.processing import compute_stats
 
 
@@ -81,9 +82,9 @@ def profile_steps(step, n: int, cuda: bool, top: int = 12) -> tuple[list[dict], 
 def bench(name: str, B: int, backend: str, device: torch.device, steps: int, warmup: int, profile_n: int = 0) -> dict:
     be, _, amp = backend.partition("+")
     cfg = {"backend": be, "scorer_amp": amp == "amp"} if name == "bind" else {}
-    pol = make_policy(name, cfg).to(device)
-    batch = synthetic_batch(B, pol.config, device)
-    pol.processor.set_stats(compute_stats(batch["state"], batch["action"]))
+    batch = synthetic_batch(B, config_from_dict(name, cfg), device)
+    # the stats also give BIND its (data-driven) height range
+    pol = make_policy(name, cfg, stats=compute_stats(batch["state"], batch["action"])).to(device)
     opt = torch.optim.AdamW(pol.parameters(), lr=1e-4)
     cuda = device.type == "cuda"
 
