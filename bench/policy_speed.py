@@ -78,10 +78,16 @@ def profile_steps(step, n: int, cuda: bool, top: int = 12) -> tuple[list[dict], 
     return ops, ev.table(sort_by=sort, row_limit=40)
 
 
-def bench(name: str, B: int, backend: str, device: torch.device, steps: int, warmup: int, profile_n: int = 0) -> dict:
-    be, _, amp = backend.partition("+")
-    cfg = {"backend": be, "scorer_amp": amp == "amp"} if name == "bind" else {}
+def bench(name: str, B: int, backend: str, device: torch.device, steps: int, warmup: int, profile_n: int = 0,
+          grid: int | None = None) -> dict:
+    be, *flags = backend.split("+")
+    cfg = {"backend": be, "scorer_amp": "amp" in flags} if name == "bind" else {}
+    if name == "bind" and "keep" in flags:
+        cfg["scorer_recompute"] = False
+    if name == "bind" and grid:
+        cfg["grid"] = grid
     pol = make_policy(name, cfg).to(device)
+    model = torch.compile(pol) if "compile" in flags else pol
     batch = synthetic_batch(B, pol.config, device)
     pol.processor.set_stats(compute_stats(batch["state"], batch["action"]))
     opt = torch.optim.AdamW(pol.parameters(), lr=1e-4)
@@ -89,7 +95,7 @@ def bench(name: str, B: int, backend: str, device: torch.device, steps: int, war
 
     def step():
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=cuda):
-            loss, _ = pol(batch)
+            loss, _ = model(batch)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -125,12 +131,14 @@ def bench(name: str, B: int, backend: str, device: torch.device, steps: int, war
             with open(os.path.join(os.environ["OUT"], f"profile-{name}-{backend}-b{B}.txt"), "w") as f:
                 f.write(table)
     return {
-        "policy": name, "backend": backend if name == "bind" else "-", "batch": B, "device": str(device),
+        "policy": name, "backend": backend if name == "bind" else backend.replace("torch", "-"),
+        "card": torch.cuda.get_device_name(device) if cuda else "cpu", "batch": B, "device": str(device),
         "train_step_ms": round(dt * 1e3, 2), "train_samples_per_s": round(B / dt, 1),
         "infer_chunk_ms": round(dt_inf * 1e3, 2),
         "peak_GiB": round(torch.cuda.max_memory_allocated() / 2**30, 2) if cuda else None,
         "params": sum(p.numel() for p in pol.parameters()),
         "candidates": pol.config.n_candidates if name == "bind" else None,
+        "grid": pol.config.grid if name == "bind" else None,
         **extra,
     }
 
@@ -140,17 +148,21 @@ def main():
     ap.add_argument("--policies", nargs="+", default=["bind", "act", "motion_tracks"])
     ap.add_argument("--batch", nargs="+", type=int, default=[64])
     ap.add_argument("--backend", nargs="+", default=["torch"],
-                    help="BIND scorer backends to time; BACKEND+amp runs its candidate MLP in bf16 (scorer_amp)")
+                    help="BIND scorer backends to time; BACKEND+amp runs its candidate MLP in bf16 (scorer_amp), "
+                         "+keep keeps the factored scorer's activations (scorer_recompute=False), +compile "
+                         "wraps the policy in torch.compile (any policy)")
+    ap.add_argument("--grid", type=int, default=None, help="BIND's pixel grid P (default: the config's)")
     ap.add_argument("--steps", type=int, default=20)
     ap.add_argument("--warmup", type=int, default=3)
     ap.add_argument("--profile", type=int, default=0, metavar="N", help="profile N more steps (top ops in the JSON)")
     args = ap.parse_args()
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     for name in args.policies:
-        for backend in args.backend if name == "bind" else ["torch"]:
+        for backend in args.backend if name == "bind" else sorted({"torch"} | {
+                "torch+compile" for b in args.backend if "compile" in b.split("+")}):
             for B in args.batch:
                 try:
-                    rec = bench(name, B, backend, device, args.steps, args.warmup, args.profile)
+                    rec = bench(name, B, backend, device, args.steps, args.warmup, args.profile, args.grid)
                     print(json.dumps(rec), flush=True)
                 except Exception as e:  # one failing case (e.g. OOM, missing Warp) must not hide the others
                     print(json.dumps({"policy": name, "backend": backend, "batch": B, "error": repr(e)[:300]}),

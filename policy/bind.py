@@ -34,7 +34,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from policy import ops
+from policy import factored, ops
 from policy.base import Policy, masked_mean, mlp
 from policy.config import BindConfig
 from policy.processing import GripperBins, RotationBins, fp32, rot6d_to_mat, rotation_angle
@@ -61,7 +61,8 @@ class BindPolicy(Policy):
         T, P = config.chunk, config.phi_dim
         self.scorer = ops.CandidateScorer(
             n_views=config.n_views, feat_dim=self.backbone.feature_dim, hidden=config.scorer_hidden, out_dim=P,
-            pe_dim=config.pe_dim, z_lo=config.z_range[0], z_hi=config.z_range[1], backend=config.backend)
+            pe_dim=config.pe_dim, z_lo=config.z_range[0], z_hi=config.z_range[1],
+            backend="torch" if config.backend == "factored" else config.backend)
         self.query_embed = nn.Parameter(torch.randn(T, P) / P ** 0.5)
         cond = {"none": 0, "gripper": 1, "state": config.state_dim, "global": self.backbone.token_dim,
                 "global_state": self.backbone.token_dim + config.state_dim}[config.query_cond]
@@ -69,7 +70,8 @@ class BindPolicy(Policy):
         self.rot_bins = RotationBins(config.rot_bins, config.rot_range_deg, config.rot_reference)
         self.grip_bins = GripperBins(config.gripper_bins, config.gripper_values)
         self._n_rot, self._n_grip = self.rot_bins.n_logits, config.gripper_bins
-        # Volume / nearest-candidate ops follow the scorer's backend ("warp" and "fused" use the Warp kernels).
+        # Volume / nearest-candidate ops follow the scorer's backend ("warp", "fused" and "factored" use the Warp
+        # kernels).
         self._ops_backend = "torch" if config.backend == "torch" else "warp"
         n_out = T * (self._n_rot + self._n_grip + (3 if config.offset else 0))
         self.head = mlp(T * P, config.head_hidden, n_out)
@@ -119,8 +121,13 @@ class BindPolicy(Policy):
         points, z, valid = self.volume(K, T_w2c)
         q = self.queries(token, batch["state"]).float()
         # Invalid candidates get ops.INVALID_LOGIT (finite), so they are never chosen nor take mass.
+        c = self.config
         with self._scorer_precision(points):
-            logits = self.scorer(points, z, valid, feats, K, T_w2c, self.config.image_size, q).float()
+            if c.backend == "factored":
+                logits = factored.score_volume(self.scorer, points, z, valid, feats, K, T_w2c, c.image_size, q,
+                                               c.grid, c.n_heights, recompute=c.scorer_recompute)
+            else:
+                logits = self.scorer(points, z, valid, feats, K, T_w2c, c.image_size, q).float()
         return feats, K, T_w2c, points, z, valid, logits
 
     def _phi_at(self, idx, points, z, feats, K, T_w2c) -> tuple[torch.Tensor, torch.Tensor]:

@@ -19,7 +19,7 @@ from bindgen.errors import ConfigError, UnknownChoiceError
 
 BACKBONES = ("cnn", "vit")
 NORMALIZATIONS = ("mean_std", "min_max")
-BIND_BACKENDS = ("torch", "warp", "fused")
+BIND_BACKENDS = ("torch", "warp", "fused", "factored")
 QUERY_CONDITIONS = ("none", "gripper", "state", "global", "global_state")
 
 # Top-down tool orientation of the cube scene's home pose: tool x along world -x, tool y (finger
@@ -219,11 +219,17 @@ class BindConfig(PolicyConfig):
         rot_weight: Weight of the rotation cross-entropy in the loss.
         gripper_weight: Weight of the gripper cross-entropy in the loss.
         offset_weight: Weight of the offset L1 loss.
-        backend: Gather/score backend of `policy.ops.CandidateScorer`: "torch", "warp" or "fused".
+        backend: How the candidates are scored: "torch", "warp" or "fused" (`policy.ops.CandidateScorer`'s
+            backends), or "factored" (`policy.factored`: the first layer split into per-ray, per-height and
+            other-view terms, the last folded into the queries; same weights and results).
         scorer_amp: Run the per-candidate MLP under the trainer's autocast (bf16 on CUDA) instead of
-            float32. Projection, sampling, the height encoding and the final query dot product stay
+            float32 (with "factored": its hidden activations and GEMMs, on tensor cores). Projection,
+            sampling, the height encoding and the final query dot product stay
             float32 either way (bf16 pixel coordinates would be off by up to ~0.5 px at 128 px).
             Not available with backend "fused" (float32 kernels).
+        scorer_recompute: Backend "factored": recompute the candidates' hidden activations in the backward,
+            a chunk of heights at a time, instead of keeping (B, V, hidden) tensors (less memory, ~1/3 more
+            scorer compute).
     """
 
     grid: int = 32
@@ -247,6 +253,7 @@ class BindConfig(PolicyConfig):
     offset_weight: float = 1.0
     backend: str = "torch"
     scorer_amp: bool = False
+    scorer_recompute: bool = True
 
     def __post_init__(self):
         super().__post_init__()
@@ -290,6 +297,8 @@ class BindConfig(PolicyConfig):
         _check_choice(c, "backend", self.backend, BIND_BACKENDS)
         if self.backend == "fused" and len(self.scorer_hidden) != 2:
             raise _fail(c, "scorer_hidden", self.scorer_hidden, "backend 'fused' needs exactly 2 hidden layers")
+        if not isinstance(self.scorer_recompute, bool):
+            raise _fail(c, "scorer_recompute", self.scorer_recompute, "expected True or False")
         if not isinstance(self.scorer_amp, bool):
             raise _fail(c, "scorer_amp", self.scorer_amp, "expected True or False")
         if self.scorer_amp and self.backend == "fused":

@@ -734,7 +734,7 @@ def _warp_ok() -> bool:
 
 
 @pytest.mark.skipif(not _warp_ok(), reason="Warp kernels (bindgen.kernels) not importable")
-@pytest.mark.parametrize("backend", ["warp", "fused"])
+@pytest.mark.parametrize("backend", ["warp", "fused", "factored"])
 def test_bind_backends_agree_with_torch(batch, stats, backend):
     """Same weights, same batch: loss, backbone gradients and probabilities match the torch reference."""
     out = {}

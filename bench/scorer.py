@@ -1,0 +1,139 @@
+"""The factored BIND scorer (policy/factored.py) against the torch reference path, at the kernel bench's shapes.
+
+One JSON line per case (also appended to $OUT/scorer.jsonl when OUT is set): median forward, forward+backward
+[ms] (CUDA events on a GPU), peak memory above the inputs [GiB], and the error of its logits and feature-map
+gradient against the float32 torch reference (relative error and cosine similarity). Cases:
+
+* ref: `CandidateScorer(backend="torch")` in float32 (grid_sample per view + concat + MLP + einsum: the
+  reference's path; `shared/bench/ref_gather.py` is the issue's baseline, run it in the same call);
+* ref_bf16: the same under bf16 autocast;
+* factored / factored_keep: policy/factored.py in float32, recomputing activations per chunk / keeping them;
+* factored_bf16 / factored_bf16_keep: the same under bf16 autocast (tensor-core GEMMs).
+
+    python bench/scorer.py                       # GPU: reference shape (B16 N2 P56 D32 C32, 56 x 56) and B64 P32
+    python bench/scorer.py --device cpu --small  # smoke test
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from kernels import IMAGE, N_QUERIES, Timer, cameras  # noqa: E402
+
+from policy import factored, ops  # noqa: E402
+
+SHAPES = {  # name: (B, N, P, D, C, map side)
+    "reference": (16, 2, 56, 32, 32, 56),
+    "train_b64_p32": (64, 2, 32, 32, 32, 32),
+    "train_b64_p56": (64, 2, 56, 32, 32, 32),
+}
+SMALL = {"small": (2, 2, 8, 4, 8, 8)}
+CASES = ("ref", "ref_bf16", "factored", "factored_keep", "factored_bf16", "factored_bf16_keep")
+
+
+def emit(rec: dict) -> None:
+    line = json.dumps(rec)
+    print(line, flush=True)
+    if os.environ.get("OUT"):
+        with open(Path(os.environ["OUT"]) / "scorer.jsonl", "a") as f:
+            f.write(line + "\n")
+
+
+def cosine(a: torch.Tensor, b: torch.Tensor) -> float:
+    a, b = a.detach().double().flatten(), b.detach().double().flatten()
+    return float((a @ b) / (a.norm() * b.norm()).clamp_min(1e-300))
+
+
+def rel(a: torch.Tensor, b: torch.Tensor) -> float:
+    a, b = a.detach().double(), b.detach().double()
+    return float((a - b).norm() / b.norm().clamp_min(1e-300))
+
+
+def bench_shape(name, B, N, P, D, C, hw, device, timer, cases) -> None:
+    gen = np.random.default_rng(0)
+    torch.manual_seed(0)
+    K, T = cameras(B, device, gen)
+    points, z, valid = ops.candidate_volume(K, T, IMAGE, P, D, 0.0, 0.5, 0.05, backend="torch")
+    V = points.shape[1]
+    feats = torch.randn(B, N, C, hw, hw, device=device)
+    queries = torch.randn(B, N_QUERIES, 32, device=device)
+    grad = torch.randn(B, N_QUERIES, V, device=device) * valid[:, None]
+    scorer = ops.CandidateScorer(N, C, (64, 64), 32, 16, 0.0, 0.5, backend="torch").to(device)
+    shape = dict(shape=name, B=B, N=N, P=P, D=D, C=C, hw=hw, V=V, device=str(device),
+                 card=torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu")
+    ref_logits = ref_grad = None
+    for case in cases:
+        amp = "bf16" in case
+        keep = case.endswith("_keep")
+        f = feats.clone().requires_grad_()
+
+        def fwd(f=f, case=case, amp=amp, keep=keep):
+            with torch.autocast(device.type, dtype=torch.bfloat16, enabled=amp):
+                if case.startswith("ref"):
+                    return scorer(points, z, valid, f, K, T, IMAGE, queries).float()
+                return factored.score_volume(scorer, points, z, valid, f, K, T, IMAGE, queries, P, D,
+                                             recompute=not keep)
+
+        def fb(fwd=fwd, f=f):
+            out = fwd()
+            (gf,) = torch.autograd.grad(out, [f], grad)
+            return out, gf
+
+        try:
+            with torch.no_grad():
+                t_f = timer(fwd)
+            t_fb = timer(fb)
+            peak = None
+            if device.type == "cuda":
+                torch.cuda.synchronize()
+                base = torch.cuda.memory_allocated()
+                torch.cuda.reset_peak_memory_stats()
+                out, gf = fb()
+                torch.cuda.synchronize()
+                peak = (torch.cuda.max_memory_allocated() - base) / 2**30
+            else:
+                out, gf = fb()
+            if case == "ref":
+                ref_logits, ref_grad = out.detach(), gf.detach()
+            acc = {}
+            if ref_logits is not None:
+                ok = valid[:, None].expand_as(out)
+                acc = {"logits_rel_err": rel(out[ok], ref_logits[ok]), "logits_cos": cosine(out[ok], ref_logits[ok]),
+                       "dfeats_rel_err": rel(gf, ref_grad), "dfeats_cos": cosine(gf, ref_grad)}
+            emit({"case": f"scorer/{case}", **shape, "fwd_ms": round(t_f, 3), "fwdbwd_ms": round(t_fb, 3),
+                  "peak_above_inputs_GiB": None if peak is None else round(peak, 3), **acc})
+            del out, gf
+        except torch.cuda.OutOfMemoryError as e:
+            emit({"case": f"scorer/{case}", **shape, "error": f"OOM: {str(e)[:120]}"})
+        if device.type == "cuda":
+            torch.cuda.empty_cache()
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    ap.add_argument("--small", action="store_true", help="tiny shape (smoke test)")
+    ap.add_argument("--shapes", nargs="+", default=None, help=f"of {list(SHAPES)}")
+    ap.add_argument("--cases", nargs="+", default=list(CASES), choices=CASES)
+    ap.add_argument("--iters", type=int, default=10)
+    args = ap.parse_args()
+    device = torch.device(args.device)
+    shapes = SMALL if args.small else {k: SHAPES[k] for k in (args.shapes or SHAPES)}
+    timer = Timer(device, warmup=2, iters=args.iters)
+    t0 = time.perf_counter()
+    for name, (B, N, P, D, C, hw) in shapes.items():
+        bench_shape(name, B, N, P, D, C, hw, device, timer, args.cases)
+    print(f"# {time.perf_counter() - t0:.1f} s", file=sys.stderr)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,176 @@
+"""BIND's candidate scorer, factored along the candidate volume's structure (backend "factored").
+
+The candidate volume is V = N * D * P * P points: view n's P x P pixel grid unprojected along its rays to D
+heights. The first MLP layer of the scorer is linear in its input [F_1(u_1) | ... | F_N(u_N) | pe(z)], so it
+splits into terms that depend on less than a whole candidate:
+
+    a1[b, n, d, j, i] = W1_n F_n(pixel (i, j))          own view: the same for the D heights of a ray
+                      + W1_pe pe(z[b, n, d]) + b1       height: the same for the P * P pixels of a plane
+                      + sum_{m != n} W1_m F_m(u_m(x))   other views: the only per-candidate gather
+
+(a candidate of view n lies on the ray of its pixel, so it projects back onto that pixel's center). The own-view
+term is computed once per ray (D times fewer samples than the generic path), the height term once per
+(sample, view, height), and only the other views are sampled per candidate. The last layer folds into the
+queries: <q_t, W3 h2 + b3> = h2 . (W3^T q_t) + q_t . b3, so phi (B, V, out_dim) is never formed.
+
+The hidden activations run in the autocast dtype when autocast is on (bf16 on CUDA: tensor-core GEMMs with
+fp32 accumulation), else in the inputs' float dtype; projection, sampling coordinates, the height encoding and
+the output logits stay float32. With `recompute=True` the candidates are processed in chunks of heights whose
+activations are recomputed in the backward (`torch.utils.checkpoint`), so nothing of size (B, V, hidden) is
+kept between forward and backward; `recompute=False` keeps them (faster, more memory).
+
+The result equals `CandidateScorer(backend="torch")` with the same weights up to float rounding
+(tests/test_factored.py: float32 to 1e-5 relative, bf16 to a cosine similarity >= 0.999).
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch.utils.checkpoint import checkpoint
+
+from bindgen.errors import ConfigError, ShapeError
+from policy import ops
+
+CHUNK_ELEMS = 1 << 25
+"""Hidden activations (B * candidates * width) processed per chunk when recomputing (64 MiB in bf16)."""
+
+
+def _grid_coords(P: int, dtype, device) -> torch.Tensor:
+    """(P, P, 2) normalized grid_sample coordinates (x, y) of the P x P pixel-grid centers, indexed [j, i]."""
+    c = (2.0 * torch.arange(P, dtype=dtype, device=device) + 1.0) / P - 1.0
+    gy, gx = torch.meshgrid(c, c, indexing="ij")
+    return torch.stack([gx, gy], dim=-1)
+
+
+def _sample(feats_m: torch.Tensor, gx: torch.Tensor, gy: torch.Tensor) -> torch.Tensor:
+    """Bilinear zero-padded samples of maps (B, C, h, w) at normalized coords (B, L) -> (B, L, C) (a view)."""
+    grid = torch.stack([gx, gy], dim=-1)[:, None]  # (B, 1, L, 2)
+    s = F.grid_sample(feats_m, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+    return s[:, :, 0].transpose(1, 2)
+
+
+def _other_coords(points_n, K, T_w2c, m: int, H: int, W: int):
+    """Normalized sampling coordinates (B, L) of points (B, L, 3) in view m (zero sample behind the camera)."""
+    u, v, _, _ = ops._project_torch(points_n, K[:, m : m + 1], T_w2c[:, m : m + 1], H, W)
+    gx = torch.clamp(2.0 * u[:, 0] / W - 1.0, -4.0, 4.0)
+    gy = torch.clamp(2.0 * v[:, 0] / H - 1.0, -4.0, 4.0)
+    return gx, gy
+
+
+def _layers(mlp: torch.nn.Sequential) -> list[torch.nn.Linear]:
+    lins = [m for m in mlp if isinstance(m, torch.nn.Linear)]
+    acts = [m for m in mlp if not isinstance(m, torch.nn.Linear)]
+    if len(lins) < 2 or not all(isinstance(a, torch.nn.GELU) and a.approximate == "none" for a in acts):
+        raise ConfigError("backend 'factored' needs an MLP of Linear layers with exact GELUs between them")
+    return lins
+
+
+def score_volume(
+    scorer: ops.CandidateScorer,
+    points: torch.Tensor,
+    z: torch.Tensor,
+    valid: torch.Tensor,
+    feats: torch.Tensor,
+    K: torch.Tensor,
+    T_w2c: torch.Tensor,
+    image_size: tuple[int, int],
+    queries: torch.Tensor,
+    grid: int,
+    n_heights: int,
+    *,
+    recompute: bool = True,
+    chunk_elems: int = CHUNK_ELEMS,
+) -> torch.Tensor:
+    """Logits of every candidate of a candidate volume for every chunk step, with `scorer`'s weights.
+
+    Args:
+        scorer: The `ops.CandidateScorer` whose `mlp` (Linear, GELU, ..., Linear) scores the candidates.
+        points: Candidates (B, V, 3) [m] from `ops.candidate_volume(..., grid, n_heights, ...)`,
+            V = N * D * P * P ordered (view, height, row, column).
+        z: Their heights (B, V) [m].
+        valid: (B, V) bool; invalid candidates get `ops.INVALID_LOGIT` and no gradient.
+        feats: Feature maps (B, N, C, h, w) (any float dtype; sampled in float32).
+        K: Intrinsics (B, N, 3, 3) [px].
+        T_w2c: World->camera extrinsics (B, N, 4, 4).
+        image_size: (H, W) [px] of the images K refers to.
+        queries: (B, T, out_dim).
+        grid: P, the pixel grid the volume was built with.
+        n_heights: D, its heights per ray.
+        recompute: Recompute each chunk's activations in the backward instead of keeping them.
+        chunk_elems: Activation elements per chunk (B * candidates * hidden width) when recomputing.
+
+    Returns:
+        logits (B, T, V) float32.
+    """
+    H, W = ops._check_image_size(image_size)
+    dims: dict[str, int] = {}
+    dt, dev = scorer._check_inputs(points, feats, K, T_w2c, dims)
+    ops._check("z", z, ("B", "V"), dims, dtype=dt, device=dev)
+    ops._check("valid", valid, ("B", "V"), dims, dtype=torch.bool, device=dev)
+    dims["D_out"] = scorer.out_dim
+    ops._check("queries", queries, ("B", "T", "D_out"), dims, dtype=dt, device=dev)
+    B, V = points.shape[:2]
+    N, C, P, D = scorer.n_views, scorer.feat_dim, int(grid), int(n_heights)
+    if V != N * D * P * P:
+        raise ShapeError(f"points: backend 'factored' needs a candidate volume of N * D * P * P = {N} * {D} * {P}^2 = "
+                         f"{N * D * P * P} points, got V = {V}")
+    lins = _layers(scorer.mlp)
+    first, hidden, last = lins[0], lins[1:-1], lins[-1]
+    H1 = first.out_features
+    cdt = torch.get_autocast_dtype(dev.type) if torch.is_autocast_enabled(dev.type) else points.dtype
+
+    with torch.autocast(dev.type, enabled=False):
+        f32 = feats.to(points.dtype)
+        W1 = first.weight.to(points.dtype)
+        W1_views, W1_pe = W1[:, : N * C].unflatten(1, (N, C)), W1[:, N * C :]
+        # Own view: each ray's pixel, sampled once -> (B, N, P*P, H1).
+        g = _grid_coords(P, points.dtype, dev).reshape(1, P * P, 2).expand(B, -1, -1)
+        own = torch.stack([_sample(f32[:, n], g[..., 0], g[..., 1]) for n in range(N)], 1)  # (B, N, P*P, C)
+        a_own = torch.einsum("bnlc,onc->bnlo", own, W1_views)
+        # Height: one encoding per (sample, view, height) -> (B, N, D, H1).
+        z_nd = z.view(B, N, D, P * P)[..., 0]
+        pe = ops.height_encoding(z_nd, scorer.z_lo, scorer.z_hi, scorer.pe_dim)
+        a_pe = pe @ W1_pe.T + first.bias.to(points.dtype)
+        # The last layer folded into the queries: (B, T, H_last) and (B, T).
+        q = queries.to(points.dtype)
+        q_w = q @ last.weight.to(points.dtype)
+        q_b = q @ last.bias.to(points.dtype)
+
+    W_others = [W1_views[:, m].to(cdt) for m in range(N)]
+    hid = [(lin.weight.to(cdt), lin.bias.to(cdt)) for lin in hidden]
+    q_w_c = q_w.to(cdt)
+    pts = points.view(B, N, D, P * P, 3)
+    widest = max([H1] + [lin.out_features for lin in hidden])
+    step = D if not recompute else max(1, min(D, chunk_elems // max(1, B * P * P * widest)))
+
+    def chunk(n: int, d0: int, d1: int, f32, a_own_n, a_pe_n, q_w_c, q_b, *weights):
+        """Logits (B, T, (d1 - d0) * P * P) of view n's heights [d0, d1)."""
+        w_oth, w_hid = weights[: N - 1], weights[N - 1 :]
+        p = pts[:, n, d0:d1].reshape(B, -1, 3)
+        a1 = (a_pe_n[:, :, None, :] + a_own_n[:, None, :, :]).to(cdt)  # (B, Dc, P*P, H1)
+        a1 = a1.flatten(1, 2)
+        for k, m in enumerate(mm for mm in range(N) if mm != n):
+            with torch.autocast(dev.type, enabled=False):
+                gx, gy = _other_coords(p, K, T_w2c, m, H, W)
+                s = _sample(f32[:, m], gx, gy)  # (B, L, C) float32
+            a1 = torch.baddbmm(a1, s.to(cdt), w_oth[k].T.expand(B, -1, -1))
+        h = F.gelu(a1)
+        for i in range(0, len(w_hid), 2):
+            h = F.gelu(F.linear(h, w_hid[i], w_hid[i + 1]))
+        logits = torch.bmm(q_w_c, h.transpose(1, 2)).float()  # (B, T, L)
+        return logits + q_b[:, :, None].float()
+
+    out = []
+    for n in range(N):
+        w_oth = [W_others[m] for m in range(N) if m != n]
+        weights = [*w_oth, *(t for pair in hid for t in pair)]
+        for d0 in range(0, D, step):
+            d1 = min(D, d0 + step)
+            args = (n, d0, d1, f32, a_own[:, n], a_pe[:, n, d0:d1], q_w_c, q_b, *weights)
+            if recompute and torch.is_grad_enabled():
+                out.append(checkpoint(chunk, *args, use_reentrant=False))
+            else:
+                out.append(chunk(*args))
+    logits = torch.cat(out, dim=-1) if len(out) > 1 else out[0]
+    return logits.masked_fill(~valid[:, None, :], ops.INVALID_LOGIT)

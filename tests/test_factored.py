@@ -1,0 +1,122 @@
+"""The factored candidate scorer (policy/factored.py) against the BIND reference scoring path.
+
+Tolerances: float32 against the float64 reference, relative error ||err|| / ||ref|| < 1e-5 and
+max |err| / max |ref| < 1e-4 (the same as the other scorer backends); bf16 (autocast) against the float64
+reference, cosine similarity >= 0.999 and max |err| / max |ref| < 3e-2 for the logits and every gradient.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import pytest
+import torch
+from test_kernels_reference import IMAGE, devices, max_rel_err, random_rig, ref_logits, rel_err
+
+from bindgen.errors import ShapeError
+from policy import factored, ops
+
+N, C, HID, OUT, PE, NQ = 2, 5, (16, 16), 8, 4, 3
+P, D = 6, 5
+Z_LO, Z_HI = 0.0, 0.5
+TOL, TOL_MAX = 1e-5, 1e-4
+BF16_COS, BF16_MAX = 0.999, 3e-2
+
+
+def cosine(a: torch.Tensor, b: torch.Tensor) -> float:
+    a, b = a.detach().double().flatten(), b.detach().double().flatten()
+    return float((a @ b) / (a.norm() * b.norm()).clamp_min(1e-300))
+
+
+def setup(device, seed=0, hidden=HID, h=12, w=16):
+    gen = np.random.default_rng(seed)
+    torch.manual_seed(seed)
+    scorer = ops.CandidateScorer(N, C, hidden, OUT, PE, Z_LO, Z_HI, backend="torch").to(device)
+    K, T = random_rig(2, gen)
+    K, T = K.float().to(device), T.float().to(device)
+    points, z, valid = ops.candidate_volume(K, T, IMAGE, P, D, Z_LO, Z_HI, 0.05, backend="torch")
+    feats = torch.tensor(gen.normal(size=(2, N, C, h, w)), dtype=torch.float32, device=device)
+    queries = torch.tensor(gen.normal(size=(2, NQ, OUT)), dtype=torch.float32, device=device)
+    grad = torch.tensor(gen.normal(size=(2, NQ, points.shape[1])), dtype=torch.float32, device=device)
+    return scorer, points, z, valid, feats, K, T, queries, grad
+
+
+def factored_run(scorer, points, z, valid, feats, K, T, queries, grad, amp=False, **kw):
+    f = feats.clone().requires_grad_()
+    q = queries.clone().requires_grad_()
+    dev = points.device.type
+    with torch.autocast(dev, dtype=torch.bfloat16, enabled=amp):
+        logits = factored.score_volume(scorer, points, z, valid, f, K, T, IMAGE, q, P, D, **kw)
+    grads = torch.autograd.grad(logits, [f, q, *scorer.parameters()], grad)
+    return logits, grads
+
+
+def reference_run(scorer, points, z, valid, feats, K, T, queries, grad):
+    mlp = copy.deepcopy(scorer.mlp).double().cpu()
+    f = feats.double().cpu().requires_grad_()
+    q = queries.double().cpu().requires_grad_()
+    args = [x.double().cpu() for x in (points, z)] + [valid.cpu(), f] + [x.double().cpu() for x in (K, T)]
+    logits = ref_logits(mlp, *args, IMAGE, q, Z_LO, Z_HI, PE)
+    grads = torch.autograd.grad(logits, [f, q, *mlp.parameters()], grad.double().cpu())
+    return logits, grads
+
+
+@pytest.mark.parametrize("device", devices())
+@pytest.mark.parametrize("recompute", [True, False])
+@pytest.mark.parametrize("hidden", [HID, (16,), (12, 16, 8)])
+def test_float32_matches_reference(device, recompute, hidden):
+    scorer, points, z, valid, feats, K, T, queries, grad = setup(device, hidden=hidden)
+    ref, ref_grads = reference_run(scorer, points, z, valid, feats, K, T, queries, grad)
+    # chunk_elems small enough that the heights split into several chunks
+    logits, grads = factored_run(scorer, points, z, valid, feats, K, T, queries, grad, recompute=recompute,
+                                 chunk_elems=2 * P * P * 16 * 2)
+    ok = valid[:, None].expand_as(logits).cpu()
+    assert ok.any() and (~ok).any()
+    assert bool((logits.cpu()[~ok] == ops.INVALID_LOGIT).all())
+    assert rel_err(logits.cpu()[ok], ref[ok]) < TOL and max_rel_err(logits.cpu()[ok], ref[ok]) < TOL_MAX
+    names = ["feats", "queries"] + [n for n, _ in scorer.named_parameters()]
+    for name, g, gr in zip(names, grads, ref_grads, strict=True):
+        assert rel_err(g.cpu(), gr) < TOL, name
+        assert max_rel_err(g.cpu(), gr) < TOL_MAX, name
+
+
+@pytest.mark.parametrize("device", devices())
+def test_bf16_within_named_tolerance(device):
+    scorer, points, z, valid, feats, K, T, queries, grad = setup(device, seed=3)
+    ref, ref_grads = reference_run(scorer, points, z, valid, feats, K, T, queries, grad)
+    logits, grads = factored_run(scorer, points, z, valid, feats, K, T, queries, grad, amp=True)
+    assert logits.dtype == torch.float32
+    ok = valid[:, None].expand_as(logits).cpu()
+    assert cosine(logits.cpu()[ok], ref[ok]) >= BF16_COS
+    assert max_rel_err(logits.cpu()[ok], ref[ok]) < BF16_MAX
+    names = ["feats", "queries"] + [n for n, _ in scorer.named_parameters()]
+    for name, g, gr in zip(names, grads, ref_grads, strict=True):
+        assert cosine(g.cpu(), gr) >= BF16_COS, name
+        assert max_rel_err(g.cpu(), gr) < BF16_MAX, name
+
+
+@pytest.mark.parametrize("device", devices())
+def test_invalid_candidates_take_no_gradient(device):
+    scorer, points, z, valid, feats, K, T, queries, _ = setup(device, seed=1)
+    grad = (~valid[:, None].expand(-1, NQ, -1)).float()  # only the invalid candidates' logits are differentiated
+    _, grads = factored_run(scorer, points, z, valid, feats, K, T, queries, grad)
+    for g in grads:
+        assert float(g.abs().max()) == 0.0
+
+
+def test_recompute_and_chunking_change_only_the_summation_order():
+    data = setup("cpu", seed=2)
+    a, ga = factored_run(*data, recompute=True, chunk_elems=1)  # one height per chunk
+    b, gb = factored_run(*data, recompute=False)  # one chunk per view
+    assert torch.equal(a, b)  # the logits of a candidate do not depend on its chunk
+    for x, y in zip(ga, gb, strict=True):  # weight gradients are summed over chunks in another order
+        assert rel_err(x, y) < 1e-6
+
+
+def test_rejects_points_that_are_not_a_volume():
+    scorer, points, z, valid, feats, K, T, queries, _ = setup("cpu")
+    with pytest.raises(ShapeError, match="N \\* D \\* P \\* P"):
+        factored.score_volume(scorer, points[:, :-1], z[:, :-1], valid[:, :-1], feats, K, T, IMAGE, queries, P, D)
+    with pytest.raises(ShapeError, match="queries"):
+        factored.score_volume(scorer, points, z, valid, feats, K, T, IMAGE, queries[..., :-1], P, D)
