@@ -70,9 +70,9 @@ class BindPolicy(Policy):
         self.rot_bins = RotationBins(config.rot_bins, config.rot_range_deg, config.rot_reference)
         self.grip_bins = GripperBins(config.gripper_bins, config.gripper_values)
         self._n_rot, self._n_grip = self.rot_bins.n_logits, config.gripper_bins
-        # Volume / nearest-candidate ops follow the scorer's backend ("warp", "fused" and "factored" use the Warp
-        # kernels).
-        self._ops_backend = "torch" if config.backend == "torch" else "warp"
+        # Volume / nearest-candidate ops follow the scorer's backend ("warp" and "fused" use the Warp kernels,
+        # "factored" uses them where bindgen.kernels imports, else torch).
+        self._ops_backend = {"torch": "torch", "factored": "auto"}.get(config.backend, "warp")
         n_out = T * (self._n_rot + self._n_grip + (3 if config.offset else 0))
         self.head = mlp(T * P, config.head_hidden, n_out)
 

@@ -1,0 +1,24 @@
+"""The device queue's jobs, most valuable first (see queue.py). `done`: a path in the checkout whose existence
+means the job's record is already committed; `$Q` is the folder packed into $OUT."""
+
+M = "docs/measurements"
+REF = ".device/ref/ref_gather.py"  # a copy of ../shared/bench/ref_gather.py (shared/ does not travel)
+
+JOBS = [
+    # ---- issue 17: the scorer's CUDA tests and timing, the torch baseline in the same call -----------------
+    {"name": "scorer_tests_cuda", "est_s": 60, "done": None,
+     "cmd": "python3 -m pytest -q -p no:cacheprovider tests/test_factored.py 2>&1 | tail -30"},
+    {"name": "ref_gather", "est_s": 40, "done": None,
+     "cmd": f"python3 {REF} | tee $Q/ref_gather.jsonl"},
+    {"name": "scorer_bench", "est_s": 60, "done": None,
+     "cmd": "OUT=$Q python3 bench/scorer.py --iters 10"},
+    {"name": "policy_speed", "est_s": 120, "done": None,
+     "cmd": "OUT=$Q python3 bench/policy_speed.py --policies bind act motion_tracks --batch 64 --steps 20 "
+            "--backend torch torch+amp factored+amp factored+amp+keep | tee $Q/policy_speed.jsonl"},
+    {"name": "policy_speed_p56", "est_s": 60, "done": None,
+     "cmd": "python3 bench/policy_speed.py --policies bind --batch 64 --steps 10 --grid 56 "
+            "--backend torch factored+amp factored+amp+keep | tee $Q/policy_speed_p56.jsonl"},
+    {"name": "policy_speed_compile", "est_s": 120, "done": None,
+     "cmd": "python3 bench/policy_speed.py --policies bind act --batch 64 --steps 20 "
+            "--backend factored+amp+keep+compile | tee $Q/policy_speed_compile.jsonl"},
+]

@@ -1,0 +1,109 @@
+"""The device queue: on a warm GPU machine, runs the most valuable unfinished GPU work in priority order until
+the call's time is nearly spent, then packs every result into $OUT (developer tooling, not the product).
+
+    . dev/device/inst.sh && python3 dev/device/queue.py --budget 540 [--only NAME ...] [--skip NAME ...]
+
+Jobs are listed in dev/device/jobs.py (name, estimated seconds, shell command, the file that marks it done).
+A job whose marker already exists in the checkout (a record committed after an earlier call) is skipped; a job
+whose estimate no longer fits the time left is skipped too (the next call takes it). Each job runs in its own
+process session with its output in /tmp/q/NAME.log; SIGTERM (the call's limit, a `timeout`) is forwarded to
+the running job once (studies and trainings save their step on it), then everything is packed: /tmp/q ->
+$OUT/q.tgz, and the last lines of each log to stdout.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import subprocess
+import sys
+import tarfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from jobs import JOBS  # noqa: E402
+
+Q = Path("/tmp/q")
+GRACE_S = 25  # left for a stopped job to save and for packing
+
+
+class Runner:
+    def __init__(self, deadline: float):
+        self.deadline, self.child, self.stopping = deadline, None, False
+        signal.signal(signal.SIGTERM, self._stop)
+        signal.signal(signal.SIGINT, self._stop)
+
+    def _stop(self, signum, frame) -> None:
+        if self.stopping:
+            return
+        self.stopping = True
+        if self.child is not None and self.child.poll() is None:
+            os.killpg(self.child.pid, signal.SIGTERM)
+
+    def run(self, name: str, cmd: str) -> int | None:
+        log = open(Q / f"{name}.log", "w")  # noqa: SIM115
+        env = dict(os.environ, Q=str(Q), PYTHONUNBUFFERED="1")
+        self.child = subprocess.Popen(["bash", "-c", cmd], stdout=log, stderr=subprocess.STDOUT, env=env,
+                                      start_new_session=True)
+        killed = False
+        while self.child.poll() is None:
+            left = self.deadline - time.time()
+            if (left < GRACE_S or self.stopping) and not killed:
+                os.killpg(self.child.pid, signal.SIGTERM)
+                killed = True
+                hard = time.time() + GRACE_S - 5
+            if killed and time.time() > hard:
+                os.killpg(self.child.pid, signal.SIGKILL)
+            time.sleep(0.5)
+        log.close()
+        return self.child.returncode
+
+
+def pack(out: Path) -> None:
+    with tarfile.open(out / "q.tgz", "w:gz") as tar:
+        tar.add(Q, arcname="q")
+    for log in sorted(Q.glob("*.log")):
+        lines = log.read_text(errors="replace").splitlines()
+        print(f"==== {log.name} (last 6 of {len(lines)} lines)")
+        print("\n".join(x[:300] for x in lines[-6:]))
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--budget", type=float, default=540, help="seconds this call may use")
+    ap.add_argument("--only", nargs="*", default=None)
+    ap.add_argument("--skip", nargs="*", default=[])
+    args = ap.parse_args()
+    t0 = time.time()
+    Q.mkdir(parents=True, exist_ok=True)
+    out = Path(os.environ.get("OUT", "/tmp/out"))
+    out.mkdir(parents=True, exist_ok=True)
+    runner = Runner(t0 + args.budget)
+    status = []
+    try:
+        for job in JOBS:
+            name = job["name"]
+            if (args.only is not None and name not in args.only) or name in args.skip:
+                continue
+            if job.get("done") and Path(job["done"]).exists():
+                status.append(f"{name}: done earlier")
+                continue
+            left = runner.deadline - time.time()
+            if runner.stopping or job["est_s"] > left - GRACE_S:
+                status.append(f"{name}: skipped ({job['est_s']} s estimated, {left:.0f} s left)")
+                continue
+            s = time.time()
+            rc = runner.run(name, job["cmd"])
+            status.append(f"{name}: rc={rc} in {time.time() - s:.0f} s")
+            print(status[-1], flush=True)
+    finally:
+        (Q / "status.txt").write_text("\n".join(status) + f"\ntotal {time.time() - t0:.0f} s\n")
+        pack(out)
+        print("\n".join(status))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
