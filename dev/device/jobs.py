@@ -1,4 +1,4 @@
-"""The device queue's jobs, most valuable first (see queue.py). `done`: a path in the checkout whose existence
+"""The device queue's jobs, most valuable first (see gpu_queue.py). `done`: a path in the checkout whose existence
 means the job's record is already committed; `$Q` is the folder packed into $OUT."""
 
 M = "docs/measurements"

@@ -1,7 +1,7 @@
 """The device queue: on a warm GPU machine, runs the most valuable unfinished GPU work in priority order until
 the call's time is nearly spent, then packs every result into $OUT (developer tooling, not the product).
 
-    . dev/device/inst.sh && python3 dev/device/queue.py --budget 540 [--only NAME ...] [--skip NAME ...]
+    . dev/device/inst.sh && python3 dev/device/gpu_queue.py --budget 540 [--only NAME ...] [--skip NAME ...]
 
 Jobs are listed in dev/device/jobs.py (name, estimated seconds, shell command, the file that marks it done).
 A job whose marker already exists in the checkout (a record committed after an earlier call) is skipped; a job
