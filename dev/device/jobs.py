@@ -18,6 +18,9 @@ JOBS = [
     {"name": "policy_speed_p56", "est_s": 60, "done": None,
      "cmd": "python3 bench/policy_speed.py --policies bind --batch 64 --steps 10 --grid 56 "
             "--backend torch factored+amp factored+amp+keep | tee $Q/policy_speed_p56.jsonl"},
+    {"name": "policy_speed_profile", "est_s": 60, "done": None,
+     "cmd": "OUT=$Q python3 bench/policy_speed.py --policies bind --batch 64 --steps 10 --profile 3 "
+            "--backend factored+amp factored+amp+keep | tee $Q/policy_speed_profile.jsonl"},
     {"name": "policy_speed_compile", "est_s": 120, "done": None,
      "cmd": "python3 bench/policy_speed.py --policies bind act --batch 64 --steps 20 "
             "--backend factored+amp+keep+compile | tee $Q/policy_speed_compile.jsonl"},
