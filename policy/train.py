@@ -792,6 +792,8 @@ def train_options() -> dict:
         "lr": (Option(positive_float("lr"), 3e-4, "peak learning rate"), "lr"),
         "weight_decay": (Option(nonneg_float("weight_decay"), 0.01, "AdamW weight decay"), "weight_decay"),
         "warmup": (Option(nonneg_int("warmup"), 500, "linear warmup steps"), "warmup"),
+        "min_lr_ratio": (Option(nonneg_float("min_lr_ratio"), 0.1, "final LR / lr (1: constant after warmup)"),
+                         "min_lr_ratio"),
         "grad_clip": (Option(nonneg_float("grad_clip"), 1.0, "max grad norm (0: off)"), "grad_clip"),
         "seed": (Option(nonneg_int("seed"), 0, "seed"), "seed"),
         "out": (Option(str, None, "run directory (default runs/POLICY-SOURCE-seedSEED)"), "out"),
@@ -825,12 +827,16 @@ def train_options() -> dict:
         "pretrained_path": (Option(str, None, "local ViT weights"), ("backbone", "pretrained_path")),
         "grid": (Option(positive_int("grid"), None, "bind: P x P pixel grid per view"), ("grid",)),
         "heights": (Option(positive_int("heights"), None, "bind: candidate heights D"), ("n_heights",)),
-        "backend": (Option(one_of("backend", BIND_BACKENDS), None, "bind: torch, warp, fused"), ("backend",)),
+        "backend": (Option(one_of("backend", BIND_BACKENDS), None, "bind: " + ", ".join(BIND_BACKENDS)),
+                    ("backend",)),
         "query_cond": (Option(one_of("query_cond", QUERY_CONDITIONS), None, "bind: query conditioning"),
                        ("query_cond",)),
         "offset": (Option(boolean("offset"), None, "bind: sub-candidate offset regression"), ("offset",)),
         "scorer_amp": (Option(boolean("scorer_amp"), None, "bind: candidate MLP under autocast (bf16 on CUDA)"),
                        ("scorer_amp",)),
+        "scorer_recompute": (Option(boolean("scorer_recompute"), None,
+                                    "bind, backend=factored: recompute activations in the backward"),
+                             ("scorer_recompute",)),
     }
     return t
 
