@@ -453,9 +453,11 @@ class BatchSim:
             self.reset_graph = self._capture(self._reset_ops)
             self.observe_graph = self._capture(self._observe_ops)
             self.act_graph = self._capture(self._act_ops)
+            self.tick_graph = self._capture(self._tick_ops)
         self.params: EpisodeParams | None = None
         self.n_active = 0
         self.frame = 0  # host mirror of the device tick counter / record_every
+        self.ticks = 0  # host mirror of the device tick counter
 
     # ---------------------------------------------------------------- captured sequences
 
@@ -505,25 +507,28 @@ class BatchSim:
                 outputs=[self.images],
             )
 
-    def _act_ops(self):
+    def _tick_ops(self):
         import mujoco_warp as mjw
 
         m, d, task = self.m, self.d, self.task
         npair = len(task.contact_pairs)
-        for _ in range(task.record_every):
-            wp.launch(_apply_ctrl, dim=(self.nworld, self.mjm.nu), inputs=[self.tick, self.ctrl_table],
-                      outputs=[d.ctrl])
-            for _ in range(self.substeps):
-                mjw.step(m, d)
-                if npair:
-                    wp.launch(
-                        _flag_contacts,
-                        dim=d.naconmax,
-                        inputs=[d.nacon, d.contact.dist, d.contact.geom, d.contact.worldid, self.pair_lut, npair,
-                                CONTACT_DIST_TOL],
-                        outputs=[self.flags],
-                    )
-            wp.launch(_advance_tick, dim=1, outputs=[self.tick])
+        wp.launch(_apply_ctrl, dim=(self.nworld, self.mjm.nu), inputs=[self.tick, self.ctrl_table],
+                  outputs=[d.ctrl])
+        for _ in range(self.substeps):
+            mjw.step(m, d)
+            if npair:
+                wp.launch(
+                    _flag_contacts,
+                    dim=d.naconmax,
+                    inputs=[d.nacon, d.contact.dist, d.contact.geom, d.contact.worldid, self.pair_lut, npair,
+                            CONTACT_DIST_TOL],
+                    outputs=[self.flags],
+                )
+        wp.launch(_advance_tick, dim=1, outputs=[self.tick])
+
+    def _act_ops(self):
+        for _ in range(self.task.record_every):
+            self._tick_ops()
 
     # ---------------------------------------------------------------- batches
 
@@ -579,17 +584,47 @@ class BatchSim:
             raise ConfigError("BatchSim.reset called before load")
         wp.capture_launch(self.reset_graph)
         self.frame = 0
+        self.ticks = 0
 
     def observe(self) -> None:
         """Records and renders the current frame (into slot `self.frame`)."""
         if self.frame >= self.n_frames:
             raise ConfigError(f"episode is over: all {self.n_frames} frames were observed")
+        if self.ticks % self.task.record_every:
+            raise ConfigError(f"observe at tick {self.ticks}, between frames: frames are recorded every "
+                              f"{self.task.record_every} ticks")
         wp.capture_launch(self.observe_graph)
 
     def act(self) -> None:
         """Runs the `record_every` control ticks that follow the current frame."""
+        if self.ticks % self.task.record_every:
+            raise ConfigError(f"act at tick {self.ticks}, between frames; finish the frame with act_tick")
         wp.capture_launch(self.act_graph)
         self.frame += 1
+        self.ticks += self.task.record_every
+
+    # Closed loop at the control rate: reset(), then per tick [observe() at every frame boundary] ->
+    # set_ctrl_tick() -> act_tick(); `tcp_now()` reads the TCP between ticks.
+
+    def act_tick(self) -> None:
+        """Runs one control tick (its command from `set_ctrl_tick`); every record_every ticks a frame is due."""
+        wp.capture_launch(self.tick_graph)
+        self.ticks += 1
+        self.frame = self.ticks // self.task.record_every
+
+    def set_ctrl_tick(self, ctrl: np.ndarray) -> None:
+        """Sets the command of the next tick: ctrl (B, nu) for the B loaded episodes (host array)."""
+        nu, B = self.mjm.nu, self.n_active
+        if tuple(ctrl.shape) != (B, nu):
+            raise ConfigError(f"set_ctrl_tick expects shape {(B, nu)}, got {tuple(ctrl.shape)}")
+        if self.ticks >= self.ctrl_table.shape[0]:
+            raise ConfigError(f"episode is over: all {self.ctrl_table.shape[0]} ticks were run")
+        self.ctrl_table[self.ticks:self.ticks + 1].assign(
+            np.ascontiguousarray(np.asarray(ctrl)[self._pad][None], dtype=np.float32))
+
+    def tcp_now(self) -> np.ndarray:
+        """(B, 3) [m] TCP positions of the B loaded episodes now (host copy; kinematics of the last substep)."""
+        return np.array(self.d.site_xpos.numpy()[:self.n_active, self.idx.tcp_site], dtype=np.float64)
 
     def set_ctrl(self, ctrl: np.ndarray) -> None:
         """Sets the commands of the ticks following the current frame.
@@ -600,7 +635,7 @@ class BatchSim:
         k, nu, B = self.task.record_every, self.mjm.nu, self.n_active
         if tuple(ctrl.shape) != (B, k, nu):
             raise ConfigError(f"set_ctrl expects shape {(B, k, nu)}, got {tuple(ctrl.shape)}")
-        t0 = self.frame * k
+        t0 = self.ticks
         rows = self.ctrl_table[t0:t0 + k]
         if hasattr(ctrl, "detach"):  # torch: stays on the device
             import torch

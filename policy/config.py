@@ -140,6 +140,9 @@ class PolicyConfig:
         views: Camera names, in the order of the batch's N axis (task.cameras.names).
         image_size: (H, W) [px] of the images the policy is fed.
         chunk: Number T of future actions predicted per observation.
+        chunk_stride: K [recorded frames] between the chunk's actions: action k is the commanded action of
+            frame t + k K (1: the next T frames; the reference's 8 waypoints 0.15 s apart are K = 1.5 at our
+            10 Hz). Checkpoints written before this field load with 1.
         state_dim: Proprio state size (TCP pos 3, rot6d 6, gripper opening 1).
         gripper_values: (lo, hi) gripper commands [actuator units] (the scene's closed/open commands).
         normalization: How state/action are normalized from dataset stats: "mean_std" or "min_max".
@@ -149,6 +152,7 @@ class PolicyConfig:
     views: tuple[str, ...] = ("scene", "wrist")
     image_size: tuple[int, int] = (128, 128)
     chunk: int = 8
+    chunk_stride: int = 1
     state_dim: int = 10
     gripper_values: tuple[float, float] = (0.0, 0.08)
     normalization: str = "mean_std"
@@ -173,6 +177,7 @@ class PolicyConfig:
         if H % st or W % st:
             raise _fail(c, "image_size", self.image_size, f"H and W must be multiples of backbone.stride = {st}")
         _check_int(c, "chunk", self.chunk)
+        _check_int(c, "chunk_stride", self.chunk_stride)
         _check_int(c, "state_dim", self.state_dim)
         if self.state_dim != 10:
             raise _fail(c, "state_dim", self.state_dim, "the batch format has a 10-d state (pos 3, rot6d 6, gripper 1)")

@@ -2,8 +2,9 @@
 
 `EpisodeBuffer` keeps E episodes of F frames as torch tensors (images uint8) on one device and samples
 training batches in the policy batch format (see `policy.base`): a random (episode, frame) pair per row,
-the observation at that frame and the chunk of the next T commanded actions, padded past the episode's
-end (repeating its last action, `action_is_pad` True).
+the observation at that frame and the chunk of T commanded actions at frames t, t + K, ..., t + (T - 1) K
+(K = the chunk stride, `PolicyConfig.chunk_stride`; 1: the next T frames), padded past the episode's end
+(repeating its last action, `action_is_pad` True).
 
 Sources (both yield batches from an EpisodeBuffer, so every policy trains on the same sampler):
 
@@ -79,8 +80,16 @@ class EpisodeBuffer:
         for k, v in fields.items():
             getattr(self, k)[slots] = v.to(getattr(self, k).dtype)
 
-    def sample(self, batch_size: int, chunk: int, generator: torch.Generator) -> dict[str, torch.Tensor]:
-        """A training batch (no host sync): uniform over the valid frames of all episodes.
+    def sample(self, batch_size: int, chunk: int, generator: torch.Generator, stride: int = 1
+               ) -> dict[str, torch.Tensor]:
+        """A training batch (no host sync): uniform over the valid frames t of all episodes.
+
+        Args:
+            batch_size: B rows.
+            chunk: T actions per row.
+            generator: The sampling stream.
+            stride: K [frames]: action k of a row is the commanded action of frame t + k K; those at or past
+                the episode's end repeat its last action and are flagged in action_is_pad.
 
         Returns:
             images (B, N, H, W, 3) uint8, intrinsics (B, N, 3, 3), extrinsics (B, N, 4, 4), state (B, 10),
@@ -91,7 +100,7 @@ class EpisodeBuffer:
         e = torch.multinomial(w, batch_size, replacement=True, generator=generator)
         L = self.length[e]
         t = (torch.rand(batch_size, device=dev, generator=generator) * L).long().clamp_max(L - 1)
-        k = t[:, None] + torch.arange(chunk, device=dev)[None]
+        k = t[:, None] + stride * torch.arange(chunk, device=dev)[None]
         pad = k >= L[:, None]
         k = torch.minimum(k, (L - 1)[:, None])
         views = torch.arange(self.images.shape[1], device=dev)
@@ -118,14 +127,14 @@ class EpisodeBuffer:
 
 
 class Source:
-    """An endless iterator of training batches with a fixed batch size and chunk."""
+    """An endless iterator of training batches with a fixed batch size, chunk and chunk stride [frames]."""
 
     buffer: EpisodeBuffer
 
-    def __init__(self, batch_size: int, chunk: int, seed: int, device):
-        if batch_size < 1 or chunk < 1:
-            raise ConfigError(f"batch_size and chunk must be positive, got {batch_size}, {chunk}")
-        self.batch_size, self.chunk = int(batch_size), int(chunk)
+    def __init__(self, batch_size: int, chunk: int, seed: int, device, stride: int = 1):
+        if batch_size < 1 or chunk < 1 or stride < 1:
+            raise ConfigError(f"batch_size, chunk and stride must be positive, got {batch_size}, {chunk}, {stride}")
+        self.batch_size, self.chunk, self.stride = int(batch_size), int(chunk), int(stride)
         self.device = torch.device(device)
         self.generator = torch.Generator(device=self.device)
         self.generator.manual_seed(int(seed))
@@ -134,7 +143,7 @@ class Source:
         return self
 
     def __next__(self) -> dict[str, torch.Tensor]:
-        return self.buffer.sample(self.batch_size, self.chunk, self.generator)
+        return self.buffer.sample(self.batch_size, self.chunk, self.generator, self.stride)
 
     def stats(self):
         return self.buffer.stats()
@@ -156,8 +165,8 @@ class DatasetSource(Source):
     """
 
     def __init__(self, root, *, batch_size: int, chunk: int, seed: int = 0, device="cpu",
-                 views: tuple[str, ...] | None = None, episodes: int | None = None):
-        super().__init__(batch_size, chunk, seed, device)
+                 views: tuple[str, ...] | None = None, episodes: int | None = None, stride: int = 1):
+        super().__init__(batch_size, chunk, seed, device, stride)
         from bindgen.dataset import extrinsics_key, image_key, intrinsics_key, load_dataset
 
         store = load_dataset(root, images="lazy")
@@ -220,14 +229,14 @@ class StreamSource(Source):
 
     def __init__(self, gen, *, batch_size: int, chunk: int, seed: int = 0, pool: int | None = None,
                  capacity: int | None = None, refresh: int = 50, rank: int = 0, world_size: int = 1,
-                 camera_schedule=None, budget: int | None = None):
+                 camera_schedule=None, budget: int | None = None, stride: int = 1):
         import dataclasses
 
         from bindgen.generate import Generator
         from bindgen.sim import camera_intrinsics
 
         dev = torch.device(gen.device or ("cuda" if torch.cuda.is_available() else "cpu"))
-        super().__init__(batch_size, chunk, seed + 7919 * rank, dev)
+        super().__init__(batch_size, chunk, seed + 7919 * rank, dev, stride)
         if pool is not None and pool < 1:
             raise ConfigError(f"pool must be a positive number of demos, got {pool}")
         if not 0 <= rank < world_size:
@@ -331,17 +340,20 @@ class StreamSource(Source):
 
 def make_source(spec: str, *, batch_size: int, chunk: int, seed: int = 0, device="cpu", views=None,
                 gen=None, pool: int | None = None, episodes: int | None = None, rank: int = 0,
-                world_size: int = 1, refresh: int = 50, camera_schedule=None, budget: int | None = None) -> Source:
-    """`spec` is "stream" (the simulator, configured by `gen`) or a dataset directory."""
+                world_size: int = 1, refresh: int = 50, camera_schedule=None, budget: int | None = None,
+                stride: int = 1) -> Source:
+    """`spec` is "stream" (the simulator, configured by `gen`) or a dataset directory; `stride`: the chunk
+    stride [frames] (`PolicyConfig.chunk_stride`)."""
     if spec == "stream":
         if gen is None:
             raise ConfigError("source=stream needs a generation config")
         return StreamSource(gen, batch_size=batch_size, chunk=chunk, seed=seed, pool=pool, rank=rank,
-                            world_size=world_size, refresh=refresh, camera_schedule=camera_schedule, budget=budget)
+                            world_size=world_size, refresh=refresh, camera_schedule=camera_schedule, budget=budget,
+                            stride=stride)
     from pathlib import Path
 
     if not Path(spec).is_dir():
         raise ConfigError(f"source must be 'stream' or a dataset directory; {spec!r} is neither")
     return DatasetSource(spec, batch_size=batch_size, chunk=chunk, seed=seed + 7919 * rank, device=device,
-                         views=views, episodes=episodes)
+                         views=views, episodes=episodes, stride=stride)
 

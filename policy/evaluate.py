@@ -43,6 +43,12 @@ prediction; for BIND world/episode_<i>/policy/candidates the candidate volume (a
 MAX_CANDIDATE_POINTS: the most probable tenth, then a strided subset) colored by the probability of
 the chunk's first step.
 
+Protocols (`protocol=`): "timed" is the above (waypoint k of a chunk at its time, `chunk_stride` K frames
+apart: waypoint k is frame f + k K, the ticks in between interpolated over K * record_every ticks);
+"servo" is the BIND reference's (`policy.servo`): each waypoint is tracked until the TCP is within 5 mm of it
+or 25 ticks have passed, a new chunk after the last, up to `max_s` = 30 s, and an episode stops once it has
+succeeded. Both score the stages over the whole episode and success on its last frame.
+
 On CUDA the simulator's graphs, the torch policy and the copies all run on torch's current stream,
 so no explicit synchronization is needed between them.
 """
@@ -74,6 +80,7 @@ from bindgen.randomize import (
 )
 from bindgen.rotation import mat_to_quat, mat_to_rot6d, quat_to_mat, rot6d_to_mat
 from bindgen.types import STAGES, EEFPlan, EpisodeParams, Outcome, Rollout, SceneTask
+from policy.servo import SERVO_MAX_S, SERVO_TICKS, SERVO_TOL, check_servo_config, run_servo_batch
 
 log = logging.getLogger(__name__)
 
@@ -94,6 +101,9 @@ IK_CHOICES = ("mink", "warp")
 
 LAST_ACTION = ("hold", "extrapolate")
 """How the last action of an executed chunk reaches the next frame (see the module docstring)."""
+
+PROTOCOLS = ("timed", "servo")
+"""How a chunk is executed: at its frames' times, or waypoint by waypoint to within a distance (`policy.servo`)."""
 
 
 # --------------------------------------------------------------------------------------------
@@ -128,6 +138,12 @@ class EvalConfig:
         episode_s: Episode length [s], rounded to whole recorded frames; None = the scene's (the length of
             its demos, whose expert finishes 0.7-2.3 s before the end). Longer gives a slower policy time to
             finish; the stages are scored on the whole episode and success on its last frame.
+        protocol: "timed" (the above) or "servo" (`policy.servo`: the BIND reference's waypoint servoing;
+            n_action_steps, temporal_ensemble and episode_s do not apply to it).
+        max_s: Servo: longest episode [s], rounded to whole recorded frames (an episode stops earlier once it
+            has succeeded).
+        servo_tol: Servo: a waypoint is reached when the TCP is within this distance of it [m].
+        servo_ticks: Servo: control ticks a waypoint is tracked at most before the next.
     """
 
     scene: str = "cube"
@@ -147,6 +163,10 @@ class EvalConfig:
     max_rerun_episodes: int = 4
     temporal_ensemble: float | None = None
     episode_s: float | None = None
+    protocol: str = "timed"
+    max_s: float = SERVO_MAX_S
+    servo_tol: float = SERVO_TOL
+    servo_ticks: int = SERVO_TICKS
 
     def __post_init__(self):
         from scenes import get_scene
@@ -178,6 +198,12 @@ class EvalConfig:
                 raise ConfigError(f"temporal_ensemble predicts a chunk every frame: n_action_steps must be 1 or "
                                   f"None with it, got {self.n_action_steps}")
         choice("last_action", self.last_action, LAST_ACTION)
+        choice("protocol", self.protocol, PROTOCOLS)
+        if self.protocol == "servo":
+            check_servo_config(self)
+            if self.max_s < 2 * task.frame_dt:
+                raise ConfigError(f"EvalConfig.max_s must be >= {2 * task.frame_dt:g} s (two recorded frames of "
+                                  f"{self.scene!r}), got {self.max_s!r}")
         if self.res is not None:
             ok = isinstance(self.res, tuple) and len(self.res) == 2 and all(_is_int(r, 8) for r in self.res)
             if not ok:
@@ -197,13 +223,14 @@ class EvalConfig:
             raise ConfigError(f"rerun must be a path ending in .rrd, got {self.rerun!r}")
 
     def scene_task(self) -> SceneTask:
-        """The scene, with `episode_s` applied (episode_ticks a whole number of recorded frames)."""
+        """The scene, with `episode_s` (servo: `max_s`) applied (episode_ticks a whole number of recorded frames)."""
         from scenes import get_scene
 
         task = get_scene(self.scene)
-        if self.episode_s is None:
+        length = self.max_s if self.protocol == "servo" else self.episode_s
+        if length is None:
             return task
-        frames = round(self.episode_s / task.frame_dt)
+        frames = round(length / task.frame_dt)
         return dataclasses.replace(task, episode_ticks=frames * task.record_every)
 
     @property
@@ -252,7 +279,10 @@ class EvalResult:
             evaluated), for cameras="grid"; else None.
         grid_count: (14, 14) episodes per cell (grid only).
         timing: Seconds spent in the simulator, the policy and the IK, and in total.
-        rollout: The n recorded episodes without images, when `run(..., keep_rollout=True)`.
+        rollout: The n recorded episodes without images, when `run(..., keep_rollout=True)` (servo: the frames
+            up to the last one its batch recorded; an episode that stopped earlier ends at `end_frame`).
+        end_frame: (n,) int, servo: the frame each episode ended at (success or max_s); None for timed.
+        chunks: (n,) int, servo: chunks each episode predicted; None for timed.
     """
 
     config: EvalConfig
@@ -266,6 +296,8 @@ class EvalResult:
     grid_count: np.ndarray | None = None
     timing: dict = field(default_factory=dict)
     rollout: Rollout | None = None
+    end_frame: np.ndarray | None = None
+    chunks: np.ndarray | None = None
 
     def episodes(self) -> list[dict]:
         """One JSON-safe record per episode (what episodes.jsonl holds)."""
@@ -285,6 +317,8 @@ class EvalResult:
                 "target_pos": p.target_pos[i].round(5).tolist(), "cam_pos": p.cam_pos[i].round(5).tolist(),
                 "cam_fovy": round(float(p.cam_fovy[i]), 4),
             }
+            if self.end_frame is not None:
+                r.update(end_s=round(float(self.end_frame[i]) * frame_s, 3), chunks=int(self.chunks[i]))
             if az is not None:
                 cell = int(p.index[i]) % (GRID_SIZE * GRID_SIZE)
                 r.update(cell=cell, row=cell // GRID_SIZE, col=cell % GRID_SIZE,
@@ -305,28 +339,32 @@ class ScriptedConfig:
     chunk: int
     views: tuple[str, ...]
     image_size: tuple[int, int] | None = None
+    chunk_stride: int = 1
 
 
 class ExpertPolicy:
     """The scripted expert as a policy: predicts the expert plan's actions at the current frames.
 
     Action k of the chunk predicted at frame f is the plan's commanded TCP pose and gripper command at
-    frame f + k (the training data's action, `bindgen.expert.plan_action`), held at the last frame.
-    Episodes are identified by obs["episode_index"], the current frame by obs["frame"].
+    frame f + k K (the training data's action, `bindgen.expert.plan_action`; K = `stride`), held at the
+    last frame. Episodes are identified by obs["episode_index"], the current frame by obs["frame"].
 
     Args:
         task: The scene.
         params: The episodes it will be asked about (a superset of every evaluated batch).
         chunk: Actions per predicted chunk.
+        stride: K, frames between a chunk's actions (`PolicyConfig.chunk_stride`).
     """
 
-    def __init__(self, task: SceneTask, params: EpisodeParams, chunk: int = 8):
+    def __init__(self, task: SceneTask, params: EpisodeParams, chunk: int = 8, stride: int = 1):
         from bindgen.expert import plan_action
 
         if not _is_int(chunk, 1):
             raise ConfigError(f"ExpertPolicy chunk must be a positive integer, got {chunk!r}")
+        if not _is_int(stride, 1):
+            raise ConfigError(f"ExpertPolicy stride must be a positive integer, got {stride!r}")
         self.name = "expert"
-        self.config = ScriptedConfig(chunk=int(chunk), views=tuple(task.cameras.names))
+        self.config = ScriptedConfig(chunk=int(chunk), views=tuple(task.cameras.names), chunk_stride=int(stride))
         self.actions = plan_action(task.expert(task, params), task.record_every, task.n_frames)  # (E, F, 10)
         self._row = {int(i): r for r, i in enumerate(params.index)}
 
@@ -343,7 +381,8 @@ class ExpertPolicy:
                               f"{len(self._row)} episodes")
         rows = np.array([self._row[int(i)] for i in index])
         F = self.actions.shape[1]
-        frames = np.minimum(obs["frame"].cpu().numpy()[:, None] + np.arange(self.config.chunk), F - 1)
+        k = self.config.chunk_stride * np.arange(self.config.chunk)
+        frames = np.minimum(obs["frame"].cpu().numpy()[:, None] + k, F - 1)
         a = torch.as_tensor(self.actions[rows[:, None], frames], device=obs["state"].device)
         return {"pos": a[..., :3], "rot6d": a[..., 3:9], "gripper": a[..., 9]}
 
@@ -496,13 +535,18 @@ class TemporalEnsemble:
 
 
 def _spec(policy) -> tuple[int, tuple[str, ...], tuple[int, int] | None]:
-    """(chunk, views, image_size (H, W) or None) of a policy (its `config`)."""
+    """(chunk, views, image_size (H, W) or None) of a policy (its `config`; the stride: `_stride`)."""
     c = getattr(policy, "config", None)
     if c is None or not hasattr(c, "chunk") or not hasattr(c, "views"):
         raise ConfigError(f"{type(policy).__name__} has no config with chunk and views (a PolicyConfig or "
                           f"ScriptedConfig)")
     size = getattr(c, "image_size", None)
     return int(c.chunk), tuple(c.views), (tuple(size) if size is not None else None)
+
+
+def _stride(policy) -> int:
+    """K, frames between the actions of the policy's chunks (`chunk_stride`; 1 for configs without it)."""
+    return int(getattr(getattr(policy, "config", None), "chunk_stride", 1) or 1)
 
 
 def _torch_device(wp_device) -> str:
@@ -580,9 +624,14 @@ class Evaluator:
         if size is not None and tuple(size) != (H, W):
             raise ConfigError(f"the policy takes {size[0]} x {size[1]} (H x W) images but the evaluator renders "
                               f"{H} x {W}; set res=({size[1]}, {size[0]})")
-        n_act = 1 if self.cfg.temporal_ensemble is not None else (self.cfg.n_action_steps or chunk)
-        if n_act > chunk:
-            raise ConfigError(f"n_action_steps={n_act} exceeds the policy's chunk of {chunk} actions")
+        stride = _stride(policy)
+        if self.cfg.temporal_ensemble is not None and stride > 1:
+            raise ConfigError(f"temporal_ensemble averages chunks frame by frame; the policy's chunk_stride is "
+                              f"{stride} (its actions are {stride} frames apart): evaluate it without it")
+        n_act = 1 if self.cfg.temporal_ensemble is not None else (self.cfg.n_action_steps or chunk * stride)
+        if n_act > chunk * stride:
+            raise ConfigError(f"n_action_steps={n_act} exceeds the policy's chunk of {chunk} actions"
+                              + (f" {stride} frames apart ({chunk * stride} frames)" if stride > 1 else ""))
         params = [p for p in getattr(policy, "parameters", lambda: [])()]
         if params and str(params[0].device) != self.torch_device:
             raise ConfigError(f"the policy is on {params[0].device} but the simulator on {self.torch_device}; "
@@ -612,7 +661,8 @@ class Evaluator:
         training = getattr(policy, "training", None)
         if hasattr(policy, "eval"):
             policy.eval()
-        outcomes, flags, logged, rollouts = [], [], [], []
+        outcomes, flags, logged, rollouts, ends = [], [], [], [], []
+        servo = self.cfg.protocol == "servo"
         timing = {"sim": 0.0, "policy": 0.0, "ik": 0.0}
         n_log = self.cfg.max_rerun_episodes if self.cfg.rerun else 0
         try:
@@ -620,7 +670,13 @@ class Evaluator:
                 for start in range(0, n, self.nworld):
                     batch = params.take(slice(start, start + self.nworld))
                     log_rows = list(range(max(0, min(len(batch), n_log - start))))
-                    out, flag, rec, rollout = self._run_batch(policy, batch, chunk, n_act, cams, log_rows, timing)
+                    if servo:
+                        out, flag, rec, rollout, end, nchunk = run_servo_batch(self, policy, batch, chunk, cams,
+                                                                               log_rows, timing)
+                        ends.append((end, nchunk))
+                    else:
+                        out, flag, rec, rollout = self._run_batch(policy, batch, chunk, n_act, cams, log_rows,
+                                                                  timing, _stride(policy))
                     outcomes.append(out)
                     if keep_rollout:
                         rollout.images = {}
@@ -641,10 +697,14 @@ class Evaluator:
         grid = count = None
         if self.cfg.is_grid:
             grid, count = grid_progress(params.index, outcome.progress)
-        summary = _summary(self, policy, params, outcome, diverged, overflow, unreachable, chunk, n_act, timing)
+        end_frame = np.concatenate([e[0] for e in ends]) if servo else None
+        nchunks = np.concatenate([e[1] for e in ends]) if servo else None
+        summary = _summary(self, policy, params, outcome, diverged, overflow, unreachable, chunk, n_act, timing,
+                           end_frame, nchunks)
         result = EvalResult(config=self.cfg, params=params, outcome=outcome, diverged=diverged, overflow=overflow,
                             ik_unreachable=unreachable, summary=summary, grid=grid, grid_count=count, timing=timing,
-                            rollout=_concat_rollouts(rollouts) if keep_rollout else None)
+                            rollout=_concat_rollouts(rollouts) if keep_rollout else None, end_frame=end_frame,
+                            chunks=nchunks)
         if logged:
             _write_rerun(self.cfg.rerun, self.task, logged)
         return result
@@ -679,7 +739,7 @@ class Evaluator:
         }
 
     def _run_batch(self, policy, params: EpisodeParams, chunk: int, n_act: int, cams: list[int],
-                   log_rows: list[int], timing: dict):
+                   log_rows: list[int], timing: dict, stride: int = 1):
         import torch
 
         from bindgen.mjsim import plan_to_ctrl
@@ -728,8 +788,11 @@ class Evaluator:
                     ensemble.add(f, pos, quat, grip)
                     pos, quat, grip = (np.stack(x, 1) for x in zip(ensemble.target(f), ensemble.target(f + 1),
                                                                    strict=True))
-                tp, tq, tg = chunk_to_ticks(pos, quat, grip, n_act, R, last=self.cfg.last_action,
-                                            gripper_range=grip_range)
+                # Action k is frame f + k * stride: the first ceil(n_act / stride) actions cover the n_act frames.
+                tp, tq, tg = chunk_to_ticks(pos, quat, grip, -(-n_act // stride), R * stride,
+                                            last=self.cfg.last_action, gripper_range=grip_range)
+                if stride > 1:
+                    tp, tq, tg = tp[:, :n_act * R], tq[:, :n_act * R], tg[:, :n_act * R]
                 ik = self.ik.solve(EEFPlan(pos=tp, quat=tq, gripper=tg, phase=np.zeros(tg.shape, np.int8)), q_cmd)
                 q_cmd = ik.qpos[:, -1]
                 # Unreachable = still off target at the end of the executed actions. Per-tick errors are
@@ -760,11 +823,23 @@ class Evaluator:
         return outcome, (rollout.diverged.copy(), rollout.overflow.copy(), unreachable), rec, rollout
 
 
+_PER_EPISODE = ("target_pos", "diverged", "overflow")
+
+
 def _concat_rollouts(parts: list[Rollout]) -> Rollout:
+    """The batches' rollouts in one; batches of fewer frames (servo: all its episodes stopped early) are padded
+    with their last frame."""
+    T = max(p.tcp_pos.shape[1] for p in parts)
     out = {}
     for f in dataclasses.fields(Rollout):
         vals = [getattr(p, f.name) for p in parts]
-        out[f.name] = np.concatenate(vals) if isinstance(vals[0], np.ndarray) else vals[0]
+        if isinstance(vals[0], np.ndarray):
+            if f.name not in _PER_EPISODE:
+                vals = [np.concatenate([v, np.repeat(v[:, -1:], T - v.shape[1], 1)], 1) if v.shape[1] < T else v
+                        for v in vals]
+            out[f.name] = np.concatenate(vals)
+        else:
+            out[f.name] = vals[0]
     return Rollout(**out)
 
 
@@ -824,10 +899,13 @@ def _rate(x: np.ndarray) -> float:
     return round(float(np.mean(x)), 4) if len(x) else float("nan")
 
 
-def _summary(ev: Evaluator, policy, params, outcome, diverged, overflow, unreachable, chunk, n_act, timing) -> dict:
+def _summary(ev: Evaluator, policy, params, outcome, diverged, overflow, unreachable, chunk, n_act, timing,
+             end_frame=None, chunks=None) -> dict:
     cfg, task = ev.cfg, ev.task
     n = len(params)
+    servo = cfg.protocol == "servo"
     s = {
+        "protocol": cfg.protocol,
         "scene": task.name, "policy": getattr(policy, "name", type(policy).__name__), "split": cfg.split,
         "cameras": cfg.cameras_name, "seed": int(params.seed), "n": n,
         "mean_progress": round(float(np.mean(outcome.progress)), 3),
@@ -837,8 +915,8 @@ def _summary(ev: Evaluator, policy, params, outcome, diverged, overflow, unreach
         "stage_median_s": {st: (round(float(np.median(f[f >= 0])) * task.frame_dt, 3)
                                 if (f >= 0).any() else None) for st, f in outcome.first_frame.items()},
         "diverged": int(diverged.sum()), "overflow": int(overflow.sum()), "ik_unreachable": int(unreachable.sum()),
-        "chunk": chunk, "n_action_steps": n_act, "last_action": cfg.last_action,
-        "temporal_ensemble": cfg.temporal_ensemble,
+        "chunk": chunk, "chunk_stride": _stride(policy), "n_action_steps": None if servo else n_act,
+        "last_action": None if servo else cfg.last_action, "temporal_ensemble": cfg.temporal_ensemble,
         "episode_s": round(task.episode_ticks * task.control_dt, 6),
         "nworld": ev.nworld, "device": ev.device, "res": list(ev.res),
         "ik": cfg.ik if isinstance(cfg.ik, str) else type(cfg.ik).__name__,
@@ -846,6 +924,10 @@ def _summary(ev: Evaluator, policy, params, outcome, diverged, overflow, unreach
         "sim_seconds": round(timing["sim"], 3), "policy_seconds": round(timing["policy"], 3),
         "ik_seconds": round(timing["ik"], 3),
     }
+    if servo:
+        s.update(max_s=round(task.episode_ticks * task.control_dt, 6), servo_tol=cfg.servo_tol,
+                 servo_ticks=cfg.servo_ticks, end_median_s=round(float(np.median(end_frame)) * task.frame_dt, 3),
+                 chunks_mean=round(float(np.mean(chunks)), 3), score_seconds=round(timing.get("score", 0.0), 3))
     return s
 
 
@@ -990,6 +1072,8 @@ def _write_rerun(path: str, task: SceneTask, logged: list) -> Path:
             for b in range(len(rollout)):
                 ent = log_episode(rec, episode_from_rollout(task, rollout, b, outcome), int(params.index[b]))
                 for f, pos, cand, probs in preds:
+                    if np.isnan(pos[b]).all():  # servo: this episode did not predict at frame f
+                        continue
                     log_trajectory("chunk", pos[b], f, entity_prefix=f"{ent}/policy/predicted", recording=rec)
                     if cand is not None:
                         log_candidates(cand[b], probs[b], f, entity=f"{ent}/policy/candidates", recording=rec)
@@ -1037,6 +1121,11 @@ def _eval_options():
                             "its demos)"),
         "temporal_ensemble": Option(nonneg_float("temporal_ensemble"), None, "ACT temporal ensembling with "
                                     "weight decay m, e.g. 0.01 (a chunk every frame; default off)"),
+        "protocol": Option(one_of("protocol", PROTOCOLS), "timed", "timed (each waypoint at its time) or servo "
+                           "(the BIND reference's: each waypoint to within servo_tol, at most servo_ticks ticks)"),
+        "max_s": Option(positive_float("max_s"), SERVO_MAX_S, "servo: longest episode [s] (stops once succeeded)"),
+        "servo_tol": Option(positive_float("servo_tol"), SERVO_TOL, "servo: waypoint reach distance [m]"),
+        "servo_ticks": Option(positive_int("servo_ticks"), SERVO_TICKS, "servo: most control ticks per waypoint"),
     }
 
 
@@ -1095,17 +1184,19 @@ def cmd_eval(words: list[str]) -> int:
     cfg = EvalConfig(scene=scene, split=split, cameras=cameras, n=v["n"], seed=v["seed"], nworld=v["nworld"],
                      device=device, ik=v["ik"], ik_workers=v["ik_workers"], n_action_steps=v["n_action_steps"],
                      last_action=v["last_action"], rerun=v["rerun"], max_rerun_episodes=v["rerun_episodes"],
-                     episode_s=v["episode_s"], temporal_ensemble=v["temporal_ensemble"])
+                     episode_s=v["episode_s"], temporal_ensemble=v["temporal_ensemble"], protocol=v["protocol"],
+                     max_s=v["max_s"], servo_tol=v["servo_tol"], servo_ticks=v["servo_ticks"])
     run_dir = meta.get("run_dir")
     base = Path(run_dir) if isinstance(run_dir, str) and Path(run_dir).is_dir() else \
         (ckpt if ckpt.is_dir() else ckpt.parent)
-    out = Path(v["out"]) if v["out"] else base / f"eval-{split}-{cfg.cameras_name}"
+    suffix = "-servo" if cfg.protocol == "servo" else ""
+    out = Path(v["out"]) if v["out"] else base / f"eval-{split}-{cfg.cameras_name}{suffix}"
     _check_writable(out)
     result = evaluate(policy, cfg)
     result.summary["ckpt"] = str(ckpt)
     paths = write_summary(result, out)
     s = result.summary
-    print(f"{s['policy']} on {s['n']} episodes (split {s['split']}, cameras {s['cameras']}): progress "
+    print(f"{s['policy']} on {s['n']} episodes (split {s['split']}, cameras {s['cameras']}, {s['protocol']}): progress "
           f"{s['mean_progress']:.1f}, success {100 * s['success_rate']:.0f}% -> {paths['summary.json']}"
           + (f", heatmap {paths['grid.png']}" if "grid.png" in paths else "")
           + (f", rerun {cfg.rerun}" if cfg.rerun else ""))

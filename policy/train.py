@@ -340,8 +340,10 @@ def build_curriculum(cfg: TrainConfig, dist: Dist, ckpt: dict | None):
     return cur
 
 
-def build_source(cfg: TrainConfig, dist: Dist, chunk: int, ckpt: dict | None, curriculum=None, start: int = 0):
-    """The training source of this rank (see `policy.data.make_source`); `start`: the first step."""
+def build_source(cfg: TrainConfig, dist: Dist, chunk: int, ckpt: dict | None, curriculum=None, start: int = 0,
+                 stride: int = 1):
+    """The training source of this rank (see `policy.data.make_source`); `start`: the first step, `stride`: the
+    chunk stride [frames]."""
     from policy.data import make_source
 
     gen = None
@@ -367,7 +369,7 @@ def build_source(cfg: TrainConfig, dist: Dist, chunk: int, ckpt: dict | None, cu
     return make_source(cfg.source, batch_size=cfg.batch_size, chunk=chunk, seed=cfg.seed, device=dist.device,
                        views=views, gen=gen, pool=cfg.pool, episodes=cfg.episodes, rank=dist.rank,
                        world_size=dist.world_size, refresh=cfg.refresh, budget=cfg.budget,
-                       camera_schedule=schedule if curriculum is not None else None)
+                       camera_schedule=schedule if curriculum is not None else None, stride=stride)
 
 
 BUDGET_SPREAD = LINEAR_RAMP
@@ -595,12 +597,16 @@ def train(cfg: TrainConfig, source=None) -> Path:
 
         # ---- data and policy ----------------------------------------------------------------------
         torch.manual_seed(cfg.seed)
-        chunk = config_from_dict(cfg.policy, cfg.overrides).chunk
+        base_cfg = config_from_dict(cfg.policy, cfg.overrides)
+        chunk, stride = base_cfg.chunk, base_cfg.chunk_stride
         curriculum = build_curriculum(cfg, dist, ckpt)
         if own_source:
-            source = build_source(cfg, dist, chunk, ckpt, curriculum, start)
+            source = build_source(cfg, dist, chunk, ckpt, curriculum, start, stride)
         elif source.chunk != chunk:
             raise ConfigError(f"the given source yields chunks of {source.chunk} actions, the policy predicts {chunk}")
+        elif getattr(source, "stride", 1) != stride:
+            raise ConfigError(f"the given source yields chunks {getattr(source, 'stride', 1)} frames apart, the "
+                              f"policy's chunk_stride is {stride}")
         pcfg = adapt_policy_config(cfg, source)
         if ckpt is not None and _json_safe(ckpt["policy_config"]) != _json_safe(config_to_dict(pcfg)):
             raise ConfigError(f"cannot resume from {ckpt_path}: its policy config differs from this data's "
@@ -817,6 +823,8 @@ def train_options() -> dict:
         "refresh": (Option(positive_int("refresh"), 50, "endless stream: steps per simulated batch"), "refresh"),
         # policy overrides (path into the policy config)
         "chunk": (Option(positive_int("chunk"), None, "actions per chunk"), ("chunk",)),
+        "chunk_stride": (Option(positive_int("chunk_stride"), None, "frames between a chunk's actions (default 1)"),
+                         ("chunk_stride",)),
         "views": (Option(_views, None, "dataset: cameras to use, comma-separated"), ("views",)),
         "normalization": (Option(one_of("normalization", NORMALIZATIONS), None, "mean_std, min_max"),
                           ("normalization",)),

@@ -1,0 +1,303 @@
+"""The servo evaluation protocol (`protocol=servo`): the BIND reference's waypoint servoing, batched over worlds.
+
+The reference (cameronosmith/BIND, eval.py) executes a predicted chunk waypoint by waypoint: the arm is
+servoed to waypoint i (here: the IK target is set to its pose and gripper command) until the TCP is within
+`tol` (5 mm) of it or `max_ticks` (25) control ticks have passed, then to waypoint i + 1; after the chunk's
+last waypoint a new chunk is predicted from a fresh observation; the episode ends at `max_s` (30 s) or as
+soon as the task has succeeded (its success check after every waypoint). The chunk's timing is not used:
+a chunk stride only spaces the waypoints further apart.
+
+Per control tick and world (`WaypointServo`, host numpy):
+
+  1. advance: while the current waypoint is within `tol` of the measured TCP, or it has been tracked for
+     `max_ticks` ticks, move to the next (several in one tick when they are all within `tol`; a waypoint
+     already reached costs no tick, as in the reference);
+  2. the tick's IK target is the current waypoint; a world past its chunk's last waypoint keeps the last one.
+
+Observations exist at the recorded frames (10 Hz, every `record_every` ticks, as a camera's frames), so a
+world whose chunk ends between two frames is given its next chunk at the next frame: it keeps servoing its
+last waypoint for at most record_every - 1 ticks (80 ms at 50 Hz / 10 Hz) meanwhile. This is the one
+departure from the reference, whose simulator waits for the model; it also means a world always spends at
+least one tick per chunk (a policy whose whole chunk lies within `tol` cannot stall the clock). Worlds are
+independent: which ticks a world predicts at depends on its own trajectory only, so an episode's result does
+not depend on the batch it runs in (up to the policy's own batch-size numerics).
+
+Early stop (the reference's success check): at every recorded frame the episodes still running are scored
+on their frames so far; one that has succeeded (for the pick-and-place scenes: the cube resting on the plate,
+released) stops there, its outcome being that of the frames up to it. A batch ends when all its episodes have
+stopped or at `max_s`. Stages are scored over each episode's frames, success on its last frame.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import numpy as np
+
+from bindgen.errors import ConfigError
+from bindgen.types import EEFPlan, Outcome, Rollout
+
+SERVO_TOL = 0.005
+"""Distance [m] at which a waypoint counts as reached (the reference's 5 mm)."""
+
+SERVO_TICKS = 25
+"""Control ticks a waypoint is tracked at most (the reference's 25)."""
+
+SERVO_MAX_S = 30.0
+"""Episode length [s] of the servo protocol (the reference's 30 s)."""
+
+
+class WaypointServo:
+    """Which waypoint each of B worlds tracks (see the module docstring). Host numpy, no simulator.
+
+    Args:
+        n_worlds: B.
+        chunk: T waypoints per chunk.
+        tol: Reach distance [m].
+        max_ticks: Ticks a waypoint is tracked at most.
+
+    Attributes:
+        pos: (B, T, 3) [m], quat (B, T, 4) wxyz, gripper (B, T): the current chunks.
+        index: (B,) int, the waypoint tracked (T: the chunk is done).
+        ticks: (B,) int, ticks spent on the current waypoint.
+        has_chunk: (B,) bool, a chunk was given.
+        chunks: (B,) int, chunks given so far.
+    """
+
+    def __init__(self, n_worlds: int, chunk: int, tol: float = SERVO_TOL, max_ticks: int = SERVO_TICKS):
+        B, T = int(n_worlds), int(chunk)
+        self.tol, self.max_ticks, self.T = float(tol), int(max_ticks), T
+        self.pos = np.zeros((B, T, 3))
+        self.quat = np.tile(np.array([1.0, 0.0, 0.0, 0.0]), (B, T, 1))
+        self.gripper = np.zeros((B, T))
+        self.index = np.full(B, T, np.int64)
+        self.ticks = np.zeros(B, np.int64)
+        self.has_chunk = np.zeros(B, bool)
+        self.chunks = np.zeros(B, np.int64)
+
+    @property
+    def needs_chunk(self) -> np.ndarray:
+        """(B,) bool: the world has no chunk yet or is past its chunk's last waypoint."""
+        return self.index >= self.T
+
+    def set_chunk(self, rows: np.ndarray, pos: np.ndarray, quat: np.ndarray, gripper: np.ndarray) -> None:
+        """New chunks for `rows` (R,): pos (R, T, 3), quat (R, T, 4), gripper (R, T); tracking starts at waypoint 0."""
+        self.pos[rows], self.quat[rows], self.gripper[rows] = pos, quat, gripper
+        self.index[rows] = 0
+        self.ticks[rows] = 0
+        self.has_chunk[rows] = True
+        self.chunks[rows] += 1
+
+    def advance(self, tcp: np.ndarray) -> None:
+        """Moves every world past the waypoints it has reached or tracked long enough; tcp (B, 3) [m] measured."""
+        B = len(self.index)
+        for _ in range(self.T + 1):
+            live = np.flatnonzero(self.index < self.T)
+            if not len(live):
+                return
+            d = np.linalg.norm(self.pos[live, self.index[live]] - tcp[live], axis=-1)
+            go = live[(d < self.tol) | (self.ticks[live] >= self.max_ticks)]
+            if not len(go):
+                return
+            self.index[go] += 1
+            self.ticks[go] = 0
+        raise AssertionError(f"WaypointServo.advance did not settle for {B} worlds")  # pragma: no cover
+
+    def target(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The tick's IK targets: pos (B, 3), quat (B, 4), gripper (B,) (past the chunk: its last waypoint)."""
+        b = np.arange(len(self.index))
+        k = np.minimum(self.index, self.T - 1)
+        return self.pos[b, k], self.quat[b, k], self.gripper[b, k]
+
+    def tick(self) -> None:
+        """One control tick was run toward `target()`."""
+        self.ticks[self.index < self.T] += 1
+
+
+def prefix(rollout: Rollout, n_frames: int) -> Rollout:
+    """The first `n_frames` frames of a rollout (per-frame arrays cut, per-episode ones kept)."""
+    T = rollout.tcp_pos.shape[1]
+    out = {}
+    for f in dataclasses.fields(Rollout):
+        v = getattr(rollout, f.name)
+        if isinstance(v, np.ndarray) and v.ndim >= 2 and v.shape[1] == T and f.name != "target_pos":
+            v = v[:, :n_frames]
+        elif f.name == "images":
+            v = {k: a[:, :n_frames] for k, a in v.items()}
+        out[f.name] = v
+    return Rollout(**out)
+
+
+def run_servo_batch(ev, policy, params, chunk: int, cams: list[int], log_rows: list[int], timing: dict):
+    """One batch of the servo protocol in `ev.sim` (an `Evaluator`); returns what `Evaluator._run_batch` does,
+    plus (B,) the frame each episode ended at and (B,) the chunks it predicted.
+
+    Args:
+        ev: The Evaluator (simulator, IK, configuration with protocol "servo").
+        policy: The policy.
+        params: B episodes.
+        chunk: T, waypoints per chunk.
+        cams: Simulator camera index of each policy view.
+        log_rows: Episodes logged to rerun.
+        timing: Seconds per part, accumulated.
+    """
+    import torch
+
+    from bindgen.mjsim import plan_to_ctrl
+    from bindgen.rotation import mat_to_quat, rot6d_to_mat
+    from bindgen.sim import camera_intrinsics
+    from policy.evaluate import _check_chunk
+
+    cfg, task, sim = ev.cfg, ev.task, ev.sim
+    B, R, F = len(params), task.record_every, task.n_frames
+    dev = ev.torch_device
+    sim.load(params)
+    sim.reset()
+    if hasattr(policy, "reset"):
+        policy.reset()
+    views = sim.torch_views()
+    K_all = camera_intrinsics(sim.mjm, sim.idx, params, ev.res)
+    K = torch.as_tensor(K_all[:, cams], dtype=torch.float32, device=dev)
+    index = torch.as_tensor(np.asarray(params.index, np.int64), device=dev)
+    q_cmd = np.tile(np.asarray(task.home_qpos, np.float64), (B, 1))
+    servo = WaypointServo(B, chunk, cfg.servo_tol, cfg.servo_ticks)
+    tol = ev.ik.settings
+    unreachable = np.zeros(B, bool)
+    last_err = np.zeros((B, 2))  # IK position / rotation error of each world's last tick
+    stopped = np.zeros(B, bool)
+    end_frame = np.full(B, F - 1, np.int64)
+    stop_outcome: Outcome | None = None  # per row, valid where stopped
+    stop_flags = np.zeros((B, 2), bool)
+    preds = []
+    f = 0
+    for t in range(F * R):
+        boundary = t % R == 0
+        t0 = time.perf_counter()
+        if boundary:
+            f = t // R
+            sim.observe()
+        tcp = sim.tcp_now()
+        timing["sim"] += time.perf_counter() - t0
+        servo.advance(tcp)
+        if boundary:
+            t0 = time.perf_counter()
+            running = np.flatnonzero(~stopped)
+            part = prefix(sim.rollout(with_images=False), f + 1).take(running) if f > 0 else None
+            if part is not None:
+                o = task.evaluate(task, part)
+                done = running[o.success]
+                if len(done):
+                    rows = np.flatnonzero(o.success)
+                    if stop_outcome is None:
+                        stop_outcome = _empty_outcome(o, B)
+                    _put(stop_outcome, done, o.take(rows))
+                    stop_flags[done, 0] = np.asarray(part.diverged, bool)[rows]
+                    stop_flags[done, 1] = np.asarray(part.overflow, bool)[rows]
+                    stopped[done] = True
+                    end_frame[done] = f
+            timing["score"] = timing.get("score", 0.0) + time.perf_counter() - t0
+            if f == F - 1 or stopped.all():
+                end_frame[~stopped] = f
+                break
+            need = np.flatnonzero(servo.needs_chunk & ~stopped)
+            if len(need):
+                t0 = time.perf_counter()
+                rows_t = torch.as_tensor(need, device=dev)
+                obs = ev._observation(views, f, B, cams, K, index)
+                obs = {k: v[rows_t] for k, v in obs.items()}
+                out = policy.predict_action_chunk(obs)
+                _check_chunk(out, len(need), chunk)
+                pos = out["pos"].double().cpu().numpy()
+                quat = mat_to_quat(rot6d_to_mat(out["rot6d"].double().cpu().numpy()))
+                grip = out["gripper"].double().cpu().numpy()
+                logged = [i for i, r in enumerate(need) if r in log_rows]
+                if logged:
+                    _log_prediction(preds, f, out, pos, need, logged, log_rows)
+                again = need[servo.has_chunk[need]]  # a chunk ends: was the arm still off its IK target?
+                unreachable[again] |= (last_err[again, 0] > tol.pos_tol) | (last_err[again, 1] > tol.rot_tol)
+                servo.set_chunk(need, pos, quat, grip)
+                servo.advance(tcp)
+                timing["policy"] += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        p, q, g = servo.target()
+        ik = ev.ik.solve_tick(q_cmd, p, q)
+        q_cmd = ik.qpos[:, -1]
+        last_err[:, 0], last_err[:, 1] = ik.pos_err[:, -1], ik.rot_err[:, -1]
+        ctrl = plan_to_ctrl(task, EEFPlan(pos=p[:, None], quat=q[:, None], gripper=g[:, None], phase=None), ik,
+                            sim.mjm)
+        timing["ik"] += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        sim.set_ctrl_tick(ctrl[:, 0])
+        sim.act_tick()
+        servo.tick()
+        timing["sim"] += time.perf_counter() - t0
+    t0 = time.perf_counter()
+    rollout = prefix(sim.rollout(with_images=False), f + 1)
+    timing["sim"] += time.perf_counter() - t0
+    outcome = task.evaluate(task, rollout)
+    diverged, overflow = rollout.diverged.copy(), rollout.overflow.copy()
+    if stop_outcome is not None:
+        s = np.flatnonzero(stopped)
+        _put(outcome, s, stop_outcome.take(s))
+        diverged[s], overflow[s] = stop_flags[s, 0], stop_flags[s, 1]
+    rec = None
+    if log_rows:
+        logged = rollout.take(log_rows)
+        rows = torch.as_tensor(log_rows, device=dev)
+        logged.images = {name: views["images"][c, rows, :f + 1].cpu().numpy()
+                         for c, name in enumerate(task.cameras.names)}
+        rec = (logged, params.take(log_rows), outcome.take(log_rows), preds)
+    return outcome, (diverged, overflow, unreachable), rec, rollout, end_frame, servo.chunks.copy()
+
+
+def _empty_outcome(like: Outcome, B: int) -> Outcome:
+    return Outcome(stages={k: np.zeros(B, v.dtype) for k, v in like.stages.items()},
+                   progress=np.zeros(B, like.progress.dtype), success=np.zeros(B, bool),
+                   first_frame={k: np.full(B, -1, v.dtype) for k, v in like.first_frame.items()})
+
+
+def _put(dst: Outcome, rows: np.ndarray, src: Outcome) -> None:
+    """dst[rows] = src (every field)."""
+    for k in dst.stages:
+        dst.stages[k][rows] = src.stages[k]
+    dst.progress[rows] = src.progress
+    dst.success[rows] = src.success
+    for k in dst.first_frame:
+        dst.first_frame[k][rows] = src.first_frame[k]
+
+
+def _log_prediction(preds: list, f: int, out: dict, pos: np.ndarray, need: np.ndarray, logged: list[int],
+                    log_rows: list[int]) -> None:
+    """Records, for the logged episodes among `need`, a prediction in the rerun layout of the timed protocol
+    (rows of all logged episodes; those that did not predict at this frame get NaN)."""
+    from policy.evaluate import _prediction_record
+
+    _, p, cand, probs = _prediction_record(f, out, pos, logged)
+    L = len(log_rows)
+    full = np.full((L,) + p.shape[1:], np.nan)
+    where = [log_rows.index(int(need[i])) for i in logged]
+    full[where] = p
+    c = pr = None
+    if cand is not None:
+        c = np.full((L,) + cand.shape[1:], np.nan, cand.dtype)
+        pr = np.zeros((L,) + probs.shape[1:], probs.dtype)
+        c[where], pr[where] = cand, probs
+    preds.append((f, full, c, pr))
+
+
+def check_servo_config(cfg) -> None:
+    """ConfigError for options of the timed protocol given with protocol=servo, and for bad servo parameters."""
+    import math
+
+    for name in ("n_action_steps", "temporal_ensemble", "episode_s"):
+        if getattr(cfg, name) is not None:
+            raise ConfigError(f"{name} is an option of the timed protocol; protocol=servo tracks every waypoint and "
+                              f"runs up to max_s (give one or the other)")
+    for name in ("servo_tol", "max_s"):
+        v = getattr(cfg, name)
+        if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0):
+            raise ConfigError(f"EvalConfig.{name} must be a positive number, got {v!r}")
+    v = cfg.servo_ticks
+    if not (isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= 1):
+        raise ConfigError(f"EvalConfig.servo_ticks must be a positive integer, got {v!r}")
