@@ -608,7 +608,10 @@ def train(cfg: TrainConfig, source=None) -> Path:
             raise ConfigError(f"the given source yields chunks {getattr(source, 'stride', 1)} frames apart, the "
                               f"policy's chunk_stride is {stride}")
         pcfg = adapt_policy_config(cfg, source)
-        if ckpt is not None and _json_safe(ckpt["policy_config"]) != _json_safe(config_to_dict(pcfg)):
+        # A checkpoint written before a config field existed has it at its default (config_from_dict fills it).
+        old_pcfg = (config_to_dict(config_from_dict(ckpt.get("policy", cfg.policy), ckpt["policy_config"]))
+                    if ckpt is not None else None)
+        if ckpt is not None and _json_safe(old_pcfg) != _json_safe(config_to_dict(pcfg)):
             raise ConfigError(f"cannot resume from {ckpt_path}: its policy config differs from this data's "
                               f"({ckpt['policy_config']} vs {config_to_dict(pcfg)})")
         stats = _broadcast(source.stats(), dist)  # every rank normalizes with rank 0's shard stats

@@ -8,7 +8,7 @@ from bindgen.cli import main as cli_main
 from bindgen.errors import ConfigError
 from bindgen.generate import GenerateConfig
 from policy.curriculum import AdaptiveCurriculum, LinearCurriculum, make_curriculum
-from policy.data import DatasetSource, EpisodeBuffer, StreamSource, make_source
+from policy.data import DatasetSource, EpisodeBuffer, Source, StreamSource, make_source
 from policy.evaluate import ExpertPolicy, FrozenPolicy
 from scenes import get_scene
 
@@ -58,6 +58,41 @@ def test_sampler_chunks_and_padding():
     # Frames are uniform over valid frames: episode 0 has 6 of the 9.
     assert abs((ep == 0).float().mean().item() - 6 / 9) < 0.03
     assert e.shape == (4096,)
+
+
+@pytest.mark.parametrize("K", [2, 3])
+def test_sampler_chunk_stride(K):
+    """chunk_stride=K: action k of a row sampled at frame t is the frame t + k K action; those at or past the
+    episode's end repeat its last action and are flagged as padding; the observation is still frame t's."""
+    F, E, T = 10, 2, 4
+    buf = EpisodeBuffer.empty(E, 1, F, (4, 4), "cpu")
+    buf.action[:] = (100 * torch.arange(E)[:, None] + torch.arange(F)[None]).float()[..., None]  # 100 e + f
+    buf.state[:] = buf.action
+    buf.length[:] = torch.tensor([10, 7])
+    b = buf.sample(4096, T, torch.Generator().manual_seed(1), stride=K)
+    f, ep = b["frame"], b["state"][:, 0].long() // 100
+    assert torch.equal(b["state"][:, 0].long() % 100, f)
+    L = buf.length[ep][:, None]
+    frames = f[:, None] + K * torch.arange(T)
+    assert torch.equal(b["action"][..., 0].long(), torch.minimum(frames, L - 1) + 100 * ep[:, None])
+    assert torch.equal(b["action_is_pad"], frames >= L)
+    assert b["action_is_pad"].any() and (~b["action_is_pad"][:, -1]).any() and not b["action_is_pad"][:, 0].any()
+    # Stride 1 is the original sampler, draw for draw.
+    g1, g2 = torch.Generator().manual_seed(2), torch.Generator().manual_seed(2)
+    a, c = buf.sample(64, T, g1), buf.sample(64, T, g2, stride=1)
+    assert all(torch.equal(a[k], c[k]) for k in a)
+
+
+def test_source_passes_its_stride():
+    buf = EpisodeBuffer.empty(1, 1, 8, (4, 4), "cpu")
+    buf.action[0, :, 0] = torch.arange(8).float()
+    buf.length[0] = 8
+    src = Source(batch_size=16, chunk=3, seed=0, device="cpu", stride=2)
+    src.buffer = buf
+    b = next(src)
+    assert torch.equal(b["action"][..., 0].long(), torch.clamp(b["frame"][:, None] + 2 * torch.arange(3), max=7))
+    with pytest.raises(ConfigError, match="stride"):
+        Source(batch_size=16, chunk=3, seed=0, device="cpu", stride=0)
 
 
 def test_endless_stream_shards_refresh_and_budget():

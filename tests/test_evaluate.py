@@ -79,6 +79,68 @@ def test_expert_policy_scores_about_100(expert_result):
     assert expert_result.params.seed == 10_000
 
 
+# The timed protocol's TCP path of episodes 0-2 at frames 20, 40, 60 and 79 (the expert, chunk 8, extrapolated),
+# recorded before the servo protocol and chunk_stride were added: the timed executor is unchanged by them (the
+# branch reproduced these bit for bit; the tolerance leaves room for another CPU's floating point only).
+TIMED_TCP = np.array([
+    [[0.487169, 0.154411, 0.020144], [0.316241, 0.029168, 0.123577], [0.279562, 0.000173, 0.120244],
+     [0.280276, 0.000170, 0.127769]],
+    [[0.536222, -0.133142, 0.046475], [0.531874, -0.131181, 0.123997], [0.280607, 0.000170, 0.035400],
+     [0.280264, 0.000231, 0.137572]],
+    [[0.506332, -0.060876, 0.025734], [0.447359, -0.045498, 0.119869], [0.279924, -0.000213, 0.032803],
+     [0.280271, -0.000265, 0.131746]]])
+
+
+def test_timed_protocol_is_unchanged(expert_result):
+    r = expert_result
+    np.testing.assert_allclose(r.rollout.tcp_pos[:3, [20, 40, 60, 79]], TIMED_TCP, atol=2e-5)
+    assert r.summary["protocol"] == "timed" and r.summary["chunk_stride"] == 1 and r.end_frame is None
+    assert r.summary["n_action_steps"] == 8 and r.summary["last_action"] == "extrapolate"
+
+
+def test_timed_protocol_executes_a_strided_chunk_at_its_frames(ev):
+    """chunk_stride = 2: action k of the chunk predicted at frame f is frame f + 2k; the executor spreads each
+    action over 2 frames' ticks (linearly), so 4 actions cover the same 8 frames as the unstrided chunk of 8 (a new
+    chunk every 8 frames), and the expert sampled every other frame still succeeds."""
+    pol = ExpertPolicy(TASK, ev.episodes(), chunk=4, stride=2)
+    rec = Recorder(pol)
+    targets = []
+
+    class Spy:
+        settings = ev.ik.settings
+
+        def solve(self, plan, q0):
+            targets.append(plan.pos.copy())
+            return inner.solve(plan, q0)
+
+    inner, ev.ik = ev.ik, Spy()
+    try:
+        r = ev.run(rec)
+    finally:
+        ev.ik = inner
+    frames = [int(c["frame"][0]) for c in rec.calls]
+    assert frames == list(range(0, TASK.n_frames - 1, 8))
+    assert r.summary["chunk_stride"] == 2 and r.summary["n_action_steps"] == 8
+    assert r.summary["mean_progress"] >= 95.0
+    R = TASK.record_every
+    for f, tp in zip(frames, targets, strict=True):
+        assert tp.shape == (N, 8 * R, 3)
+        for k in range(4):  # tick 2k R of the chunk is frame f + 2k: the plan's action there
+            np.testing.assert_allclose(tp[:, 2 * k * R], pol.actions[:, min(f + 2 * k, TASK.n_frames - 1), :3],
+                                       atol=1e-6)
+        mid = 0.5 * (pol.actions[:, f + 2, :3] + pol.actions[:, min(f + 4, TASK.n_frames - 1), :3])
+        np.testing.assert_allclose(tp[:, 3 * R], mid, atol=1e-6)  # frame f + 3: halfway between f + 2 and f + 4
+    ev.cfg, old = dataclasses.replace(ev.cfg, n_action_steps=13), ev.cfg
+    try:
+        with pytest.raises(ConfigError, match=r"exceeds the policy's chunk of 4 actions 3 frames apart \(12 frames"):
+            ev.run(ExpertPolicy(TASK, ev.episodes(), chunk=4, stride=3), ev.episodes().take([0]))
+        ev.cfg = dataclasses.replace(old, temporal_ensemble=0.01)
+        with pytest.raises(ConfigError, match="temporal_ensemble averages chunks frame by frame"):
+            ev.run(ExpertPolicy(TASK, ev.episodes(), chunk=4, stride=2), ev.episodes().take([0]))
+    finally:
+        ev.cfg = old
+
+
 def test_stage_times_follow_the_expert(expert_result, tmp_path):
     """Each stage is first reached no earlier than the one before it, and the expert's cube reaches the plate
     during its lowering (4.8-6.1 s at speeds 0.9-1.15); times are in the summary and per episode."""
@@ -596,6 +658,12 @@ def test_candidate_subsample_keeps_the_mass():
     (dict(episode_s=float("inf")), "EvalConfig.episode_s must be a number of seconds >= 0.2"),
     (dict(temporal_ensemble=-0.1), "temporal_ensemble must be a number >= 0, got -0.1"),
     (dict(temporal_ensemble=0.01, n_action_steps=4), "n_action_steps must be 1 or None with it, got 4"),
+    (dict(protocol="fast"), "unknown protocol 'fast'; valid choices: servo, timed"),
+    (dict(protocol="servo", n_action_steps=2), "n_action_steps is an option of the timed protocol"),
+    (dict(protocol="servo", episode_s=12.0), "episode_s is an option of the timed protocol"),
+    (dict(protocol="servo", max_s=0.1), "EvalConfig.max_s must be >= 0.2 s"),
+    (dict(protocol="servo", servo_tol=0.0), "EvalConfig.servo_tol must be a positive number, got 0.0"),
+    (dict(protocol="servo", servo_ticks=0), "EvalConfig.servo_ticks must be a positive integer, got 0"),
 ])
 def test_bad_config(kw, message):
     with pytest.raises(ConfigError) as e:
@@ -654,6 +722,10 @@ def _fake_checkpoint(monkeypatch, meta):
     (["ckpt=CKPT", "episode_s=long"], "episode_s must be a number > 0, got 'long'"),
     (["ckpt=CKPT", "temporal_ensemble=-1"], "temporal_ensemble must be a number >= 0, got '-1'"),
     (["ckpt=CKPT", "last_action=coast"], "unknown last_action 'coast'"),
+    (["ckpt=CKPT", "protocol=fast"], "unknown protocol 'fast'; valid choices: servo, timed"),
+    (["ckpt=CKPT", "protocol=servo", "episode_s=12"], "episode_s is an option of the timed protocol"),
+    (["ckpt=CKPT", "servo_ticks=0"], "servo_ticks must be a positive integer, got '0'"),
+    (["ckpt=CKPT", "max_s=-1"], "max_s must be a number > 0, got '-1'"),
     (["ckpt=CKPT", "rerun=log.txt"], "rerun must be a path ending in .rrd"),
     (["ckpt=CKPT", "colour=red"], "unknown key 'colour'; valid keys: ckpt, scene, split"),
     (["ckpt=MISSING"], "nope.pt' does not exist (give a checkpoint file or a run directory)"),

@@ -291,6 +291,32 @@ def test_cli_words_map_to_train_config():
     assert cfg.overrides == {"grid": 16, "n_heights": 12, "chunk": 6, "backbone": {"name": "vit"}}
 
 
+def test_chunk_stride_trains_on_strided_chunks_and_old_checkpoints_load_with_1(tmp_path, dataset, monkeypatch):
+    """`chunk_stride=2` reaches the sampler; a checkpoint written before the field loads, and resumes, with 1."""
+    from policy.data import EpisodeBuffer
+
+    assert config_from_words(["chunk_stride=2"]).overrides == {"chunk_stride": 2}
+    strides, sample = [], EpisodeBuffer.sample
+
+    def spy(self, batch_size, chunk, generator, stride=1):
+        strides.append(stride)
+        return sample(self, batch_size, chunk, generator, stride)
+
+    monkeypatch.setattr(EpisodeBuffer, "sample", spy)
+    over = {**TINY["act"], "chunk_stride": 2}
+    run = train(tiny_cfg(tmp_path / "run", "act", source=str(dataset), steps=2, batch_size=4, overrides=over))
+    assert strides and set(strides) == {2}
+    assert load_policy(run)[0].config.chunk_stride == 2
+    old = train(tiny_cfg(tmp_path / "old", "act", source=str(dataset), steps=2, batch_size=4))
+    ck = load_checkpoint(old)
+    del ck["policy_config"]["chunk_stride"]  # as written before the field existed
+    torch.save(ck, old / LAST)
+    assert load_policy(old)[0].config.chunk_stride == 1
+    strides.clear()
+    train(tiny_cfg(tmp_path / "old", "act", source=str(dataset), steps=3, batch_size=4, resume=True))
+    assert load_checkpoint(old)["step"] == 3 and set(strides) == {1}
+
+
 def test_cli_process_exit_status():
     """A real `python -m policy.train` process: exit status 2 and one error line."""
     r = subprocess.run([sys.executable, "-m", "policy.train", "steps=0"], cwd=REPO, capture_output=True, text=True,
