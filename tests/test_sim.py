@@ -278,3 +278,32 @@ def test_device_image_histograms_equal_the_host_counts(sim4, device):
             np.testing.assert_array_equal(h[b], channel_histograms(frames[b]), err_msg=f"{cam} {b}")
         assert (h > 0).sum() > 4 * 3 * 8  # real frames: many distinct values, not one background run
     assert sim4.rollout(plan).image_hist == {}  # off by default
+
+
+def test_stepping_tick_by_tick_is_stepping_frame_by_frame(sim4, batch4):
+    """act_tick x record_every (commands from set_ctrl_tick) = act (set_ctrl), bit for bit; tcp_now is the TCP the
+    next frame records; observing between frames is refused."""
+    from bindgen.errors import ConfigError
+
+    params, plan, ctrl, ref = batch4
+    R, frames = TASK.record_every, 12
+    sim4.load(params)
+    sim4.reset()
+    for f in range(frames):
+        sim4.observe()
+        np.testing.assert_allclose(sim4.tcp_now(), sim4.rollout(with_images=False).tcp_pos[:, f], atol=1e-6)
+        for j in range(R):
+            sim4.set_ctrl_tick(ctrl[:, f * R + j])
+            sim4.act_tick()
+            if f == 0 and j == 0:
+                with pytest.raises(ConfigError, match="observe at tick 1, between frames"):
+                    sim4.observe()
+                with pytest.raises(ConfigError, match="act at tick 1, between frames"):
+                    sim4.act()
+        assert sim4.frame == f + 1 and sim4.ticks == (f + 1) * R
+    sim4.observe()
+    got = sim4.rollout(with_images=False)
+    for name in ("tcp_pos", "qpos", "object_pos", "contacts"):
+        np.testing.assert_array_equal(getattr(got, name)[:, :frames + 1], getattr(ref, name)[:, :frames + 1], name)
+    with pytest.raises(ConfigError, match=r"set_ctrl_tick expects shape \(4, "):
+        sim4.set_ctrl_tick(ctrl[:2, 0])
