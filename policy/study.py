@@ -13,7 +13,15 @@ figures (`data_scaling.png`, `viewpoint_heatmaps.png`).
 Data scaling: for each policy x training-set size x seed, train on exactly the first N successful
 demos of the seed (`source=stream pool=N`), evaluate in distribution on the same held-out episodes
 (a fixed evaluation seed); plus the OOD-object cells (train `split=left`, evaluate on the mirrored
-`split=right` and on `split=left`).
+`split=right` and on `split=left`), on `ood_scenes` (default `cube_relative`, the paper's protocol: the
+plate moves with the cube; `cube`, whose plate stays on the mirror line, is the harder variant).
+
+Every evaluation runs under each of `protocols` (default both): "timed" (`eval-NAME`, the words as before)
+and "servo" (`eval-NAME-servo`, the BIND reference's protocol, `policy.servo`); every table is written
+for each. Extra `eval=` words that belong to one protocol only (episode_s, n_action_steps, last_action,
+temporal_ensemble: timed; max_s, servo_tol, servo_ticks: servo) go to that protocol's evaluations. A
+finished cell whose record lacks an evaluation (e.g. one made before the servo protocol existed) gets that
+evaluation alone.
 
 Viewpoint: for each policy x curriculum (fixed, wide, linear, adaptive), train from the endless stream
 with the same demo budget and steps, evaluate on the 196-view grid (heatmap) and on random held-out
@@ -70,6 +78,16 @@ def _name_list(what: str, choices: tuple[str, ...]):
     return parse
 
 
+def _scene_list(what: str):
+    def parse(s: str) -> tuple[str, ...]:
+        v = tuple(dict.fromkeys(x for x in s.split(",") if x))
+        if not v:
+            raise ConfigError(f"{what} must be a comma-separated list of scenes, got {s!r}")
+        return tuple(_scene_name(x) for x in v)
+
+    return parse
+
+
 def _policies():
     from policy import POLICIES
 
@@ -87,8 +105,12 @@ STUDY_CONTROLLED = ("policy", "source", "pool", "seed", "split", "cameras", "ste
 """Training keys a study sets itself for every cell; `train=` may not override them."""
 
 
-EVAL_CONTROLLED = ("ckpt", "out", "n", "seed", "split", "cameras", "device")
+EVAL_CONTROLLED = ("ckpt", "out", "n", "seed", "split", "cameras", "device", "protocol")
 """Evaluation keys a study sets itself for every cell; `eval=` may not override them."""
+
+PROTOCOL_KEYS = {"timed": ("episode_s", "n_action_steps", "last_action", "temporal_ensemble"),
+                 "servo": ("max_s", "servo_tol", "servo_ticks")}
+"""`bindgen eval` keys that apply to one protocol only: an `eval=` word with one goes to that protocol's runs."""
 
 
 def _extra_words(command: str, s: str, table: dict, controlled: tuple[str, ...]) -> tuple[str, ...]:
@@ -102,6 +124,12 @@ def _extra_words(command: str, s: str, table: dict, controlled: tuple[str, ...])
                               f"{free}")
     parse_kv(command, list(words), table)  # unknown keys and bad values fail here, before any cell runs
     return words
+
+
+def _protocols():
+    from policy.evaluate import PROTOCOLS
+
+    return PROTOCOLS
 
 
 def _eval_extra(s: str) -> tuple[str, ...]:
@@ -131,6 +159,8 @@ COMMON = {
     "grid_n": Option(positive_int("grid_n"), 196, "viewpoint-grid episodes per evaluation (196 = one per view)"),
     "train": Option(_train_words, (), 'extra training words for every cell, e.g. train="grid=48 heights=48"'),
     "eval": Option(_eval_extra, (), 'extra evaluation words for every evaluation, e.g. eval="episode_s=12"'),
+    "protocols": Option(lambda s: _name_list("protocols", _protocols())(s), ("timed", "servo"),
+                        "evaluation protocols of every evaluation: timed, servo (the BIND reference's) or both"),
 }
 
 DATA_SCALING_OPTIONS = {
@@ -141,6 +171,8 @@ DATA_SCALING_OPTIONS = {
     "seeds": Option(_int_list("seeds"), (0, 1, 2), "comma-separated seeds"),
     "ood": Option(boolean("ood"), True, "also the OOD-object cells (train left, evaluate right) at ood_demos"),
     "ood_demos": Option(positive_int("ood_demos"), 50, "training-set size of the OOD-object cells"),
+    "ood_scenes": Option(_scene_list("ood_scenes"), ("cube_relative",), "comma-separated scenes of the "
+                         "OOD-object cells (cube_relative: the paper's protocol; cube: the fixed plate, harder)"),
     "view_eval": Option(boolean("view_eval"), True,
                         "also evaluate the ood_demos in-distribution cells on the 196-view grid (OOD viewpoint)"),
 }
@@ -169,21 +201,34 @@ class Cell:
     evals: dict[str, list[str]] = field(default_factory=dict)
 
 
-def _common_train(v: dict) -> list[str]:
+def _common_train(v: dict, scene: str | None = None) -> list[str]:
     words = [f"steps={v['steps']}", f"batch={v['batch']}", f"res={v['res']}"]
-    if v["scene"] != "cube":  # the evaluations read the scene from the checkpoint
-        words.append(f"scene={v['scene']}")
+    scene = scene or v["scene"]
+    if scene != "cube":  # the evaluations read the scene from the checkpoint
+        words.append(f"scene={scene}")
     if v["device"] != "auto":
         words.append(f"device={v['device']}")
     return words + list(v["train"])
 
 
-def _eval_words(v: dict, n: int, **kw) -> list[str]:
+def _eval_words(v: dict, n: int, protocol: str = "timed", **kw) -> list[str]:
     words = [f"n={n}", f"seed={EVAL_SEED}"] + [f"{k}={x}" for k, x in kw.items()]
     if v["device"] != "auto":
         words.append(f"device={v['device']}")
-    words += list(v["eval"])
+    other = [k for p, keys in PROTOCOL_KEYS.items() if p != protocol for k in keys]
+    words += [w for w in v["eval"] if w.split("=", 1)[0] not in other]
+    if protocol != "timed":  # the timed evaluations keep their words of before (finished cells stay finished)
+        words.append(f"protocol={protocol}")
     return words
+
+
+def _evals(v: dict, n: int, name: str, **kw) -> dict[str, list[str]]:
+    """One evaluation per protocol: NAME (timed) and NAME-servo."""
+    return {(name if p == "timed" else f"{name}-{p}"): _eval_words(v, n, p, **kw) for p in v["protocols"]}
+
+
+def _suffix(protocol: str) -> str:
+    return "" if protocol == "timed" else f"-{protocol}"
 
 
 def data_scaling_cells(v: dict) -> list[Cell]:
@@ -195,18 +240,21 @@ def data_scaling_cells(v: dict) -> list[Cell]:
                     name=f"{pol}-d{n}-s{s}", meta={"policy": pol, "demos": n, "seed": s, "split": "full"},
                     train=[f"policy={pol}", "source=stream", f"pool={n}", f"seed={s}", "split=full",
                            "cameras=fixed", *_common_train(v)],
-                    evals={"full": _eval_words(v, v["eval_n"], split="full", cameras="fixed"),
-                           **({"grid": _eval_words(v, v["grid_n"], split="full", cameras="grid")}
+                    evals={**_evals(v, v["eval_n"], "full", split="full", cameras="fixed"),
+                           **(_evals(v, v["grid_n"], "grid", split="full", cameras="grid")
                               if v["view_eval"] and n == v["ood_demos"] else {})}))
         if v["ood"]:
-            for s in v["seeds"]:
-                n = v["ood_demos"]
-                cells.append(Cell(
-                    name=f"{pol}-left-d{n}-s{s}", meta={"policy": pol, "demos": n, "seed": s, "split": "left"},
-                    train=[f"policy={pol}", "source=stream", f"pool={n}", f"seed={s}", "split=left",
-                           "cameras=fixed", *_common_train(v)],
-                    evals={"left": _eval_words(v, v["eval_n"], split="left", cameras="fixed"),
-                           "right": _eval_words(v, v["eval_n"], split="right", cameras="fixed")}))
+            for scene in v["ood_scenes"]:
+                for s in v["seeds"]:
+                    n = v["ood_demos"]
+                    tag = "" if scene == v["scene"] else f"-{scene}"
+                    cells.append(Cell(
+                        name=f"{pol}-left-d{n}-s{s}{tag}",
+                        meta={"policy": pol, "demos": n, "seed": s, "split": "left", "scene": scene},
+                        train=[f"policy={pol}", "source=stream", f"pool={n}", f"seed={s}", "split=left",
+                               "cameras=fixed", *_common_train(v, scene)],
+                        evals={**_evals(v, v["eval_n"], "left", split="left", cameras="fixed"),
+                               **_evals(v, v["eval_n"], "right", split="right", cameras="fixed")}))
     return cells
 
 
@@ -220,8 +268,8 @@ def viewpoint_study_cells(v: dict) -> list[Cell]:
                                                     "budget": v["budget"]},
                     train=[f"policy={pol}", "source=stream", f"curriculum={cur}", f"budget={v['budget']}",
                            f"seed={s}", "split=full", *_common_train(v)],
-                    evals={"grid": _eval_words(v, v["grid_n"], split="full", cameras="grid"),
-                           "heldout": _eval_words(v, v["heldout_n"], split="full", cameras="heldout")}))
+                    evals={**_evals(v, v["grid_n"], "grid", split="full", cameras="grid"),
+                           **_evals(v, v["heldout_n"], "heldout", split="full", cameras="heldout")}))
     return cells
 
 
@@ -368,17 +416,21 @@ def _ms(x) -> tuple[float, float]:
     return float(a.mean()), float(a.std()) if len(a) > 1 else 0.0
 
 
-def aggregate_data_scaling(records: list[dict]) -> dict:
+def aggregate_data_scaling(records: list[dict], protocol: str = "timed") -> dict:
+    """The data-scaling tables of one protocol: in_distribution[policy][demos], ood_object[policy][scene][split],
+    ood_viewpoint[policy] (mean and std over seeds)."""
+    x = _suffix(protocol)
     table: dict = {}
     ood: dict = {}
     for r in records:
-        m = r["meta"]
+        m, res = r["meta"], r["results"]
         if m["split"] == "full":
-            table.setdefault(m["policy"], {}).setdefault(m["demos"], []).append(r["results"]["full"])
+            table.setdefault(m["policy"], {}).setdefault(m["demos"], []).append(res["full" + x])
         else:
-            d = ood.setdefault(m["policy"], {"left": [], "right": []})
-            d["left"].append(r["results"]["left"])
-            d["right"].append(r["results"]["right"])
+            scene = m.get("scene", "cube")  # cells recorded before ood_scenes ran on the study's scene
+            d = ood.setdefault(m["policy"], {}).setdefault(scene, {"left": [], "right": []})
+            d["left"].append(res["left" + x])
+            d["right"].append(res["right" + x])
 
     def cell(summaries):
         p = _ms([s["mean_progress"] for s in summaries])
@@ -388,20 +440,22 @@ def aggregate_data_scaling(records: list[dict]) -> dict:
 
     grid: dict = {}
     for r in records:
-        if "grid" in r["results"]:
-            grid.setdefault(r["meta"]["policy"], []).append(r["results"]["grid"])
+        if "grid" + x in r["results"]:
+            grid.setdefault(r["meta"]["policy"], []).append(r["results"]["grid" + x])
     return {
         "in_distribution": {pol: {str(n): cell(v) for n, v in sorted(d.items())} for pol, d in table.items()},
-        "ood_object": {pol: {k: cell(v) for k, v in d.items() if v} for pol, d in ood.items()},
+        "ood_object": {pol: {sc: {k: cell(v) for k, v in sd.items() if v} for sc, sd in d.items()}
+                       for pol, d in ood.items()},
         "ood_viewpoint": {pol: cell(v) for pol, v in grid.items()},
     }
 
 
-def aggregate_viewpoint(records: list[dict]) -> dict:
+def aggregate_viewpoint(records: list[dict], protocol: str = "timed") -> dict:
+    x = _suffix(protocol)
     out: dict = {}
     for r in records:
         m = r["meta"]
-        g, h = r["results"]["grid"], r["results"]["heldout"]
+        g, h = r["results"]["grid" + x], r["results"]["heldout" + x]
         out.setdefault(m["policy"], {}).setdefault(m["curriculum"], []).append({
             "grid_progress": g["mean_progress"], "grid_success": 100 * g["success_rate"],
             "heldout_progress": h["mean_progress"], "heldout_success": 100 * h["success_rate"],
@@ -414,28 +468,38 @@ def _fmt(c: dict) -> str:
     return f"{pm:.0f} ± {ps:.0f} / {sm:.0f}%" if c["seeds"] > 1 else f"{pm:.0f} / {sm:.0f}%"
 
 
-def write_data_scaling(root: Path, agg: dict, records: list[dict], header: str) -> None:
-    pols = list(agg["in_distribution"])
-    sizes = sorted({int(n) for d in agg["in_distribution"].values() for n in d})
-    lines = [header, "", "## In distribution: mean progress ± std over seeds / success", "",
-             "| demos | " + " | ".join(pols) + " |", "| ---: |" + " ---: |" * len(pols)]
-    for n in sizes:
-        row = [(_fmt(agg["in_distribution"][p][str(n)]) if str(n) in agg["in_distribution"][p] else "not run")
-               for p in pols]
-        lines.append(f"| {n} | " + " | ".join(row) + " |")
-    if agg["ood_object"]:
-        lines += ["", "## OOD object position (trained on `left`)", "", "| policy | left (in dist.) | right (OOD) |",
-                  "| --- | ---: | ---: |"]
-        for p, d in agg["ood_object"].items():
-            lines.append(f"| {p} | {_fmt(d['left']) if 'left' in d else '-'} | "
-                         f"{_fmt(d['right']) if 'right' in d else '-'} |")
-    if agg["ood_viewpoint"]:
-        lines += ["", "## OOD viewpoint (trained on the fixed camera, evaluated on the 196-view grid)", "",
-                  "| policy | grid |", "| --- | ---: |"]
-        lines += [f"| {p} | {_fmt(c)} |" for p, c in agg["ood_viewpoint"].items()]
+PROTOCOL_TITLES = {"timed": "timed protocol (each waypoint at its time, episodes as long as the demos)",
+                   "servo": "servo protocol (the BIND reference's: waypoints to 5 mm / 25 ticks, up to 30 s; "
+                            "what the paper's numbers compare with)"}
+
+
+def write_data_scaling(root: Path, aggs: dict[str, dict], records: list[dict], header: str) -> None:
+    """results.md (every table once per protocol) and data_scaling.png from `aggs` (protocol -> aggregate)."""
+    lines = [header]
+    for protocol, agg in aggs.items():
+        t = f" — {PROTOCOL_TITLES.get(protocol, protocol)}"
+        pols = list(agg["in_distribution"])
+        sizes = sorted({int(n) for d in agg["in_distribution"].values() for n in d})
+        lines += ["", f"## In distribution: mean progress ± std over seeds / success{t}", "",
+                  "| demos | " + " | ".join(pols) + " |", "| ---: |" + " ---: |" * len(pols)]
+        for n in sizes:
+            row = [(_fmt(agg["in_distribution"][p][str(n)]) if str(n) in agg["in_distribution"][p] else "not run")
+                   for p in pols]
+            lines.append(f"| {n} | " + " | ".join(row) + " |")
+        if agg["ood_object"]:
+            lines += ["", f"## OOD object position (trained on `left`, evaluated on the mirrored `right`){t}", "",
+                      "| policy | scene | left (in dist.) | right (OOD) |", "| --- | --- | ---: | ---: |"]
+            for p, by_scene in agg["ood_object"].items():
+                for sc, d in by_scene.items():
+                    lines.append(f"| {p} | {sc} | {_fmt(d['left']) if 'left' in d else '-'} | "
+                                 f"{_fmt(d['right']) if 'right' in d else '-'} |")
+        if agg["ood_viewpoint"]:
+            lines += ["", f"## OOD viewpoint (trained on the fixed camera, evaluated on the 196-view grid){t}", "",
+                      "| policy | grid |", "| --- | ---: |"]
+            lines += [f"| {p} | {_fmt(c)} |" for p, c in agg["ood_viewpoint"].items()]
     lines += _commands_md(records)
     (root / "results.md").write_text("\n".join(lines) + "\n")
-    _plot_data_scaling(root / "data_scaling.png", agg)
+    _plot_data_scaling(root / "data_scaling.png", aggs)
 
 
 def _commands_md(records: list[dict]) -> list[str]:
@@ -445,19 +509,23 @@ def _commands_md(records: list[dict]) -> list[str]:
         + "; ".join(f"`{c}`" for k, c in r["commands"].items() if k != "train") for r in records]
 
 
-def _plot_data_scaling(path: Path, agg: dict) -> None:
+def _plot_data_scaling(path: Path, aggs: dict[str, dict]) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 4), dpi=110)
-    for pol, d in agg["in_distribution"].items():
-        n = np.array(sorted(int(k) for k in d))
-        m = np.array([d[str(k)]["progress_mean"] for k in n])
-        s = np.array([d[str(k)]["progress_std"] for k in n])
-        ax.plot(n, m, marker="o", label=pol)
-        ax.fill_between(n, m - s, m + s, alpha=0.2)
+    styles = {"timed": "-", "servo": "--"}
+    for protocol, agg in aggs.items():
+        for i, (pol, d) in enumerate(agg["in_distribution"].items()):
+            n = np.array(sorted(int(k) for k in d))
+            m = np.array([d[str(k)]["progress_mean"] for k in n])
+            s = np.array([d[str(k)]["progress_std"] for k in n])
+            color = f"C{i}"
+            ax.plot(n, m, styles.get(protocol, ":"), marker="o", color=color,
+                    label=pol if len(aggs) == 1 else f"{pol} ({protocol})")
+            ax.fill_between(n, m - s, m + s, alpha=0.15, color=color)
     ax.set_xlabel("training demos")
     ax.set_ylabel("mean progress (0-100)")
     ax.set_ylim(0, 100)
@@ -470,18 +538,22 @@ def _plot_data_scaling(path: Path, agg: dict) -> None:
     os.replace(tmp, path)
 
 
-def write_viewpoint(root: Path, agg: dict, records: list[dict], header: str) -> None:
-    lines = [header, "", "## Mean progress / success: 196-view grid and held-out random cameras", "",
-             "| policy | curriculum | grid progress | grid success | held-out progress | held-out success |",
-             "| --- | --- | ---: | ---: | ---: | ---: |"]
-    for pol, d in agg.items():
-        for cur, runs in d.items():
-            gp, gs = _ms([r["grid_progress"] for r in runs]), _ms([r["grid_success"] for r in runs])
-            hp, hs = _ms([r["heldout_progress"] for r in runs]), _ms([r["heldout_success"] for r in runs])
-            lines.append(f"| {pol} | {cur} | {gp[0]:.1f} | {gs[0]:.0f}% | {hp[0]:.1f} | {hs[0]:.0f}% |")
+def write_viewpoint(root: Path, aggs: dict[str, dict], records: list[dict], header: str) -> None:
+    """results.md (the table once per protocol) and viewpoint_heatmaps.png (the first protocol's)."""
+    lines = [header]
+    for protocol, agg in aggs.items():
+        lines += ["", f"## Mean progress / success: 196-view grid and held-out random cameras — "
+                      f"{PROTOCOL_TITLES.get(protocol, protocol)}", "",
+                  "| policy | curriculum | grid progress | grid success | held-out progress | held-out success |",
+                  "| --- | --- | ---: | ---: | ---: | ---: |"]
+        for pol, d in agg.items():
+            for cur, runs in d.items():
+                gp, gs = _ms([r["grid_progress"] for r in runs]), _ms([r["grid_success"] for r in runs])
+                hp, hs = _ms([r["heldout_progress"] for r in runs]), _ms([r["heldout_success"] for r in runs])
+                lines.append(f"| {pol} | {cur} | {gp[0]:.1f} | {gs[0]:.0f}% | {hp[0]:.1f} | {hs[0]:.0f}% |")
     lines += _commands_md(records)
     (root / "results.md").write_text("\n".join(lines) + "\n")
-    _plot_heatmaps(root / "viewpoint_heatmaps.png", agg)
+    _plot_heatmaps(root / "viewpoint_heatmaps.png", next(iter(aggs.values())))
 
 
 def _plot_heatmaps(path: Path, agg: dict) -> None:
@@ -557,10 +629,13 @@ def cmd_study(words: list[str]) -> int:
     header = (f"# Study: {kind}\n\nThis invocation ran on {device}; {len(cells)} cells, {v['jobs']} at a time; "
               f"it took {wall:.0f} s (cells finished earlier were read back, not recomputed). Cells: {ran_on}."
               f"\n\nReproduce: `{_shell('study', list(words))}`")
-    agg = aggregate_data_scaling(records) if kind == "data-scaling" else aggregate_viewpoint(records)
+    aggregate = aggregate_data_scaling if kind == "data-scaling" else aggregate_viewpoint
+    aggs = {p: aggregate(records, p) for p in v["protocols"]}
+    # "results": the first protocol's tables (the timed ones by default, as before protocols existed).
     _atomic_json(root / "results.json", {"study": kind, "options": {k: v[k] for k in v}, "device": device,
-                                         "wall_s": wall, "results": agg, "cells": records})
-    (write_data_scaling if kind == "data-scaling" else write_viewpoint)(root, agg, records, header)
+                                         "wall_s": wall, "results": next(iter(aggs.values())),
+                                         "results_by_protocol": aggs, "cells": records})
+    (write_data_scaling if kind == "data-scaling" else write_viewpoint)(root, aggs, records, header)
     log(f"wrote {root / 'results.md'}")
     return 0
 

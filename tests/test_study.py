@@ -19,7 +19,8 @@ TINY = ["steps=3", "batch=4", "res=16", "jobs=2", "device=cpu"]
 def test_data_scaling_study_end_to_end_and_resume(tmp_path):
     out = tmp_path / "ds"
     words = ["data-scaling", "policies=act", "demos=1,2", "seeds=0,1", "eval_n=2", "ood=true", "ood_demos=1",
-             "grid_n=3", f"out={out}", "train=ckpt_every=100 log_every=1", *TINY]
+             "ood_scenes=cube", "grid_n=3", f"out={out}", "train=ckpt_every=100 log_every=1", "protocols=timed",
+             *TINY]
     assert cmd_study(words) == 0
     res = json.loads((out / "results.json").read_text())
     cells = {c["name"]: c for c in res["cells"]}
@@ -71,15 +72,40 @@ def test_data_scaling_study_end_to_end_and_resume(tmp_path):
     assert not (carried / "run").exists()
     md = (out / "results.md").read_text()
     assert "5 cells on CPU" in md and "1 cells on Carried card" in md
+    # The servo protocol added to the finished cells: only its evaluations run; the timed ones are read back.
+    timed = {c["name"]: c["results"] for c in res["cells"]}
+    logs = {p: len(p.read_text()) for p in out.glob("cells/*/train.log")}
+    both = [w for w in words if not w.startswith("protocols=")] + ["protocols=timed,servo", "eval=episode_s=9 max_s=1"]
+    assert cmd_study(both) == 0
+    res = json.loads((out / "results.json").read_text())
+    for c in res["cells"]:
+        names = {n for n in c["results"] if not n.endswith("-servo")}
+        assert {n: c["results"][n] for n in names} == timed[c["name"]], c["name"]
+        assert {f"{n}-servo" for n in names} == set(c["results"]) - names
+        for n in names:
+            s = c["results"][f"{n}-servo"]
+            assert s["protocol"] == "servo" and s["max_s"] == 1.0 and 0 <= s["mean_progress"] <= 100
+            assert c["commands"][f"eval_{n}-servo"].endswith("max_s=1 protocol=servo")
+            assert "max_s" not in c["commands"][f"eval_{n}"] and "episode_s" not in c["commands"][f"eval_{n}-servo"]
+    for p, n in logs.items():
+        assert "nothing to do" in p.read_text()[n:], p
+    assert set(res["results_by_protocol"]) == {"timed", "servo"}
+    assert res["results_by_protocol"]["timed"] == res["results"]
+    assert res["results"]["ood_object"]["act"]["cube"]["right"]["seeds"] == 2
+    md = (out / "results.md").read_text()
+    assert md.count("## In distribution") == 2 and "servo protocol (the BIND reference's" in md
 
 
 @pytest.mark.slow
 def test_viewpoint_study_end_to_end(tmp_path):
     out = tmp_path / "vp"
     words = ["viewpoint", "policies=act", "curricula=fixed,linear", "budget=2", "grid_n=3", "heldout_n=2",
-             f"out={out}", *TINY]
+             f"out={out}", "eval=max_s=1", *TINY]
     assert cmd_study(words) == 0
-    res = json.loads((out / "results.json").read_text())["results"]["act"]
+    doc = json.loads((out / "results.json").read_text())
+    res = doc["results"]["act"]
+    servo = doc["results_by_protocol"]["servo"]["act"]
+    assert set(servo) == {"fixed", "linear"} and len(servo["linear"][0]["grid"]) == 14
     assert set(res) == {"fixed", "linear"}
     g = res["linear"][0]["grid"]
     assert len(g) == 14 and len(g[0]) == 14
@@ -95,6 +121,39 @@ def test_scene_reaches_every_training_command(capsys):
     assert len(trains) == 2 and all("scene=cube_relative" in t for t in trains)  # full and left cells
     with pytest.raises(ConfigError, match="unknown scene 'sphere'"):
         cmd_study(["viewpoint", "scene=sphere"])
+
+
+def test_every_evaluation_runs_under_both_protocols_with_its_own_words(capsys):
+    assert cmd_study(["data-scaling", "policies=bind", "demos=5", "seeds=0", "ood_demos=5",
+                      "eval=episode_s=12 max_s=20 ik=warp", "dry_run=true"]) == 0
+    evals = [line.strip() for line in capsys.readouterr().out.splitlines() if "just eval" in line]
+    timed = [e for e in evals if "protocol=" not in e]
+    servo = [e for e in evals if e.endswith("protocol=servo")]
+    assert len(timed) == len(servo) == 4 and len(evals) == 8  # full, grid, left, right
+    assert all(e.endswith("episode_s=12 ik=warp") for e in timed)
+    assert all(e.endswith("max_s=20 ik=warp protocol=servo") for e in servo)
+    with pytest.raises(ConfigError, match="'protocol' is set by the study"):
+        cmd_study(["viewpoint", "eval=protocol=servo"])
+    with pytest.raises(ConfigError, match="unknown protocols 'fast'; valid choices: servo, timed"):
+        cmd_study(["viewpoint", "protocols=timed,fast"])
+    assert cmd_study(["viewpoint", "policies=act", "curricula=fixed", "protocols=servo", "dry_run=true"]) == 0
+    evals = [line for line in capsys.readouterr().out.splitlines() if "just eval" in line]
+    assert len(evals) == 2 and all(e.endswith("protocol=servo") for e in evals)
+
+
+def test_ood_object_cells_run_on_cube_relative_and_cube_beside_it_when_asked(capsys):
+    assert cmd_study(["data-scaling", "policies=bind", "demos=5", "seeds=0", "protocols=timed", "dry_run=true"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    names = [line for line in out if not line.startswith(" ")]
+    assert names == ["bind-d5-s0", "bind-left-d50-s0-cube_relative"]
+    trains = [line for line in out if "just train" in line]
+    assert "scene=" not in trains[0] and "split=left" in trains[1] and "scene=cube_relative" in trains[1]
+    assert cmd_study(["data-scaling", "policies=bind", "demos=5", "seeds=0", "protocols=timed",
+                      "ood_scenes=cube_relative,cube", "dry_run=true"]) == 0
+    names = [line for line in capsys.readouterr().out.splitlines() if not line.startswith(" ")]
+    assert names == ["bind-d5-s0", "bind-left-d50-s0-cube_relative", "bind-left-d50-s0"]  # cube: the study's scene
+    with pytest.raises(ConfigError, match="unknown scene 'sphere'"):
+        cmd_study(["data-scaling", "ood_scenes=cube,sphere"])
 
 
 def test_bad_study_options():
@@ -124,7 +183,8 @@ def test_train_words_reach_every_cell_and_are_validated(capsys):
 
 
 def test_eval_words_reach_every_evaluation_and_are_validated(capsys):
-    assert cmd_study(["viewpoint", "policies=act", "curricula=fixed", "eval=episode_s=12", "dry_run=true"]) == 0
+    assert cmd_study(["viewpoint", "policies=act", "curricula=fixed", "eval=episode_s=12", "protocols=timed",
+                      "dry_run=true"]) == 0
     evals = [line for line in capsys.readouterr().out.splitlines() if "just eval" in line]
     assert len(evals) == 2 and all(e.endswith("episode_s=12") for e in evals)  # grid and held-out
     with pytest.raises(ConfigError, match="'seed' is set by the study.*episode_s"):
