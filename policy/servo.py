@@ -221,11 +221,11 @@ def run_servo_batch(ev, policy, params, chunk: int, cams: list[int], log_rows: l
                 timing["policy"] += time.perf_counter() - t0
         t0 = time.perf_counter()
         p, q, g = servo.target()
-        ik = ev.ik.solve_tick(q_cmd, p, q)
+        plan = EEFPlan(pos=p[:, None], quat=q[:, None], gripper=g[:, None], phase=np.zeros((B, 1), np.int8))
+        ik = ev.ik.solve(plan, q_cmd)  # one tick (solve, not solve_tick: mink's ik_workers apply)
         q_cmd = ik.qpos[:, -1]
         last_err[:, 0], last_err[:, 1] = ik.pos_err[:, -1], ik.rot_err[:, -1]
-        ctrl = plan_to_ctrl(task, EEFPlan(pos=p[:, None], quat=q[:, None], gripper=g[:, None], phase=None), ik,
-                            sim.mjm)
+        ctrl = plan_to_ctrl(task, plan, ik, sim.mjm)
         timing["ik"] += time.perf_counter() - t0
         t0 = time.perf_counter()
         sim.set_ctrl_tick(ctrl[:, 0])
