@@ -117,6 +117,14 @@ def test_expert_chunks_succeed_and_stop_at_the_first_successful_frame(ev, expert
     assert all(x["chunks"] == c for x, c in zip(rows, r.chunks, strict=True))
 
 
+def test_a_strided_chunk_is_servoed_waypoint_by_waypoint(ev, expert):
+    """chunk_stride = 2: the expert's waypoints 2 frames apart are tracked in order, their times unused; the
+    episodes still succeed and stop early."""
+    r = ev.run(ExpertPolicy(TASK, ev.episodes(), chunk=4, stride=2))
+    assert r.outcome.success.all() and r.summary["chunk_stride"] == 2
+    assert (r.end_frame < F - 1).all()
+
+
 def test_an_episode_does_not_depend_on_its_batch(ev, expert):
     """The same episodes in another batch (other rows, an idle world) give the same result."""
     params = ev.episodes()
