@@ -201,3 +201,33 @@ def test_max_s_ends_the_episode():
         r = e.run(ExpertPolicy(TASK, e.episodes()), keep_rollout=True)
     assert r.end_frame.tolist() == [9] and r.rollout.tcp_pos.shape[1] == 10
     assert not r.outcome.success.any() and r.summary["max_s"] == 1.0 and r.summary["end_median_s"] == 0.9
+
+
+def test_cmd_eval_servo(tmp_path, capsys, monkeypatch):
+    """`just eval ... protocol=servo max_s=1`: the summary names the protocol and its parameters, in its own
+    directory beside the timed one."""
+    import json
+    import sys
+    import types
+
+    from bindgen.cli import main
+
+    ckpt = tmp_path / "run" / "last.pt"
+    ckpt.parent.mkdir()
+    ckpt.write_bytes(b"x")
+
+    def load_policy(path, device):
+        pol = FrozenPolicy(TASK)
+        pol.config = dataclasses.replace(pol.config, image_size=(RES[1], RES[0]))
+        return pol, {"data": {"seed": 0, "split": "full", "cameras": "fixed"}}
+
+    monkeypatch.setitem(sys.modules, "policy.checkpoint", types.SimpleNamespace(load_policy=load_policy))
+    assert main(["eval", f"ckpt={ckpt}", "n=1", "device=cpu", "protocol=servo", "max_s=1", "servo_ticks=10"]) == 0
+    line = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    s = line["summary"]
+    assert line["out"] == str(ckpt.parent / "eval-full-fixed-servo")
+    assert (s["protocol"], s["max_s"], s["servo_ticks"], s["servo_tol"]) == ("servo", 1.0, 10, SERVO_TOL)
+    doc = json.loads((ckpt.parent / "eval-full-fixed-servo" / "summary.json").read_text())
+    assert doc["config"]["protocol"] == "servo" and doc["config"]["max_s"] == 1.0
+    row = json.loads((ckpt.parent / "eval-full-fixed-servo" / "episodes.jsonl").read_text())
+    assert row["end_s"] == 0.9 and row["chunks"] >= 1 and row["progress"] == 0.0
