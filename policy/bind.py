@@ -38,7 +38,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from bindgen.errors import ConfigError
-from policy import ops
+from policy import factored, ops
 from policy.base import Policy, masked_mean, mlp
 from policy.config import BindConfig
 from policy.processing import GripperBins, RotationBins, fp32, rot6d_to_mat, rotation_angle
@@ -68,7 +68,8 @@ class BindPolicy(Policy):
         T, P = config.chunk, config.phi_dim
         self.scorer = ops.CandidateScorer(
             n_views=config.n_views, feat_dim=self.backbone.feature_dim, hidden=config.scorer_hidden, out_dim=P,
-            pe_dim=config.pe_dim, z_lo=config.z_range[0], z_hi=config.z_range[1], backend=config.backend)
+            pe_dim=config.pe_dim, z_lo=config.z_range[0], z_hi=config.z_range[1],
+            backend="torch" if config.backend == "factored" else config.backend)
         N, C, D = config.n_views, self.backbone.feature_dim, self.backbone.token_dim
         if config.query_cond == "tcp_global":
             # The reference's queries: an MLP's output, no per-step embedding (and no zero-initialized last
@@ -83,8 +84,9 @@ class BindPolicy(Policy):
         self.rot_bins = RotationBins(config.rot_bins, config.rot_range_deg, config.rot_reference)
         self.grip_bins = GripperBins(config.gripper_bins, config.gripper_values)
         self._n_rot, self._n_grip = self.rot_bins.n_logits, config.gripper_bins
-        # Volume / nearest-candidate ops follow the scorer's backend ("warp" and "fused" use the Warp kernels).
-        self._ops_backend = "torch" if config.backend == "torch" else "warp"
+        # Volume / nearest-candidate ops follow the scorer's backend ("warp" and "fused" use the Warp kernels,
+        # "factored" uses them where bindgen.kernels imports, else torch).
+        self._ops_backend = {"torch": "torch", "factored": "auto"}.get(config.backend, "warp")
         n_out = T * (self._n_rot + self._n_grip + (3 if config.offset else 0))
         self.head = mlp(T * P, config.head_hidden, n_out)
 
@@ -162,8 +164,13 @@ class BindPolicy(Policy):
         points, z, valid = self.volume(K, T_w2c)
         q = self.queries(token, batch["state"], feats, K, T_w2c).float()
         # Invalid candidates get ops.INVALID_LOGIT (finite), so they are never chosen nor take mass.
+        c = self.config
         with self._scorer_precision(points):
-            logits = self.scorer(points, z, valid, feats, K, T_w2c, self.config.image_size, q).float()
+            if c.backend == "factored":
+                logits = factored.score_volume(self.scorer, points, z, valid, feats, K, T_w2c, c.image_size, q,
+                                               c.grid, c.n_heights, recompute=c.scorer_recompute)
+            else:
+                logits = self.scorer(points, z, valid, feats, K, T_w2c, c.image_size, q).float()
         return feats, K, T_w2c, points, z, valid, logits
 
     def _phi_at(self, idx, points, z, feats, K, T_w2c) -> tuple[torch.Tensor, torch.Tensor]:

@@ -20,7 +20,7 @@ from bindgen.errors import ConfigError, UnknownChoiceError
 
 BACKBONES = ("cnn", "vit")
 NORMALIZATIONS = ("mean_std", "min_max")
-BIND_BACKENDS = ("torch", "warp", "fused")
+BIND_BACKENDS = ("torch", "warp", "fused", "factored")
 QUERY_CONDITIONS = ("none", "gripper", "state", "global", "global_state", "tcp_global")
 Z_PAD = 0.05
 """Padding of the data-driven height range on each side, as a fraction of the TCP z span (the BIND reference's
@@ -146,6 +146,9 @@ class PolicyConfig:
         views: Camera names, in the order of the batch's N axis (task.cameras.names).
         image_size: (H, W) [px] of the images the policy is fed.
         chunk: Number T of future actions predicted per observation.
+        chunk_stride: K [recorded frames] between the chunk's actions: action k is the commanded action of
+            frame t + k K (1: the next T frames; the reference's 8 waypoints 0.15 s apart are K = 1.5 at our
+            10 Hz). Checkpoints written before this field load with 1.
         state_dim: Proprio state size (TCP pos 3, rot6d 6, gripper opening 1).
         gripper_values: (lo, hi) gripper commands [actuator units] (the scene's closed/open commands).
         normalization: How state/action are normalized from dataset stats: "mean_std" or "min_max".
@@ -155,6 +158,7 @@ class PolicyConfig:
     views: tuple[str, ...] = ("scene", "wrist")
     image_size: tuple[int, int] = (128, 128)
     chunk: int = 8
+    chunk_stride: int = 1
     state_dim: int = 10
     gripper_values: tuple[float, float] = (0.0, 0.08)
     normalization: str = "mean_std"
@@ -179,6 +183,7 @@ class PolicyConfig:
         if H % st or W % st:
             raise _fail(c, "image_size", self.image_size, f"H and W must be multiples of backbone.stride = {st}")
         _check_int(c, "chunk", self.chunk)
+        _check_int(c, "chunk_stride", self.chunk_stride)
         _check_int(c, "state_dim", self.state_dim)
         if self.state_dim != 10:
             raise _fail(c, "state_dim", self.state_dim, "the batch format has a 10-d state (pos 3, rot6d 6, gripper 1)")
@@ -232,11 +237,17 @@ class BindConfig(PolicyConfig):
         rot_weight: Weight of the rotation cross-entropy in the loss.
         gripper_weight: Weight of the gripper cross-entropy in the loss.
         offset_weight: Weight of the offset L1 loss.
-        backend: Gather/score backend of `policy.ops.CandidateScorer`: "torch", "warp" or "fused".
+        backend: How the candidates are scored: "torch", "warp" or "fused" (`policy.ops.CandidateScorer`'s
+            backends), or "factored" (`policy.factored`: the first layer split into per-ray, per-height and
+            other-view terms, the last folded into the queries; same weights and results).
         scorer_amp: Run the per-candidate MLP under the trainer's autocast (bf16 on CUDA) instead of
-            float32. Projection, sampling, the height encoding and the final query dot product stay
+            float32 (with "factored": its hidden activations and GEMMs, on tensor cores). Projection,
+            sampling, the height encoding and the final query dot product stay
             float32 either way (bf16 pixel coordinates would be off by up to ~0.5 px at 128 px).
             Not available with backend "fused" (float32 kernels).
+        scorer_recompute: Backend "factored": recompute the candidates' hidden activations in the backward,
+            a chunk of heights at a time, instead of keeping (B, V, hidden) tensors (less memory, ~1/3 more
+            scorer compute).
     """
 
     grid: int = 32
@@ -260,6 +271,7 @@ class BindConfig(PolicyConfig):
     offset_weight: float = 1.0
     backend: str = "torch"
     scorer_amp: bool = False
+    scorer_recompute: bool = True
 
     def __post_init__(self):
         super().__post_init__()
@@ -304,6 +316,8 @@ class BindConfig(PolicyConfig):
         _check_choice(c, "backend", self.backend, BIND_BACKENDS)
         if self.backend == "fused" and len(self.scorer_hidden) != 2:
             raise _fail(c, "scorer_hidden", self.scorer_hidden, "backend 'fused' needs exactly 2 hidden layers")
+        if not isinstance(self.scorer_recompute, bool):
+            raise _fail(c, "scorer_recompute", self.scorer_recompute, "expected True or False")
         if not isinstance(self.scorer_amp, bool):
             raise _fail(c, "scorer_amp", self.scorer_amp, "expected True or False")
         if self.scorer_amp and self.backend == "fused":

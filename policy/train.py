@@ -340,8 +340,10 @@ def build_curriculum(cfg: TrainConfig, dist: Dist, ckpt: dict | None):
     return cur
 
 
-def build_source(cfg: TrainConfig, dist: Dist, chunk: int, ckpt: dict | None, curriculum=None, start: int = 0):
-    """The training source of this rank (see `policy.data.make_source`); `start`: the first step."""
+def build_source(cfg: TrainConfig, dist: Dist, chunk: int, ckpt: dict | None, curriculum=None, start: int = 0,
+                 stride: int = 1):
+    """The training source of this rank (see `policy.data.make_source`); `start`: the first step, `stride`: the
+    chunk stride [frames]."""
     from policy.data import make_source
 
     gen = None
@@ -367,7 +369,7 @@ def build_source(cfg: TrainConfig, dist: Dist, chunk: int, ckpt: dict | None, cu
     return make_source(cfg.source, batch_size=cfg.batch_size, chunk=chunk, seed=cfg.seed, device=dist.device,
                        views=views, gen=gen, pool=cfg.pool, episodes=cfg.episodes, rank=dist.rank,
                        world_size=dist.world_size, refresh=cfg.refresh, budget=cfg.budget,
-                       camera_schedule=schedule if curriculum is not None else None)
+                       camera_schedule=schedule if curriculum is not None else None, stride=stride)
 
 
 BUDGET_SPREAD = LINEAR_RAMP
@@ -631,16 +633,23 @@ def train(cfg: TrainConfig, source=None) -> Path:
 
         # ---- data and policy ----------------------------------------------------------------------
         torch.manual_seed(cfg.seed)
-        chunk = config_from_dict(cfg.policy, cfg.overrides).chunk
+        base_cfg = config_from_dict(cfg.policy, cfg.overrides)
+        chunk, stride = base_cfg.chunk, base_cfg.chunk_stride
         curriculum = build_curriculum(cfg, dist, ckpt)
         if own_source:
-            source = build_source(cfg, dist, chunk, ckpt, curriculum, start)
+            source = build_source(cfg, dist, chunk, ckpt, curriculum, start, stride)
         elif source.chunk != chunk:
             raise ConfigError(f"the given source yields chunks of {source.chunk} actions, the policy predicts {chunk}")
+        elif getattr(source, "stride", 1) != stride:
+            raise ConfigError(f"the given source yields chunks {getattr(source, 'stride', 1)} frames apart, the "
+                              f"policy's chunk_stride is {stride}")
         pcfg = adapt_policy_config(cfg, source)
         stats = _broadcast(source.stats(), dist)  # every rank normalizes with rank 0's shard stats
         pcfg, height_info = resolve_height_range(cfg, pcfg, source, stats, ckpt)
-        if ckpt is not None and _json_safe(ckpt["policy_config"]) != _json_safe(config_to_dict(pcfg)):
+        # A checkpoint written before a config field existed has it at its default (config_from_dict fills it).
+        old_pcfg = (config_to_dict(config_from_dict(ckpt.get("policy", cfg.policy), ckpt["policy_config"]))
+                    if ckpt is not None else None)
+        if ckpt is not None and _json_safe(old_pcfg) != _json_safe(config_to_dict(pcfg)):
             raise ConfigError(f"cannot resume from {ckpt_path}: its policy config differs from this data's "
                               f"({ckpt['policy_config']} vs {config_to_dict(pcfg)})")
         policy = make_policy(cfg.policy, pcfg, stats=stats).to(dist.device)
@@ -842,6 +851,8 @@ def train_options() -> dict:
         "lr": (Option(positive_float("lr"), 3e-4, "peak learning rate"), "lr"),
         "weight_decay": (Option(nonneg_float("weight_decay"), 0.01, "AdamW weight decay"), "weight_decay"),
         "warmup": (Option(nonneg_int("warmup"), 500, "linear warmup steps"), "warmup"),
+        "min_lr_ratio": (Option(nonneg_float("min_lr_ratio"), 0.1, "final LR / lr (1: constant after warmup)"),
+                         "min_lr_ratio"),
         "grad_clip": (Option(nonneg_float("grad_clip"), 1.0, "max grad norm (0: off)"), "grad_clip"),
         "seed": (Option(nonneg_int("seed"), 0, "seed"), "seed"),
         "out": (Option(str, None, "run directory (default runs/POLICY-SOURCE-seedSEED)"), "out"),
@@ -867,6 +878,8 @@ def train_options() -> dict:
         "refresh": (Option(positive_int("refresh"), 50, "endless stream: steps per simulated batch"), "refresh"),
         # policy overrides (path into the policy config)
         "chunk": (Option(positive_int("chunk"), None, "actions per chunk"), ("chunk",)),
+        "chunk_stride": (Option(positive_int("chunk_stride"), None, "frames between a chunk's actions (default 1)"),
+                         ("chunk_stride",)),
         "views": (Option(_views, None, "dataset: cameras to use, comma-separated"), ("views",)),
         "normalization": (Option(one_of("normalization", NORMALIZATIONS), None, "mean_std, min_max"),
                           ("normalization",)),
@@ -875,7 +888,8 @@ def train_options() -> dict:
         "pretrained_path": (Option(str, None, "local ViT weights"), ("backbone", "pretrained_path")),
         "grid": (Option(positive_int("grid"), None, "bind: P x P pixel grid per view"), ("grid",)),
         "heights": (Option(positive_int("heights"), None, "bind: candidate heights D"), ("n_heights",)),
-        "backend": (Option(one_of("backend", BIND_BACKENDS), None, "bind: torch, warp, fused"), ("backend",)),
+        "backend": (Option(one_of("backend", BIND_BACKENDS), None, "bind: " + ", ".join(BIND_BACKENDS)),
+                    ("backend",)),
         "query_cond": (Option(one_of("query_cond", QUERY_CONDITIONS), None, "bind: query conditioning"),
                        ("query_cond",)),
         "z_range": (Option(_z_range, None, "bind: candidate heights LO,HI [m] (default: the data's TCP z +-5 %)"),
@@ -885,6 +899,9 @@ def train_options() -> dict:
         "offset": (Option(boolean("offset"), None, "bind: sub-candidate offset regression"), ("offset",)),
         "scorer_amp": (Option(boolean("scorer_amp"), None, "bind: candidate MLP under autocast (bf16 on CUDA)"),
                        ("scorer_amp",)),
+        "scorer_recompute": (Option(boolean("scorer_recompute"), None,
+                                    "bind, backend=factored: recompute activations in the backward"),
+                             ("scorer_recompute",)),
     }
     return t
 
