@@ -7,7 +7,8 @@
 `train(TrainConfig(...)) -> run_dir` reads top to bottom:
 
     source  <- make_source(...)                      stream (simulator on the trainer's device) or dataset
-    policy  <- make_policy(name, config adapted to the data's views / image size / gripper commands)
+    policy  <- make_policy(name, config adapted to the data's views / image size / gripper commands and, for
+               BIND, its TCP height range: resolve_height_range)
                policy.processor.set_stats(source.stats())
     AdamW (weight decay on matrices only) + linear warmup -> cosine decay to min_lr_ratio * lr
     for step in range(start, steps):
@@ -19,9 +20,9 @@
 Nothing is synced to the host between log/checkpoint steps: losses, logs and the grad norm are summed
 on the device and read once per log window.
 
-Run directory: config.json (train + policy config), metrics.jsonl (one JSON line per log step),
-last.pt (latest checkpoint, see `policy.checkpoint`), summary.json (final metrics and, per rank, steps
-taken, data shard and a parameter fingerprint).
+Run directory: config.json (train + policy config, and where BIND's height range came from), metrics.jsonl
+(one JSON line per log step), last.pt (latest checkpoint, see `policy.checkpoint`), summary.json (final
+metrics and, per rank, steps taken, data shard and a parameter fingerprint).
 
 SIGTERM or Ctrl-C (SIGINT) stops the run after the current step with a checkpoint of that step (a
 second Ctrl-C stops at once; repeated SIGTERMs do not): a preempted or timed-out run loses nothing, and
