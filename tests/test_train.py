@@ -6,6 +6,7 @@ written by `bindgen.cli generate`. Tiny policy configs keep the file within a fe
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -519,6 +520,41 @@ def test_bind_height_range_from_the_dataset_in_the_checkpoint(tmp_path, dataset)
     pf, _ = load_policy(fixed)
     assert pf.config.z_range == (0.0, 0.45) and pf.config.cam_margin == 0.05
     assert json.loads((fixed / "config.json").read_text())["height_range"]["from"] == "z_range= (given)"
+
+
+def test_height_range_sources_in_order_checkpoint_scene_data():
+    """resolve_height_range: a resumed run keeps its checkpoint's range; an endless stream of a scene with
+    SceneTask.z_range takes the scene's; a pool (or a scene without one) its demos'; an explicit range is kept."""
+    import types
+
+    from policy.config import BindConfig, height_range
+    from policy.train import resolve_height_range
+    from scenes import get_scene
+
+    task = get_scene("cube")
+    assert task.z_range == (0.005, 0.265) and get_scene("cube_relative").z_range == task.z_range
+    z = {"min": [0.0, 0.0, 0.05] + [0.0] * 7, "max": [0.0, 0.0, 0.15] + [0.0] * 7}
+    stats = {k: {f: torch.tensor(v).numpy() for f, v in z.items()} for k in ("state", "action")}
+    data = height_range(stats)
+    assert data == pytest.approx((0.045, 0.155), abs=1.01e-4)
+    src = types.SimpleNamespace(task=task)
+    endless = TrainConfig(policy="bind", source="stream", device="cpu")
+    pool = TrainConfig(policy="bind", source="stream", pool=5, device="cpu")
+    cfg = BindConfig()
+    got, info = resolve_height_range(endless, cfg, src, stats, None)
+    assert got.z_range == (0.005, 0.265) and info == {"z_range": [0.005, 0.265],
+                                                      "from": "scene 'cube' (SceneTask.z_range)"}
+    got, info = resolve_height_range(pool, cfg, src, stats, None)
+    assert got.z_range == data and "its pool of demos" in info["from"]
+    bare = types.SimpleNamespace(task=dataclasses.replace(task, z_range=None))
+    got, info = resolve_height_range(endless, cfg, bare, stats, None)
+    assert got.z_range == data and "its first simulated batch" in info["from"]
+    ckpt = {"policy_config": {"z_range": [0.01, 0.3]}}
+    got, info = resolve_height_range(endless, cfg, src, stats, ckpt)
+    assert got.z_range == (0.01, 0.3) and info["from"] == "the checkpoint resumed from"
+    given = TrainConfig(policy="bind", source="stream", device="cpu", overrides={"z_range": (0.0, 0.45)})
+    got, info = resolve_height_range(given, BindConfig(z_range=(0.0, 0.45)), src, stats, ckpt)
+    assert got.z_range == (0.0, 0.45) and info["from"] == "z_range= (given)"
 
 
 def test_budget_arrives_spread_over_training_and_before_its_end():
