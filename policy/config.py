@@ -212,13 +212,15 @@ class BindConfig(PolicyConfig):
         scorer_hidden: Hidden widths of the per-candidate MLP.
         phi_dim: Size of the per-candidate feature phi (the MLP's output, dotted with the queries).
         query_cond: What the per-timestep queries q_t are conditioned on, on top of a learned
-            embedding per timestep: "none" (paper: fixed learned vectors), "gripper" (the measured
+            embedding per timestep: "none" (fixed learned vectors), "gripper" (the measured
             gripper opening: phase information that is invariant to object position and viewpoint),
             "state" (the full normalized proprio state), "global" (the backbone's global token) or
-            "global_state" (both). "tcp_global" is the BIND reference's: no per-step embedding, the T queries
+            "global_state" (both). "tcp_global" is the BIND reference's (cameronosmith/BIND `bind/model.py`:
+            q = MLP([F_primary at the EEF pixel, every view's CLS token])): no per-step embedding, the T queries
             are the output of an MLP (two hidden layers) of [every view's feature map sampled (bilinear,
             the candidates' projection) at the current TCP position state[:, :3], the views' visibility flags
-            of that point, the global token, the normalized gripper opening].
+            of that point, the global token, the normalized gripper opening]. The reference samples only its
+            primary view, at the nearest pixel; the default stays "gripper" until the GPU ablation picks.
         query_hidden: Hidden width of the query-conditioning MLP.
         rot_bins: Bins of the rotation relative to `rot_reference` as Euler angles (roll, pitch, yaw)
             with R = Rz(yaw) Ry(pitch) Rx(roll) R_ref (world-frame axes). An axis with 1 bin is fixed
