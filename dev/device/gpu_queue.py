@@ -61,9 +61,14 @@ class Runner:
         return self.child.returncode
 
 
+def _small(info: tarfile.TarInfo) -> tarfile.TarInfo | None:
+    """Records and logs travel back; checkpoints and other large files (> 4 MB) stay on the machine."""
+    return None if info.isfile() and (info.name.endswith(".pt") or info.size > 4 << 20) else info
+
+
 def pack(out: Path) -> None:
     with tarfile.open(out / "q.tgz", "w:gz") as tar:
-        tar.add(Q, arcname="q")
+        tar.add(Q, arcname="q", filter=_small)
     for log in sorted(Q.glob("*.log")):
         lines = log.read_text(errors="replace").splitlines()
         print(f"==== {log.name} (last 6 of {len(lines)} lines)")
