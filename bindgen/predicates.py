@@ -69,6 +69,61 @@ def _reached_after(cond: np.ndarray, prev: np.ndarray) -> np.ndarray:
     return cond & np.logical_or.accumulate(prev, axis=1)
 
 
+def finger_contacts(task: SceneTask, rollout: Rollout) -> tuple[np.ndarray, np.ndarray]:
+    """(left, right) finger-object contact flags, (B, T) bool each (contact pairs `FINGER_PAIRS`).
+
+    Raises:
+        ShapeError: object_pos is not (B, T, 3) or contacts not (B, T, n_pairs).
+        ConfigError: the scene lacks a finger contact pair.
+    """
+    obj = np.asarray(rollout.object_pos)
+    if obj.ndim != 3 or obj.shape[-1] != 3:
+        raise ShapeError(f"Rollout.object_pos must be (B, T, 3), got {obj.shape}")
+    B, T, _ = obj.shape
+    contacts = np.asarray(rollout.contacts, dtype=bool)
+    if contacts.shape != (B, T, len(task.contact_pairs)):
+        raise ShapeError(f"Rollout.contacts must be (B, T, n_pairs) = {(B, T, len(task.contact_pairs))}, "
+                         f"got {contacts.shape}")
+    return contacts[..., _pair_index(task, FINGER_PAIRS[0])], contacts[..., _pair_index(task, FINGER_PAIRS[1])]
+
+
+def valid_episodes(rollout: Rollout) -> np.ndarray:
+    """(B,) bool: the episode neither diverged nor overflowed (where the rollout says)."""
+    ok = np.ones((len(rollout.object_pos),), dtype=bool)
+    for flag in (rollout.diverged, rollout.overflow):
+        if flag is not None:
+            ok &= ~np.asarray(flag, dtype=bool)
+    return ok
+
+
+def score_stages(conds: dict[str, np.ndarray], credit: dict[str, float], ok: np.ndarray):
+    """Stages reached in order, their first frames and the progress score.
+
+    Stage k is reached at frame f when conds[k] holds at f and stage k - 1 was reached at some frame
+    <= f; the score is the credit of the last stage reached (0: none).
+
+    Args:
+        conds: stage name -> (B, T) bool per-frame condition, in stage order.
+        credit: stage name -> progress score [0, 100] for reaching it.
+        ok: (B,) bool; False rows reach no stage (diverged, overflowed).
+
+    Returns:
+        (stages name -> (B,) bool, first_frame name -> (B,) int (-1: never), progress (B,) float).
+    """
+    B, T = next(iter(conds.values())).shape
+    stages: dict[str, np.ndarray] = {}
+    first: dict[str, np.ndarray] = {}
+    progress = np.zeros(B)
+    prev = np.ones((B, T), dtype=bool)
+    for name, cond in conds.items():
+        frames = _reached_after(cond, prev)
+        stages[name] = frames.any(axis=1) & ok
+        first[name] = np.where(stages[name], frames.argmax(axis=1), -1)
+        progress = np.where(stages[name], credit[name], progress)
+        prev = frames
+    return stages, first, progress
+
+
 def pick_place_outcome(task: SceneTask, rollout: Rollout,
                        tolerances: PickPlaceTolerances = DEFAULT_TOLERANCES) -> Outcome:
     """Scores B pick-and-place rollouts.
@@ -82,16 +137,8 @@ def pick_place_outcome(task: SceneTask, rollout: Rollout,
         Outcome with every stage of `STAGES`, progress in [0, 100] and success. Diverged or
         overflowed episodes (rollout.diverged, rollout.overflow) score 0 and fail.
     """
+    left, right = finger_contacts(task, rollout)
     obj = np.asarray(rollout.object_pos, dtype=np.float64)
-    if obj.ndim != 3 or obj.shape[-1] != 3:
-        raise ShapeError(f"Rollout.object_pos must be (B, T, 3), got {obj.shape}")
-    B, T, _ = obj.shape
-    contacts = np.asarray(rollout.contacts, dtype=bool)
-    if contacts.shape != (B, T, len(task.contact_pairs)):
-        raise ShapeError(f"Rollout.contacts must be (B, T, n_pairs) = {(B, T, len(task.contact_pairs))}, "
-                         f"got {contacts.shape}")
-    left = contacts[..., _pair_index(task, FINGER_PAIRS[0])]
-    right = contacts[..., _pair_index(task, FINGER_PAIRS[1])]
     tol = tolerances
     h = task.object_half_size
     rest_z = task.target_top_z + h
@@ -108,20 +155,8 @@ def pick_place_outcome(task: SceneTask, rollout: Rollout,
 
     conds = {"touched": touch, "grasped": grasp, "lifted": lifted, "over_target": over, "placed": on_target,
              "centered": centered}
-    ok = np.ones((B,), dtype=bool)
-    for flag in (rollout.diverged, rollout.overflow):
-        if flag is not None:
-            ok &= ~np.asarray(flag, dtype=bool)
-    stages: dict[str, np.ndarray] = {}
-    first: dict[str, np.ndarray] = {}
-    progress = np.zeros(B)
-    prev = np.ones((B, T), dtype=bool)
-    for name in STAGES:
-        frames = _reached_after(conds[name], prev)
-        stages[name] = frames.any(axis=1) & ok
-        first[name] = np.where(stages[name], frames.argmax(axis=1), -1)
-        progress = np.where(stages[name], STAGE_CREDIT[name], progress)
-        prev = frames
+    ok = valid_episodes(rollout)
+    stages, first, progress = score_stages({name: conds[name] for name in STAGES}, STAGE_CREDIT, ok)
 
     success_tol = task.target_radius - h if tol.success_tol is None else tol.success_tol
     last = (slice(None), -1)
