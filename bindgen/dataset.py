@@ -61,7 +61,7 @@ import pyarrow.parquet as pq
 
 from bindgen.errors import BindgenError, OutputExistsError, ShapeError, choice
 from bindgen.rotation import mat_to_rot6d, quat_to_mat
-from bindgen.types import IMAGE_FORMATS, STAGES, EpisodeParams, Outcome, Rollout, SceneTask, as_path
+from bindgen.types import IMAGE_FORMATS, EpisodeParams, Outcome, Rollout, SceneTask, as_path
 
 # --------------------------------------------------------------------------------------------
 # Format constants (LeRobot v3.0, `src/lerobot/datasets/utils.py`)
@@ -1085,7 +1085,7 @@ class DatasetWriter:
                 p + "progress": float(outcome.progress[i]),
                 p + "success": bool(outcome.success[i]),
             }
-            for s in STAGES:
+            for s in self.task.stages:
                 row[p + "stage/" + s] = bool(outcome.stages[s][i]) if s in outcome.stages else False
             rows.append(row)
         return rows

@@ -8,7 +8,10 @@ rows, one target per control tick. Joint commands come from an `bindgen.ik.IKSol
 
 Orientation: a top-down grasp. The TCP orientation is the home orientation rotated about world +Z
 by the object's yaw folded to the nearest face, in [-pi/4, pi/4], so the wrist never turns more
-than 45 degrees from home.
+than 45 degrees from home. For a scene whose target is rotated (`SceneTask.target_yaw`), the
+transport turns the TCP by the target's yaw relative to the grasp yaw, folded to [-pi/4, pi/4), so
+the grasped cube (whose faces the fingers hold) ends aligned with the target's faces modulo a quarter
+turn, after the smallest turn (the wrist then ends within 90 degrees of home).
 """
 
 from __future__ import annotations
@@ -80,6 +83,7 @@ def _check_params(task: SceneTask, params: EpisodeParams) -> int:
     B = len(params)
     shapes = {
         "object_pos": (B, 3), "object_yaw": (B,), "target_pos": (B, 3), "approach_height": (B,), "speed": (B,),
+        "target_yaw": (B,),
     }
     for name, shape in shapes.items():
         got = np.shape(getattr(params, name))
@@ -102,11 +106,13 @@ def pick_place_expert(task: SceneTask, params: EpisodeParams) -> EEFPlan:
 
     Waypoints (TCP): home -> above the object (approach_height) -> grasp (object center +
     GRASP_DZ) -> close -> lift back above -> above the target -> place (object bottom
-    PLACE_CLEARANCE above the target top) -> open -> retreat approach_height up -> hold.
+    PLACE_CLEARANCE above the target top) -> open -> retreat approach_height up -> hold. The TCP yaw
+    is the object's folded yaw from the approach on; with `task.target_yaw` set, the transport turns it
+    by the folded difference to the target's yaw, kept to the end.
 
     Args:
         task: The scene.
-        params: B episodes (object pose, target, approach height, speed are used).
+        params: B episodes (object pose, target position and yaw, approach height, speed are used).
 
     Returns:
         EEFPlan with N = task.episode_ticks rows; tick i targets time (i + 1) * control_dt [s].
@@ -134,6 +140,8 @@ def pick_place_expert(task: SceneTask, params: EpisodeParams) -> EEFPlan:
     g_start = np.concatenate([[g_open], g_end[:-1]])
     yaw = fold_yaw(params.object_yaw)
     yaw_end = np.repeat(yaw[:, None], P, axis=1)
+    if task.target_yaw is not None:  # align with the target from the end of the transport on
+        yaw_end[:, PHASES.index("transport"):] = (yaw + fold_yaw(params.target_yaw - yaw))[:, None]
     yaw_start = np.concatenate([np.zeros((B, 1)), yaw_end[:, :-1]], axis=1)
 
     dur = np.array([NOMINAL_DURATION[p] for p in PHASES[:-1]])[None, :] * params.speed[:, None]  # (B, P-1)

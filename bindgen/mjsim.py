@@ -1,7 +1,8 @@
 """Plain-MuJoCo (CPU, `mujoco.mj_step`) rollouts: the reference for mujoco-warp and the CPU baseline.
 
-Episode set-up shared with the batched simulator: the target body's position, the scene camera's
-pose and fovy are model fields (`body_pos`, `cam_pos`, `cam_quat`, `cam_fovy`), and every episode
+Episode set-up shared with the batched simulator: the target body's position (and, for a scene with
+`SceneTask.target_yaw`, its orientation: the yaw about +Z replaces the MJCF's), the scene camera's
+pose and fovy are model fields (`body_pos`, `body_quat`, `cam_pos`, `cam_quat`, `cam_fovy`), and every episode
 starts from `initial_qpos` (arm at home, gripper open, object at its sampled pose) at rest, with
 the ctrl of the home pose and an open gripper.
 """
@@ -107,6 +108,8 @@ def set_episode(task: SceneTask, model, data, params: EpisodeParams, row: int) -
 
     idx = SceneIndex(task, model)
     model.body_pos[idx.target_body] = params.target_pos[row]
+    if task.target_yaw is not None:
+        model.body_quat[idx.target_body] = yaw_quat(params.target_yaw[row])
     model.cam_pos[idx.scene_cam] = params.cam_pos[row]
     model.cam_quat[idx.scene_cam] = params.cam_quat[row]
     model.cam_fovy[idx.scene_cam] = params.cam_fovy[row]
@@ -205,7 +208,8 @@ def rollout_mujoco(task: SceneTask, params: EpisodeParams, ctrl: np.ndarray, pla
 
     out = dict(tcp_pos=nan(B, T, 3), tcp_quat=nan(B, T, 4), gripper=nan(B, T), qpos=nan(B, T, n_arm),
                object_pos=nan(B, T, 3), object_quat=nan(B, T, 4), object_linvel=nan(B, T, 3),
-               target_pos=nan(B, 3), extrinsics=nan(B, T, ncam, 4, 4), intrinsics=nan(B, T, ncam, 3, 3))
+               target_pos=nan(B, 3), target_yaw=nan(B), extrinsics=nan(B, T, ncam, 4, 4),
+               intrinsics=nan(B, T, ncam, 3, 3))
     contacts = np.zeros((B, T, idx.n_pairs), dtype=bool)
     renderer = mujoco.Renderer(model, height, width) if render else None
     images = {name: np.zeros((B, T, height, width, 3), np.uint8) for name in task.cameras.names} if render else {}
@@ -239,6 +243,8 @@ def rollout_mujoco(task: SceneTask, params: EpisodeParams, ctrl: np.ndarray, pla
     for b in range(len(params)):
         set_episode(task, model, data, params, b)
         out["target_pos"][b] = data.xpos[idx.target_body]
+        xmat = data.xmat[idx.target_body]  # row-major 3x3: yaw of the body's x axis
+        out["target_yaw"][b] = np.arctan2(xmat[3], xmat[0])
         out["intrinsics"][b] = intrinsics_from_fovy(model.cam_fovy[idx.cams], width, height)[None]
         record(b, 0, touching())
         mask = 0

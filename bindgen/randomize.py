@@ -8,7 +8,9 @@ batch order and device play no part.
 
 Object splits (the paper's OOD-position study): `full` is uniform over the task's object region;
 `left` is its half with y > mirror_y; `right` is the mirror image of `left` (episode i of `right`
-is episode i of `left` reflected about y = mirror_y, yaw reflected too).
+is episode i of `left` reflected about y = mirror_y, yaw reflected too, the target's with it). A scene
+with `SceneTask.target_yaw` draws the target's yaw from a stream of its own, so the other scenes'
+episodes do not change.
 
 Camera distributions for the scene camera, around the task's nominal rig:
 `fixed` (the single training camera), `wide` (the widest training distribution), `grid` (14 x 14
@@ -31,7 +33,7 @@ from bindgen.types import EpisodeParams, SceneTask
 OBJECT_SPLITS = ("full", "left", "right")
 
 # One independent random stream per randomized factor (see module docstring).
-_STREAM_OBJECT, _STREAM_CAMERA, _STREAM_EXPERT, _STREAM_MIXTURE = 1, 2, 3, 4
+_STREAM_OBJECT, _STREAM_CAMERA, _STREAM_EXPERT, _STREAM_MIXTURE, _STREAM_TARGET_YAW = 1, 2, 3, 4, 5
 
 GRID_SIZE = 14
 """The held-out viewpoint grid is GRID_SIZE x GRID_SIZE (azimuth x elevation)."""
@@ -256,7 +258,10 @@ def _sample_heldout(task: SceneTask, seed: int, index: np.ndarray, look_at: np.n
 
 
 def min_object_target_distance(task: SceneTask) -> float:
-    """Smallest allowed xy distance between object and target centers [m] (no initial overlap)."""
+    """Smallest allowed xy distance between object and target centers [m] (no initial overlap):
+    `task.min_target_distance`, by default target_radius + sqrt(2) * object_half_size + 0.02."""
+    if task.min_target_distance is not None:
+        return float(task.min_target_distance)
     return task.target_radius + np.sqrt(2.0) * task.object_half_size + 0.02
 
 
@@ -269,7 +274,8 @@ def sample_objects(task: SceneTask, seed: int, index: np.ndarray, split: str):
     """Object and target placements for episodes `index`.
 
     Returns:
-        (object_pos (B, 3) [m], object_yaw (B,) [rad], target_pos (B, 3) [m]).
+        (object_pos (B, 3) [m], object_yaw (B,) [rad], target_pos (B, 3) [m]); the target's yaw is
+        `sample_target_yaw`'s.
     """
     choice("object split", split, OBJECT_SPLITS)
     region, mirror = task.object_region, task.mirror_y
@@ -314,6 +320,18 @@ def sample_objects(task: SceneTask, seed: int, index: np.ndarray, split: str):
     return obj, yaw, tgt
 
 
+def sample_target_yaw(task: SceneTask, seed: int, index: np.ndarray, split: str) -> np.ndarray:
+    """Target yaws (B,) [rad]: uniform in `task.target_yaw` (0 when None), negated for `right` (the mirror
+    image of `left`'s target)."""
+    choice("object split", split, OBJECT_SPLITS)
+    index = np.asarray(index, dtype=np.int64)
+    if task.target_yaw is None:
+        return np.zeros(len(index))
+    lo, hi = task.target_yaw
+    yaw = np.array([lo + (hi - lo) * _rng(seed, i, _STREAM_TARGET_YAW).random() for i in index]).reshape(-1)
+    return -yaw if split == "right" else yaw
+
+
 def sample_expert(seed: int, index: np.ndarray):
     """Expert variations: (approach_height (B,) [m], speed (B,))."""
     u = np.stack([_rng(seed, i, _STREAM_EXPERT).random(2) for i in index]) if len(index) else np.zeros((0, 2))
@@ -343,9 +361,10 @@ def sample_episodes(
     if (index < 0).any():
         raise ConfigError(f"episode indices must be non-negative, got {index[index < 0][:3].tolist()}")
     obj, yaw, tgt = sample_objects(task, seed, index, split)
+    tgt_yaw = sample_target_yaw(task, seed, index, split)
     cam_pos, cam_quat, fovy = sample_cameras(task, seed, index, cameras)
     height, speed = sample_expert(seed, index)
     return EpisodeParams(
         seed=int(seed), index=index, object_pos=obj, object_yaw=yaw, target_pos=tgt, cam_pos=cam_pos,
-        cam_quat=cam_quat, cam_fovy=fovy, approach_height=height, speed=speed,
+        cam_quat=cam_quat, cam_fovy=fovy, approach_height=height, speed=speed, target_yaw=tgt_yaw,
     )

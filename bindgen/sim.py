@@ -13,7 +13,8 @@ Open loop (`simulate`), observe and act are replayed once per recorded frame; ke
 tick counter from device memory, so no host round trip happens during an episode. Closed loop
 (evaluation), the caller reads the observation between the two and writes the next ticks'
 commands with `set_ctrl`. Per-world model fields (scene camera
-pose and field of view, target body position) are batched through `put_model(batch_sizes=...)`
+pose and field of view, target body position, and its orientation for a scene with
+`SceneTask.target_yaw`) are batched through `put_model(batch_sizes=...)`
 and assigned in place, never replaced (the graphs hold their pointers).
 
 Divergence (NaN/Inf in qpos/qvel) and contact/constraint overflow are flagged per world; the
@@ -33,7 +34,7 @@ from bindgen.camera import intrinsics_from_fovy
 from bindgen.errors import ConfigError, ShapeError
 from bindgen.expert import plan_action
 from bindgen.mjsim import SceneIndex, initial_qpos, load_model
-from bindgen.rotation import mat_to_quat
+from bindgen.rotation import mat_to_quat, yaw_quat
 from bindgen.types import EEFPlan, EpisodeParams, Rollout, SceneTask
 
 log = logging.getLogger(__name__)
@@ -400,7 +401,10 @@ class BatchSim:
         W, H = cfg.res
 
         with wp.ScopedDevice(self.device):
-            self.m = mjw.put_model(mjm, batch_sizes={"cam_pos": nw, "cam_quat": nw, "cam_fovy": nw, "body_pos": nw})
+            batch = {"cam_pos": nw, "cam_quat": nw, "cam_fovy": nw, "body_pos": nw}
+            if task.target_yaw is not None:
+                batch["body_quat"] = nw  # the target's yaw; other scenes keep the shared field
+            self.m = mjw.put_model(mjm, batch_sizes=batch)
             self.m.opt.warn_overflow = 0  # we read d.overflow per world instead of printing
             if cfg.deterministic:
                 self.m.opt.deterministic = 7  # DeterminismType.ALL
@@ -557,6 +561,10 @@ class BatchSim:
         cam_quat[:, sc] = full.cam_quat
         cam_fovy[:, sc] = full.cam_fovy
         body_pos[:, self.idx.target_body] = full.target_pos
+        if self.task.target_yaw is not None:
+            body_quat = self.m.body_quat.numpy()
+            body_quat[:, self.idx.target_body] = yaw_quat(full.target_yaw)
+            self.m.body_quat.assign(body_quat)
         self.m.cam_pos.assign(cam_pos)
         self.m.cam_quat.assign(cam_quat)
         self.m.cam_fovy.assign(cam_fovy)
@@ -696,6 +704,7 @@ class BatchSim:
             object_quat=o["object_quat"].reshape(B, T, 4).astype(np.float64),  # mujoco-warp stores wxyz
             object_linvel=o["object_linvel"].reshape(B, T, 3).astype(np.float64),
             target_pos=np.asarray(self.params.target_pos, dtype=np.float64),
+            target_yaw=np.asarray(self.params.target_yaw, dtype=np.float64),
             contacts=o["contacts"][..., : len(self.task.contact_pairs)].astype(bool),
             action=action,
             intrinsics=np.broadcast_to(K[:, None], (B, T, ncam, 3, 3)).astype(np.float32),

@@ -70,6 +70,14 @@ class CameraRig:
         return (self.scene_camera,) + ((self.wrist_camera,) if self.wrist_camera else ())
 
 
+STAGES = ("touched", "grasped", "lifted", "over_target", "placed", "centered")
+"""Progress stages of pick-and-place, in order (the default `SceneTask.stages`)."""
+
+STAGE_CREDIT = {"touched": 10.0, "grasped": 25.0, "lifted": 40.0, "over_target": 60.0, "placed": 85.0,
+                "centered": 100.0}
+"""Progress score [0, 100] for reaching each stage (the score is the highest stage reached)."""
+
+
 @dataclass(frozen=True)
 class SceneTask:
     """A scene: an MJCF plus the small task definition the generator needs.
@@ -110,6 +118,16 @@ class SceneTask:
             [m] (`target_region` unused), so the carry from object to target has the same
             distribution wherever the object starts; the OOD-object split then shifts the pick
             position alone. Every offset must keep the minimum object-target distance.
+        target_yaw: None (default): the target keeps its MJCF orientation (yaw 0) and the expert places
+            the object with the yaw it grasped it at. Otherwise (lo, hi) [rad]: the target's yaw about +Z
+            is uniform in this range per episode (its own random stream, mirrored with the `right` split)
+            and set as a per-world `body_quat`; the expert turns the object to the target's yaw (modulo a
+            quarter turn, the cubic object's symmetry) on the way there.
+        min_target_distance: Smallest xy distance between object and target centers at the start [m];
+            None (default): target_radius + sqrt(2) * object_half_size + 0.02 (no overlap). A target the
+            open gripper could hit while grasping (a tall one) needs more.
+        stages: Names of the progress stages `evaluate` reports, in order (dataset columns
+            `bindgen/stage/NAME`, evaluation `stage_rates`).
     """
 
     name: str
@@ -140,6 +158,17 @@ class SceneTask:
     expert: Callable[[SceneTask, EpisodeParams], EEFPlan] = field(repr=False)
     evaluate: Callable[[SceneTask, Rollout], Outcome] = field(repr=False)
     target_offset: Region | None = None
+    target_yaw: tuple[float, float] | None = None
+    min_target_distance: float | None = None
+    stages: tuple[str, ...] = STAGES
+
+    def __post_init__(self):
+        if self.target_yaw is not None and not self.target_yaw[0] <= self.target_yaw[1]:
+            raise ValueError(f"SceneTask.target_yaw must be (lo, hi) with lo <= hi, got {self.target_yaw}")
+        if self.min_target_distance is not None and not self.min_target_distance > 0:
+            raise ValueError(f"SceneTask.min_target_distance must be positive, got {self.min_target_distance}")
+        if not self.stages or len(set(self.stages)) != len(self.stages):
+            raise ValueError(f"SceneTask.stages must be distinct names, got {self.stages}")
 
     @property
     def frame_dt(self) -> float:
@@ -177,6 +206,8 @@ class EpisodeParams:
         cam_fovy: (B,) [deg] scene camera vertical field of view.
         approach_height: (B,) [m] height above the object of the pre-grasp and pre-place poses.
         speed: (B,) time scale of the expert's motions (1 = nominal; > 1 slower).
+        target_yaw: (B,) [rad] target yaw about +Z (`SceneTask.target_yaw`); None at construction means
+            0 for every episode (a target that is not rotated).
     """
 
     seed: int
@@ -189,6 +220,11 @@ class EpisodeParams:
     cam_fovy: np.ndarray
     approach_height: np.ndarray
     speed: np.ndarray
+    target_yaw: np.ndarray | None = None
+
+    def __post_init__(self):
+        if self.target_yaw is None:
+            object.__setattr__(self, "target_yaw", np.zeros(np.shape(self.index)[:1]))
 
     def __len__(self) -> int:
         return len(self.index)
@@ -277,6 +313,7 @@ class Rollout:
             the dataset writer then takes its image stats from them), else empty.
         diverged: (B,) bool, NaN/Inf in the state during the episode (None: not checked).
         overflow: (B,) bool, contact or constraint capacity overflow during the episode.
+        target_yaw: (B,) [rad] target yaw about +Z (None: not recorded, i.e. 0).
     """
 
     tcp_pos: np.ndarray
@@ -295,6 +332,7 @@ class Rollout:
     image_hist: dict[str, np.ndarray] = field(default_factory=dict)
     diverged: np.ndarray | None = None
     overflow: np.ndarray | None = None
+    target_yaw: np.ndarray | None = None
 
     def __len__(self) -> int:
         return self.tcp_pos.shape[0]
@@ -311,14 +349,6 @@ class Rollout:
             else:
                 out[f.name] = v
         return Rollout(**out)
-
-
-STAGES = ("touched", "grasped", "lifted", "over_target", "placed", "centered")
-"""Progress stages of pick-and-place, in order."""
-
-STAGE_CREDIT = {"touched": 10.0, "grasped": 25.0, "lifted": 40.0, "over_target": 60.0, "placed": 85.0,
-                "centered": 100.0}
-"""Progress score [0, 100] for reaching each stage (the score is the highest stage reached)."""
 
 
 @dataclass(frozen=True)

@@ -73,7 +73,7 @@ from bindgen.randomize import (
     sample_episodes,
 )
 from bindgen.rotation import mat_to_quat, mat_to_rot6d, quat_to_mat, rot6d_to_mat
-from bindgen.types import STAGES, EEFPlan, EpisodeParams, Outcome, Rollout, SceneTask
+from bindgen.types import EEFPlan, EpisodeParams, Outcome, Rollout, SceneTask
 
 log = logging.getLogger(__name__)
 
@@ -271,12 +271,13 @@ class EvalResult:
         """One JSON-safe record per episode (what episodes.jsonl holds)."""
         p, o = self.params, self.outcome
         az, el = grid_viewpoints() if self.grid is not None else (None, None)
-        frame_s = self.config.scene_task().frame_dt
+        task = self.config.scene_task()
+        frame_s = task.frame_dt
         rows = []
         for i in range(len(p)):
             r = {
                 "index": int(p.index[i]), "progress": float(o.progress[i]), "success": bool(o.success[i]),
-                "stages": {s: bool(o.stages[s][i]) for s in STAGES},
+                "stages": {s: bool(o.stages[s][i]) for s in task.stages},
                 **({"stage_s": {s: (round(float(f[i]) * frame_s, 3) if f[i] >= 0 else None)
                                 for s, f in o.first_frame.items()}} if o.first_frame else {}),
                 "diverged": bool(self.diverged[i]), "overflow": bool(self.overflow[i]),
@@ -631,7 +632,7 @@ class Evaluator:
         finally:
             if training:
                 policy.train()
-        outcome = Outcome(stages={s: np.concatenate([o.stages[s] for o in outcomes]) for s in STAGES},
+        outcome = Outcome(stages={s: np.concatenate([o.stages[s] for o in outcomes]) for s in self.task.stages},
                           progress=np.concatenate([o.progress for o in outcomes]),
                           success=np.concatenate([o.success for o in outcomes]),
                           first_frame={s: np.concatenate([o.first_frame[s] for o in outcomes])
@@ -833,7 +834,7 @@ def _summary(ev: Evaluator, policy, params, outcome, diverged, overflow, unreach
         "mean_progress": round(float(np.mean(outcome.progress)), 3),
         "progress_std": round(float(np.std(outcome.progress)), 3),
         "success_rate": _rate(outcome.success),
-        "stage_rates": {st: _rate(outcome.stages[st]) for st in STAGES},
+        "stage_rates": {st: _rate(outcome.stages[st]) for st in task.stages},
         "stage_median_s": {st: (round(float(np.median(f[f >= 0])) * task.frame_dt, 3)
                                 if (f >= 0).any() else None) for st, f in outcome.first_frame.items()},
         "diverged": int(diverged.sum()), "overflow": int(overflow.sum()), "ik_unreachable": int(unreachable.sum()),
