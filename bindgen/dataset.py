@@ -1085,6 +1085,8 @@ class DatasetWriter:
                 p + "progress": float(outcome.progress[i]),
                 p + "success": bool(outcome.success[i]),
             }
+            if self.task.target_yaw is not None:  # only scenes that turn their target: others' schema is unchanged
+                row[p + "target_yaw"] = float(params.target_yaw[i])
             for s in self.task.stages:
                 row[p + "stage/" + s] = bool(outcome.stages[s][i]) if s in outcome.stages else False
             rows.append(row)

@@ -286,6 +286,8 @@ class EvalResult:
                 "target_pos": p.target_pos[i].round(5).tolist(), "cam_pos": p.cam_pos[i].round(5).tolist(),
                 "cam_fovy": round(float(p.cam_fovy[i]), 4),
             }
+            if task.target_yaw is not None:
+                r["target_yaw"] = round(float(p.target_yaw[i]), 5)
             if az is not None:
                 cell = int(p.index[i]) % (GRID_SIZE * GRID_SIZE)
                 r.update(cell=cell, row=cell // GRID_SIZE, col=cell % GRID_SIZE,

@@ -229,3 +229,32 @@ def test_predicates_frozen_arm_scores_zero(episodes):
     out = stack_outcome(TASK, rollout_mujoco(TASK, params, ctrl))
     np.testing.assert_array_equal(out.progress, 0.0)
     assert not out.success.any() and not any(v.any() for v in out.stages.values())
+
+
+@pytest.mark.slow
+def test_closed_loop_expert_and_outputs_carry_the_stack_stages(tmp_path):
+    """The expert replayed through the closed-loop evaluator (chunks, IK per chunk) stacks too; the summary,
+    the episode records and a generated dataset carry stack's stages and the base cube's yaw."""
+    from bindgen.dataset import load_dataset
+    from bindgen.generate import GenerateConfig, generate
+    from policy.evaluate import EvalConfig, Evaluator, ExpertPolicy
+
+    with Evaluator(EvalConfig(scene="stack", n=4, device="cpu", res=(16, 16))) as ev:
+        params = ev.episodes()
+        res = ev.run(ExpertPolicy(TASK, params))
+    s = res.summary
+    assert s["scene"] == "stack" and list(s["stage_rates"]) == list(STACK_STAGES)
+    assert s["success_rate"] == 1.0 and s["ik_unreachable"] == 0, res.outcome.progress
+    rows = res.episodes()
+    assert [r["target_yaw"] for r in rows] == pytest.approx(params.target_yaw.tolist(), abs=1e-5)
+    assert set(rows[0]["stages"]) == set(STACK_STAGES)
+
+    got = generate(GenerateConfig(scene="stack", n=2, seed=3, nworld=2, device="cpu", res=(16, 16)), tmp_path / "ds",
+                   progress=False, image_workers=0, sim_procs=1)
+    store = load_dataset(got.out)
+    ep = store.episodes
+    sampled = sample_episodes(TASK, 3, ep["bindgen/episode_seed_index"])
+    np.testing.assert_allclose(ep["bindgen/target_yaw"], sampled.target_yaw)
+    for stage in STACK_STAGES:
+        assert ep[f"bindgen/stage/{stage}"].all(), stage
+    assert "bindgen/stage/centered" not in ep and store.bindgen["scene"] == "stack"
