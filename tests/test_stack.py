@@ -258,3 +258,14 @@ def test_closed_loop_expert_and_outputs_carry_the_stack_stages(tmp_path):
     for stage in STACK_STAGES:
         assert ep[f"bindgen/stage/{stage}"].all(), stage
     assert "bindgen/stage/centered" not in ep and store.bindgen["scene"] == "stack"
+
+
+def test_scene_task_hooks_are_validated():
+    import dataclasses
+
+    with pytest.raises(ValueError, match=r"target_yaw must be \(lo, hi\)"):
+        dataclasses.replace(TASK, target_yaw=(1.0, -1.0))
+    with pytest.raises(ValueError, match="min_target_distance must be positive"):
+        dataclasses.replace(TASK, min_target_distance=0.0)
+    with pytest.raises(ValueError, match="stages must be distinct"):
+        dataclasses.replace(TASK, stages=("touched", "touched"))
