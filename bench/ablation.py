@@ -30,18 +30,25 @@ from pathlib import Path
 COMMON = ["policies=bind", "demos=50", "seeds=0", "batch=32"]
 """Study words shared by every lever (the previous H100/H200 runs' setting)."""
 
+OLD = ["z_range=0,0.45", "cam_margin=0.05"]
+"""The height range of the earlier results (fixed 0-0.45 m, 5 cm below each camera): every lever but
+`height_data` keeps it, so each row changes one thing against the baseline."""
+
 LEVERS: dict[str, dict] = {
     # name: study words (on top of COMMON and --study-words) and training words (train="...")
-    "baseline": {"study": [], "train": [], "what": "today's defaults (backend torch)"},
-    "factored": {"study": [], "train": ["backend=factored", "scorer_amp=true"],
+    "baseline": {"study": [], "train": [*OLD], "what": "the earlier defaults (backend torch, fixed heights)"},
+    "factored": {"study": [], "train": [*OLD, "backend=factored", "scorer_amp=true"],
                  "what": "the factored scorer in bf16 (speed lever; its loss must track the baseline's)"},
-    "tcp_query": {"study": [], "train": ["query_cond=tcp_global"], "what": "queries from the TCP's features"},
-    "stride2": {"study": [], "train": ["chunk_stride=2"], "what": "chunk of 8 waypoints 0.2 s apart"},
-    "grid48": {"study": [], "train": ["grid=48"], "what": "P = 48"},
-    "grid56": {"study": [], "train": ["grid=56"], "what": "P = 56 (the reference's)"},
-    "lr_ref": {"study": [], "train": ["lr=5e-5", "warmup=0", "min_lr_ratio=1", "weight_decay=0.0001"],
+    "height_data": {"study": [], "train": [], "what": "heights from the data (TCP z +-5 %, 1 cm below cameras)"},
+    "tcp_query": {"study": [], "train": [*OLD, "query_cond=tcp_global"], "what": "queries from the TCP's features"},
+    "stride2": {"study": [], "train": [*OLD, "chunk_stride=2"], "what": "chunk of 8 waypoints 0.2 s apart"},
+    "grid48": {"study": [], "train": [*OLD, "grid=48"], "what": "P = 48"},
+    "grid56": {"study": [], "train": [*OLD, "grid=56"], "what": "P = 56 (the reference's)"},
+    "lr_ref": {"study": [], "train": [*OLD, "lr=5e-5", "warmup=0", "min_lr_ratio=1", "weight_decay=0.0001"],
                "what": "the reference's AdamW 5e-5 constant, weight decay 1e-4"},
-    "steps2x": {"study": ["steps=8000"], "train": [], "what": "twice the steps"},
+    "steps2x": {"study": ["steps=8000"], "train": [*OLD], "what": "twice the steps"},
+    "all": {"study": [], "train": ["backend=factored", "scorer_amp=true", "query_cond=tcp_global", "chunk_stride=2"],
+            "what": "the levers together (heights from the data, factored, TCP queries, stride 2)"},
 }
 
 

@@ -23,8 +23,8 @@ JOBS = [
             "--backend factored+amp factored+amp+keep | tee $Q/policy_speed_profile.jsonl"},
     # ---- issue 16: the lever ablation (needs the staged packages: `. dev/device/inst.sh`) -----------------
     {"name": "ablation", "est_s": 300, "done": None,
-     "cmd": "python3 bench/ablation.py --root $Q/abl --jobs 5 --steps 2000 --levers baseline factored tcp_query "
-            "stride2 lr_ref --study-words 'eval_n=50 grid_n=98 ood=false' 2>&1 | tail -40"},
+     "cmd": "python3 bench/ablation.py --root $Q/abl --jobs 6 --steps 2000 --levers baseline factored height_data "
+            "tcp_query stride2 all --study-words 'eval_n=50 grid_n=98 ood=false' 2>&1 | tail -40"},
     {"name": "policy_speed_compile", "est_s": 120, "done": None,
      "cmd": "python3 bench/policy_speed.py --policies bind act --batch 64 --steps 20 "
             "--backend factored+amp+keep+compile | tee $Q/policy_speed_compile.jsonl"},
