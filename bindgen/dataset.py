@@ -60,6 +60,17 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from bindgen.errors import BindgenError, OutputExistsError, ShapeError, choice
+from bindgen.features import (
+    ACTION_NAMES,
+    CAMERAS_PREFIX,
+    OBJECT_POSE_KEY,
+    OBJECT_POSE_NAMES,
+    QUAT_NAMES,
+    STATE_NAMES,
+    conventions,
+    describe,
+    legacy_renames,
+)
 from bindgen.rotation import mat_to_rot6d, quat_to_mat
 from bindgen.types import IMAGE_FORMATS, STAGES, EpisodeParams, Outcome, Rollout, SceneTask, as_path
 
@@ -98,10 +109,6 @@ IMAGE_LOADING = ("lazy", "eager", "none")
 START_METHODS = ("spawn", "forkserver", "fork")
 POOLS = ("thread", "process")
 
-STATE_NAMES = ["x", "y", "z", "r00", "r10", "r20", "r01", "r11", "r21", "gripper"]
-ACTION_NAMES = STATE_NAMES[:9] + ["gripper_cmd"]
-QUAT_NAMES = ["qw", "qx", "qy", "qz"]
-ENV_STATE_NAMES = ["x", "y", "z", "qw", "qx", "qy", "qz"]
 
 BINDGEN_PREFIX = "bindgen/"
 
@@ -118,13 +125,13 @@ def image_key(camera: str) -> str:
 
 
 def intrinsics_key(camera: str) -> str:
-    """Feature name of a camera's intrinsics K (3, 3) [px]."""
-    return f"observation.cameras.{camera}.intrinsics"
+    """Feature name of a camera's intrinsics K (3, 3) [px] (not under `observation.`: see `bindgen.features`)."""
+    return f"{CAMERAS_PREFIX}{camera}.intrinsics"
 
 
 def extrinsics_key(camera: str) -> str:
-    """Feature name of a camera's world-to-camera extrinsics (4, 4)."""
-    return f"observation.cameras.{camera}.extrinsics"
+    """Feature name of a camera's world-to-camera extrinsics (4, 4) (not under `observation.`)."""
+    return f"{CAMERAS_PREFIX}{camera}.extrinsics"
 
 
 def update_chunk_file_indices(chunk_index: int, file_index: int, chunks_size: int) -> tuple[int, int]:
@@ -142,7 +149,8 @@ def build_features(task: SceneTask, image_hw: Mapping[str, tuple[int, int]]) -> 
         image_hw: camera name -> (height, width) [px] for each camera with images (may be empty).
 
     Returns:
-        feature name -> {"dtype", "shape", "names"}, LeRobot's default columns last.
+        feature name -> {"dtype", "shape", "names", "description"} (`bindgen.features.describe`; LeRobot ignores
+        the description), LeRobot's default columns last.
     """
     cams = task.cameras.names
     feats: dict[str, dict] = {}
@@ -155,11 +163,13 @@ def build_features(task: SceneTask, image_hw: Mapping[str, tuple[int, int]]) -> 
     feats["observation.eef_quat"] = {"dtype": "float32", "shape": [4], "names": list(QUAT_NAMES)}
     feats["observation.joints"] = {"dtype": "float32", "shape": [len(task.arm_joints)],
                                    "names": list(task.arm_joints)}
-    feats["observation.environment_state"] = {"dtype": "float32", "shape": [7], "names": list(ENV_STATE_NAMES)}
+    feats[OBJECT_POSE_KEY] = {"dtype": "float32", "shape": [7], "names": list(OBJECT_POSE_NAMES)}
     for cam in cams:
         feats[intrinsics_key(cam)] = {"dtype": "float32", "shape": [3, 3], "names": ["rows", "cols"]}
         feats[extrinsics_key(cam)] = {"dtype": "float32", "shape": [4, 4], "names": ["rows", "cols"]}
     feats["action"] = {"dtype": "float32", "shape": [10], "names": list(ACTION_NAMES)}
+    for k, ft in feats.items():
+        ft["description"] = describe(k, task.gripper_open, task.gripper_closed)
     for k, v in DEFAULT_FEATURES.items():
         feats[k] = {"dtype": v["dtype"], "shape": list(v["shape"]), "names": v["names"]}
     return feats
@@ -1047,7 +1057,7 @@ class DatasetWriter:
             "observation.state": np.concatenate([r.tcp_pos, rot6d, np.asarray(r.gripper)[..., None]], -1).astype(f32),
             "observation.eef_quat": np.array(r.tcp_quat, dtype=f32),
             "observation.joints": np.array(r.qpos, dtype=f32),
-            "observation.environment_state": np.concatenate([r.object_pos, r.object_quat], -1).astype(f32),
+            OBJECT_POSE_KEY: np.concatenate([r.object_pos, r.object_quat], -1).astype(f32),
             "action": np.array(r.action, dtype=f32),
         }
         for c, cam in enumerate(self.task.cameras.names):
@@ -1233,6 +1243,7 @@ class DatasetWriter:
             "fps": float(self.task.fps),
             "cameras": list(self.task.cameras.names),
             "arm_joints": list(self.task.arm_joints),
+            "conventions": conventions(self.task.cameras.names, self.task.gripper_open, self.task.gripper_closed),
             "geometry": {"object_half_size": float(self.task.object_half_size),
                          "target_radius": float(self.task.target_radius),
                          "target_top_z": float(self.task.target_top_z)},
@@ -1396,7 +1407,7 @@ class EpisodeStore:
     @property
     def camera_names(self) -> list[str]:
         """Cameras with intrinsics, in feature order."""
-        pre, suf = "observation.cameras.", ".intrinsics"
+        pre, suf = CAMERAS_PREFIX, ".intrinsics"
         return [k[len(pre):-len(suf)] for k in self.features if k.startswith(pre) and k.endswith(suf)]
 
     def _check_episode(self, episode: int) -> int:
@@ -1634,5 +1645,21 @@ def load_dataset(root: str | Path, *, images: str = "lazy", cache_size: int = 64
         want = np.arange(n) - np.repeat(episodes["dataset_from_index"], lengths)
         if not np.array_equal(data["frame_index"], want):
             raise DatasetError(f"data 'frame_index' column of {root} does not count 0..length-1 per episode")
+    _rename_legacy_keys(info, stats, episode_stats, data)
     return EpisodeStore(root, info, stats, episodes, episode_stats, tasks, bindgen, data, files, file_of_episode,
                         images, cache_size)
+
+
+def _rename_legacy_keys(info: dict, stats: dict, episode_stats: dict, data: dict) -> None:
+    """Gives the numeric features of a dataset written with the old names (`observation.cameras.*`,
+    `observation.environment_state`) today's names (`bindgen.features.legacy_renames`), in place and in
+    feature order, so every reader asks for one name; `info["legacy_renames"]` records old -> new."""
+    renames = legacy_renames(info["features"])
+    if not renames:
+        return
+    info["features"] = {renames.get(k, k): ft for k, ft in info["features"].items()}
+    for d in (stats, episode_stats, data):
+        for old, new in renames.items():
+            if old in d:
+                d[new] = d.pop(old)
+    info["legacy_renames"] = renames

@@ -275,6 +275,7 @@ def log_dataset(root: str | Path | EpisodeStore, path: str | Path, max_episodes:
         jpeg_quality: JPEG-compress images (None: raw).
     """
     from bindgen.dataset import EpisodeStore, extrinsics_key, image_key, intrinsics_key, load_dataset
+    from bindgen.features import OBJECT_POSE_KEY
 
     _check_max_episodes(max_episodes)
     store = root if isinstance(root, EpisodeStore) else load_dataset(root)
@@ -291,7 +292,7 @@ def log_dataset(root: str | Path | EpisodeStore, path: str | Path, max_episodes:
     def fill(rec):
         for e in sel:
             d = store.episode(e, images=False)
-            state, env = d["observation.state"], d["observation.environment_state"]
+            state, env = d["observation.state"], d[OBJECT_POSE_KEY]
             ep = EpisodeArrays(
                 tcp_pos=state[:, :3], gripper=state[:, 9], object_pos=env[:, :3], object_quat=env[:, 3:],
                 target_pos=target[e] if target is not None else np.zeros(3),

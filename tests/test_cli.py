@@ -133,7 +133,7 @@ def test_generate_end_to_end(tmp_path):
     assert p2.returncode == 0, p2.stderr[-3000:]
     ds2 = load_dataset(out2)
     np.testing.assert_array_equal(ds2.episodes["bindgen/episode_seed_index"], ds.episodes["bindgen/episode_seed_index"])
-    for key in ("observation.state", "action", "observation.cameras.wrist.extrinsics"):
+    for key in ("observation.state", "action", "cameras.wrist.extrinsics"):
         np.testing.assert_array_equal(ds2.data[key], ds.data[key], err_msg=key)
     np.testing.assert_array_equal(ds2.images("wrist", 2, np.arange(5)), ds.images("wrist", 2, np.arange(5)))
     # An existing dataset is replaced only with overwrite=true.

@@ -37,6 +37,17 @@ def test_stream_matches_dataset_written_by_generate(pool2, tmp_path):
     assert torch.equal(a.images, b.images)
     for k in ("state", "action", "extrinsics", "intrinsics"):
         torch.testing.assert_close(getattr(a, k), getattr(b, k), rtol=0, atol=1e-6, msg=k)
+    # A dataset written with the old key names (camera matrices under observation.cameras.*) trains the same.
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from test_dataset import to_legacy_names
+
+    to_legacy_names(out)
+    old = DatasetSource(out, batch_size=16, chunk=8).buffer
+    for k in ("images", "state", "action", "extrinsics", "intrinsics", "length", "episode_id"):
+        assert torch.equal(getattr(old, k), getattr(a, k)), k
 
 
 def test_sampler_chunks_and_padding():

@@ -37,6 +37,7 @@ from bindgen.dataset import (
     load_dataset,
 )
 from bindgen.errors import BindgenError, OutputExistsError, ShapeError, UnknownChoiceError
+from bindgen.features import OBJECT_POSE_KEY, legacy_name, lerobot_policy_keys
 from bindgen.rotation import quat_to_mat
 from bindgen.types import STAGES, CameraRig, EpisodeParams, Outcome, Region, Rollout, SceneTask
 
@@ -173,7 +174,7 @@ def test_round_trip_arrays_equal(tmp_path, task, batches):
         np.testing.assert_allclose(ep["observation.state"], expect_state[e], rtol=F32_RTOL, atol=1e-6)
         np.testing.assert_array_equal(ep["observation.eef_quat"], ref["tcp_quat"][e].astype(np.float32))
         np.testing.assert_array_equal(ep["observation.joints"], ref["qpos"][e].astype(np.float32))
-        np.testing.assert_array_equal(ep["observation.environment_state"],
+        np.testing.assert_array_equal(ep[OBJECT_POSE_KEY],
                                       np.concatenate([ref["object_pos"][e], ref["object_quat"][e]], -1)
                                       .astype(np.float32))
         np.testing.assert_array_equal(ep["action"], ref["action"][e].astype(np.float32))
@@ -326,14 +327,16 @@ def test_lerobot_schema(tmp_path, task, batches):
     assert (info["chunks_size"], info["data_files_size_in_mb"], info["video_files_size_in_mb"]) == (1000, 100, 200)
     feats = info["features"]
     for cam in ("scene", "wrist"):
-        assert feats[image_key(cam)] == {"dtype": "image", "shape": [12, 16, 3],
-                                         "names": ["height", "width", "channels"]}
+        assert {k: v for k, v in feats[image_key(cam)].items() if k != "description"} == {
+            "dtype": "image", "shape": [12, 16, 3], "names": ["height", "width", "channels"]}
         assert feats[intrinsics_key(cam)]["dtype"] == "float32" and feats[intrinsics_key(cam)]["shape"] == [3, 3]
         assert feats[extrinsics_key(cam)]["shape"] == [4, 4]
     assert feats["observation.state"]["shape"] == [10] and len(feats["observation.state"]["names"]) == 10
     assert feats["observation.eef_quat"]["shape"] == [4]
-    assert feats["observation.joints"] == {"dtype": "float32", "shape": [6], "names": list(task.arm_joints)}
-    assert feats["observation.environment_state"]["shape"] == [7]
+    assert feats["observation.joints"] == {"dtype": "float32", "shape": [6], "names": list(task.arm_joints),
+                                           "description": "Measured arm joint positions [rad], in the order of the "
+                                                          "names."}
+    assert feats[OBJECT_POSE_KEY]["shape"] == [7]
     assert feats["action"]["shape"] == [10] and feats["action"]["dtype"] == "float32"
     for k, v in DEFAULT_FEATURES.items():
         assert feats[k] == {"dtype": v["dtype"], "shape": [1], "names": None}
@@ -720,6 +723,110 @@ def test_load_validation(tmp_path, task, batches):
         load_dataset(root)
     with pytest.raises(UnknownChoiceError, match="valid choices: eager, lazy, none"):
         load_dataset(root, images="some")
+
+
+def to_legacy_names(root: Path) -> None:
+    """Rewrites a dataset in place as bindgen wrote it before the `cameras.*` / `privileged.*` layout: camera
+    matrices under `observation.cameras.<cam>.*`, the object pose as `observation.environment_state`, no
+    feature descriptions (the data files keep their row groups)."""
+    info_path = root / "meta/info.json"
+    info = json.loads(info_path.read_text())
+    old = {k: legacy_name(k) or k for k in info["features"]}
+    info["features"] = {old[k]: {f: v for f, v in ft.items() if f != "description"}
+                        for k, ft in info["features"].items()}
+    info_path.write_text(json.dumps(info))
+    stats_path = root / "meta/stats.json"
+    stats_path.write_text(json.dumps({old.get(k, k): v for k, v in json.loads(stats_path.read_text()).items()}))
+
+    def rename(name: str) -> str:
+        if name.startswith("stats/"):
+            key, stat = name[len("stats/"):].rsplit("/", 1)
+            return f"stats/{old.get(key, key)}/{stat}"
+        return old.get(name, name)
+
+    for path in glob.glob(str(root / "meta/episodes/*/*.parquet")):
+        table = pq.read_table(path)
+        pq.write_table(table.rename_columns([rename(c) for c in table.column_names]), path)
+    for path in glob.glob(str(root / "data/*/*.parquet")):
+        pf = pq.ParquetFile(path)
+        groups = [pf.read_row_group(g) for g in range(pf.metadata.num_row_groups)]
+        hf = json.loads(pf.schema_arrow.metadata[b"huggingface"])
+        hf["info"]["features"] = {old.get(k, k): v for k, v in hf["info"]["features"].items()}
+        schema = pa.schema([pa.field(old.get(f.name, f.name), f.type) for f in pf.schema_arrow],
+                           metadata={b"huggingface": json.dumps(hf).encode()})
+        pf.close()
+        with pq.ParquetWriter(path, schema) as w:
+            for t in groups:
+                w.write_table(pa.Table.from_arrays(t.columns, schema=schema))
+
+
+def test_features_name_and_describe_their_conventions(tmp_path, task, batches):
+    """A dataset explains itself: every feature bindgen writes has names or a description stating its frame,
+    units and layout, and meta/bindgen.json repeats the conventions."""
+    root = write(tmp_path / "ds", task, batches)
+    feats = json.loads((root / "meta/info.json").read_text())["features"]
+    for k, ft in feats.items():
+        if k not in DEFAULT_FEATURES:
+            assert ft["description"], k
+    state = feats["observation.state"]
+    assert state["names"] == ["x", "y", "z", "r00", "r10", "r20", "r01", "r11", "r21", "gripper"]
+    assert "6-D rotation" in state["description"] and "first two columns" in state["description"]
+    assert "robot base" in state["description"] and "[m]" in state["description"]
+    action = feats["action"]
+    assert action["names"] == state["names"][:9] + ["gripper_cmd"]
+    assert "ABSOLUTE" in action["description"] and "not a delta" in action["description"]
+    assert "0.04 = open, 0 = closed" in action["description"]  # the task's gripper commands
+    for cam in task.cameras.names:
+        ext = feats[extrinsics_key(cam)]["description"]
+        assert "world (= robot base) to camera" in ext and "OpenCV" in ext and "x right, y down, z forward" in ext
+        assert "pixels" in feats[intrinsics_key(cam)]["description"]
+        assert intrinsics_key(cam) in feats[image_key(cam)]["description"]
+    assert feats[OBJECT_POSE_KEY]["names"] == ["x", "y", "z", "qw", "qx", "qy", "qz"]
+    assert "Privileged" in feats[OBJECT_POSE_KEY]["description"]
+    conv = json.loads((root / "meta/bindgen.json").read_text())["conventions"]
+    assert conv["observation.state"] == state["description"] and conv["action"] == action["description"]
+    assert "OpenCV" in conv["frames"] and "robot base" in conv["frames"]
+    assert set(conv) >= {"extrinsics", OBJECT_POSE_KEY, "policy_inputs", "cameras.scene", "cameras.wrist"}
+    # Descriptions are stored in info.json only: the loader and the data files' HF features ignore them.
+    assert load_dataset(root).features["action"]["description"] == action["description"]
+
+
+def test_lerobot_feeds_a_policy_no_calibration_and_no_privileged_state(tmp_path, task, batches):
+    """LeRobot's `dataset_to_policy_features` turns every `observation*` key into a policy input (the
+    non-image ones STATE, `observation.environment_state` ENV) and `action*` into its output; the camera
+    matrices and the object pose are stored under keys it skips."""
+    root = write(tmp_path / "ds", task, batches)
+    feats = json.loads((root / "meta/info.json").read_text())["features"]
+    fed = lerobot_policy_keys(feats)
+    assert sorted(fed) == sorted([image_key(c) for c in task.cameras.names]
+                                 + ["observation.state", "observation.eef_quat", "observation.joints", "action"])
+    assert "observation.environment_state" not in feats
+    assert not [k for k in fed if "intrinsics" in k or "extrinsics" in k or "object" in k or "cameras" in k]
+    for cam in task.cameras.names:  # still stored, and loaded by LeRobot (every feature is a data column)
+        assert intrinsics_key(cam) == f"cameras.{cam}.intrinsics" and intrinsics_key(cam) in feats
+        assert extrinsics_key(cam) == f"cameras.{cam}.extrinsics" and extrinsics_key(cam) in feats
+    assert OBJECT_POSE_KEY == "privileged.object_pose" and OBJECT_POSE_KEY in feats
+    names = pq.ParquetFile(root / "data/chunk-000/file-000.parquet").schema_arrow.names
+    assert OBJECT_POSE_KEY in names and extrinsics_key("wrist") in names
+
+
+def test_datasets_with_the_old_key_names_still_load(tmp_path, task, batches):
+    new = load_dataset(write(tmp_path / "new", task, batches))
+    root = write(tmp_path / "old", task, batches)
+    to_legacy_names(root)
+    assert "observation.cameras.wrist.extrinsics" in json.loads((root / "meta/info.json").read_text())["features"]
+    old = load_dataset(root)
+    assert list(old.features) == list(new.features)  # today's names, in the same order
+    assert old.info["legacy_renames"] == {"observation.environment_state": OBJECT_POSE_KEY,
+                                          **{f"observation.cameras.{c}.{m}": f"cameras.{c}.{m}"
+                                             for c in task.cameras.names for m in ("intrinsics", "extrinsics")}}
+    assert old.camera_names == new.camera_names == ["scene", "wrist"]
+    for key in (OBJECT_POSE_KEY, intrinsics_key("scene"), extrinsics_key("wrist"), "observation.state"):
+        np.testing.assert_array_equal(old.get(key, 3), new.get(key, 3), err_msg=key)
+        np.testing.assert_array_equal(old.stats[key]["mean"], new.stats[key]["mean"], err_msg=key)
+        np.testing.assert_array_equal(old.episode_stats[key]["max"], new.episode_stats[key]["max"], err_msg=key)
+    np.testing.assert_array_equal(old.images("wrist", 4), new.images("wrist", 4))
+    assert "observation.environment_state" not in old.features and "legacy_renames" not in new.info
 
 
 # --------------------------------------------------------------------------------------------
