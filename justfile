@@ -11,7 +11,7 @@ default:
 generate *args:
     {{python}} -m bindgen.cli generate "$@"
 
-# Log a dataset (path=DIR) or open a rerun file (path=FILE.rrd) in the rerun viewer
+# Log a dataset (path=DIR; episodes=N play one after another, episode=E alone) or open a rerun file (path=FILE.rrd)
 view *args:
     {{python}} -m bindgen.cli view "$@"
 

@@ -223,7 +223,9 @@ def cmd_generate(words: list[str]) -> int:
 VIEW_OPTIONS = {
     "path": Option(str, None, "dataset directory or .rrd file"),
     "rrd": Option(str, None, "where to write the .rrd when viewing a dataset (default: PATH/episodes.rrd)"),
-    "episodes": Option(positive_int("episodes"), 4, "episodes to log from a dataset"),
+    "episodes": Option(positive_int("episodes"), 4, "episodes to log from a dataset, one after another on the "
+                                                     "step timeline (each shown alone)"),
+    "episode": Option(nonneg_int("episode"), None, "log only this dataset episode (0-based; overrides episodes=)"),
     "spawn": Option(boolean("spawn"), True, "open the rerun viewer"),
 }
 
@@ -248,8 +250,12 @@ def cmd_view(words: list[str]) -> int:
 
         rrd = Path(v["rrd"] or path / "episodes.rrd")
         store = load_dataset(path)
-        log_dataset(store, rrd, max_episodes=v["episodes"])
-        print(f"logged {min(v['episodes'], len(store))} episodes to {rrd}")
+        if v["episode"] is not None:
+            log_dataset(store, rrd, episodes=[v["episode"]])
+            print(f"logged episode {v['episode']} of {len(store)} to {rrd}")
+        else:
+            log_dataset(store, rrd, max_episodes=v["episodes"])
+            print(f"logged {min(v['episodes'], len(store))} episodes to {rrd}, one after another on the step timeline")
     elif path.suffix != ".rrd":
         raise ConfigError(f"view: path must be a dataset directory or a .rrd file, got {str(path)!r}")
     elif v["rrd"] is not None:

@@ -16,7 +16,12 @@ Entity layout (world = robot base frame, Z up)::
     world/policy/candidates                  Points3D colored by probability (`log_candidates`)
     world/policy/trajectories/<name>         LineStrips3D (`log_trajectory`)
 
-Timelines: `step` (recorded frame index) and `time` (duration f / fps [s]).
+Timelines: `step` (recorded frame index) and `time` (duration step / fps [s]). Datasets and generated
+batches (`log_dataset`, `log_episodes`) are logged one episode after another: episode k starts at the step
+where episode k - 1 ended, its trajectory, box and target appear at its first step and everything under
+`world/episode_<i>` and `plots/episode_<i>` is cleared after its last, so scrubbing the timeline steps
+through the episodes and the 3D view shows only the current episode's cameras, frustums and trajectory.
+Evaluation logs (`log_episode` without `start`) keep every episode at steps 0..T-1 with static paths.
 
 Rerun's Pinhole maps camera points to image coordinates with the same K as `bindgen.camera`
 (pixel (i, j) covers [i, i+1) x [j, j+1)); the viewer's half-pixel convention may differ by 0.5 px.
@@ -157,7 +162,7 @@ def episode_from_rollout(task: SceneTask, rollout: Rollout, row: int, outcome: O
 
 
 def log_episode(rec: rr.RecordingStream, ep: EpisodeArrays, name: int | str, *,
-                jpeg_quality: int | None = None) -> str:
+                jpeg_quality: int | None = None, start: int | None = None) -> str:
     """Logs one episode into `rec` under `world/episode_<name>`; returns that entity path.
 
     Args:
@@ -165,6 +170,9 @@ def log_episode(rec: rr.RecordingStream, ep: EpisodeArrays, name: int | str, *,
         ep: The episode.
         name: Episode index (formatted %06d) or name used in the entity paths.
         jpeg_quality: Log images JPEG-compressed at this quality (None: raw, lossless).
+        start: Step of the episode's first frame when episodes are logged one after another (see the
+            module docstring): its trajectory, box and target are logged at `start` and everything it
+            logged is cleared at `start + T`. None: frames at steps 0..T-1, trajectory, box and target static.
     """
     rr = _rerun()
     label = f"{int(name):06d}" if isinstance(name, (int, np.integer)) else str(name)
@@ -172,19 +180,24 @@ def log_episode(rec: rr.RecordingStream, ep: EpisodeArrays, name: int | str, *,
     tcp = np.asarray(ep.tcp_pos, dtype=np.float64)
     t = tcp.shape[0]
     h = float(ep.object_half_size)
-    rec.log(f"{ent}/tcp/trajectory", rr.LineStrips3D([tcp], colors=[[255, 140, 0]], radii=0.002), static=True)
+    static = start is None
+    s0 = 0 if static else int(start)
+    if not static:
+        rec.set_time("step", sequence=s0)
+        rec.set_time("time", duration=s0 / ep.fps)
+    rec.log(f"{ent}/tcp/trajectory", rr.LineStrips3D([tcp], colors=[[255, 140, 0]], radii=0.002), static=static)
     rec.log(f"{ent}/object/box", rr.Boxes3D(half_sizes=[[h, h, h]], colors=[[200, 40, 40]],
-                                            fill_mode="solid"), static=True)
+                                            fill_mode="solid"), static=static)
     target = np.asarray(ep.target_pos, dtype=np.float64)
     rec.log(f"{ent}/target", rr.Cylinders3D(lengths=[0.004], radii=[ep.target_radius],
                                             centers=[[target[0], target[1], ep.target_top_z - 0.002]],
-                                            colors=[[60, 120, 220]]), static=True)
+                                            colors=[[60, 120, 220]]), static=static)
     if ep.text:
-        rec.log(f"{ent}/outcome", rr.TextDocument(ep.text), static=True)
+        rec.log(f"{ent}/outcome", rr.TextDocument(ep.text), static=static)
     c2w = camera_to_world(ep.extrinsics)  # (T, ncam, 4, 4)
     for f in range(t):
-        rec.set_time("step", sequence=f)
-        rec.set_time("time", duration=f / ep.fps)
+        rec.set_time("step", sequence=s0 + f)
+        rec.set_time("time", duration=(s0 + f) / ep.fps)
         rec.log(f"{ent}/tcp", rr.Points3D([tcp[f]], radii=0.008, colors=[[255, 140, 0]]))
         rec.log(f"{ent}/object", rr.Transform3D(translation=ep.object_pos[f],
                                                 quaternion=rr.Quaternion(xyzw=_xyzw(ep.object_quat[f]))))
@@ -199,6 +212,11 @@ def log_episode(rec: rr.RecordingStream, ep: EpisodeArrays, name: int | str, *,
                                                        camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=0.1))
                 im = rr.Image(img)
                 rec.log(f"{cam_ent}/image", im.compress(jpeg_quality) if jpeg_quality else im)
+    if not static:  # the next episode starts here: this one's entities (cameras, frustums, path) go away
+        rec.set_time("step", sequence=s0 + t)
+        rec.set_time("time", duration=(s0 + t) / ep.fps)
+        rec.log(ent, rr.Clear(recursive=True))
+        rec.log(f"plots/episode_{label}", rr.Clear(recursive=True))
     return ent
 
 
@@ -235,7 +253,7 @@ def _check_max_episodes(max_episodes: int) -> None:
 
 def log_episodes(path: str | Path, task: SceneTask, rollout: Rollout, params: EpisodeParams | None = None,
                  outcome: Outcome | None = None, max_episodes: int = 8, *, jpeg_quality: int | None = None) -> Path:
-    """Writes the first `max_episodes` episodes of a batch to a .rrd file.
+    """Writes the first `max_episodes` episodes of a batch to a .rrd file, one after another on the timeline.
 
     The file is written next to `path` under a temporary name and renamed when complete.
 
@@ -258,14 +276,16 @@ def log_episodes(path: str | Path, task: SceneTask, rollout: Rollout, params: Ep
     def fill(rec):
         for b in range(min(len(rollout), max_episodes)):
             name = int(params.index[b]) if params is not None else b
-            log_episode(rec, episode_from_rollout(task, rollout, b, outcome), name, jpeg_quality=jpeg_quality)
+            log_episode(rec, episode_from_rollout(task, rollout, b, outcome), name, jpeg_quality=jpeg_quality,
+                        start=b * rollout.tcp_pos.shape[1])
 
     return _write_rrd(path, f"bindgen_{task.name}", fill)
 
 
 def log_dataset(root: str | Path | EpisodeStore, path: str | Path, max_episodes: int = 4, *,
                 episodes: Sequence[int] | None = None, jpeg_quality: int | None = None) -> Path:
-    """Writes episodes of a saved dataset (see `bindgen.dataset`) to a .rrd file.
+    """Writes episodes of a saved dataset (see `bindgen.dataset`) to a .rrd file, one after another on the
+    `step` timeline (episode k from the step where episode k - 1 ended), each with only its own entities.
 
     Args:
         root: Dataset directory, or a store already loaded by `bindgen.dataset.load_dataset`.
@@ -290,6 +310,7 @@ def log_dataset(root: str | Path | EpisodeStore, path: str | Path, max_episodes:
     target = store.episodes.get("bindgen/target_pos")
 
     def fill(rec):
+        start = 0
         for e in sel:
             d = store.episode(e, images=False)
             state, env = d["observation.state"], d[OBJECT_POSE_KEY]
@@ -302,16 +323,21 @@ def log_dataset(root: str | Path | EpisodeStore, path: str | Path, max_episodes:
                 fps=float(store.fps), object_half_size=float(geo.get("object_half_size", 0.02)),
                 target_radius=float(geo.get("target_radius", 0.05)), target_top_z=float(geo.get("target_top_z", 0.0)),
                 text=_dataset_text(store, e))
-            log_episode(rec, ep, int(seed_index[e]) if seed_index is not None else e, jpeg_quality=jpeg_quality)
+            log_episode(rec, ep, int(seed_index[e]) if seed_index is not None else e, jpeg_quality=jpeg_quality,
+                        start=start)
+            start += int(store.lengths[e])
 
     return _write_rrd(path, f"bindgen_{store.bindgen.get('scene', 'dataset')}", fill)
 
 
-def _dataset_text(store, e: int) -> str | None:
+def _dataset_text(store, e: int) -> str:
     meta = store.episodes
-    if "bindgen/progress" not in meta:
-        return None
-    return f"progress {float(meta['bindgen/progress'][e]):.0f}, success {bool(meta['bindgen/success'][e])}"
+    text = f"dataset episode {e} of {len(store)}"
+    if "bindgen/episode_seed_index" in meta:
+        text += f" (seed {store.bindgen.get('seed')}, episode index {int(meta['bindgen/episode_seed_index'][e])})"
+    if "bindgen/progress" in meta:
+        text += f": progress {float(meta['bindgen/progress'][e]):.0f}, success {bool(meta['bindgen/success'][e])}"
+    return text
 
 
 def log_candidates(points: np.ndarray, probs: np.ndarray, step: int, *, entity: str = f"{POLICY}/candidates",

@@ -193,15 +193,23 @@ def test_view_logs_a_dataset_then_opens_the_viewer(tmp_path, capsys, monkeypatch
                         else run(argv, **kw))  # the viewer is not started; the rerun CLI that reads logs is
     assert main(["view", f"path={root}", "episodes=2"]) == 0
     rrd = root / "episodes.rrd"
-    assert capsys.readouterr().out.strip() == f"logged 2 episodes to {rrd}"
+    assert capsys.readouterr().out.strip() == f"logged 2 episodes to {rrd}, one after another on the step timeline"
     assert spawned == [[sys.executable, "-m", "rerun", str(rrd)]]
     ents = set(rrd_entity_paths(rrd))
     assert "world/episode_000005/object/box" in ents and not any("episode_000006" in e for e in ents)
 
     other = tmp_path / "all.rrd"
     assert main(["view", f"path={root}", f"rrd={other}", "episodes=10", "spawn=false"]) == 0
-    assert capsys.readouterr().out.strip() == f"logged 3 episodes to {other}"  # the dataset holds 3
+    assert capsys.readouterr().out.strip() == (f"logged 3 episodes to {other}, one after another on the step "
+                                               "timeline")  # the dataset holds 3
     assert any("episode_000006" in e for e in rrd_entity_paths(other))
+    one = tmp_path / "one.rrd"
+    assert main(["view", f"path={root}", f"rrd={one}", "episode=1", "spawn=false"]) == 0
+    assert capsys.readouterr().out.strip() == f"logged episode 1 of 3 to {one}"
+    assert {e.split("/")[1] for e in rrd_entity_paths(one) if e.startswith("world/episode_")} == {"episode_000005"}
+    assert main(["view", f"path={root}", f"rrd={tmp_path / 'bad.rrd'}", "episode=3", "spawn=false"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == f"error: episode 3 out of range [0, 3) of {root.absolute()}" and not (tmp_path / "bad.rrd").exists()
     assert main(["view", f"path={other}"]) == 0  # a .rrd opens as it is
     assert spawned[-1] == [sys.executable, "-m", "rerun", str(other)] and len(spawned) == 2
 
@@ -213,7 +221,8 @@ def test_view_logs_a_dataset_then_opens_the_viewer(tmp_path, capsys, monkeypatch
     (["path={tmp}/old.rrd", "rrd={tmp}/new.rrd"], "rrd= names where a dataset's log goes"),
     (["path={tmp}", "rrd={tmp}/x.txt", "spawn=false"], "view: rrd must be a path ending in .rrd, got '{tmp}/x.txt'"),
     (["path={tmp}", "episodes=0"], "episodes must be a positive integer"),
-    (["path={tmp}", "open=yes"], "view: unknown key 'open'; valid keys: path, rrd, episodes, spawn"),
+    (["path={tmp}", "open=yes"], "view: unknown key 'open'; valid keys: path, rrd, episodes, episode, spawn"),
+    (["path={tmp}", "episode=-1"], "episode must be a non-negative integer, got '-1'"),
 ])
 def test_view_bad_input_one_line_nonzero_nothing_written(tmp_path, capsys, monkeypatch, words, message):
     (tmp_path / "notes.txt").write_text("x")

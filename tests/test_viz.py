@@ -85,7 +85,7 @@ def test_log_episodes_verifies_and_holds_the_episode(tmp_path):
     for c, cam in enumerate(task.cameras.names):
         steps, mats = column(chunks[f"{ep}/cameras/{cam}"], "Transform3D:mat3x3")
         _, trans = column(chunks[f"{ep}/cameras/{cam}"], "Transform3D:translation")
-        assert list(steps) == list(range(5))
+        assert list(steps) == list(range(5, 10))  # after the first episode's 5 frames
         ref = np.linalg.inv(rollout.extrinsics[b, :, c])  # camera-to-world
         got_r = np.array([np.asarray(m[0]).reshape(3, 3, order="F") for m in mats])  # rerun: column-major
         np.testing.assert_allclose(got_r, ref[:, :3, :3], atol=F32_ATOL)
@@ -104,8 +104,9 @@ def test_log_episodes_verifies_and_holds_the_episode(tmp_path):
     # The wrist camera moves: its logged camera-to-world differs between frames.
     _, trans = column(chunks[f"{ep}/cameras/wrist"], "Transform3D:translation")
     assert not np.allclose(trans[0][0], trans[1][0])
-    # TCP path (static) and object pose per frame.
-    _, strips = column(chunks[f"{ep}/tcp/trajectory"], "LineStrips3D:strips")
+    # TCP path (from the episode's first step) and object pose per frame.
+    steps, strips = column(chunks[f"{ep}/tcp/trajectory"], "LineStrips3D:strips")
+    assert list(steps) == [5]
     np.testing.assert_allclose(np.asarray(strips[0][0]), rollout.tcp_pos[b], atol=F32_ATOL)
     _, obj = column(chunks[f"{ep}/object"], "Transform3D:translation")
     np.testing.assert_allclose(np.array([t[0] for t in obj]), rollout.object_pos[b], atol=F32_ATOL)
@@ -113,6 +114,57 @@ def test_log_episodes_verifies_and_holds_the_episode(tmp_path):
     q = rollout.object_quat[b]
     np.testing.assert_allclose(np.array([x[0] for x in quats]), np.concatenate([q[:, 1:], q[:, :1]], -1),
                                atol=F32_ATOL)  # rerun quaternions are xyzw
+
+
+def cleared_at(chunks: dict, entity: str) -> list:
+    """Steps at which `entity` was cleared recursively (`rr.Clear(recursive=True)`)."""
+    steps, vals = column(chunks.get(entity, []), "Clear:is_recursive")
+    return [s for s, v in zip(steps, vals, strict=True) if v and v[0]]
+
+
+def test_episodes_play_one_after_another_each_alone(tmp_path):
+    """A dataset's episodes follow each other on the step timeline; each one's entities (cameras, frustums,
+    trajectory, box, plots) exist from its first step and are cleared where the next one starts."""
+    task = make_task()
+    root = write(tmp_path / "ds", task, [make_batch(task, [2, 5], t=4), make_batch(task, [6], t=3)])
+    chunks = read_chunks(log_dataset(root, tmp_path / "all.rrd", max_episodes=10))
+    spans = {"000002": (0, 4), "000005": (4, 8), "000006": (8, 11)}  # [first step, first step of the next)
+    for label, (lo, hi) in spans.items():
+        ent = f"world/episode_{label}"
+        for cam in task.cameras.names:
+            steps, _ = column(chunks[f"{ent}/cameras/{cam}"], "Transform3D:translation")
+            assert list(steps) == list(range(lo, hi)), (label, cam)
+            steps, _ = column(chunks[f"{ent}/cameras/{cam}/image"], "Pinhole:image_from_camera")
+            assert list(steps) == list(range(lo, hi))
+        for sub, comp in (("tcp/trajectory", "LineStrips3D:strips"), ("object/box", "Boxes3D:half_sizes"),
+                          ("target", "Cylinders3D:radii"), ("outcome", "TextDocument:text")):
+            steps, _ = column(chunks[f"{ent}/{sub}"], comp)
+            assert list(steps) == [lo], (label, sub)  # not static: gone with its episode
+        assert cleared_at(chunks, ent) == [hi] and cleared_at(chunks, f"plots/episode_{label}") == [hi]
+    _, text = column(chunks["world/episode_000005/outcome"], "TextDocument:text")
+    assert text[0][0].startswith("dataset episode 1 of 3 (seed 7, episode index 5)")
+    # episode= in the CLI logs one episode alone, from step 0.
+    chunks = read_chunks(log_dataset(root, tmp_path / "one.rrd", episodes=[2]))
+    assert not any("episode_000002" in e or "episode_000005" in e for e in chunks)
+    steps, _ = column(chunks["world/episode_000006/cameras/wrist"], "Transform3D:translation")
+    assert list(steps) == [0, 1, 2]
+
+
+def test_a_dataset_with_the_old_key_names_views(tmp_path):
+    from test_dataset import to_legacy_names
+
+    task = make_task()
+    batch = make_batch(task, [2, 5], t=4)
+    root = write(tmp_path / "ds", task, [batch])
+    to_legacy_names(root)
+    path = log_dataset(root, tmp_path / "old.rrd")
+    verify(path)
+    chunks = read_chunks(path)
+    _, obj = column(chunks["world/episode_000005/object"], "Transform3D:translation")
+    np.testing.assert_allclose(np.array([t[0] for t in obj]), batch[0].object_pos[1], atol=F32_ATOL)
+    _, trans = column(chunks["world/episode_000005/cameras/wrist"], "Transform3D:translation")
+    ref = np.linalg.inv(batch[0].extrinsics[1, :, 1].astype(np.float32).astype(np.float64))
+    np.testing.assert_allclose(np.array([t[0] for t in trans]), ref[:, :3, 3], atol=F32_ATOL)
 
 
 def test_log_dataset_from_disk(tmp_path):
