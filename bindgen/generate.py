@@ -93,6 +93,10 @@ class GenerateConfig:
         choice("ik", self.ik, IK_SOLVERS)
         if self.ik_workers < 0:
             raise ConfigError(f"ik_workers must be >= 0, got {self.ik_workers}")
+        if isinstance(self.device, str) and self.device.startswith("cuda"):
+            from bindgen.warp_runtime import require_cuda
+
+            require_cuda(self.device)  # one line saying so, before anything starts
 
     def resolved_nworld(self, device: str, task: SceneTask | None = None, store_images: bool = True) -> int:
         """nworld, or by default: on the CPU one batch covering n at the expert's success rate; on a GPU

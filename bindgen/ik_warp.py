@@ -65,6 +65,7 @@ import warp as wp
 from bindgen.errors import ConfigError, ShapeError
 from bindgen.ik import IKSolver, arm_kinematic_model
 from bindgen.types import EEFPlan, IKResult, SceneTask
+from bindgen.warp_runtime import init_warp, require_cuda
 
 _UNLIMITED = 1.0e10
 """Stand-in for an absent bound [rad] or [m] (mink uses mjMAXVAL = 1e10 for unlimited joints)."""
@@ -553,7 +554,9 @@ def _positive_int(name: str, v) -> int:
 
 
 def _device(device) -> wp.Device:
-    wp.init()
+    init_warp()
+    if isinstance(device, str) and device.startswith("cuda"):
+        require_cuda(device)
     if device is None:
         return wp.get_device("cuda" if wp.is_cuda_available() else "cpu")
     try:

@@ -35,9 +35,10 @@ from bindgen.expert import plan_action
 from bindgen.mjsim import SceneIndex, initial_qpos, load_model
 from bindgen.rotation import mat_to_quat
 from bindgen.types import EEFPlan, EpisodeParams, Rollout, SceneTask
+from bindgen.warp_runtime import init_warp, require_cuda
 
 log = logging.getLogger(__name__)
-wp.config.log_level = wp.LOG_WARNING  # no per-module load lines; warnings and errors still show
+init_warp()  # log level: warnings (no per-module load lines); no missing-CUDA-driver line on CPU-only machines
 
 # Overflow bits that invalidate physics (mujoco_warp OverflowType): nefc, njmax_nnz, broadphase,
 # narrowphase, ccd. Solver iteration limits are not errors.
@@ -49,7 +50,7 @@ CONTACT_DIST_TOL = 1e-4
 
 def default_device() -> str:
     """'cuda' when Warp sees a CUDA device, else 'cpu'."""
-    wp.init()
+    init_warp()
     return "cuda" if wp.is_cuda_available() else "cpu"
 
 
@@ -383,6 +384,8 @@ class BatchSim:
 
         self.task = task
         self.cfg = cfg
+        if isinstance(cfg.device, str) and cfg.device.startswith("cuda"):
+            require_cuda(cfg.device)
         self.device = wp.get_device(cfg.device or default_device())
         self.mjm = load_model(task)
         mjm = self.mjm

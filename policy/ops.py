@@ -421,6 +421,9 @@ def _wp(t: torch.Tensor, dtype=None):
     """Zero-copy Warp view of a torch tensor (any strides; Warp arrays have at most 4 dims)."""
     import warp as wp
 
+    from bindgen.warp_runtime import init_warp
+
+    init_warp()  # starts Warp quietly if nothing did yet (a no-op after the first call)
     return wp.from_torch(t, dtype=dtype, requires_grad=False)
 
 

@@ -3,8 +3,6 @@ candidate scorer and nearest-candidate targets. Host functions take Warp arrays 
 `wp.launch`; the torch adapter (zero-copy, autograd) is `policy.ops`. Design and determinism: docs/kernels.md.
 """
 
-import warp as wp
-
 from bindgen.kernels.gather import (
     binned_scratch_sizes,
     gather_backward_atomic,
@@ -15,8 +13,9 @@ from bindgen.kernels.gather import (
 )
 from bindgen.kernels.nearest import n_chunks, nearest_candidate
 from bindgen.kernels.volume import candidate_volume
+from bindgen.warp_runtime import init_warp
 
-wp.init()
+init_warp()
 
 __all__ = [
     "binned_scratch_sizes",
