@@ -14,9 +14,11 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import functools
 import logging
 import math
 import os
+import queue as queue_mod
 import time
 from collections import Counter
 from collections.abc import Iterator
@@ -247,6 +249,7 @@ class Generator:
                                                  textures=cfg.textures, specular=cfg.specular))
         self.timing = Counter()
         self.prefetch = self.sim.device.is_cuda if prefetch is None else bool(prefetch)
+        self.on_frame = None  # BatchSim.simulate's callback (progress on the CPU, where frames run synchronously)
 
     def _submit_plan(self) -> Future:
         index = np.arange(self._next_index, self._next_index + self.nworld)
@@ -271,7 +274,7 @@ class Generator:
         self._pending = self._submit_plan()
         self._t_launch = time.perf_counter()
         self.sim.load(params, ctrl)
-        self.sim.simulate()
+        self.sim.simulate(self.on_frame)
         self._inflight = (params, plan, ik)
 
     def harvest(self, host_images: bool = True) -> Batch:
@@ -345,11 +348,15 @@ class Generator:
             close()
 
 
-def _batch_worker(cfg: GenerateConfig, nworld: int, rank: int, procs: int, queue) -> None:
-    """Process `rank` of `procs`: simulates batches rank, rank + procs, ... and queues them."""
+def _batch_worker(cfg: GenerateConfig, nworld: int, rank: int, procs: int, queue, frames=None) -> None:
+    """Process `rank` of `procs`: simulates batches rank, rank + procs, ... and queues them; `frames[rank]`
+    (shared memory) is -1 while it starts, then the frames its current batch has simulated."""
     try:
         gen = Generator(dataclasses.replace(cfg, first_index=cfg.first_index + rank * nworld), nworld=nworld,
                         stride=procs * nworld)
+        if frames is not None:
+            gen.on_frame = functools.partial(frames.__setitem__, rank)
+            frames[rank] = 0
         for batch in gen.batches():
             queue.put(batch)
     except BaseException as e:  # noqa: BLE001 - reported to the parent, which raises
@@ -367,21 +374,31 @@ class ParallelBatches:
         ctx = mp.get_context("spawn")
         self.nworld, self.procs = nworld, procs
         self.queues = [ctx.Queue(maxsize=1) for _ in range(procs)]
-        self.workers = [ctx.Process(target=_batch_worker, args=(cfg, nworld, r, procs, q), daemon=True)
+        self.frames = ctx.Array("i", [-1] * procs, lock=False)  # per worker: -1 starting, else frames simulated
+        self.workers = [ctx.Process(target=_batch_worker, args=(cfg, nworld, r, procs, q, self.frames), daemon=True)
                         for r, q in enumerate(self.queues)]
         for w in self.workers:
             w.start()
         self.timing = Counter()
 
-    def batches(self) -> Iterator[Batch]:
+    def batches(self, waiting=None) -> Iterator[Batch]:
+        """Batches in episode-index order; while one is not ready, `waiting(frames)` is called every 0.25 s
+        with its worker's frames simulated (-1: still starting)."""
         b = 0
         while True:
-            item = self.queues[b % self.procs].get()
+            item = self._next(b % self.procs, waiting)
             if isinstance(item, BaseException):
                 raise item
             self.timing.update(item.seconds)
             yield item
             b += 1
+
+    def _next(self, rank: int, waiting):
+        while True:
+            try:
+                return self.queues[rank].get(timeout=0.25 if waiting else None)
+            except queue_mod.Empty:
+                waiting(self.frames[rank])
 
     def close(self) -> None:
         for w in self.workers:
@@ -449,19 +466,25 @@ def generate(cfg: GenerateConfig, out, *, overwrite: bool = False, rerun: str | 
     task = get_scene(cfg.scene)
     device = cfg.device or default_device()
     procs = sim_procs or default_sim_procs(device)
-    if procs > 1:  # each process takes an equal share of one batch's worth of episodes
-        nworld = cfg.nworld or max(1, -(-cfg.resolved_nworld(device, task) // procs))
-        gen = ParallelBatches(cfg, procs, nworld)
-    else:
-        gen = Generator(cfg)
-        nworld = gen.nworld
+    bar = GenerationProgress(cfg.n, task.n_frames, task.fps, progress)
+    try:
+        if procs > 1:  # each process takes an equal share of one batch's worth of episodes
+            nworld = cfg.nworld or max(1, -(-cfg.resolved_nworld(device, task) // procs))
+            gen = ParallelBatches(cfg, procs, nworld)
+        else:
+            gen = Generator(cfg)
+            nworld = gen.nworld
+            if not gen.sim.device.is_cuda:  # frames run synchronously: the bar can follow them
+                gen.on_frame = bar.simulating
+    except BaseException:
+        bar.close()
+        raise
     if image_workers is None:  # PNG encoding in parallel only where cores are plentiful (GPU hosts)
         image_workers = 0 if device == "cpu" else max(0, usable_cpus() - 2)
     if image_hist is None:  # on a GPU the encoders' pixel counts are made on the device
         image_hist = not str(device).startswith("cpu")
     max_episodes = cfg.max_episodes or 4 * cfg.n + procs * nworld
     logged = []
-    bar = _progress(cfg.n, progress)
     try:
         # A batch encodes while the next one simulates (its frames wait in shared memory); `add` of the next
         # batch blocks until the previous one is written, which bounds host memory (`resolved_nworld`).
@@ -484,7 +507,8 @@ def generate(cfg: GenerateConfig, out, *, overwrite: bool = False, rerun: str | 
                     buffers.append(writer.frame_buffer(shapes))
                     return None if buffers[-1] is None else buffers[-1].images
 
-            batches = gen.batches(image_out=image_out, image_hist=image_hist) if procs == 1 else gen.batches()
+            batches = (gen.batches(image_out=image_out, image_hist=image_hist) if procs == 1
+                       else gen.batches(waiting=bar.simulating))
             t = time.perf_counter()
             for batch in batches:
                 timing["wait_batches" if summary.simulated else "first_batch"] += time.perf_counter() - t
@@ -508,8 +532,7 @@ def generate(cfg: GenerateConfig, out, *, overwrite: bool = False, rerun: str | 
                                copy=False)  # a batch's arrays are fresh and never reused
                 timing["write_add"] += time.perf_counter() - t
                 summary.written += len(acc)
-                bar.update(len(acc))
-                bar.set_postfix(simulated=summary.simulated, rejected=sum(summary.rejected.values()))
+                bar.written(len(acc), summary.simulated, sum(summary.rejected.values()))
                 if summary.written >= cfg.n:
                     break
                 if summary.simulated >= max_episodes:
@@ -547,7 +570,50 @@ def _check_rrd_path(path) -> None:
         raise ConfigError(f"rerun: cannot write {str(path)!r} (directory {str(parent)!r} is not writable)")
 
 
-def _progress(total: int, enabled: bool):
-    from tqdm.auto import tqdm
+class GenerationProgress:
+    """The progress bar of `generate`: demos written of n, and until each batch is in, what the run is doing:
+    starting (loading the scene, compiling Warp kernels: minutes on a first run, seconds once Warp's kernel
+    cache holds them), then the batch being simulated, per simulated second where the frames can be followed
+    (the CPU; on CUDA a batch's frames are only enqueued).
 
-    return tqdm(total=total, desc="demos", unit="demo", disable=not enabled, dynamic_ncols=True)
+    Args:
+        total: n.
+        n_frames: Frames per episode.
+        fps: Frames per simulated second.
+        enabled: False: no output.
+    """
+
+    STARTING = "starting: loading the scene, compiling Warp kernels (the first run: minutes)"
+
+    def __init__(self, total: int, n_frames: int, fps: float, enabled: bool):
+        from tqdm.auto import tqdm
+
+        self.bar = tqdm(total=total, desc=self.STARTING, unit="demo", disable=not enabled, dynamic_ncols=True)
+        self.n_frames, self.fps = int(n_frames), float(fps)
+        self.batches = 0  # batches in
+        self.shown = self.STARTING
+
+    def simulating(self, frames: int) -> None:
+        """Frames of the awaited batch simulated so far (-1: its simulator is still starting)."""
+        if frames < 0:
+            text = self.STARTING
+        else:
+            which = "first batch" if self.batches == 0 else f"batch {self.batches + 1}"
+            text = f"{which}: {int(frames / self.fps)} of {self.n_frames / self.fps:g} s simulated"
+        if text != self.shown:
+            self.shown = text
+            self.bar.set_description_str(text)
+        else:
+            self.bar.refresh()  # the elapsed time moves
+
+    def written(self, n: int, simulated: int, rejected: int) -> None:
+        """A batch is in: `n` of its demos were written."""
+        self.batches += 1
+        self.shown = "demos"
+        self.bar.set_description_str("demos", refresh=False)
+        self.bar.set_postfix(simulated=simulated, rejected=rejected, refresh=False)
+        self.bar.update(n)
+        self.bar.refresh()
+
+    def close(self) -> None:
+        self.bar.close()

@@ -567,12 +567,19 @@ class BatchSim:
         self.params = params
         self.n_active = B
 
-    def simulate(self) -> None:
-        """Runs the loaded batch to the end of the episode (asynchronous on CUDA)."""
+    def simulate(self, on_frame=None) -> None:
+        """Runs the loaded batch to the end of the episode (asynchronous on CUDA).
+
+        Args:
+            on_frame: Called with the number of frames done after each frame's ticks were launched (on the
+                CPU: simulated; on CUDA: only enqueued), e.g. for a progress bar.
+        """
         self.reset()
-        for _ in range(self.n_frames):
+        for f in range(self.n_frames):
             self.observe()
             self.act()
+            if on_frame is not None:
+                on_frame(f + 1)
 
     # Closed-loop stepping: reset(), then per frame observe() -> (read obs, set_ctrl) -> act().
 

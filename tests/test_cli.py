@@ -106,6 +106,8 @@ def test_generate_end_to_end(tmp_path):
     p = _run("generate", "scene=cube", "n=3", "nworld=4", "seed=5", "res=32", "device=cpu", f"out={out}",
              f"rerun={rrd}")
     assert p.returncode == 0, p.stderr[-3000:]
+    assert "starting: loading the scene, compiling Warp kernels" in p.stderr  # the bar says what start-up does
+    assert "Warp CUDA warning" not in p.stderr  # a CPU run on a machine without CUDA is no cause for one
     summary = json.loads(p.stdout.strip().splitlines()[-1])["summary"]
     assert summary["written"] == 3 and summary["simulated"] >= 3
     assert set(summary["rejected"]) == {"ik_unreachable", "diverged", "contact_overflow", "task_failed"}

@@ -83,3 +83,25 @@ def test_usable_cpus_follows_the_container_quota(tmp_path):
     assert usable_cpus(str(tmp_path / "missing")) == mask
     f.write_text("garbage\n")
     assert usable_cpus(str(f)) == mask
+
+
+def test_progress_says_what_start_up_does_then_follows_simulated_seconds(capsys):
+    from bindgen.generate import GenerationProgress
+
+    p = GenerationProgress(50, n_frames=80, fps=10.0, enabled=True)
+    assert p.bar.desc == GenerationProgress.STARTING
+    p.simulating(-1)  # the awaited simulator is still starting: same text, the elapsed time moves
+    assert p.bar.desc == GenerationProgress.STARTING
+    p.simulating(0)
+    assert p.bar.desc == "first batch: 0 of 8 s simulated"
+    p.simulating(19)
+    assert p.bar.desc == "first batch: 1 of 8 s simulated"
+    p.written(28, simulated=28, rejected=0)
+    assert p.bar.desc == "demos" and p.bar.n == 28 and p.bar.postfix == "rejected=0, simulated=28"
+    p.simulating(40)
+    assert p.bar.desc == "batch 2: 4 of 8 s simulated"
+    p.written(22, simulated=56, rejected=1)
+    assert p.bar.n == 50
+    p.close()
+    text = capsys.readouterr().err
+    assert "compiling Warp kernels" in text and "first batch: 1 of 8 s simulated" in text and "50/50" in text

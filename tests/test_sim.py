@@ -155,7 +155,9 @@ def test_rollout_owns_its_arrays(sim4, batch4):
     scene = r.images["scene"].copy()
     other = _episodes(range(10, 14))
     sim4.load(other[0], other[2])
-    sim4.simulate()
+    seen = []
+    sim4.simulate(on_frame=seen.append)  # the progress bar's hook: frames done, one call per frame
+    assert seen == list(range(1, TASK.n_frames + 1))
     for k, v in before.items():
         np.testing.assert_array_equal(getattr(r, k), v, err_msg=k)
     np.testing.assert_array_equal(r.images["scene"], scene)
