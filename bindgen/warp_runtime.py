@@ -74,6 +74,6 @@ def require_cuda(device: str) -> None:
         why = ("no NVIDIA CUDA driver was found on this machine" if _state["driver_missing"]
                else "Warp sees no CUDA device on this machine")
         raise ConfigError(f"device={device}: {why}, so it runs on the CPU only; valid here: auto, cpu")
-    if device.startswith("cuda:") and int(device[5:]) >= n:
+    if device.startswith("cuda:") and device[5:].isdigit() and int(device[5:]) >= n:
         valid = ", ".join(["auto", "cpu", "cuda"] + [f"cuda:{i}" for i in range(n)])
         raise ConfigError(f"device={device}: this machine has {n} CUDA device(s); valid here: {valid}")
