@@ -474,6 +474,7 @@ def generate(cfg: GenerateConfig, out, *, overwrite: bool = False, rerun: str | 
         else:
             gen = Generator(cfg)
             nworld = gen.nworld
+            bar.simulating(None)  # the simulator is up (compiled in Generator)
             if not gen.sim.device.is_cuda:  # frames run synchronously: the bar can follow them
                 gen.on_frame = bar.simulating
     except BaseException:
@@ -593,12 +594,14 @@ class GenerationProgress:
         self.batches = 0  # batches in
         self.shown = self.STARTING
 
-    def simulating(self, frames: int) -> None:
-        """Frames of the awaited batch simulated so far (-1: its simulator is still starting)."""
-        if frames < 0:
+    def simulating(self, frames: int | None) -> None:
+        """Frames of the awaited batch simulated so far (-1: its simulator is still starting; None: not known)."""
+        which = "first batch" if self.batches == 0 else f"batch {self.batches + 1}"
+        if frames is None:
+            text = f"{which}: simulating"
+        elif frames < 0:
             text = self.STARTING
         else:
-            which = "first batch" if self.batches == 0 else f"batch {self.batches + 1}"
             text = f"{which}: {int(frames / self.fps)} of {self.n_frames / self.fps:g} s simulated"
         if text != self.shown:
             self.shown = text

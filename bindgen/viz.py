@@ -6,15 +6,17 @@ Entity layout (world = robot base frame, Z up)::
 
     world                                    ViewCoordinates RIGHT_HAND_Z_UP (static)
     world/episode_<seed index>/tcp           Points3D: the TCP at the current frame
-    world/episode_<i>/tcp/trajectory         LineStrips3D: the whole TCP path (static)
+    world/episode_<i>/tcp/trajectory         LineStrips3D: the whole TCP path (static*)
     world/episode_<i>/object                 Transform3D per frame (object pose)
-    world/episode_<i>/object/box             Boxes3D (static, the cube in its own frame)
-    world/episode_<i>/target                 Cylinders3D (static, the plate top)
+    world/episode_<i>/object/box             Boxes3D (static*, the cube in its own frame)
+    world/episode_<i>/target                 Cylinders3D (static*, the plate top)
     world/episode_<i>/cameras/<cam>          Transform3D per frame: camera-to-world (the wrist moves)
     world/episode_<i>/cameras/<cam>/image    Pinhole (K, image size, RDF = OpenCV) + Image per frame
     plots/episode_<i>/gripper                Scalars: gripper opening [m]
     world/policy/candidates                  Points3D colored by probability (`log_candidates`)
     world/policy/trajectories/<name>         LineStrips3D (`log_trajectory`)
+
+(*) static in evaluation logs; at the episode's first step when episodes are logged one after another.
 
 Timelines: `step` (recorded frame index) and `time` (duration step / fps [s]). Datasets and generated
 batches (`log_dataset`, `log_episodes`) are logged one episode after another: episode k starts at the step

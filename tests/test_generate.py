@@ -92,6 +92,8 @@ def test_progress_says_what_start_up_does_then_follows_simulated_seconds(capsys)
     assert p.bar.desc == GenerationProgress.STARTING
     p.simulating(-1)  # the awaited simulator is still starting: same text, the elapsed time moves
     assert p.bar.desc == GenerationProgress.STARTING
+    p.simulating(None)  # up, but its frames cannot be followed (CUDA)
+    assert p.bar.desc == "first batch: simulating"
     p.simulating(0)
     assert p.bar.desc == "first batch: 0 of 8 s simulated"
     p.simulating(19)
