@@ -36,9 +36,10 @@ from bindgen.expert import plan_action
 from bindgen.mjsim import SceneIndex, initial_qpos, load_model
 from bindgen.rotation import mat_to_quat, yaw_quat
 from bindgen.types import EEFPlan, EpisodeParams, Rollout, SceneTask
+from bindgen.warp_runtime import init_warp, require_cuda
 
 log = logging.getLogger(__name__)
-wp.config.log_level = wp.LOG_WARNING  # no per-module load lines; warnings and errors still show
+init_warp()  # log level: warnings (no per-module load lines); no missing-CUDA-driver line on CPU-only machines
 
 # Overflow bits that invalidate physics (mujoco_warp OverflowType): nefc, njmax_nnz, broadphase,
 # narrowphase, ccd. Solver iteration limits are not errors.
@@ -50,7 +51,7 @@ CONTACT_DIST_TOL = 1e-4
 
 def default_device() -> str:
     """'cuda' when Warp sees a CUDA device, else 'cpu'."""
-    wp.init()
+    init_warp()
     return "cuda" if wp.is_cuda_available() else "cpu"
 
 
@@ -384,6 +385,8 @@ class BatchSim:
 
         self.task = task
         self.cfg = cfg
+        if isinstance(cfg.device, str) and cfg.device.startswith("cuda"):
+            require_cuda(cfg.device)
         self.device = wp.get_device(cfg.device or default_device())
         self.mjm = load_model(task)
         mjm = self.mjm
@@ -577,12 +580,19 @@ class BatchSim:
         self.params = params
         self.n_active = B
 
-    def simulate(self) -> None:
-        """Runs the loaded batch to the end of the episode (asynchronous on CUDA)."""
+    def simulate(self, on_frame=None) -> None:
+        """Runs the loaded batch to the end of the episode (asynchronous on CUDA).
+
+        Args:
+            on_frame: Called with the number of frames done after each frame's ticks were launched (on the
+                CPU: simulated; on CUDA: only enqueued), e.g. for a progress bar.
+        """
         self.reset()
-        for _ in range(self.n_frames):
+        for f in range(self.n_frames):
             self.observe()
             self.act()
+            if on_frame is not None:
+                on_frame(f + 1)
 
     # Closed-loop stepping: reset(), then per frame observe() -> (read obs, set_ctrl) -> act().
 
