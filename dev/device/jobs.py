@@ -10,10 +10,10 @@ JOBS = [
      "cmd": "python3 -m pytest -q -p no:cacheprovider tests/test_factored.py 2>&1 | tail -30"},
     {"name": "ref_gather", "est_s": 40, "done": None,
      "cmd": f"python3 {REF} | tee $Q/ref_gather.jsonl"},
-    {"name": "scorer_bench", "est_s": 60, "done": None,
-     "cmd": "OUT=$Q python3 bench/scorer.py --iters 10"},
-    {"name": "policy_speed", "est_s": 120, "done": None,
-     "cmd": "OUT=$Q python3 bench/policy_speed.py --policies bind act motion_tracks --batch 64 --steps 20 "
+    {"name": "scorer_bench", "est_s": 45, "done": None,
+     "cmd": "OUT=$Q python3 bench/scorer.py --iters 5 --shapes reference train_b64_p32"},
+    {"name": "policy_speed", "est_s": 90, "done": None,
+     "cmd": "OUT=$Q python3 bench/policy_speed.py --policies bind act motion_tracks --batch 64 --steps 10 "
             "--backend torch torch+amp factored+amp factored+amp+keep | tee $Q/policy_speed.jsonl"},
     {"name": "policy_speed_p56", "est_s": 60, "done": None,
      "cmd": "python3 bench/policy_speed.py --policies bind --batch 64 --steps 10 --grid 56 "
