@@ -6,6 +6,7 @@ one line on stderr naming the value and the valid choices, and exit status 2; no
 
 from __future__ import annotations
 
+import errno
 import json
 import logging
 import math
@@ -171,7 +172,7 @@ def _split(s: str):
 GENERATE_OPTIONS = {
     "scene": Option(_scene_name, "cube", "registered scene"),
     "n": Option(positive_int("n"), 50, "number of successful demos to write"),
-    "seed": Option(nonneg_int("seed"), 0, "dataset seed"),
+    "seed": Option(int_in("seed", 0, 2**63 - 1), 0, "dataset seed (an int64)"),
     "nworld": Option(positive_int("nworld"), None, "parallel worlds (default: <= 64 on CPU, from free memory on GPU)"),
     "out": Option(str, None, "output dataset directory (default: data/SCENE)"),
     "split": Option(_split, "full", "object positions: full, left, right"),
@@ -204,8 +205,11 @@ def cmd_generate(words: list[str]) -> int:
         res=v["res"], device=v["device"], ik=v["ik"], ik_workers=v["ik_workers"], deterministic=v["deterministic"],
         textures=v["textures"], specular=v["specular"],
     )
-    summary = generate(cfg, out, overwrite=v["overwrite"], rerun=v["rerun"], image_format=v["image_format"],
-                       jpeg_quality=v["jpeg_quality"])
+    from bindgen.procs import sigterm_as_interrupt
+
+    with sigterm_as_interrupt():  # SIGTERM (`timeout`, a scheduler) cleans up as Ctrl-C does; exit 143
+        summary = generate(cfg, out, overwrite=v["overwrite"], rerun=v["rerun"], image_format=v["image_format"],
+                           jpeg_quality=v["jpeg_quality"])
     d = summary.as_dict()
     rej = ", ".join(f"{k} {n}" for k, n in d["rejected"].items())
     print(f"wrote {d['written']} demos to {out} ({d['simulated']} simulated; rejected: {rej})")
@@ -295,9 +299,16 @@ def main(argv: list[str] | None = None) -> int:
     except BindgenError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print("interrupted; nothing was written", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as e:  # Ctrl-C, or SIGTERM where a command turns it into this (`bindgen.procs`)
+        signum = getattr(e, "signum", signal.SIGINT)
+        print(f"interrupted ({signal.Signals(signum).name}); nothing was written", file=sys.stderr)
+        return 128 + signum
+    except OSError as e:
+        if e.errno not in (errno.ENOSPC, errno.EDQUOT):
+            raise
+        print(f"error: no space left on the file system ({e.filename or e}); free some space and run again",
+              file=sys.stderr)
+        return 2
 
 
 PARENT_ENV = "BINDGEN_PARENT_PID"
@@ -310,14 +321,10 @@ def follow_parent() -> None:
     (`PR_SET_PDEATHSIG`), so no cell outlives its study; a training then saves its step as on any SIGTERM.
     Linux sends it each time the thread that is the parent exits, so a multi-threaded parent dying can
     deliver it more than once. Elsewhere (not Linux, no libc) a no-op."""
-    pid = os.environ.get(PARENT_ENV)
-    if not pid or not sys.platform.startswith("linux"):
-        return
-    import ctypes
+    from bindgen.procs import set_pdeathsig
 
-    try:
-        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGTERM))  # 1 = PR_SET_PDEATHSIG
-    except (OSError, AttributeError):
+    pid = os.environ.get(PARENT_ENV)
+    if not pid or not set_pdeathsig(signal.SIGTERM):
         return
     if os.getppid() != int(pid):  # the parent died before the request: too late for the kernel to tell
         os.kill(os.getpid(), signal.SIGTERM)

@@ -45,7 +45,6 @@ import math
 import mmap
 import multiprocessing
 import os
-import shutil
 import tempfile
 import weakref
 from collections.abc import Mapping, Sequence
@@ -60,6 +59,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from bindgen.errors import BindgenError, OutputExistsError, ShapeError, choice
+from bindgen.outdir import LockedDir, remove_stale, replace_dir
+from bindgen.procs import die_with_parent
 from bindgen.rotation import mat_to_rot6d, quat_to_mat
 from bindgen.types import IMAGE_FORMATS, STAGES, EpisodeParams, Outcome, Rollout, SceneTask, as_path
 
@@ -561,6 +562,7 @@ def check_output(root: str | Path, overwrite: bool) -> Path:
             parent cannot be created or written.
     """
     root = as_path(root).absolute()
+    remove_stale(root)  # temp dirs of dead runs for this output; finishes an interrupted overwrite first
     if root.exists() or root.is_symlink():
         if not overwrite:
             raise OutputExistsError(f"output {root} already exists; pass overwrite=true to replace it")
@@ -714,17 +716,19 @@ class DatasetWriter:
         self._closed = False
 
         self._created = _mkdirs(self.root.parent)
-        self._tmp = Path(tempfile.mkdtemp(prefix=f".{self.root.name}.tmp-", dir=self.root.parent))
+        self._tmp_dir = LockedDir(self.root)  # locked while this process lives: see bindgen.outdir
+        self._tmp = self._tmp_dir.path
         umask = os.umask(0)
         os.umask(umask)
         os.chmod(self._tmp, 0o777 & ~umask)  # mkdtemp makes it 0700; the dataset gets the usual mode
         # A writer dropped without close()/abort() (or at interpreter exit) still removes its temp dir.
-        self._cleanup = weakref.finalize(self, shutil.rmtree, str(self._tmp), True)
+        self._cleanup = weakref.finalize(self, self._tmp_dir.remove)
         self._pool: ProcessPoolExecutor | ThreadPoolExecutor | None = None
         if workers > 0 and pool == "thread":
             self._pool = ThreadPoolExecutor(workers, thread_name_prefix="bindgen-encode")
         elif workers > 0:
-            self._pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context(start_method))
+            self._pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context(start_method),
+                                             initializer=die_with_parent, initargs=(os.getpid(),))
 
     # -- context manager ------------------------------------------------------------------
 
@@ -1250,12 +1254,7 @@ class DatasetWriter:
         if root.exists() or root.is_symlink():
             if not self.overwrite:
                 raise OutputExistsError(f"output {root} already exists; pass overwrite=true to replace it")
-            trash = Path(tempfile.mkdtemp(prefix=f".{root.name}.old-", dir=root.parent))
-            os.rename(root, trash / "old")
-            os.rename(self._tmp, root)
-            shutil.rmtree(trash, ignore_errors=True)
-        else:
-            os.rename(self._tmp, root)
+        replace_dir(self._tmp_dir, root)  # one atomic exchange where the platform has it (bindgen.outdir)
         self._cleanup.detach()
         self._created = []
 
@@ -1465,7 +1464,8 @@ class EpisodeStore:
         if ck in self._cache:
             self._cache.move_to_end(ck)
             return self._cache[ck]
-        table = pq.ParquetFile(self._files[file_id].path).read_row_group(group, columns=[key])
+        path = self._files[file_id].path
+        table = _read_parquet(path, lambda p: pq.ParquetFile(p).read_row_group(group, columns=[key]))
         col = table.column(0).combine_chunks()
         if isinstance(col, pa.ExtensionArray):
             col = col.storage
@@ -1511,6 +1511,17 @@ def _read_json(path: Path) -> Any:
         raise DatasetError(f"incomplete dataset: {path} is missing") from None
     except json.JSONDecodeError as err:
         raise DatasetError(f"{path} is not valid JSON: {err}") from None
+
+
+def _read_parquet(path: Path, read):
+    """`read(path)`, with a damaged file (truncated by a full disk or a killed copy) reported as one
+    DatasetError naming it instead of pyarrow's ArrowInvalid/OSError."""
+    try:
+        return read(path)
+    except (pa.ArrowException, OSError) as err:
+        why = " ".join(str(err).split())[:200]
+        raise DatasetError(f"{path} is unreadable, truncated or damaged ({why}); write the dataset again "
+                           "(just generate ... overwrite=true)") from None
 
 
 def _episodes_columns(table: pa.Table) -> tuple[dict, dict]:
@@ -1565,7 +1576,7 @@ def load_dataset(root: str | Path, *, images: str = "lazy", cache_size: int = 64
 
     if not (root / TASKS_PATH).is_file():
         raise DatasetError(f"incomplete dataset: {root / TASKS_PATH} is missing")
-    tasks_t = pq.read_table(root / TASKS_PATH)
+    tasks_t = _read_parquet(root / TASKS_PATH, pq.read_table)
     task_col = next((c for c in ("__index_level_0__", "task") if c in tasks_t.column_names), None)
     if task_col is None or "task_index" not in tasks_t.column_names:
         raise DatasetError(f"{root / TASKS_PATH} must have a task string index and a task_index column")
@@ -1575,7 +1586,7 @@ def load_dataset(root: str | Path, *, images: str = "lazy", cache_size: int = 64
     ep_paths = sorted((root / EPISODES_DIR).glob("*/*.parquet"))
     if not ep_paths:
         raise DatasetError(f"incomplete dataset: no episodes metadata in {root / EPISODES_DIR}")
-    ep_table = pa.concat_tables([pq.read_table(p) for p in ep_paths], promote_options="default")
+    ep_table = pa.concat_tables([_read_parquet(p, pq.read_table) for p in ep_paths], promote_options="default")
     ep_table = ep_table.sort_by("episode_index")
     episodes, episode_stats = _episodes_columns(ep_table)
     n_ep = len(ep_table)
@@ -1606,11 +1617,11 @@ def load_dataset(root: str | Path, *, images: str = "lazy", cache_size: int = 64
         path = root / info["data_path"].format(chunk_index=chunk, file_index=file)
         if not path.is_file():
             raise DatasetError(f"incomplete dataset: {path} is missing")
-        pf = pq.ParquetFile(path)
+        pf = _read_parquet(path, pq.ParquetFile)
         missing = [k for k in features if features[k]["dtype"] != "video" and k not in pf.schema_arrow.names]
         if missing:
             raise DatasetError(f"{path} lacks feature columns {missing}")
-        table = pf.read(columns=numeric)
+        table = _read_parquet(path, lambda _, pf=pf: pf.read(columns=numeric))
         for k in numeric:
             parts[k].append(_to_numpy(table.column(k), features[k]))
         rg_rows = [pf.metadata.row_group(g).num_rows for g in range(pf.metadata.num_row_groups)]

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import errno
 import logging
 import math
 import os
@@ -37,6 +38,8 @@ from bindgen.types import IMAGE_FORMATS, REJECT_REASONS, EEFPlan, EpisodeParams,
 
 log = logging.getLogger(__name__)
 
+MAX_SEED = 2**63 - 1
+"""Largest dataset seed: it is stored as an int64 (`bindgen/seed` in the episodes metadata)."""
 IK_SOLVERS = ("auto", "mink", "warp")
 """IK solvers by name; auto = the batched Warp IK on CUDA, mink (the IK of record) on the CPU."""
 
@@ -83,8 +86,8 @@ class GenerateConfig:
     def __post_init__(self):
         if not isinstance(self.n, (int, np.integer)) or isinstance(self.n, bool) or self.n < 1:
             raise ConfigError(f"n must be a positive integer, got {self.n!r}")
-        if not isinstance(self.seed, (int, np.integer)) or self.seed < 0:
-            raise ConfigError(f"seed must be a non-negative integer, got {self.seed!r}")
+        if not isinstance(self.seed, (int, np.integer)) or not 0 <= self.seed <= MAX_SEED:
+            raise ConfigError(f"seed must be an integer in [0, {MAX_SEED}], got {self.seed!r}")
         if self.nworld is not None and (not isinstance(self.nworld, (int, np.integer)) or self.nworld < 1):
             raise ConfigError(f"nworld must be a positive integer, got {self.nworld!r}")
         choice("split", self.split, OBJECT_SPLITS)
@@ -341,8 +344,14 @@ class Generator:
             close()
 
 
-def _batch_worker(cfg: GenerateConfig, nworld: int, rank: int, procs: int, queue) -> None:
-    """Process `rank` of `procs`: simulates batches rank, rank + procs, ... and queues them."""
+def _batch_worker(cfg: GenerateConfig, nworld: int, rank: int, procs: int, queue,
+                  parent_pid: int | None = None) -> None:
+    """Process `rank` of `procs`: simulates batches rank, rank + procs, ... and queues them; exits when the
+    process `parent_pid` dies (`bindgen.procs.die_with_parent`)."""
+    if parent_pid is not None:
+        from bindgen.procs import die_with_parent
+
+        die_with_parent(parent_pid, at_once=True)  # `generate` starts and stops them in one call
     try:
         gen = Generator(dataclasses.replace(cfg, first_index=cfg.first_index + rank * nworld), nworld=nworld,
                         stride=procs * nworld)
@@ -363,7 +372,7 @@ class ParallelBatches:
         ctx = mp.get_context("spawn")
         self.nworld, self.procs = nworld, procs
         self.queues = [ctx.Queue(maxsize=1) for _ in range(procs)]
-        self.workers = [ctx.Process(target=_batch_worker, args=(cfg, nworld, r, procs, q), daemon=True)
+        self.workers = [ctx.Process(target=_batch_worker, args=(cfg, nworld, r, procs, q, os.getpid()), daemon=True)
                         for r, q in enumerate(self.queues)]
         for w in self.workers:
             w.start()
@@ -432,25 +441,29 @@ def generate(cfg: GenerateConfig, out, *, overwrite: bool = False, rerun: str | 
             encoder; the stats are the same exact counts either way). One simulator process only.
     """
     from bindgen.dataset import DatasetWriter, check_output
+    from bindgen.preflight import check_device, check_memory, check_scene_model
 
     check_output(out, overwrite)
     choice("image_format", image_format, IMAGE_FORMATS)
     if rerun is not None:
         _check_rrd_path(rerun)
-    from bindgen.sim import default_device
     from scenes import get_scene
 
     t_start = time.perf_counter()
     summary = Summary(out=str(out))
     task = get_scene(cfg.scene)
-    device = cfg.device or default_device()
+    device = check_device(cfg.device)  # before any simulation: the device, the MJCF, the memory of a batch
+    check_scene_model(task)
     procs = sim_procs or default_sim_procs(device)
     if procs > 1:  # each process takes an equal share of one batch's worth of episodes
         nworld = cfg.nworld or max(1, -(-cfg.resolved_nworld(device, task) // procs))
+        nworld = check_memory(task, cfg.res, device, nworld, procs, bytes_per_world(task, cfg.res, True),
+                              given=cfg.nworld is not None)
         gen = ParallelBatches(cfg, procs, nworld)
     else:
-        gen = Generator(cfg)
-        nworld = gen.nworld
+        nworld = check_memory(task, cfg.res, device, cfg.resolved_nworld(device, task), 1,
+                              bytes_per_world(task, cfg.res, True), given=cfg.nworld is not None)
+        gen = Generator(cfg, nworld=nworld)
     if image_workers is None:  # PNG encoding in parallel only where cores are plentiful (GPU hosts)
         image_workers = 0 if device == "cpu" else max(0, usable_cpus() - 2)
     if image_hist is None:  # on a GPU the encoders' pixel counts are made on the device
@@ -518,6 +531,11 @@ def generate(cfg: GenerateConfig, out, *, overwrite: bool = False, rerun: str | 
             t = time.perf_counter()
         timing["write_close"] = time.perf_counter() - t
         summary.timing = timing
+    except OSError as err:  # the writer has removed its temporary directory (and nothing is at `out`)
+        if err.errno in (errno.ENOSPC, errno.EDQUOT):
+            raise ConfigError(f"no space left on the file system of out={str(out)!r} ({os.strerror(err.errno)}); "
+                              "nothing was written: free some space there or choose another out=") from None
+        raise
     finally:
         bar.close()
         gen.close()
@@ -538,7 +556,13 @@ def _check_rrd_path(path) -> None:
     p = Path(path)
     if p.suffix != ".rrd":
         raise ConfigError(f"rerun must be a path ending in .rrd, got {str(path)!r}")
+    if p.is_dir():
+        raise ConfigError(f"rerun={str(path)!r} is a directory; give a file path ending in .rrd")
     parent = p.parent if str(p.parent) else Path(".")
+    if not parent.is_dir():
+        what = "is not a directory" if parent.exists() else "does not exist"
+        raise ConfigError(f"rerun={str(path)!r}: its directory {str(parent)!r} {what}; create it or give "
+                          "another rerun= path")
     if parent.exists() and not os.access(parent, os.W_OK):
         raise ConfigError(f"rerun: cannot write {str(path)!r} (directory {str(parent)!r} is not writable)")
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import multiprocessing
+import os
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 
@@ -171,8 +172,12 @@ class _EpisodeSolver:
 _WORKER: _EpisodeSolver | None = None
 
 
-def _init_worker(task: SceneTask, settings: MinkSettings) -> None:
+def _init_worker(task: SceneTask, settings: MinkSettings, parent_pid: int | None = None) -> None:
     global _WORKER
+    if parent_pid is not None:
+        from bindgen.procs import die_with_parent
+
+        die_with_parent(parent_pid)  # no IK worker outlives its parent (also one killed outright)
     _WORKER = _EpisodeSolver(task, settings)
 
 
@@ -248,7 +253,7 @@ class MinkIK(IKSolver):
             # spawn: safe even when the parent holds threads (Warp, torch).
             self._pool = concurrent.futures.ProcessPoolExecutor(
                 max_workers=self.workers, mp_context=multiprocessing.get_context("spawn"),
-                initializer=_init_worker, initargs=(self.task, self.settings))
+                initializer=_init_worker, initargs=(self.task, self.settings, os.getpid()))
         chunks = np.array_split(np.arange(B), min(self.workers, B))
         futures = [self._pool.submit(_worker_solve, pos[c], quat[c], q0[c], dt) for c in chunks]
         parts = [f.result() for f in futures]

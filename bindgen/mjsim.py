@@ -17,10 +17,20 @@ from bindgen.types import EEFPlan, EpisodeParams, IKResult, Rollout, SceneTask
 
 
 def load_model(task: SceneTask):
-    """Compiles the task's MJCF into a fresh `mujoco.MjModel`."""
+    """Compiles the task's MJCF into a fresh `mujoco.MjModel`.
+
+    Raises:
+        ConfigError: The MJCF is missing or does not compile (the message names the scene, the file and
+            MuJoCo's first line of complaint).
+    """
     import mujoco
 
-    return mujoco.MjModel.from_xml_path(str(task.mjcf))
+    try:
+        return mujoco.MjModel.from_xml_path(str(task.mjcf))
+    except ValueError as err:  # mujoco's "XML Error: ..." / "XML parse error ..." (several lines)
+        first = " ".join(str(err).split())
+        raise ConfigError(f"scene {task.name!r}: its MJCF {str(task.mjcf)!r} does not load: {first}; "
+                          "fix the file or choose another scene=") from None
 
 
 class SceneIndex:

@@ -128,6 +128,29 @@ def checkpoint_path(path: str | Path) -> Path:
     return p
 
 
+ZIP_MAGIC = b"PK\x03\x04"
+"""First bytes of a `torch.save` file (a zip archive since torch 1.6)."""
+
+
+def unreadable_reason(path: Path, err: Exception) -> str:
+    """Why `torch.load` failed on `path`, in words: empty, not a torch.save file at all, or a damaged one
+    (torch's own messages are a bare 0-byte EOFError or a KeyError of the first byte)."""
+    try:
+        size = path.stat().st_size
+        with open(path, "rb") as f:
+            head = f.read(4)
+    except OSError as e:
+        return f"it cannot be read ({e.strerror})"
+    if size == 0:
+        return "the file is empty (0 bytes: a copy or save that did not finish); use another checkpoint"
+    if head != ZIP_MAGIC and not head.startswith(b"\x80"):  # neither a zip nor a legacy pickle
+        kind = "text" if all(32 <= c < 127 or c in (9, 10, 13) for c in head) else "data"
+        return (f"it is not a torch.save file ({size} bytes of {kind} starting with {head!r}); give a checkpoint "
+                "written by `just train`")
+    first = " ".join(str(err).split()) or type(err).__name__
+    return f"the file ({size} bytes) is truncated or damaged ({type(err).__name__}: {first[:200]})"
+
+
 def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
     """The checkpoint's dict (see module docstring). `path`: a checkpoint file or a run directory.
 
@@ -138,7 +161,7 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     try:
         ckpt = torch.load(p, map_location=map_location, weights_only=True)
     except Exception as e:  # truncated / foreign file
-        raise ConfigError(f"{str(p)!r} is not a readable checkpoint: {e}") from None
+        raise ConfigError(f"{str(p)!r} is not a readable checkpoint: {unreadable_reason(p, e)}") from None
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
         fmt = ckpt.get("format") if isinstance(ckpt, dict) else type(ckpt).__name__
         raise ConfigError(f"{str(p)!r} is not a bindgen policy checkpoint (format {fmt!r}, "

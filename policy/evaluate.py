@@ -1079,6 +1079,10 @@ def cmd_eval(words: list[str]) -> int:
 
     from policy.checkpoint import load_policy
 
+    if v["device"] is not None:  # before loading anything onto it: one line, not torch's traceback
+        from bindgen.preflight import check_device
+
+        check_device(v["device"], torch_too=True)
     device = v["device"] or ("cuda" if torch.cuda.is_available() else "cpu")
     policy, meta = load_policy(ckpt, device)
     meta = meta or {}

@@ -564,6 +564,7 @@ def train(cfg: TrainConfig, source=None) -> Path:
         source: Optional prebuilt source matching `cfg` (e.g. one stream shared by several benchmark
             runs); it is used as is (its sampler state restored on resume) and left open.
     """
+    from bindgen.dataset import _mkdirs
     from policy import make_policy
     from policy.config import config_from_dict, config_to_dict
 
@@ -573,6 +574,7 @@ def train(cfg: TrainConfig, source=None) -> Path:
         run_dir = Path(cfg.resume) if Path(cfg.resume).is_dir() else Path(cfg.resume).parent
     own_source = source is None
     stop = StopSignal()
+    created: list[Path] = []
     try:
         stop.__enter__()
         # ---- resume? ----------------------------------------------------------------------------
@@ -587,7 +589,7 @@ def train(cfg: TrainConfig, source=None) -> Path:
                     print(f"{ckpt_path} is already at step {start} >= steps={cfg.steps}; nothing to do")
                 return run_dir
         if dist.main:
-            run_dir.mkdir(parents=True, exist_ok=True)
+            created = _mkdirs(run_dir)  # removed again if the run fails before writing anything there
             if ckpt is None:
                 _clear_run(run_dir)
             else:
@@ -729,6 +731,13 @@ def train(cfg: TrainConfig, source=None) -> Path:
                        "world_size": dist.world_size, "final": last, "ranks": ranks}
             _atomic_text(run_dir / "summary.json", json.dumps(_json_safe(summary)) + "\n")
         return run_dir
+    except BaseException:
+        for d in reversed(created):  # a bad source or policy option leaves no empty run directory behind
+            try:
+                d.rmdir()
+            except OSError:  # not empty: the run wrote something there
+                break
+        raise
     finally:
         stop.__exit__()
         if own_source and source is not None:
