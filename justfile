@@ -38,3 +38,7 @@ lint:
 # Throughput benchmark (one JSON line per case)
 bench *args:
     {{python}} bench/generate.py "$@"
+
+# Soak: one generate to disk, memory and demos/min sampled every batch (--jsonl PATH, then generate's words)
+soak *args:
+    {{python}} bench/soak.py "$@"

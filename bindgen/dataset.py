@@ -408,7 +408,7 @@ class _SharedFrames:
     pickled copies. Removed when every episode of it has been written (or on abort)."""
 
     def __init__(self, images: dict[str, np.ndarray], directory: str):
-        fd, self.path = tempfile.mkstemp(prefix="bindgen-frames-", dir=directory)
+        fd, self.path = tempfile.mkstemp(prefix=_frames_prefix(), dir=directory)
         try:
             self.layout: dict[str, tuple[int, tuple[int, ...]]] = {}
             offset = 0
@@ -437,7 +437,7 @@ class _SharedFrames:
         (26 against 3 GB/s on the 2-core development machine).
         """
         self = cls.__new__(cls)
-        fd, self.path = tempfile.mkstemp(prefix="bindgen-frames-", dir=directory)
+        fd, self.path = tempfile.mkstemp(prefix=_frames_prefix(), dir=directory)
         try:
             self.layout, offset = {}, 0
             for key, shape in shapes.items():
@@ -490,6 +490,35 @@ class _SharedFrames:
                 pass
             self._mmap = None
         _remove_file(self.path)
+
+
+def _frames_prefix(pid: int | None = None) -> str:
+    """Name prefix of a process's shared-memory frame files: its pid, so that what a killed writer left in
+    `SHM_DIR` (memory, not disk) can be told apart and removed (`remove_stale_frames`)."""
+    return f"bindgen-frames-{os.getpid() if pid is None else pid}-"
+
+
+def remove_stale_frames(directory: str = SHM_DIR) -> list[str]:
+    """Removes the frame files of writer processes that no longer exist (killed outright); returns them."""
+    removed = []
+    try:
+        names = os.listdir(directory)
+    except OSError:
+        return removed
+    for name in names:
+        parts = name.split("-")
+        if len(parts) < 4 or parts[:2] != ["bindgen", "frames"] or not parts[2].isdigit():
+            continue
+        try:
+            os.kill(int(parts[2]), 0)
+            continue  # alive (or a pid reused by a live process: kept, to be safe)
+        except ProcessLookupError:
+            pass
+        except PermissionError:  # alive, someone else's
+            continue
+        _remove_file(os.path.join(directory, name))
+        removed.append(name)
+    return removed
 
 
 def _remove_file(path: str) -> None:
@@ -727,6 +756,7 @@ class DatasetWriter:
         if workers > 0 and pool == "thread":
             self._pool = ThreadPoolExecutor(workers, thread_name_prefix="bindgen-encode")
         elif workers > 0:
+            remove_stale_frames()  # what a writer killed outright (SIGKILL) left in shared memory
             self._pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context(start_method),
                                              initializer=die_with_parent, initargs=(os.getpid(),))
 

@@ -426,3 +426,15 @@ def test_a_truncated_checkpoint_says_so(tmp_path):
     cut.write_bytes(full.read_bytes()[:3000])
     with pytest.raises(ConfigError, match=r"the file \(3000 bytes\) is truncated or damaged \(RuntimeError"):
         load_checkpoint(cut)
+
+
+def test_shared_memory_frames_of_a_killed_writer_are_removed(tmp_path):
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()  # reaped: its pid names no process (until reused, when the file is kept: the safe side)
+    mine = tmp_path / f"bindgen-frames-{os.getpid()}-abc"
+    theirs = tmp_path / f"bindgen-frames-{dead.pid}-xyz"
+    other = tmp_path / "bindgen-frames-old"  # an older version's name (no pid): left alone
+    for f in (mine, theirs, other):
+        f.write_bytes(b"frames")
+    assert dataset_mod.remove_stale_frames(str(tmp_path)) == [theirs.name]
+    assert _leftovers(tmp_path) == sorted([mine.name, other.name])
