@@ -142,7 +142,7 @@ def unreadable_reason(path: Path, err: Exception) -> str:
     except OSError as e:
         return f"it cannot be read ({e.strerror})"
     if size == 0:
-        return "the file is empty (0 bytes: a copy or save that did not finish); use another checkpoint"
+        return "the file is empty (0 bytes: a copy or save that did not finish); delete it or use another checkpoint"
     if head != ZIP_MAGIC and not head.startswith(b"\x80"):  # neither a zip nor a legacy pickle
         kind = "text" if all(32 <= c < 127 or c in (9, 10, 13) for c in head) else "data"
         return (f"it is not a torch.save file ({size} bytes of {kind} starting with {head!r}); give a checkpoint "

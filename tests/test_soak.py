@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import subprocess
@@ -54,7 +55,7 @@ def test_soak_of_a_tiny_run_on_the_cpu(tmp_path):
     assert [r["batch"] for r in batches] == list(range(len(batches)))
     assert all(r["rss_bytes"] >= r["rss_main_bytes"] > 0 and r["gpu_used_bytes"] is None for r in batches)
     assert batches[-1]["queued"] == 3 and summary["written"] == 3
-    assert all(a["t_s"] <= b["t_s"] and a["written"] <= b["written"] for a, b in zip(batches, batches[1:]))
+    assert all(a["t_s"] <= b["t_s"] and a["written"] <= b["written"] for a, b in itertools.pairwise(batches))
     assert summary["rss_drift_pct"] is not None and summary["gpu_drift_pct"] is None
     assert summary["demos_per_min_end_to_end"] > 0 and summary["flat"] in (True, False)
     assert list(scratch.iterdir()) == []  # the scratch dataset is removed
