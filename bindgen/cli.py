@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from bindgen.errors import BindgenError, ConfigError, Interrupted
-from bindgen.types import IMAGE_FORMATS
+from bindgen.types import IMAGE_FORMATS, MAX_SEED
 
 
 @dataclass(frozen=True)
@@ -172,7 +172,7 @@ def _split(s: str):
 GENERATE_OPTIONS = {
     "scene": Option(_scene_name, "cube", "registered scene"),
     "n": Option(positive_int("n"), 50, "number of successful demos to write"),
-    "seed": Option(int_in("seed", 0, 2**63 - 1), 0, "dataset seed (an int64)"),
+    "seed": Option(int_in("seed", 0, MAX_SEED), 0, "dataset seed (an int64)"),
     "nworld": Option(positive_int("nworld"), None, "parallel worlds (default: <= 64 on CPU, from free memory on GPU)"),
     "out": Option(str, None, "output dataset directory (default: data/SCENE)"),
     "split": Option(_split, "full", "object positions: full, left, right"),

@@ -38,8 +38,6 @@ from bindgen.types import IMAGE_FORMATS, REJECT_REASONS, EEFPlan, EpisodeParams,
 
 log = logging.getLogger(__name__)
 
-MAX_SEED = 2**63 - 1
-"""Largest dataset seed: it is stored as an int64 (`bindgen/seed` in the episodes metadata)."""
 IK_SOLVERS = ("auto", "mink", "warp")
 """IK solvers by name; auto = the batched Warp IK on CUDA, mink (the IK of record) on the CPU."""
 
@@ -86,6 +84,8 @@ class GenerateConfig:
     def __post_init__(self):
         if not isinstance(self.n, (int, np.integer)) or isinstance(self.n, bool) or self.n < 1:
             raise ConfigError(f"n must be a positive integer, got {self.n!r}")
+        from bindgen.types import MAX_SEED
+
         if not isinstance(self.seed, (int, np.integer)) or not 0 <= self.seed <= MAX_SEED:
             raise ConfigError(f"seed must be an integer in [0, {MAX_SEED}], got {self.seed!r}")
         if self.nworld is not None and (not isinstance(self.nworld, (int, np.integer)) or self.nworld < 1):

@@ -346,6 +346,8 @@ class Outcome:
 
 IMAGE_FORMATS = ("png", "jpeg")
 """Frame encodings of a written dataset: PNG (lossless, the default) or JPEG (lossy, cheaper to encode)."""
+MAX_SEED = 2**63 - 1
+"""Largest seed (generation, training, evaluation): a dataset stores it as an int64 (`bindgen/seed`)."""
 
 REJECT_REASONS = ("ik_unreachable", "diverged", "contact_overflow", "task_failed")
 """Why an episode was not written, as counted in the generation summary."""

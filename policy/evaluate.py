@@ -1009,12 +1009,13 @@ def _eval_options():
         _scene_name,
         _split,
         device_name,
+        int_in,
         nonneg_float,
-        nonneg_int,
         one_of,
         positive_float,
         positive_int,
     )
+    from bindgen.types import MAX_SEED
 
     return {
         "ckpt": Option(str, None, "checkpoint file or run directory (required)"),
@@ -1022,7 +1023,7 @@ def _eval_options():
         "split": Option(_split, None, "object split full|left|right (default: the checkpoint's training split)"),
         "cameras": Option(_cameras, None, "fixed|wide|grid|heldout (default: the checkpoint's training cameras)"),
         "n": Option(positive_int("n"), None, f"episodes (default {DEFAULT_N}; grid: {GRID_SIZE ** 2})"),
-        "seed": Option(nonneg_int("seed"), DEFAULT_SEED, "episode seed (must differ from the training seed)"),
+        "seed": Option(int_in("seed", 0, MAX_SEED), DEFAULT_SEED, "episode seed (must differ from the training seed)"),
         "nworld": Option(positive_int("nworld"), None, "parallel worlds (default: n, at most 64 CPU / 1024 GPU)"),
         "device": Option(device_name, None, "auto, cpu, cuda, cuda:N"),
         "out": Option(str, None, "output directory (default: RUN_DIR/eval-SPLIT-CAMERAS)"),

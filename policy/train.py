@@ -781,6 +781,7 @@ def train_options() -> dict:
         Option,
         boolean,
         device_name,
+        int_in,
         nonneg_float,
         nonneg_int,
         one_of,
@@ -789,6 +790,7 @@ def train_options() -> dict:
         resolution,
     )
     from bindgen.randomize import CAMERA_DISTRIBUTIONS, OBJECT_SPLITS
+    from bindgen.types import MAX_SEED
     from policy import POLICIES
     from policy.config import BACKBONES, BIND_BACKENDS, NORMALIZATIONS, QUERY_CONDITIONS
     from policy.curriculum import CURRICULA
@@ -802,7 +804,7 @@ def train_options() -> dict:
         "weight_decay": (Option(nonneg_float("weight_decay"), 0.01, "AdamW weight decay"), "weight_decay"),
         "warmup": (Option(nonneg_int("warmup"), 500, "linear warmup steps"), "warmup"),
         "grad_clip": (Option(nonneg_float("grad_clip"), 1.0, "max grad norm (0: off)"), "grad_clip"),
-        "seed": (Option(nonneg_int("seed"), 0, "seed"), "seed"),
+        "seed": (Option(int_in("seed", 0, MAX_SEED), 0, "seed"), "seed"),
         "out": (Option(str, None, "run directory (default runs/POLICY-SOURCE-seedSEED)"), "out"),
         "device": (Option(device_name, None, "auto, cpu, cuda, cuda:N"), "device"),
         "amp": (Option(one_of("amp", AMP_MODES), "auto", "auto (bf16 on CUDA), bf16, off"), "amp"),

@@ -135,6 +135,9 @@ def test_seed_out_of_range(tmp_path, capsys):
     assert main(["generate", "seed=99999999999999999999999", f"out={tmp_path / 'ds'}"]) == 2
     assert "seed must be an integer in [0, 9223372036854775807], got '99999999999999999999999'" in \
         _one_error_line(capsys)
+    for command in ("train", "eval"):  # the same range wherever a seed is given
+        assert main([command, "seed=99999999999999999999999"]) == 2
+        assert "seed must be an integer in [0, 9223372036854775807]" in _one_error_line(capsys)
     with pytest.raises(ConfigError, match="seed must be an integer in"):
         GenerateConfig(seed=2**63)
     assert GenerateConfig(seed=2**63 - 1).seed == 2**63 - 1
