@@ -646,7 +646,7 @@ def _fake_checkpoint(monkeypatch, meta):
     (["ckpt=CKPT", "split=middle"], "unknown split 'middle'; valid choices: full, left, right"),
     (["ckpt=CKPT", "cameras=orbit"], "unknown cameras 'orbit'"),
     (["ckpt=CKPT", "n=0"], "n must be a positive integer, got '0'"),
-    (["ckpt=CKPT", "seed=x"], "seed must be a non-negative integer, got 'x'"),
+    (["ckpt=CKPT", "seed=x"], "seed must be an integer in [0, 9223372036854775807], got 'x'"),
     (["ckpt=CKPT", "nworld=-4"], "nworld must be a positive integer, got '-4'"),
     (["ckpt=CKPT", "device=tpu"], "device must be one of auto, cpu, cuda, cuda:N; got 'tpu'"),
     (["ckpt=CKPT", "ik=ikfast"], "unknown ik 'ikfast'; valid choices: mink, warp"),
