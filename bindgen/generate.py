@@ -441,12 +441,12 @@ def generate(cfg: GenerateConfig, out, *, overwrite: bool = False, rerun: str | 
             encoder; the stats are the same exact counts either way). One simulator process only.
     """
     from bindgen.dataset import DatasetWriter, check_output
-    from bindgen.preflight import check_device, check_memory, check_scene_model
+    from bindgen.preflight import check_device, check_memory, check_rrd_path, check_scene_model
 
     check_output(out, overwrite)
     choice("image_format", image_format, IMAGE_FORMATS)
     if rerun is not None:
-        _check_rrd_path(rerun)
+        check_rrd_path(rerun)
     from scenes import get_scene
 
     t_start = time.perf_counter()
@@ -548,23 +548,6 @@ def generate(cfg: GenerateConfig, out, *, overwrite: bool = False, rerun: str | 
         rollout, params, outcome = logged[0]
         log_episodes(rerun, task, rollout, params, outcome)
     return summary
-
-
-def _check_rrd_path(path) -> None:
-    from pathlib import Path
-
-    p = Path(path)
-    if p.suffix != ".rrd":
-        raise ConfigError(f"rerun must be a path ending in .rrd, got {str(path)!r}")
-    if p.is_dir():
-        raise ConfigError(f"rerun={str(path)!r} is a directory; give a file path ending in .rrd")
-    parent = p.parent if str(p.parent) else Path(".")
-    if not parent.is_dir():
-        what = "is not a directory" if parent.exists() else "does not exist"
-        raise ConfigError(f"rerun={str(path)!r}: its directory {str(parent)!r} {what}; create it or give "
-                          "another rerun= path")
-    if parent.exists() and not os.access(parent, os.W_OK):
-        raise ConfigError(f"rerun: cannot write {str(path)!r} (directory {str(parent)!r} is not writable)")
 
 
 def _progress(total: int, enabled: bool):

@@ -169,3 +169,20 @@ def check_memory(task: SceneTask, res: tuple[int, int], device: str, nworld: int
         return fit
     raise ConfigError(f"{worlds} at res={res[0]}x{res[1]} needs about {_gb(est[where])} of {memory} ({what}), "
                       f"{_gb(free[where])} free; lower nworld= (at most {fit} fit) or res=")
+
+
+def check_rrd_path(path: str | Path, key: str = "rerun") -> None:
+    """Checks that a rerun log can be written at `path` (given as `key=`), before anything is simulated: it
+    ends in .rrd, is not a directory, and its directory exists and is writable."""
+    p = Path(path)
+    if p.suffix != ".rrd":
+        raise ConfigError(f"{key} must be a path ending in .rrd, got {str(path)!r}")
+    if p.is_dir():
+        raise ConfigError(f"{key}={str(path)!r} is a directory; give a file path ending in .rrd")
+    parent = p.parent if str(p.parent) else Path(".")
+    if not parent.is_dir():
+        what = "is not a directory" if parent.exists() else "does not exist"
+        raise ConfigError(f"{key}={str(path)!r}: its directory {str(parent)!r} {what}; create it or give "
+                          f"another {key}= path")
+    if not os.access(parent, os.W_OK):
+        raise ConfigError(f"{key}: cannot write {str(path)!r} (directory {str(parent)!r} is not writable)")

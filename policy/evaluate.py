@@ -1076,6 +1076,10 @@ def cmd_eval(words: list[str]) -> int:
         raise ConfigError(f"eval: checkpoint {str(ckpt)!r} does not exist (give a checkpoint file or a run directory)")
     if v["rerun"] is not None and Path(v["rerun"]).suffix != ".rrd":
         raise ConfigError(f"eval: rerun must be a path ending in .rrd, got {v['rerun']!r}")
+    if v["rerun"] is not None:  # a directory, or one that does not exist: refused before the evaluation
+        from bindgen.preflight import check_rrd_path
+
+        check_rrd_path(v["rerun"])
     import torch
 
     from policy.checkpoint import load_policy

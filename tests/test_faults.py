@@ -155,6 +155,17 @@ def test_rerun_path_checked_before_the_simulation(tmp_path, capsys, where, messa
     assert _leftovers(tmp_path) == ["dir.rrd"]
 
 
+def test_eval_rerun_path_checked_before_the_evaluation(tmp_path, capsys):
+    ckpt = tmp_path / "last.pt"
+    ckpt.write_text("not read: the rerun path is refused first")
+    (tmp_path / "dir.rrd").mkdir()
+    assert main(["eval", f"ckpt={ckpt}", "device=cpu", f"rerun={tmp_path / 'dir.rrd'}"]) == 2
+    assert "is a directory; give a file path ending in .rrd" in _one_error_line(capsys)
+    assert main(["eval", f"ckpt={ckpt}", "device=cpu", f"rerun={tmp_path / 'no' / 'ep.rrd'}"]) == 2
+    assert "does not exist; create it or give another rerun= path" in _one_error_line(capsys)
+    assert _leftovers(tmp_path) == ["dir.rrd", "last.pt"]
+
+
 # -- processes and signals -----------------------------------------------------------------------------------
 
 
