@@ -97,14 +97,19 @@ def test_malformed_mjcf(tmp_path, capsys, monkeypatch):
     (["res=2048", "n=50"], "res=2048x2048 does not fit in host memory: even one world needs about"),
     (["res=512", "nworld=64"], "nworld=64"),
 ])
-def test_a_batch_that_cannot_fit_in_memory(tmp_path, capsys, monkeypatch, words, message):
+@pytest.mark.parametrize("procs", [1, 2])
+def test_a_batch_that_cannot_fit_in_memory(tmp_path, capsys, monkeypatch, words, message, procs):
+    import bindgen.generate as gen_mod
     import bindgen.preflight as pre
 
-    monkeypatch.setattr(pre, "host_available_bytes", lambda: 8 * 10**9)  # the same answer on every machine
+    monkeypatch.setattr(gen_mod, "default_sim_procs", lambda device: procs)
+
+    # The same answer on every machine (with 1 or 2 simulator processes): not even one world at 2048 x 2048.
+    monkeypatch.setattr(pre, "host_available_bytes", lambda: 2 * 10**9)
     t0 = time.monotonic()
     assert main(["generate", "device=cpu", f"out={tmp_path / 'ds'}", *words]) == 2
     err = _one_error_line(capsys)
-    assert message in err and "8.0 GB free" in err
+    assert message in err and "2.0 GB free" in err
     assert ("lower res=" in err) if "res=2048" in words else ("lower nworld= (at most" in err and "or res=" in err)
     assert time.monotonic() - t0 < 120  # refused up front (no simulation: that takes minutes at this size)
     assert _leftovers(tmp_path) == []
