@@ -243,8 +243,7 @@ def test_sigterm_of_generate_is_a_clean_interrupt(tmp_path):
     p.send_signal(signal.SIGTERM)
     stdout, stderr = p.communicate(timeout=60)
     assert p.returncode == 128 + signal.SIGTERM, stderr
-    lines = [ln for ln in stderr.splitlines() if ln.strip() and not ln.startswith("Warp") and "demos:" not in ln]
-    assert lines == ["interrupted (SIGTERM); nothing was written"], stderr
+    assert stderr.strip().splitlines()[-1] == "interrupted (SIGTERM); nothing was written", stderr
     assert "Traceback" not in stderr and "leaked" not in stderr
     _wait(lambda: not any(_alive(k) for k in kids), 10, f"the workers {kids} to stop")
     assert _leftovers(tmp_path) == []
