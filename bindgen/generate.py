@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import errno
 import functools
 import logging
 import math
@@ -85,8 +86,10 @@ class GenerateConfig:
     def __post_init__(self):
         if not isinstance(self.n, (int, np.integer)) or isinstance(self.n, bool) or self.n < 1:
             raise ConfigError(f"n must be a positive integer, got {self.n!r}")
-        if not isinstance(self.seed, (int, np.integer)) or self.seed < 0:
-            raise ConfigError(f"seed must be a non-negative integer, got {self.seed!r}")
+        from bindgen.types import MAX_SEED
+
+        if not isinstance(self.seed, (int, np.integer)) or not 0 <= self.seed <= MAX_SEED:
+            raise ConfigError(f"seed must be an integer in [0, {MAX_SEED}], got {self.seed!r}")
         if self.nworld is not None and (not isinstance(self.nworld, (int, np.integer)) or self.nworld < 1):
             raise ConfigError(f"nworld must be a positive integer, got {self.nworld!r}")
         choice("split", self.split, OBJECT_SPLITS)
@@ -348,9 +351,15 @@ class Generator:
             close()
 
 
-def _batch_worker(cfg: GenerateConfig, nworld: int, rank: int, procs: int, queue, frames=None) -> None:
+def _batch_worker(cfg: GenerateConfig, nworld: int, rank: int, procs: int, queue, frames=None,
+                  parent_pid: int | None = None) -> None:
     """Process `rank` of `procs`: simulates batches rank, rank + procs, ... and queues them; `frames[rank]`
-    (shared memory) is -1 while it starts, then the frames its current batch has simulated."""
+    (shared memory) is -1 while it starts, then the frames its current batch has simulated; exits when the
+    process `parent_pid` dies (`bindgen.procs.die_with_parent`)."""
+    if parent_pid is not None:
+        from bindgen.procs import die_with_parent
+
+        die_with_parent(parent_pid, at_once=True)  # `generate` starts and stops them in one call
     try:
         gen = Generator(dataclasses.replace(cfg, first_index=cfg.first_index + rank * nworld), nworld=nworld,
                         stride=procs * nworld)
@@ -375,7 +384,8 @@ class ParallelBatches:
         self.nworld, self.procs = nworld, procs
         self.queues = [ctx.Queue(maxsize=1) for _ in range(procs)]
         self.frames = ctx.Array("i", [-1] * procs, lock=False)  # per worker: -1 starting, else frames simulated
-        self.workers = [ctx.Process(target=_batch_worker, args=(cfg, nworld, r, procs, q, self.frames), daemon=True)
+        self.workers = [ctx.Process(target=_batch_worker, args=(cfg, nworld, r, procs, q, self.frames, os.getpid()),
+                                    daemon=True)
                         for r, q in enumerate(self.queues)]
         for w in self.workers:
             w.start()
@@ -453,27 +463,31 @@ def generate(cfg: GenerateConfig, out, *, overwrite: bool = False, rerun: str | 
             encoder; the stats are the same exact counts either way). One simulator process only.
     """
     from bindgen.dataset import DatasetWriter, check_output
+    from bindgen.preflight import check_device, check_memory, check_rrd_path, check_scene_model
 
     check_output(out, overwrite)
     choice("image_format", image_format, IMAGE_FORMATS)
     if rerun is not None:
-        _check_rrd_path(rerun)
-    from bindgen.sim import default_device
+        check_rrd_path(rerun)
     from scenes import get_scene
 
     t_start = time.perf_counter()
     summary = Summary(out=str(out))
     task = get_scene(cfg.scene)
-    device = cfg.device or default_device()
+    device = check_device(cfg.device)  # before any simulation: the device, the MJCF, the memory of a batch
+    check_scene_model(task)
     procs = sim_procs or default_sim_procs(device)
     bar = GenerationProgress(cfg.n, task.n_frames, task.fps, progress)
     try:
         if procs > 1:  # each process takes an equal share of one batch's worth of episodes
             nworld = cfg.nworld or max(1, -(-cfg.resolved_nworld(device, task) // procs))
+            nworld = check_memory(task, cfg.res, device, nworld, procs, bytes_per_world(task, cfg.res, True),
+                                  given=cfg.nworld is not None)
             gen = ParallelBatches(cfg, procs, nworld)
         else:
-            gen = Generator(cfg)
-            nworld = gen.nworld
+            nworld = check_memory(task, cfg.res, device, cfg.resolved_nworld(device, task), 1,
+                                  bytes_per_world(task, cfg.res, True), given=cfg.nworld is not None)
+            gen = Generator(cfg, nworld=nworld)
             bar.simulating(None)  # the simulator is up (compiled in Generator)
             if not gen.sim.device.is_cuda:  # frames run synchronously: the bar can follow them
                 gen.on_frame = bar.simulating
@@ -546,6 +560,11 @@ def generate(cfg: GenerateConfig, out, *, overwrite: bool = False, rerun: str | 
             t = time.perf_counter()
         timing["write_close"] = time.perf_counter() - t
         summary.timing = timing
+    except OSError as err:  # the writer has removed its temporary directory (and nothing is at `out`)
+        if err.errno in (errno.ENOSPC, errno.EDQUOT):
+            raise ConfigError(f"no space left on the file system of out={str(out)!r} ({os.strerror(err.errno)}); "
+                              "nothing was written: free some space there or choose another out=") from None
+        raise
     finally:
         bar.close()
         gen.close()
@@ -558,17 +577,6 @@ def generate(cfg: GenerateConfig, out, *, overwrite: bool = False, rerun: str | 
         rollout, params, outcome = logged[0]
         log_episodes(rerun, task, rollout, params, outcome)
     return summary
-
-
-def _check_rrd_path(path) -> None:
-    from pathlib import Path
-
-    p = Path(path)
-    if p.suffix != ".rrd":
-        raise ConfigError(f"rerun must be a path ending in .rrd, got {str(path)!r}")
-    parent = p.parent if str(p.parent) else Path(".")
-    if parent.exists() and not os.access(parent, os.W_OK):
-        raise ConfigError(f"rerun: cannot write {str(path)!r} (directory {str(parent)!r} is not writable)")
 
 
 class GenerationProgress:

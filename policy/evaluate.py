@@ -1096,12 +1096,13 @@ def _eval_options():
         _scene_name,
         _split,
         device_name,
+        int_in,
         nonneg_float,
-        nonneg_int,
         one_of,
         positive_float,
         positive_int,
     )
+    from bindgen.types import MAX_SEED
 
     return {
         "ckpt": Option(str, None, "checkpoint file or run directory (required)"),
@@ -1109,7 +1110,7 @@ def _eval_options():
         "split": Option(_split, None, "object split full|left|right (default: the checkpoint's training split)"),
         "cameras": Option(_cameras, None, "fixed|wide|grid|heldout (default: the checkpoint's training cameras)"),
         "n": Option(positive_int("n"), None, f"episodes (default {DEFAULT_N}; grid: {GRID_SIZE ** 2})"),
-        "seed": Option(nonneg_int("seed"), DEFAULT_SEED, "episode seed (must differ from the training seed)"),
+        "seed": Option(int_in("seed", 0, MAX_SEED), DEFAULT_SEED, "episode seed (must differ from the training seed)"),
         "nworld": Option(positive_int("nworld"), None, "parallel worlds (default: n, at most 64 CPU / 1024 GPU)"),
         "device": Option(device_name, None, "auto, cpu, cuda, cuda:N"),
         "out": Option(str, None, "output directory (default: RUN_DIR/eval-SPLIT-CAMERAS)"),
@@ -1167,10 +1168,18 @@ def cmd_eval(words: list[str]) -> int:
         raise ConfigError(f"eval: checkpoint {str(ckpt)!r} does not exist (give a checkpoint file or a run directory)")
     if v["rerun"] is not None and Path(v["rerun"]).suffix != ".rrd":
         raise ConfigError(f"eval: rerun must be a path ending in .rrd, got {v['rerun']!r}")
+    if v["rerun"] is not None:  # a directory, or one that does not exist: refused before the evaluation
+        from bindgen.preflight import check_rrd_path
+
+        check_rrd_path(v["rerun"])
     import torch
 
     from policy.checkpoint import load_policy
 
+    if v["device"] is not None:  # before loading anything onto it: one line, not torch's traceback
+        from bindgen.preflight import check_device
+
+        check_device(v["device"], torch_too=True)
     device = v["device"] or ("cuda" if torch.cuda.is_available() else "cpu")
     policy, meta = load_policy(ckpt, device)
     meta = meta or {}

@@ -602,6 +602,7 @@ def train(cfg: TrainConfig, source=None) -> Path:
         source: Optional prebuilt source matching `cfg` (e.g. one stream shared by several benchmark
             runs); it is used as is (its sampler state restored on resume) and left open.
     """
+    from bindgen.dataset import _mkdirs
     from policy import make_policy
     from policy.config import config_from_dict, config_to_dict
 
@@ -611,6 +612,7 @@ def train(cfg: TrainConfig, source=None) -> Path:
         run_dir = Path(cfg.resume) if Path(cfg.resume).is_dir() else Path(cfg.resume).parent
     own_source = source is None
     stop = StopSignal()
+    created: list[Path] = []
     try:
         stop.__enter__()
         # ---- resume? ----------------------------------------------------------------------------
@@ -625,7 +627,7 @@ def train(cfg: TrainConfig, source=None) -> Path:
                     print(f"{ckpt_path} is already at step {start} >= steps={cfg.steps}; nothing to do")
                 return run_dir
         if dist.main:
-            run_dir.mkdir(parents=True, exist_ok=True)
+            created = _mkdirs(run_dir)  # removed again if the run fails before writing anything there
             if ckpt is None:
                 _clear_run(run_dir)
             else:
@@ -776,6 +778,13 @@ def train(cfg: TrainConfig, source=None) -> Path:
                        "world_size": dist.world_size, "final": last, "ranks": ranks}
             _atomic_text(run_dir / "summary.json", json.dumps(_json_safe(summary)) + "\n")
         return run_dir
+    except BaseException:
+        for d in reversed(created):  # a bad source or policy option leaves no empty run directory behind
+            try:
+                d.rmdir()
+            except OSError:  # not empty: the run wrote something there
+                break
+        raise
     finally:
         stop.__exit__()
         if own_source and source is not None:
@@ -831,6 +840,7 @@ def train_options() -> dict:
         Option,
         boolean,
         device_name,
+        int_in,
         nonneg_float,
         nonneg_int,
         one_of,
@@ -839,6 +849,7 @@ def train_options() -> dict:
         resolution,
     )
     from bindgen.randomize import CAMERA_DISTRIBUTIONS, OBJECT_SPLITS
+    from bindgen.types import MAX_SEED
     from policy import POLICIES
     from policy.config import BACKBONES, BIND_BACKENDS, NORMALIZATIONS, QUERY_CONDITIONS
     from policy.curriculum import CURRICULA
@@ -854,7 +865,7 @@ def train_options() -> dict:
         "min_lr_ratio": (Option(nonneg_float("min_lr_ratio"), 0.1, "final LR / lr (1: constant after warmup)"),
                          "min_lr_ratio"),
         "grad_clip": (Option(nonneg_float("grad_clip"), 1.0, "max grad norm (0: off)"), "grad_clip"),
-        "seed": (Option(nonneg_int("seed"), 0, "seed"), "seed"),
+        "seed": (Option(int_in("seed", 0, MAX_SEED), 0, "seed"), "seed"),
         "out": (Option(str, None, "run directory (default runs/POLICY-SOURCE-seedSEED)"), "out"),
         "device": (Option(device_name, None, "auto, cpu, cuda, cuda:N"), "device"),
         "amp": (Option(one_of("amp", AMP_MODES), "auto", "auto (bf16 on CUDA), bf16, off"), "amp"),
