@@ -31,21 +31,17 @@ def check_device(device: str | None, *, torch_too: bool = False) -> str:
     Raises:
         ConfigError: CUDA was asked for and Warp (or torch) sees no CUDA device, or cuda:N does not exist.
     """
+    from bindgen.warp_runtime import init_warp, require_cuda
+
+    init_warp()  # Warp's own missing-driver line is ours to say, once, and only where CUDA was asked for
     import warp as wp
 
-    wp.init()
     if device is None:
         return "cuda" if wp.is_cuda_available() else "cpu"
     if device == "cpu":
         return device
-    count = wp.get_cuda_device_count() if wp.is_cuda_available() else 0
-    if count == 0:
-        raise ConfigError(f"device={device!r} but Warp sees no CUDA device on this machine (no GPU or no driver); "
-                          "use device=cpu or device=auto")
+    require_cuda(device)  # the one CUDA check (warp_runtime): no CUDA at all, or no such cuda:N
     index = int(device[5:]) if device.startswith("cuda:") else 0
-    if index >= count:
-        valid = ", ".join(["cpu", "cuda"] + [f"cuda:{i}" for i in range(count)])
-        raise ConfigError(f"device={device!r} but this machine has {count} CUDA device(s); valid choices: {valid}")
     if torch_too:
         import torch
 

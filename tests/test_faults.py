@@ -53,7 +53,7 @@ def _no_cuda() -> bool:
 def test_generate_on_a_cuda_device_that_is_not_there(tmp_path, capsys, device):
     assert main(["generate", "n=2", f"device={device}", f"out={tmp_path / 'ds'}"]) == 2
     err = _one_error_line(capsys)
-    assert f"device='{device}' but Warp sees no CUDA device" in err and "use device=cpu" in err
+    assert f"device={device}: " in err and "CUDA" in err and "valid here: auto, cpu" in err
     assert _leftovers(tmp_path) == []
 
 
@@ -64,8 +64,8 @@ def test_cuda_index_past_the_devices(monkeypatch):
 
     monkeypatch.setattr(wp, "is_cuda_available", lambda: True)
     monkeypatch.setattr(wp, "get_cuda_device_count", lambda: 2)
-    with pytest.raises(ConfigError, match=r"device='cuda:7' but this machine has 2 CUDA device\(s\); valid choices: "
-                                          r"cpu, cuda, cuda:0, cuda:1"):
+    with pytest.raises(ConfigError, match=r"device=cuda:7: this machine has 2 CUDA device\(s\); valid here: "
+                                          r"auto, cpu, cuda, cuda:0, cuda:1"):
         check_device("cuda:7")
     assert check_device("cuda:1") == "cuda:1" and check_device("cpu") == "cpu"
 
@@ -75,7 +75,8 @@ def test_eval_on_a_cuda_device_that_is_not_there(tmp_path, capsys):
     ckpt = tmp_path / "last.pt"
     ckpt.write_bytes(b"")  # the device is checked before the checkpoint is read
     assert main(["eval", f"ckpt={ckpt}", "device=cuda"]) == 2
-    assert "device='cuda' but Warp sees no CUDA device" in _one_error_line(capsys)
+    err = _one_error_line(capsys)
+    assert "device=cuda: " in err and "valid here: auto, cpu" in err
     assert _leftovers(tmp_path) == ["last.pt"]
 
 
