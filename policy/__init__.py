@@ -1,4 +1,4 @@
-"""Policies: BIND and the ACT / Motion Tracks baselines on a shared backbone.
+"""Policies: BIND and the ACT / Motion Tracks / diffusion baselines on a shared backbone.
 
     policy = make_policy("bind", {"grid": 32, "n_heights": 32}, stats=compute_stats(...))
     loss, logs = policy(batch)
@@ -20,6 +20,7 @@ POLICIES: dict[str, str] = {
     "bind": "policy.bind:BindPolicy",
     "act": "policy.act:ACTPolicy",
     "motion_tracks": "policy.motion_tracks:MotionTracksPolicy",
+    "diffusion": "policy.diffusion:DiffusionPolicy",
 }
 """Registry: policy name -> "module:class". Configs: `policy.config.CONFIGS` (same names)."""
 

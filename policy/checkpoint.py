@@ -3,7 +3,7 @@
 A checkpoint is one `torch.save` file (loadable with `weights_only=True`) holding:
 
     format          CHECKPOINT_FORMAT
-    policy          policy name ("bind", "act", "motion_tracks")
+    policy          policy name ("bind", "act", "motion_tracks", "diffusion")
     policy_config   the policy's config as a dict (`policy.config.config_to_dict`)
     model           the unwrapped module's state_dict (DDP's `.module`), processor stats included
     optimizer       optimizer state_dict (or None)

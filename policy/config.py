@@ -21,6 +21,8 @@ BACKBONES = ("cnn", "vit")
 NORMALIZATIONS = ("mean_std", "min_max")
 BIND_BACKENDS = ("torch", "warp", "fused")
 QUERY_CONDITIONS = ("none", "gripper", "state", "global", "global_state")
+BETA_SCHEDULES = ("squaredcos_cap_v2", "linear")
+PREDICTIONS = ("x0", "epsilon")
 
 # Top-down tool orientation of the cube scene's home pose: tool x along world -x, tool y (finger
 # axis) along world +y, tool z (approach) pointing down.
@@ -353,7 +355,83 @@ class MotionTracksConfig(ACTConfig):
         return self.views.index(self.track_view)
 
 
-CONFIGS: dict[str, type[PolicyConfig]] = {"bind": BindConfig, "act": ACTConfig, "motion_tracks": MotionTracksConfig}
+@dataclass
+class DiffusionConfig(PolicyConfig):
+    """Diffusion policy: a 1-D temporal U-Net denoises the chunk's normalized actions (see `policy.diffusion`).
+
+    Attributes:
+        down_dims: Channel widths of the U-Net's levels (every level but the last halves the chunk's length).
+        kernel_size: Temporal convolution kernel (odd).
+        n_groups: GroupNorm groups (must divide every width of `down_dims`).
+        time_embed_dim: Size of the sinusoidal timestep embedding (even).
+        use_state: Condition on the normalized proprio state next to the global token.
+        prediction: What the network predicts: "x0" (the clean chunk; the paper's Diffusion-x0) or "epsilon"
+            (the noise).
+        beta_schedule: "squaredcos_cap_v2" (cosine) or "linear" (from beta_start to beta_end).
+        beta_start, beta_end: Betas of the linear schedule (0 < start < end < 1).
+        train_steps: Noise levels N of the training schedule.
+        infer_steps: DDIM steps S at inference (1 <= S <= train_steps).
+        eta: DDIM's eta: 0 is deterministic given the initial noise, 1 adds DDPM-like noise at every step.
+        clip_sample: Clamp the clean-chunk estimate at every DDIM step to the training actions' per-dimension
+            [min, max] (from the dataset stats, whatever the normalization).
+        sample_seed: Seed of the inference noise (combined with the episode index and frame when the
+            observation has them).
+        normalization: As `PolicyConfig`; min_max here (diffusion policy's [-1, 1] action range).
+    """
+
+    normalization: str = "min_max"
+    down_dims: tuple[int, ...] = (128, 256, 512)
+    kernel_size: int = 5
+    n_groups: int = 8
+    time_embed_dim: int = 128
+    use_state: bool = True
+    prediction: str = "x0"
+    beta_schedule: str = "squaredcos_cap_v2"
+    beta_start: float = 1e-4
+    beta_end: float = 0.02
+    train_steps: int = 100
+    infer_steps: int = 10
+    eta: float = 0.0
+    clip_sample: bool = True
+    sample_seed: int = 0
+
+    def __post_init__(self):
+        super().__post_init__()
+        c = "DiffusionConfig"
+        _tuplify(self, "down_dims")
+        _check_widths(c, "down_dims", self.down_dims)
+        _check_int(c, "kernel_size", self.kernel_size)
+        if self.kernel_size % 2 == 0:
+            raise _fail(c, "kernel_size", self.kernel_size, "expected an odd integer (same-length convolutions)")
+        _check_int(c, "n_groups", self.n_groups)
+        bad = [w for w in self.down_dims if w % self.n_groups]
+        if bad:
+            raise _fail(c, "n_groups", self.n_groups, f"must divide every width of down_dims, not {bad}")
+        _check_int(c, "time_embed_dim", self.time_embed_dim, lo=2)
+        if self.time_embed_dim % 2:
+            raise _fail(c, "time_embed_dim", self.time_embed_dim, "expected an even number (sin/cos pairs)")
+        for n in ("use_state", "clip_sample"):
+            if not isinstance(getattr(self, n), bool):
+                raise _fail(c, n, getattr(self, n), "expected True or False")
+        _check_choice(c, "prediction", self.prediction, PREDICTIONS)
+        _check_choice(c, "beta_schedule", self.beta_schedule, BETA_SCHEDULES)
+        for n in ("beta_start", "beta_end"):
+            v = getattr(self, n)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 < v < 1:
+                raise _fail(c, n, v, "expected a number in (0, 1)")
+        if not self.beta_start < self.beta_end:
+            raise _fail(c, "beta_end", self.beta_end, f"must exceed beta_start = {self.beta_start}")
+        _check_int(c, "train_steps", self.train_steps, lo=2)
+        _check_int(c, "infer_steps", self.infer_steps)
+        if self.infer_steps > self.train_steps:
+            raise _fail(c, "infer_steps", self.infer_steps, f"at most train_steps = {self.train_steps}")
+        if isinstance(self.eta, bool) or not isinstance(self.eta, (int, float)) or not 0 <= self.eta <= 1:
+            raise _fail(c, "eta", self.eta, "expected a number in [0, 1]")
+        _check_int(c, "sample_seed", self.sample_seed, lo=0)
+
+
+CONFIGS: dict[str, type[PolicyConfig]] = {"bind": BindConfig, "act": ACTConfig, "motion_tracks": MotionTracksConfig,
+                                          "diffusion": DiffusionConfig}
 """Policy name -> its config class."""
 
 

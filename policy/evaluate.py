@@ -32,7 +32,8 @@ Observation (`policy.base` format) at frame f, for the policy's views (by camera
 images uint8 (B, N, H, W, 3) (a strided view of the simulator's image buffer when the views are the
 task's cameras in order), intrinsics (B, N, 3, 3) [px], extrinsics (B, N, 4, 4) world -> camera
 (the wrist camera moves), state (B, 10) = [TCP pos, rot6d, gripper opening] measured at frame f,
-plus "frame" (B,) and "episode_index" (B,) int64 (used by scripted policies, ignored by learned ones).
+plus "frame" (B,) and "episode_index" (B,) int64 (used by scripted policies, and by the diffusion policy to
+seed its sampling noise per episode and frame, so repeated evaluations give the same episodes).
 
 Outputs (`write_summary`): summary.json, episodes.jsonl and, for the viewpoint grid, grid.png, a
 14 x 14 heatmap of mean progress indexed [elevation row, azimuth column] as `grid_viewpoints`.

@@ -83,7 +83,7 @@ class TrainConfig:
     """Everything a training run depends on (validated on construction).
 
     Attributes:
-        policy: "bind", "act" or "motion_tracks".
+        policy: "bind", "act", "motion_tracks" or "diffusion".
         source: "stream" (the batched simulator on the trainer's device) or a dataset directory
             written by `just generate`.
         steps: Optimizer steps in total (resume continues up to this count).
@@ -781,11 +781,11 @@ def train_options() -> dict:
     )
     from bindgen.randomize import CAMERA_DISTRIBUTIONS, OBJECT_SPLITS
     from policy import POLICIES
-    from policy.config import BACKBONES, BIND_BACKENDS, NORMALIZATIONS, QUERY_CONDITIONS
+    from policy.config import BACKBONES, BETA_SCHEDULES, BIND_BACKENDS, NORMALIZATIONS, PREDICTIONS, QUERY_CONDITIONS
     from policy.curriculum import CURRICULA
 
     t = {  # key -> (Option, TrainConfig field)
-        "policy": (Option(one_of("policy", tuple(POLICIES)), "bind", "bind, act, motion_tracks"), "policy"),
+        "policy": (Option(one_of("policy", tuple(POLICIES)), "bind", ", ".join(POLICIES)), "policy"),
         "source": (Option(_source, "stream", "stream or a dataset directory"), "source"),
         "steps": (Option(positive_int("steps"), 20000, "optimizer steps in total"), "steps"),
         "batch": (Option(positive_int("batch"), 64, "samples per step and rank"), "batch_size"),
@@ -831,6 +831,13 @@ def train_options() -> dict:
         "offset": (Option(boolean("offset"), None, "bind: sub-candidate offset regression"), ("offset",)),
         "scorer_amp": (Option(boolean("scorer_amp"), None, "bind: candidate MLP under autocast (bf16 on CUDA)"),
                        ("scorer_amp",)),
+        "prediction": (Option(one_of("prediction", PREDICTIONS), None, "diffusion: x0 or epsilon"), ("prediction",)),
+        "beta_schedule": (Option(one_of("beta_schedule", BETA_SCHEDULES), None,
+                                 "diffusion: squaredcos_cap_v2 or linear"), ("beta_schedule",)),
+        "diffusion_steps": (Option(positive_int("diffusion_steps"), None, "diffusion: training noise levels"),
+                            ("train_steps",)),
+        "infer_steps": (Option(positive_int("infer_steps"), None, "diffusion: DDIM steps per chunk"),
+                        ("infer_steps",)),
     }
     return t
 
