@@ -1,4 +1,4 @@
-"""Policy models: configs, registry, processing, backbones, BIND / ACT / Motion Tracks (CPU, tiny sizes)."""
+"""Policy models: configs, registry, processing, backbones, BIND / ACT / Motion Tracks / diffusion (CPU, tiny)."""
 
 from __future__ import annotations
 
@@ -44,6 +44,7 @@ TINY = {
     "bind": dict(grid=4, n_heights=4, scorer_hidden=(16,), phi_dim=8, head_hidden=(16,), query_hidden=16),
     "act": dict(hidden=(32,)),
     "motion_tracks": dict(hidden=(32,)),
+    "diffusion": dict(down_dims=(16, 32), n_groups=4, time_embed_dim=16, infer_steps=4, train_steps=20),
 }
 H = W = 32
 T = 3
@@ -111,9 +112,9 @@ def test_unknown_choice_lists_valid_options():
 
 def test_make_policy_unknown_name_lists_choices():
     with pytest.raises(UnknownChoiceError) as e:
-        make_policy("diffusion")
+        make_policy("dp")
     msg = str(e.value)
-    assert "'diffusion'" in msg
+    assert "'dp'" in msg
     for name in POLICIES:
         assert name in msg
 
@@ -356,6 +357,8 @@ def test_vit_errors_name_the_problem(tmp_path):
     ("act", {}),
     ("act", dict(use_state=False, loss="mse")),
     ("motion_tracks", {}),
+    ("diffusion", {}),
+    ("diffusion", dict(prediction="epsilon", beta_schedule="linear", use_state=False, eta=1.0)),
 ])
 def test_policy_shapes_loss_and_backbone_grads(batch, stats, name, extra):
     torch.manual_seed(0)
@@ -400,16 +403,19 @@ def test_padded_steps_do_not_count(batch, stats):
     for name in POLICIES:
         pol = make_policy(name, tiny(name), stats=stats).eval()  # eval: no dropout
         key = "loss_trans" if name == "bind" else "loss"
+        torch.manual_seed(1)  # the same diffusion noise and levels in every call
         l1, logs1 = pol(batch)
         for dims in (slice(3, 10), slice(0, 3)):
             b2 = dict(batch)
             b2["action"] = batch["action"].clone()
             b2["action"][0, -1, dims] += 0.37  # garbage on the padded step
+            torch.manual_seed(1)
             l2, logs2 = pol(b2)
             if dims.start == 3:
                 assert l2.item() == pytest.approx(l1.item(), rel=1e-6), name
             assert logs2[key].item() == pytest.approx(logs1[key].item(), rel=1e-6), name
             b2["action_is_pad"] = torch.zeros_like(batch["action_is_pad"])
+            torch.manual_seed(1)
             l3, _ = pol(b2)
             assert abs(l3.item() - l1.item()) > 1e-3, name
 
