@@ -15,7 +15,7 @@ generate *args:
 view *args:
     {{python}} -m bindgen.cli view "$@"
 
-# Train a policy (policy=bind|act|motion_tracks source=stream|DATASET_DIR ...)
+# Train a policy (policy=bind|act|motion_tracks|diffusion source=stream|DATASET_DIR ...)
 train *args:
     {{python}} -m bindgen.cli train "$@"
 

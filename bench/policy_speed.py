@@ -1,9 +1,10 @@
-"""Training throughput of the default policies (BIND, ACT, Motion Tracks) on synthetic 128 x 128 batches.
+"""Training throughput of the default policies (BIND, ACT, Motion Tracks, diffusion) on synthetic 128 x 128 batches.
 
 One JSON line per case: samples/s of a full training step (forward, backward, AdamW step) under
-bf16 autocast on CUDA (fp32 on CPU), the peak GPU memory, and the parameter count. Cameras are the
-cube scene's nominal scene camera and a wrist camera; images are random (speed does not depend on
-content).
+bf16 autocast on CUDA (fp32 on CPU), the inference latency of one chunk for the whole batch
+(`infer_chunk_ms`; diffusion: all its `infer_steps` DDIM steps), the peak GPU memory, and the parameter
+count. Cameras are the cube scene's nominal scene camera and a wrist camera; images are random (speed
+does not depend on content).
 
     PYTHONPATH=$PWD python bench/policy_speed.py                 # all policies, B = 64
     PYTHONPATH=$PWD python bench/policy_speed.py --batch 32 128 --policies bind --backend torch warp fused
@@ -131,13 +132,14 @@ def bench(name: str, B: int, backend: str, device: torch.device, steps: int, war
         "peak_GiB": round(torch.cuda.max_memory_allocated() / 2**30, 2) if cuda else None,
         "params": sum(p.numel() for p in pol.parameters()),
         "candidates": pol.config.n_candidates if name == "bind" else None,
+        "infer_steps": pol.config.infer_steps if name == "diffusion" else None,
         **extra,
     }
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--policies", nargs="+", default=["bind", "act", "motion_tracks"])
+    ap.add_argument("--policies", nargs="+", default=["bind", "act", "motion_tracks", "diffusion"])
     ap.add_argument("--batch", nargs="+", type=int, default=[64])
     ap.add_argument("--backend", nargs="+", default=["torch"],
                     help="BIND scorer backends to time; BACKEND+amp runs its candidate MLP in bf16 (scorer_amp)")

@@ -36,6 +36,7 @@ SMALL = {
                  query_hidden=16),
     "act": dict(backbone=SMALL_BACKBONE, hidden=(32,)),
     "motion_tracks": dict(backbone=SMALL_BACKBONE, hidden=(32,)),
+    "diffusion": dict(backbone=SMALL_BACKBONE, down_dims=(16, 32), n_groups=4, time_embed_dim=16, infer_steps=4),
 }
 
 
@@ -60,7 +61,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--device", default=None, help="cuda (default when present) or cpu")
     ap.add_argument("--small", action="store_true", help="tiny configs, 32 x 32, few steps (CPU smoke test)")
-    ap.add_argument("--policies", nargs="+", default=["bind", "act", "motion_tracks"])
+    ap.add_argument("--policies", nargs="+", default=["bind", "act", "motion_tracks", "diffusion"])
     ap.add_argument("--sources", nargs="+", default=["buffer", "stream"], choices=["buffer", "stream"])
     ap.add_argument("--bind-backends", nargs="*", default=[],
                     help="extra BIND cases with these backends (torch, warp, fused) besides the config default")
