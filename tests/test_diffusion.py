@@ -268,7 +268,8 @@ def test_train_and_eval_from_the_command_line(tmp_path, capsys):
         assert s["policy"] == "diffusion" and s["n"] == 2 and s["chunk"] == 4
         rows.append((tmp_path / out / "episodes.jsonl").read_text())
     assert rows[0] == rows[1]  # evaluation is reproducible
-    assert cli.main(["train", *words[:-1], "prediction=v", f"out={tmp_path / 'bad'}"]) == 2
+    bad = [w for w in words[:-1] if not w.startswith("prediction=")] + ["prediction=v", f"out={tmp_path / 'bad'}"]
+    assert cli.main(["train", *bad]) == 2
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and "unknown prediction 'v'; valid choices: epsilon, x0" in err
     assert not (tmp_path / "bad").exists()
