@@ -541,7 +541,7 @@ def test_untrained_bind_end_to_end_with_rerun_log(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["eval.rrd"]
 
 
-@pytest.mark.parametrize("name", ["act", "motion_tracks"])
+@pytest.mark.parametrize("name", ["act", "motion_tracks", "diffusion"])
 def test_untrained_baselines_run(ev, name):
     from bindgen.expert import plan_action
 
@@ -549,7 +549,9 @@ def test_untrained_baselines_run(ev, name):
     a = plan_action(TASK.expert(TASK, params), TASK.record_every, TASK.n_frames)
     torch.manual_seed(0)
     cfg = {k: v for k, v in TINY_BIND.items() if k in ("backbone", "image_size", "chunk", "views")}
-    pol = make_policy(name, dict(cfg, hidden=(32,)), stats=compute_stats(a, a))
+    head = dict(down_dims=(16, 32), n_groups=4, time_embed_dim=16, train_steps=20, infer_steps=2) \
+        if name == "diffusion" else dict(hidden=(32,))
+    pol = make_policy(name, dict(cfg, **head), stats=compute_stats(a, a))
     r = ev.run(pol, params)
     assert r.summary["policy"] == name and r.summary["n"] == 2
     assert np.all((r.outcome.progress >= 0) & (r.outcome.progress <= 100))

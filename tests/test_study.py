@@ -102,8 +102,8 @@ def test_bad_study_options():
         cmd_study(["scaling"])
     with pytest.raises(ConfigError, match="unknown key 'demoss'"):
         cmd_study(["data-scaling", "demoss=3"])
-    with pytest.raises(ConfigError, match="unknown policies 'diffusion'"):
-        cmd_study(["data-scaling", "policies=bind,diffusion"])
+    with pytest.raises(ConfigError, match="unknown policies 'dp'"):
+        cmd_study(["data-scaling", "policies=bind,dp"])
     with pytest.raises(ConfigError, match="comma-separated"):
         cmd_study(["viewpoint", "seeds=a,b"])
 
@@ -121,6 +121,16 @@ def test_train_words_reach_every_cell_and_are_validated(capsys):
         cmd_study(["viewpoint", "train=grid=0"])
     with pytest.raises(ConfigError, match="policy 'act'.*unknown ACTConfig field.*grid"):
         cmd_study(["data-scaling", "policies=bind,act", "train=grid=48", "dry_run=true"])
+
+
+def test_diffusion_cells_take_its_training_words(capsys):
+    assert cmd_study(["data-scaling", "policies=diffusion", "demos=5", "seeds=0", "ood=false",
+                      "train=infer_steps=5 prediction=epsilon", "dry_run=true"]) == 0
+    trains = [line for line in capsys.readouterr().out.splitlines() if "just train" in line]
+    assert len(trains) == 1 and "policy=diffusion" in trains[0]
+    assert trains[0].endswith("infer_steps=5 prediction=epsilon")
+    with pytest.raises(ConfigError, match="infer_steps"):
+        cmd_study(["data-scaling", "policies=diffusion", "train=infer_steps=0"])
 
 
 def test_eval_words_reach_every_evaluation_and_are_validated(capsys):

@@ -34,6 +34,8 @@ TINY = {
                  head_hidden=(32,), query_hidden=16, query_cond="gripper", offset=False),
     "act": dict(backbone=TINY_BACKBONE, chunk=4, hidden=(32,)),
     "motion_tracks": dict(backbone=TINY_BACKBONE, chunk=4, hidden=(32,)),
+    "diffusion": dict(backbone=TINY_BACKBONE, chunk=4, down_dims=(16, 32), n_groups=4, time_embed_dim=16,
+                      train_steps=20, infer_steps=4),
 }
 STREAM = dict(source="stream", res=RES, nworld=4, ik_workers=0)
 
@@ -125,7 +127,7 @@ def test_bind_overfits_two_streamed_demos(tmp_path):
 
 def test_checkpoint_round_trip_identical_predictions(tmp_path, dataset):
     src = make_source(str(dataset), batch_size=4, chunk=4, seed=0)
-    for name in ("bind", "act", "motion_tracks"):
+    for name in ("bind", "act", "motion_tracks", "diffusion"):
         pol = make_policy(name, {**TINY[name], "image_size": RES}, stats=src.stats()).eval()
         opt = torch.optim.AdamW(pol.parameters(), lr=1e-3)
         batch = next(src)
@@ -259,7 +261,11 @@ def test_resume_refuses_other_configs_and_fresh_runs_refuse_to_clobber(tmp_path,
 
 @pytest.mark.parametrize("words, needle", [
     (["colour=red"], "unknown key 'colour'"),
-    (["policy=diffusion"], "unknown policy 'diffusion'; valid choices: act, bind, motion_tracks"),
+    (["policy=dp"], "unknown policy 'dp'; valid choices: act, bind, diffusion, motion_tracks"),
+    (["policy=diffusion", "prediction=v"], "unknown prediction 'v'; valid choices: epsilon, x0"),
+    (["policy=diffusion", "beta_schedule=sigmoid"], "unknown beta_schedule 'sigmoid'"),
+    (["policy=diffusion", "diffusion_steps=10", "infer_steps=20"], "DiffusionConfig.infer_steps = 20 is invalid"),
+    (["policy=act", "prediction=x0"], "unknown ACTConfig field(s) ['prediction']"),
     (["steps=0"], "steps must be a positive integer, got '0'"),
     (["source=/no/such/dataset"], "'/no/such/dataset'"),
     (["lr=-1"], "lr must be a number > 0"),
@@ -401,7 +407,7 @@ def test_ddp_two_ranks_gloo(tmp_path):
 # ------------------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("name", ["act", "motion_tracks"])
+@pytest.mark.parametrize("name", ["act", "motion_tracks", "diffusion"])
 def test_train_from_generated_dataset(tmp_path, dataset, name, capsys):
     words = [f"policy={name}", f"source={dataset}", "steps=4", "batch=4", "log_every=2", "device=cpu",
              "episodes=1", "chunk=4", "progress=false", f"out={tmp_path / 'run'}"]
