@@ -13,7 +13,7 @@ JOBS = [
     {"name": "scorer_bench", "est_s": 45, "done": None,
      "cmd": "OUT=$Q python3 bench/scorer.py --iters 5 --shapes reference train_b64_p32"},
     {"name": "policy_speed", "est_s": 90, "done": None,
-     "cmd": "OUT=$Q python3 bench/policy_speed.py --policies bind act motion_tracks --batch 64 --steps 10 "
+     "cmd": "OUT=$Q python3 bench/policy_speed.py --policies bind act motion_tracks diffusion --batch 64 --steps 10 "
             "--backend torch torch+amp factored+amp factored+amp+keep | tee $Q/policy_speed.jsonl"},
     {"name": "policy_speed_p56", "est_s": 60, "done": None,
      "cmd": "python3 bench/policy_speed.py --policies bind --batch 64 --steps 10 --grid 56 "
