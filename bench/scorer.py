@@ -37,6 +37,7 @@ SHAPES = {  # name: (B, N, P, D, C, map side)
     "train_b64_p56": (64, 2, 56, 32, 32, 32),
 }
 SMALL = {"small": (2, 2, 8, 4, 8, 8)}
+CPU = {"cpu_b4_p32_d8": (4, 2, 32, 8, 32, 32)}  # a CPU-sized shape (the training grid, fewer heights)
 CASES = ("ref", "ref_bf16", "factored", "factored_keep", "factored_bf16", "factored_bf16_keep")
 
 
@@ -122,12 +123,13 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     ap.add_argument("--small", action="store_true", help="tiny shape (smoke test)")
-    ap.add_argument("--shapes", nargs="+", default=None, help=f"of {list(SHAPES)}")
+    ap.add_argument("--shapes", nargs="+", default=None, help=f"of {list(SHAPES) + list(CPU)}")
     ap.add_argument("--cases", nargs="+", default=list(CASES), choices=CASES)
     ap.add_argument("--iters", type=int, default=10)
     args = ap.parse_args()
     device = torch.device(args.device)
-    shapes = SMALL if args.small else {k: SHAPES[k] for k in (args.shapes or SHAPES)}
+    known = {**SHAPES, **CPU}
+    shapes = SMALL if args.small else {k: known[k] for k in (args.shapes or SHAPES)}
     timer = Timer(device, warmup=2, iters=args.iters)
     t0 = time.perf_counter()
     for name, (B, N, P, D, C, hw) in shapes.items():
