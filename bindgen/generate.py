@@ -477,16 +477,18 @@ def generate(cfg: GenerateConfig, out, *, overwrite: bool = False, rerun: str | 
     device = check_device(cfg.device)  # before any simulation: the device, the MJCF, the memory of a batch
     check_scene_model(task)
     procs = sim_procs or default_sim_procs(device)
-    bar = GenerationProgress(cfg.n, task.n_frames, task.fps, progress)
+    if procs > 1:  # each process takes an equal share of one batch's worth of episodes
+        nworld = cfg.nworld or max(1, -(-cfg.resolved_nworld(device, task) // procs))
+        nworld = check_memory(task, cfg.res, device, nworld, procs, bytes_per_world(task, cfg.res, True),
+                              given=cfg.nworld is not None)
+    else:
+        nworld = check_memory(task, cfg.res, device, cfg.resolved_nworld(device, task), 1,
+                              bytes_per_world(task, cfg.res, True), given=cfg.nworld is not None)
+    bar = GenerationProgress(cfg.n, task.n_frames, task.fps, progress)  # after the checks: a refusal is one line
     try:
-        if procs > 1:  # each process takes an equal share of one batch's worth of episodes
-            nworld = cfg.nworld or max(1, -(-cfg.resolved_nworld(device, task) // procs))
-            nworld = check_memory(task, cfg.res, device, nworld, procs, bytes_per_world(task, cfg.res, True),
-                                  given=cfg.nworld is not None)
+        if procs > 1:
             gen = ParallelBatches(cfg, procs, nworld)
         else:
-            nworld = check_memory(task, cfg.res, device, cfg.resolved_nworld(device, task), 1,
-                                  bytes_per_world(task, cfg.res, True), given=cfg.nworld is not None)
             gen = Generator(cfg, nworld=nworld)
             bar.simulating(None)  # the simulator is up (compiled in Generator)
             if not gen.sim.device.is_cuda:  # frames run synchronously: the bar can follow them

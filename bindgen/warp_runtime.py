@@ -58,10 +58,22 @@ def init_warp() -> None:
         sys.stderr.flush()
 
 
+def _no_driver_library() -> bool:
+    """Whether this machine has no loadable NVIDIA driver library (libcuda), whoever started Warp."""
+    import ctypes
+
+    try:
+        ctypes.CDLL("libcuda.so.1")
+    except OSError:
+        return True
+    return False
+
+
 def cuda_driver_missing() -> bool:
-    """Whether Warp found no NVIDIA CUDA driver on this machine (starts Warp)."""
+    """Whether Warp found no NVIDIA CUDA driver on this machine (starts Warp). Also right when something
+    started Warp before `init_warp` could listen to it (then its line went out, and libcuda is asked)."""
     init_warp()
-    return _state["driver_missing"]
+    return _state["driver_missing"] or (sys.platform.startswith("linux") and _no_driver_library())
 
 
 def require_cuda(device: str) -> None:
@@ -71,7 +83,7 @@ def require_cuda(device: str) -> None:
 
     n = wp.get_cuda_device_count()
     if n == 0:
-        why = ("no NVIDIA CUDA driver was found on this machine" if _state["driver_missing"]
+        why = ("no NVIDIA CUDA driver was found on this machine" if cuda_driver_missing()
                else "Warp sees no CUDA device on this machine")
         raise ConfigError(f"device={device}: {why}, so it runs on the CPU only; valid here: auto, cpu")
     if device.startswith("cuda:") and device[5:].isdigit() and int(device[5:]) >= n:
