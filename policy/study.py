@@ -539,7 +539,7 @@ def _plot_data_scaling(path: Path, aggs: dict[str, dict]) -> None:
 
 
 def write_viewpoint(root: Path, aggs: dict[str, dict], records: list[dict], header: str) -> None:
-    """results.md (the table once per protocol) and viewpoint_heatmaps.png (the first protocol's)."""
+    """results.md (the table once per protocol) and viewpoint_heatmaps.png (timed; viewpoint_heatmaps-servo.png)."""
     lines = [header]
     for protocol, agg in aggs.items():
         lines += ["", f"## Mean progress / success: 196-view grid and held-out random cameras — "
@@ -553,7 +553,8 @@ def write_viewpoint(root: Path, aggs: dict[str, dict], records: list[dict], head
                 lines.append(f"| {pol} | {cur} | {gp[0]:.1f} | {gs[0]:.0f}% | {hp[0]:.1f} | {hs[0]:.0f}% |")
     lines += _commands_md(records)
     (root / "results.md").write_text("\n".join(lines) + "\n")
-    _plot_heatmaps(root / "viewpoint_heatmaps.png", next(iter(aggs.values())))
+    for protocol, agg in aggs.items():
+        _plot_heatmaps(root / f"viewpoint_heatmaps{_suffix(protocol)}.png", agg)
 
 
 def _plot_heatmaps(path: Path, agg: dict) -> None:

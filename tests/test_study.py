@@ -110,6 +110,7 @@ def test_viewpoint_study_end_to_end(tmp_path):
     g = res["linear"][0]["grid"]
     assert len(g) == 14 and len(g[0]) == 14
     assert (out / "viewpoint_heatmaps.png").stat().st_size > 1000
+    assert (out / "viewpoint_heatmaps-servo.png").stat().st_size > 1000
     cell = json.loads((out / "cells" / "act-linear-s0" / "cell.json").read_text())
     assert "curriculum=linear" in cell["commands"]["train"] and "budget=2" in cell["commands"]["train"]
 
