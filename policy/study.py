@@ -320,6 +320,13 @@ def run_cell(cell: Cell, root: Path, log, device: str = "") -> dict:
                           f"give the study another out= directory")
     if old is not None and old["commands"] == commands:
         return old
+    if old is not None and not (run / "last.pt").is_file():
+        # Carried without its checkpoint (cell.json alone): an evaluation it lacks (e.g. the servo protocol's)
+        # needs the model, so the cell is trained again and every evaluation is made from that training; results
+        # of two trainings are never mixed in one record.
+        missing = sorted(k for k in commands if old["commands"].get(k) != commands[k])
+        log(f"{cell.name}: its record lacks {', '.join(missing)} and its checkpoint is not here: training it again")
+        old = None
     # New, or trained with these options but evaluated otherwise (e.g. eval= or view_eval= changed): the
     # training is kept (resume=true finds it finished) and only the evaluations not made yet are run.
     cdir.mkdir(parents=True, exist_ok=True)

@@ -80,15 +80,18 @@ def test_data_scaling_study_end_to_end_and_resume(tmp_path):
     res = json.loads((out / "results.json").read_text())
     for c in res["cells"]:
         names = {n for n in c["results"] if not n.endswith("-servo")}
-        assert {n: c["results"][n] for n in names} == timed[c["name"]], c["name"]
+        if c["name"] != carried.name:
+            assert {n: c["results"][n] for n in names} == timed[c["name"]], c["name"]
         assert {f"{n}-servo" for n in names} == set(c["results"]) - names
         for n in names:
             s = c["results"][f"{n}-servo"]
             assert s["protocol"] == "servo" and s["max_s"] == 1.0 and 0 <= s["mean_progress"] <= 100
             assert c["commands"][f"eval_{n}-servo"].endswith("max_s=1 protocol=servo")
             assert "max_s" not in c["commands"][f"eval_{n}"] and "episode_s" not in c["commands"][f"eval_{n}-servo"]
-    for p, n in logs.items():
-        assert "nothing to do" in p.read_text()[n:], p
+    for p, n in logs.items():  # the carried cell has no checkpoint to evaluate: trained again
+        assert ("nothing to do" in p.read_text()[n:]) == (p.parent != carried), p
+    rec = next(c for c in res["cells"] if c["name"] == carried.name)
+    assert rec["device"].startswith("CPU") and (carried / "run" / "last.pt").is_file()
     assert set(res["results_by_protocol"]) == {"timed", "servo"}
     assert res["results_by_protocol"]["timed"] == res["results"]
     assert res["results"]["ood_object"]["act"]["cube"]["right"]["seeds"] == 2
