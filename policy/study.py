@@ -320,6 +320,13 @@ def run_cell(cell: Cell, root: Path, log, device: str = "") -> dict:
                           f"give the study another out= directory")
     if old is not None and old["commands"] == commands:
         return old
+    if old is not None and not (run / "last.pt").is_file():
+        # Carried without its checkpoint (cell.json alone): an evaluation it lacks (e.g. the servo protocol's)
+        # needs the model, so the cell is trained again and every evaluation is made from that training; results
+        # of two trainings are never mixed in one record.
+        missing = sorted(k for k in commands if old["commands"].get(k) != commands[k])
+        log(f"{cell.name}: its record lacks {', '.join(missing)} and its checkpoint is not here: training it again")
+        old = None
     # New, or trained with these options but evaluated otherwise (e.g. eval= or view_eval= changed): the
     # training is kept (resume=true finds it finished) and only the evaluations not made yet are run.
     cdir.mkdir(parents=True, exist_ok=True)
@@ -539,7 +546,7 @@ def _plot_data_scaling(path: Path, aggs: dict[str, dict]) -> None:
 
 
 def write_viewpoint(root: Path, aggs: dict[str, dict], records: list[dict], header: str) -> None:
-    """results.md (the table once per protocol) and viewpoint_heatmaps.png (the first protocol's)."""
+    """results.md (the table once per protocol) and viewpoint_heatmaps.png (timed; viewpoint_heatmaps-servo.png)."""
     lines = [header]
     for protocol, agg in aggs.items():
         lines += ["", f"## Mean progress / success: 196-view grid and held-out random cameras — "
@@ -553,7 +560,8 @@ def write_viewpoint(root: Path, aggs: dict[str, dict], records: list[dict], head
                 lines.append(f"| {pol} | {cur} | {gp[0]:.1f} | {gs[0]:.0f}% | {hp[0]:.1f} | {hs[0]:.0f}% |")
     lines += _commands_md(records)
     (root / "results.md").write_text("\n".join(lines) + "\n")
-    _plot_heatmaps(root / "viewpoint_heatmaps.png", next(iter(aggs.values())))
+    for protocol, agg in aggs.items():
+        _plot_heatmaps(root / f"viewpoint_heatmaps{_suffix(protocol)}.png", agg)
 
 
 def _plot_heatmaps(path: Path, agg: dict) -> None:
