@@ -103,13 +103,8 @@ def score_volume(
     Returns:
         logits (B, T, V) float32.
     """
-    H, W = ops._check_image_size(image_size)
-    dims: dict[str, int] = {}
-    dt, dev = scorer._check_inputs(points, feats, K, T_w2c, dims)
-    ops._check("z", z, ("B", "V"), dims, dtype=dt, device=dev)
-    ops._check("valid", valid, ("B", "V"), dims, dtype=torch.bool, device=dev)
-    dims["D_out"] = scorer.out_dim
-    ops._check("queries", queries, ("B", "T", "D_out"), dims, dtype=dt, device=dev)
+    H, W = scorer.check_score_inputs(points, z, valid, feats, K, T_w2c, image_size, queries)
+    dev = points.device
     B, V = points.shape[:2]
     N, C, P, D = scorer.n_views, scorer.feat_dim, int(grid), int(n_heights)
     if V != N * D * P * P:

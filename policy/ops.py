@@ -745,6 +745,17 @@ class CandidateScorer(torch.nn.Module):
             x = torch.cat([samples, height_encoding(z, self.z_lo, self.z_hi, self.pe_dim)], dim=-1)
         return self.mlp(x)
 
+    def check_score_inputs(self, points, z, valid, feats, K, T_w2c, image_size, queries) -> tuple[int, int]:
+        """Validates `forward`'s arguments (one ShapeError naming the tensor and its expected shape); -> (H, W)."""
+        H, W = _check_image_size(image_size)
+        dims: dict[str, int] = {}
+        dt, dev = self._check_inputs(points, feats, K, T_w2c, dims)
+        _check("z", z, ("B", "V"), dims, dtype=dt, device=dev)
+        _check("valid", valid, ("B", "V"), dims, dtype=torch.bool, device=dev)
+        dims["D_out"] = self.out_dim
+        _check("queries", queries, ("B", "T", "D_out"), dims, dtype=dt, device=dev)
+        return H, W
+
     def forward(
         self,
         points: torch.Tensor,
@@ -771,13 +782,7 @@ class CandidateScorer(torch.nn.Module):
         Returns:
             logits (B, T, V).
         """
-        _check_image_size(image_size)
-        dims: dict[str, int] = {}
-        dt, dev = self._check_inputs(points, feats, K, T_w2c, dims)
-        _check("z", z, ("B", "V"), dims, dtype=dt, device=dev)
-        _check("valid", valid, ("B", "V"), dims, dtype=torch.bool, device=dev)
-        dims["D_out"] = self.out_dim
-        _check("queries", queries, ("B", "T", "D_out"), dims, dtype=dt, device=dev)
+        self.check_score_inputs(points, z, valid, feats, K, T_w2c, image_size, queries)
         if self.backend == "fused" and points.dtype == torch.float32:
             G, params = _fused_weights(self, feats)
             z_span = max(self.z_hi - self.z_lo, 1e-6)
