@@ -143,7 +143,7 @@ def score_volume(
         """Logits (B, T, (d1 - d0) * P * P) of view n's heights [d0, d1)."""
         w_oth, w_hid = weights[: N - 1], weights[N - 1 :]
         p = pts[:, n, d0:d1].reshape(B, -1, 3)
-        a1 = (a_pe_n[:, :, None, :] + a_own_n[:, None, :, :]).to(cdt)  # (B, Dc, P*P, H1)
+        a1 = a_pe_n.to(cdt)[:, :, None, :] + a_own_n.to(cdt)[:, None, :, :]  # (B, Dc, P*P, H1), no fp32 copy
         a1 = a1.flatten(1, 2)
         for k, m in enumerate(mm for mm in range(N) if mm != n):
             with torch.autocast(dev.type, enabled=False):
