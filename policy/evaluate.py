@@ -742,25 +742,34 @@ class Evaluator:
             "episode_index": index,
         }
 
+    def start_batch(self, policy, params: EpisodeParams, cams: list[int]):
+        """Loads and resets the batch's worlds and the policy -> (views, K (B, N, 3, 3) of the policy's views on
+        its device, episode indices (B,) there, joint commands (B, nq) at the home pose); every protocol's start."""
+        import torch
+
+        from bindgen.sim import camera_intrinsics
+
+        sim, dev = self.sim, self.torch_device
+        sim.load(params)
+        sim.reset()
+        if hasattr(policy, "reset"):
+            policy.reset()
+        K_all = camera_intrinsics(sim.mjm, sim.idx, params, self.res)
+        K = torch.as_tensor(K_all[:, cams], dtype=torch.float32, device=dev)
+        index = torch.as_tensor(np.asarray(params.index, np.int64), device=dev)
+        q_cmd = np.tile(np.asarray(self.task.home_qpos, np.float64), (len(params), 1))
+        return sim.torch_views(), K, index, q_cmd
+
     def _run_batch(self, policy, params: EpisodeParams, chunk: int, n_act: int, cams: list[int],
                    log_rows: list[int], timing: dict, stride: int = 1):
         import torch
 
         from bindgen.mjsim import plan_to_ctrl
-        from bindgen.sim import camera_intrinsics
 
         task, sim = self.task, self.sim
         B, R, F = len(params), task.record_every, task.n_frames
         dev = self.torch_device
-        sim.load(params)
-        sim.reset()
-        if hasattr(policy, "reset"):
-            policy.reset()
-        views = sim.torch_views()
-        K_all = camera_intrinsics(sim.mjm, sim.idx, params, self.res)
-        K = torch.as_tensor(K_all[:, cams], dtype=torch.float32, device=dev)
-        index = torch.as_tensor(np.asarray(params.index, np.int64), device=dev)
-        q_cmd = np.tile(np.asarray(task.home_qpos, np.float64), (B, 1))
+        views, K, index, q_cmd = self.start_batch(policy, params, cams)
         grip_range = tuple(sorted((task.gripper_closed, task.gripper_open)))
         unreachable = np.zeros(B, bool)
         preds = []  # (frame, pos (L, T, 3), candidates (L, v, 3) or None, probs (L, v) or None) of logged rows
@@ -827,7 +836,7 @@ class Evaluator:
         return outcome, (rollout.diverged.copy(), rollout.overflow.copy(), unreachable), rec, rollout
 
 
-_PER_EPISODE = ("target_pos", "diverged", "overflow")
+_PER_EPISODE = ("target_pos", "target_yaw", "diverged", "overflow")
 
 
 def _concat_rollouts(parts: list[Rollout]) -> Rollout:
@@ -838,7 +847,7 @@ def _concat_rollouts(parts: list[Rollout]) -> Rollout:
     for f in dataclasses.fields(Rollout):
         vals = [getattr(p, f.name) for p in parts]
         if isinstance(vals[0], np.ndarray):
-            if f.name not in _PER_EPISODE:
+            if f.name not in _PER_EPISODE and vals[0].ndim >= 2:
                 vals = [np.concatenate([v, np.repeat(v[:, -1:], T - v.shape[1], 1)], 1) if v.shape[1] < T else v
                         for v in vals]
             out[f.name] = np.concatenate(vals)

@@ -146,21 +146,12 @@ def run_servo_batch(ev, policy, params, chunk: int, cams: list[int], log_rows: l
 
     from bindgen.mjsim import plan_to_ctrl
     from bindgen.rotation import mat_to_quat, rot6d_to_mat
-    from bindgen.sim import camera_intrinsics
     from policy.evaluate import _check_chunk
 
     cfg, task, sim = ev.cfg, ev.task, ev.sim
     B, R, F = len(params), task.record_every, task.n_frames
     dev = ev.torch_device
-    sim.load(params)
-    sim.reset()
-    if hasattr(policy, "reset"):
-        policy.reset()
-    views = sim.torch_views()
-    K_all = camera_intrinsics(sim.mjm, sim.idx, params, ev.res)
-    K = torch.as_tensor(K_all[:, cams], dtype=torch.float32, device=dev)
-    index = torch.as_tensor(np.asarray(params.index, np.int64), device=dev)
-    q_cmd = np.tile(np.asarray(task.home_qpos, np.float64), (B, 1))
+    views, K, index, q_cmd = ev.start_batch(policy, params, cams)
     servo = WaypointServo(B, chunk, cfg.servo_tol, cfg.servo_ticks)
     tol = ev.ik.settings
     unreachable = np.zeros(B, bool)
