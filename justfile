@@ -11,11 +11,11 @@ default:
 generate *args:
     {{python}} -m bindgen.cli generate "$@"
 
-# Log a dataset (path=DIR) or open a rerun file (path=FILE.rrd) in the rerun viewer
+# Log a dataset (path=DIR; episodes=N play one after another, episode=E alone) or open a rerun file (path=FILE.rrd)
 view *args:
     {{python}} -m bindgen.cli view "$@"
 
-# Train a policy (policy=bind|act|motion_tracks source=stream|DATASET_DIR ...)
+# Train a policy (policy=bind|act|motion_tracks|diffusion source=stream|DATASET_DIR ...)
 train *args:
     {{python}} -m bindgen.cli train "$@"
 
@@ -38,3 +38,7 @@ lint:
 # Throughput benchmark (one JSON line per case)
 bench *args:
     {{python}} bench/generate.py "$@"
+
+# Soak: one generate to disk, memory and demos/min sampled every batch (--jsonl PATH, then generate's words)
+soak *args:
+    {{python}} bench/soak.py "$@"

@@ -6,6 +6,7 @@ one line on stderr naming the value and the valid choices, and exit status 2; no
 
 from __future__ import annotations
 
+import errno
 import json
 import logging
 import math
@@ -17,7 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from bindgen.errors import BindgenError, ConfigError, Interrupted
-from bindgen.types import IMAGE_FORMATS
+from bindgen.types import IMAGE_FORMATS, MAX_SEED
 
 
 @dataclass(frozen=True)
@@ -171,7 +172,7 @@ def _split(s: str):
 GENERATE_OPTIONS = {
     "scene": Option(_scene_name, "cube", "registered scene"),
     "n": Option(positive_int("n"), 50, "number of successful demos to write"),
-    "seed": Option(nonneg_int("seed"), 0, "dataset seed"),
+    "seed": Option(int_in("seed", 0, MAX_SEED), 0, "dataset seed (an int64)"),
     "nworld": Option(positive_int("nworld"), None, "parallel worlds (default: <= 64 on CPU, from free memory on GPU)"),
     "out": Option(str, None, "output dataset directory (default: data/SCENE)"),
     "split": Option(_split, "full", "object positions: full, left, right"),
@@ -204,8 +205,11 @@ def cmd_generate(words: list[str]) -> int:
         res=v["res"], device=v["device"], ik=v["ik"], ik_workers=v["ik_workers"], deterministic=v["deterministic"],
         textures=v["textures"], specular=v["specular"],
     )
-    summary = generate(cfg, out, overwrite=v["overwrite"], rerun=v["rerun"], image_format=v["image_format"],
-                       jpeg_quality=v["jpeg_quality"])
+    from bindgen.procs import sigterm_as_interrupt
+
+    with sigterm_as_interrupt():  # SIGTERM (`timeout`, a scheduler) cleans up as Ctrl-C does; exit 143
+        summary = generate(cfg, out, overwrite=v["overwrite"], rerun=v["rerun"], image_format=v["image_format"],
+                           jpeg_quality=v["jpeg_quality"])
     d = summary.as_dict()
     rej = ", ".join(f"{k} {n}" for k, n in d["rejected"].items())
     print(f"wrote {d['written']} demos to {out} ({d['simulated']} simulated; rejected: {rej})")
@@ -223,7 +227,9 @@ def cmd_generate(words: list[str]) -> int:
 VIEW_OPTIONS = {
     "path": Option(str, None, "dataset directory or .rrd file"),
     "rrd": Option(str, None, "where to write the .rrd when viewing a dataset (default: PATH/episodes.rrd)"),
-    "episodes": Option(positive_int("episodes"), 4, "episodes to log from a dataset"),
+    "episodes": Option(positive_int("episodes"), 4, "episodes to log from a dataset, one after another on the "
+                                                     "step timeline (each shown alone)"),
+    "episode": Option(nonneg_int("episode"), None, "log only this dataset episode (0-based; overrides episodes=)"),
     "spawn": Option(boolean("spawn"), True, "open the rerun viewer"),
 }
 
@@ -248,8 +254,12 @@ def cmd_view(words: list[str]) -> int:
 
         rrd = Path(v["rrd"] or path / "episodes.rrd")
         store = load_dataset(path)
-        log_dataset(store, rrd, max_episodes=v["episodes"])
-        print(f"logged {min(v['episodes'], len(store))} episodes to {rrd}")
+        if v["episode"] is not None:
+            log_dataset(store, rrd, episodes=[v["episode"]])
+            print(f"logged episode {v['episode']} of {len(store)} to {rrd}")
+        else:
+            log_dataset(store, rrd, max_episodes=v["episodes"])
+            print(f"logged {min(v['episodes'], len(store))} episodes to {rrd}, one after another on the step timeline")
     elif path.suffix != ".rrd":
         raise ConfigError(f"view: path must be a dataset directory or a .rrd file, got {str(path)!r}")
     elif v["rrd"] is not None:
@@ -295,9 +305,16 @@ def main(argv: list[str] | None = None) -> int:
     except BindgenError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print("interrupted; nothing was written", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as e:  # Ctrl-C, or SIGTERM where a command turns it into this (`bindgen.procs`)
+        signum = getattr(e, "signum", signal.SIGINT)
+        print(f"interrupted ({signal.Signals(signum).name}); nothing was written", file=sys.stderr)
+        return 128 + signum
+    except OSError as e:
+        if e.errno not in (errno.ENOSPC, errno.EDQUOT):
+            raise
+        print(f"error: no space left on the file system ({e.filename or e}); free some space and run again",
+              file=sys.stderr)
+        return 2
 
 
 PARENT_ENV = "BINDGEN_PARENT_PID"
@@ -310,14 +327,10 @@ def follow_parent() -> None:
     (`PR_SET_PDEATHSIG`), so no cell outlives its study; a training then saves its step as on any SIGTERM.
     Linux sends it each time the thread that is the parent exits, so a multi-threaded parent dying can
     deliver it more than once. Elsewhere (not Linux, no libc) a no-op."""
-    pid = os.environ.get(PARENT_ENV)
-    if not pid or not sys.platform.startswith("linux"):
-        return
-    import ctypes
+    from bindgen.procs import set_pdeathsig
 
-    try:
-        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGTERM))  # 1 = PR_SET_PDEATHSIG
-    except (OSError, AttributeError):
+    pid = os.environ.get(PARENT_ENV)
+    if not pid or not set_pdeathsig(signal.SIGTERM):
         return
     if os.getppid() != int(pid):  # the parent died before the request: too late for the kernel to tell
         os.kill(os.getpid(), signal.SIGTERM)

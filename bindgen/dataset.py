@@ -45,7 +45,6 @@ import math
 import mmap
 import multiprocessing
 import os
-import shutil
 import tempfile
 import weakref
 from collections.abc import Mapping, Sequence
@@ -60,8 +59,21 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from bindgen.errors import BindgenError, OutputExistsError, ShapeError, choice
+from bindgen.features import (
+    ACTION_NAMES,
+    CAMERAS_PREFIX,
+    OBJECT_POSE_KEY,
+    OBJECT_POSE_NAMES,
+    QUAT_NAMES,
+    STATE_NAMES,
+    conventions,
+    describe,
+    legacy_renames,
+)
+from bindgen.outdir import LockedDir, remove_stale, replace_dir
+from bindgen.procs import die_with_parent
 from bindgen.rotation import mat_to_rot6d, quat_to_mat
-from bindgen.types import IMAGE_FORMATS, STAGES, EpisodeParams, Outcome, Rollout, SceneTask, as_path
+from bindgen.types import IMAGE_FORMATS, EpisodeParams, Outcome, Rollout, SceneTask, as_path
 
 # --------------------------------------------------------------------------------------------
 # Format constants (LeRobot v3.0, `src/lerobot/datasets/utils.py`)
@@ -98,10 +110,6 @@ IMAGE_LOADING = ("lazy", "eager", "none")
 START_METHODS = ("spawn", "forkserver", "fork")
 POOLS = ("thread", "process")
 
-STATE_NAMES = ["x", "y", "z", "r00", "r10", "r20", "r01", "r11", "r21", "gripper"]
-ACTION_NAMES = STATE_NAMES[:9] + ["gripper_cmd"]
-QUAT_NAMES = ["qw", "qx", "qy", "qz"]
-ENV_STATE_NAMES = ["x", "y", "z", "qw", "qx", "qy", "qz"]
 
 BINDGEN_PREFIX = "bindgen/"
 
@@ -118,13 +126,13 @@ def image_key(camera: str) -> str:
 
 
 def intrinsics_key(camera: str) -> str:
-    """Feature name of a camera's intrinsics K (3, 3) [px]."""
-    return f"observation.cameras.{camera}.intrinsics"
+    """Feature name of a camera's intrinsics K (3, 3) [px] (not under `observation.`: see `bindgen.features`)."""
+    return f"{CAMERAS_PREFIX}{camera}.intrinsics"
 
 
 def extrinsics_key(camera: str) -> str:
-    """Feature name of a camera's world-to-camera extrinsics (4, 4)."""
-    return f"observation.cameras.{camera}.extrinsics"
+    """Feature name of a camera's world-to-camera extrinsics (4, 4) (not under `observation.`)."""
+    return f"{CAMERAS_PREFIX}{camera}.extrinsics"
 
 
 def update_chunk_file_indices(chunk_index: int, file_index: int, chunks_size: int) -> tuple[int, int]:
@@ -142,7 +150,8 @@ def build_features(task: SceneTask, image_hw: Mapping[str, tuple[int, int]]) -> 
         image_hw: camera name -> (height, width) [px] for each camera with images (may be empty).
 
     Returns:
-        feature name -> {"dtype", "shape", "names"}, LeRobot's default columns last.
+        feature name -> {"dtype", "shape", "names", "description"} (`bindgen.features.describe`; LeRobot ignores
+        the description), LeRobot's default columns last.
     """
     cams = task.cameras.names
     feats: dict[str, dict] = {}
@@ -155,11 +164,13 @@ def build_features(task: SceneTask, image_hw: Mapping[str, tuple[int, int]]) -> 
     feats["observation.eef_quat"] = {"dtype": "float32", "shape": [4], "names": list(QUAT_NAMES)}
     feats["observation.joints"] = {"dtype": "float32", "shape": [len(task.arm_joints)],
                                    "names": list(task.arm_joints)}
-    feats["observation.environment_state"] = {"dtype": "float32", "shape": [7], "names": list(ENV_STATE_NAMES)}
+    feats[OBJECT_POSE_KEY] = {"dtype": "float32", "shape": [7], "names": list(OBJECT_POSE_NAMES)}
     for cam in cams:
         feats[intrinsics_key(cam)] = {"dtype": "float32", "shape": [3, 3], "names": ["rows", "cols"]}
         feats[extrinsics_key(cam)] = {"dtype": "float32", "shape": [4, 4], "names": ["rows", "cols"]}
     feats["action"] = {"dtype": "float32", "shape": [10], "names": list(ACTION_NAMES)}
+    for k, ft in feats.items():
+        ft["description"] = describe(k, task.gripper_open, task.gripper_closed)
     for k, v in DEFAULT_FEATURES.items():
         feats[k] = {"dtype": v["dtype"], "shape": list(v["shape"]), "names": v["names"]}
     return feats
@@ -407,7 +418,7 @@ class _SharedFrames:
     pickled copies. Removed when every episode of it has been written (or on abort)."""
 
     def __init__(self, images: dict[str, np.ndarray], directory: str):
-        fd, self.path = tempfile.mkstemp(prefix="bindgen-frames-", dir=directory)
+        fd, self.path = tempfile.mkstemp(prefix=_frames_prefix(), dir=directory)
         try:
             self.layout: dict[str, tuple[int, tuple[int, ...]]] = {}
             offset = 0
@@ -436,7 +447,7 @@ class _SharedFrames:
         (26 against 3 GB/s on the 2-core development machine).
         """
         self = cls.__new__(cls)
-        fd, self.path = tempfile.mkstemp(prefix="bindgen-frames-", dir=directory)
+        fd, self.path = tempfile.mkstemp(prefix=_frames_prefix(), dir=directory)
         try:
             self.layout, offset = {}, 0
             for key, shape in shapes.items():
@@ -489,6 +500,35 @@ class _SharedFrames:
                 pass
             self._mmap = None
         _remove_file(self.path)
+
+
+def _frames_prefix(pid: int | None = None) -> str:
+    """Name prefix of a process's shared-memory frame files: its pid, so that what a killed writer left in
+    `SHM_DIR` (memory, not disk) can be told apart and removed (`remove_stale_frames`)."""
+    return f"bindgen-frames-{os.getpid() if pid is None else pid}-"
+
+
+def remove_stale_frames(directory: str = SHM_DIR) -> list[str]:
+    """Removes the frame files of writer processes that no longer exist (killed outright); returns them."""
+    removed = []
+    try:
+        names = os.listdir(directory)
+    except OSError:
+        return removed
+    for name in names:
+        parts = name.split("-")
+        if len(parts) < 4 or parts[:2] != ["bindgen", "frames"] or not parts[2].isdigit():
+            continue
+        try:
+            os.kill(int(parts[2]), 0)
+            continue  # alive (or a pid reused by a live process: kept, to be safe)
+        except ProcessLookupError:
+            pass
+        except PermissionError:  # alive, someone else's
+            continue
+        _remove_file(os.path.join(directory, name))
+        removed.append(name)
+    return removed
 
 
 def _remove_file(path: str) -> None:
@@ -561,6 +601,7 @@ def check_output(root: str | Path, overwrite: bool) -> Path:
             parent cannot be created or written.
     """
     root = as_path(root).absolute()
+    remove_stale(root)  # temp dirs of dead runs for this output; finishes an interrupted overwrite first
     if root.exists() or root.is_symlink():
         if not overwrite:
             raise OutputExistsError(f"output {root} already exists; pass overwrite=true to replace it")
@@ -714,17 +755,20 @@ class DatasetWriter:
         self._closed = False
 
         self._created = _mkdirs(self.root.parent)
-        self._tmp = Path(tempfile.mkdtemp(prefix=f".{self.root.name}.tmp-", dir=self.root.parent))
+        self._tmp_dir = LockedDir(self.root)  # locked while this process lives: see bindgen.outdir
+        self._tmp = self._tmp_dir.path
         umask = os.umask(0)
         os.umask(umask)
         os.chmod(self._tmp, 0o777 & ~umask)  # mkdtemp makes it 0700; the dataset gets the usual mode
         # A writer dropped without close()/abort() (or at interpreter exit) still removes its temp dir.
-        self._cleanup = weakref.finalize(self, shutil.rmtree, str(self._tmp), True)
+        self._cleanup = weakref.finalize(self, self._tmp_dir.remove)
         self._pool: ProcessPoolExecutor | ThreadPoolExecutor | None = None
         if workers > 0 and pool == "thread":
             self._pool = ThreadPoolExecutor(workers, thread_name_prefix="bindgen-encode")
         elif workers > 0:
-            self._pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context(start_method))
+            remove_stale_frames()  # what a writer killed outright (SIGKILL) left in shared memory
+            self._pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context(start_method),
+                                             initializer=die_with_parent, initargs=(os.getpid(),))
 
     # -- context manager ------------------------------------------------------------------
 
@@ -1047,7 +1091,7 @@ class DatasetWriter:
             "observation.state": np.concatenate([r.tcp_pos, rot6d, np.asarray(r.gripper)[..., None]], -1).astype(f32),
             "observation.eef_quat": np.array(r.tcp_quat, dtype=f32),
             "observation.joints": np.array(r.qpos, dtype=f32),
-            "observation.environment_state": np.concatenate([r.object_pos, r.object_quat], -1).astype(f32),
+            OBJECT_POSE_KEY: np.concatenate([r.object_pos, r.object_quat], -1).astype(f32),
             "action": np.array(r.action, dtype=f32),
         }
         for c, cam in enumerate(self.task.cameras.names):
@@ -1085,7 +1129,9 @@ class DatasetWriter:
                 p + "progress": float(outcome.progress[i]),
                 p + "success": bool(outcome.success[i]),
             }
-            for s in STAGES:
+            if self.task.target_yaw is not None:  # only scenes that turn their target: others' schema is unchanged
+                row[p + "target_yaw"] = float(params.target_yaw[i])
+            for s in self.task.stages:
                 row[p + "stage/" + s] = bool(outcome.stages[s][i]) if s in outcome.stages else False
             rows.append(row)
         return rows
@@ -1233,6 +1279,7 @@ class DatasetWriter:
             "fps": float(self.task.fps),
             "cameras": list(self.task.cameras.names),
             "arm_joints": list(self.task.arm_joints),
+            "conventions": conventions(self.task.cameras.names, self.task.gripper_open, self.task.gripper_closed),
             "geometry": {"object_half_size": float(self.task.object_half_size),
                          "target_radius": float(self.task.target_radius),
                          "target_top_z": float(self.task.target_top_z)},
@@ -1250,12 +1297,7 @@ class DatasetWriter:
         if root.exists() or root.is_symlink():
             if not self.overwrite:
                 raise OutputExistsError(f"output {root} already exists; pass overwrite=true to replace it")
-            trash = Path(tempfile.mkdtemp(prefix=f".{root.name}.old-", dir=root.parent))
-            os.rename(root, trash / "old")
-            os.rename(self._tmp, root)
-            shutil.rmtree(trash, ignore_errors=True)
-        else:
-            os.rename(self._tmp, root)
+        replace_dir(self._tmp_dir, root)  # one atomic exchange where the platform has it (bindgen.outdir)
         self._cleanup.detach()
         self._created = []
 
@@ -1396,7 +1438,7 @@ class EpisodeStore:
     @property
     def camera_names(self) -> list[str]:
         """Cameras with intrinsics, in feature order."""
-        pre, suf = "observation.cameras.", ".intrinsics"
+        pre, suf = CAMERAS_PREFIX, ".intrinsics"
         return [k[len(pre):-len(suf)] for k in self.features if k.startswith(pre) and k.endswith(suf)]
 
     def _check_episode(self, episode: int) -> int:
@@ -1465,7 +1507,8 @@ class EpisodeStore:
         if ck in self._cache:
             self._cache.move_to_end(ck)
             return self._cache[ck]
-        table = pq.ParquetFile(self._files[file_id].path).read_row_group(group, columns=[key])
+        path = self._files[file_id].path
+        table = _read_parquet(path, lambda p: pq.ParquetFile(p).read_row_group(group, columns=[key]))
         col = table.column(0).combine_chunks()
         if isinstance(col, pa.ExtensionArray):
             col = col.storage
@@ -1511,6 +1554,17 @@ def _read_json(path: Path) -> Any:
         raise DatasetError(f"incomplete dataset: {path} is missing") from None
     except json.JSONDecodeError as err:
         raise DatasetError(f"{path} is not valid JSON: {err}") from None
+
+
+def _read_parquet(path: Path, read):
+    """`read(path)`, with a damaged file (truncated by a full disk or a killed copy) reported as one
+    DatasetError naming it instead of pyarrow's ArrowInvalid/OSError."""
+    try:
+        return read(path)
+    except (pa.ArrowException, OSError) as err:
+        why = " ".join(str(err).split())[:200]
+        raise DatasetError(f"{path} is unreadable, truncated or damaged ({why}); write the dataset again "
+                           "(just generate ... overwrite=true)") from None
 
 
 def _episodes_columns(table: pa.Table) -> tuple[dict, dict]:
@@ -1565,7 +1619,7 @@ def load_dataset(root: str | Path, *, images: str = "lazy", cache_size: int = 64
 
     if not (root / TASKS_PATH).is_file():
         raise DatasetError(f"incomplete dataset: {root / TASKS_PATH} is missing")
-    tasks_t = pq.read_table(root / TASKS_PATH)
+    tasks_t = _read_parquet(root / TASKS_PATH, pq.read_table)
     task_col = next((c for c in ("__index_level_0__", "task") if c in tasks_t.column_names), None)
     if task_col is None or "task_index" not in tasks_t.column_names:
         raise DatasetError(f"{root / TASKS_PATH} must have a task string index and a task_index column")
@@ -1575,7 +1629,7 @@ def load_dataset(root: str | Path, *, images: str = "lazy", cache_size: int = 64
     ep_paths = sorted((root / EPISODES_DIR).glob("*/*.parquet"))
     if not ep_paths:
         raise DatasetError(f"incomplete dataset: no episodes metadata in {root / EPISODES_DIR}")
-    ep_table = pa.concat_tables([pq.read_table(p) for p in ep_paths], promote_options="default")
+    ep_table = pa.concat_tables([_read_parquet(p, pq.read_table) for p in ep_paths], promote_options="default")
     ep_table = ep_table.sort_by("episode_index")
     episodes, episode_stats = _episodes_columns(ep_table)
     n_ep = len(ep_table)
@@ -1606,11 +1660,11 @@ def load_dataset(root: str | Path, *, images: str = "lazy", cache_size: int = 64
         path = root / info["data_path"].format(chunk_index=chunk, file_index=file)
         if not path.is_file():
             raise DatasetError(f"incomplete dataset: {path} is missing")
-        pf = pq.ParquetFile(path)
+        pf = _read_parquet(path, pq.ParquetFile)
         missing = [k for k in features if features[k]["dtype"] != "video" and k not in pf.schema_arrow.names]
         if missing:
             raise DatasetError(f"{path} lacks feature columns {missing}")
-        table = pf.read(columns=numeric)
+        table = _read_parquet(path, lambda _, pf=pf: pf.read(columns=numeric))
         for k in numeric:
             parts[k].append(_to_numpy(table.column(k), features[k]))
         rg_rows = [pf.metadata.row_group(g).num_rows for g in range(pf.metadata.num_row_groups)]
@@ -1634,5 +1688,21 @@ def load_dataset(root: str | Path, *, images: str = "lazy", cache_size: int = 64
         want = np.arange(n) - np.repeat(episodes["dataset_from_index"], lengths)
         if not np.array_equal(data["frame_index"], want):
             raise DatasetError(f"data 'frame_index' column of {root} does not count 0..length-1 per episode")
+    _rename_legacy_keys(info, stats, episode_stats, data)
     return EpisodeStore(root, info, stats, episodes, episode_stats, tasks, bindgen, data, files, file_of_episode,
                         images, cache_size)
+
+
+def _rename_legacy_keys(info: dict, stats: dict, episode_stats: dict, data: dict) -> None:
+    """Gives the numeric features of a dataset written with the old names (`observation.cameras.*`,
+    `observation.environment_state`) today's names (`bindgen.features.legacy_renames`), in place and in
+    feature order, so every reader asks for one name; `info["legacy_renames"]` records old -> new."""
+    renames = legacy_renames(info["features"])
+    if not renames:
+        return
+    info["features"] = {renames.get(k, k): ft for k, ft in info["features"].items()}
+    for d in (stats, episode_stats, data):
+        for old, new in renames.items():
+            if old in d:
+                d[new] = d.pop(old)
+    info["legacy_renames"] = renames

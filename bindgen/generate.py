@@ -14,9 +14,12 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import errno
+import functools
 import logging
 import math
 import os
+import queue as queue_mod
 import time
 from collections import Counter
 from collections.abc import Iterator
@@ -83,8 +86,10 @@ class GenerateConfig:
     def __post_init__(self):
         if not isinstance(self.n, (int, np.integer)) or isinstance(self.n, bool) or self.n < 1:
             raise ConfigError(f"n must be a positive integer, got {self.n!r}")
-        if not isinstance(self.seed, (int, np.integer)) or self.seed < 0:
-            raise ConfigError(f"seed must be a non-negative integer, got {self.seed!r}")
+        from bindgen.types import MAX_SEED
+
+        if not isinstance(self.seed, (int, np.integer)) or not 0 <= self.seed <= MAX_SEED:
+            raise ConfigError(f"seed must be an integer in [0, {MAX_SEED}], got {self.seed!r}")
         if self.nworld is not None and (not isinstance(self.nworld, (int, np.integer)) or self.nworld < 1):
             raise ConfigError(f"nworld must be a positive integer, got {self.nworld!r}")
         choice("split", self.split, OBJECT_SPLITS)
@@ -93,6 +98,10 @@ class GenerateConfig:
         choice("ik", self.ik, IK_SOLVERS)
         if self.ik_workers < 0:
             raise ConfigError(f"ik_workers must be >= 0, got {self.ik_workers}")
+        if isinstance(self.device, str) and self.device.startswith("cuda"):
+            from bindgen.warp_runtime import require_cuda
+
+            require_cuda(self.device)  # one line saying so, before anything starts
 
     def resolved_nworld(self, device: str, task: SceneTask | None = None, store_images: bool = True) -> int:
         """nworld, or by default: on the CPU one batch covering n at the expert's success rate; on a GPU
@@ -243,6 +252,7 @@ class Generator:
                                                  textures=cfg.textures, specular=cfg.specular))
         self.timing = Counter()
         self.prefetch = self.sim.device.is_cuda if prefetch is None else bool(prefetch)
+        self.on_frame = None  # BatchSim.simulate's callback (progress on the CPU, where frames run synchronously)
 
     def _submit_plan(self) -> Future:
         index = np.arange(self._next_index, self._next_index + self.nworld)
@@ -267,7 +277,7 @@ class Generator:
         self._pending = self._submit_plan()
         self._t_launch = time.perf_counter()
         self.sim.load(params, ctrl)
-        self.sim.simulate()
+        self.sim.simulate(self.on_frame)
         self._inflight = (params, plan, ik)
 
     def harvest(self, host_images: bool = True) -> Batch:
@@ -341,11 +351,21 @@ class Generator:
             close()
 
 
-def _batch_worker(cfg: GenerateConfig, nworld: int, rank: int, procs: int, queue) -> None:
-    """Process `rank` of `procs`: simulates batches rank, rank + procs, ... and queues them."""
+def _batch_worker(cfg: GenerateConfig, nworld: int, rank: int, procs: int, queue, frames=None,
+                  parent_pid: int | None = None) -> None:
+    """Process `rank` of `procs`: simulates batches rank, rank + procs, ... and queues them; `frames[rank]`
+    (shared memory) is -1 while it starts, then the frames its current batch has simulated; exits when the
+    process `parent_pid` dies (`bindgen.procs.die_with_parent`)."""
+    if parent_pid is not None:
+        from bindgen.procs import die_with_parent
+
+        die_with_parent(parent_pid, at_once=True)  # `generate` starts and stops them in one call
     try:
         gen = Generator(dataclasses.replace(cfg, first_index=cfg.first_index + rank * nworld), nworld=nworld,
                         stride=procs * nworld)
+        if frames is not None:
+            gen.on_frame = functools.partial(frames.__setitem__, rank)
+            frames[rank] = 0
         for batch in gen.batches():
             queue.put(batch)
     except BaseException as e:  # noqa: BLE001 - reported to the parent, which raises
@@ -363,21 +383,32 @@ class ParallelBatches:
         ctx = mp.get_context("spawn")
         self.nworld, self.procs = nworld, procs
         self.queues = [ctx.Queue(maxsize=1) for _ in range(procs)]
-        self.workers = [ctx.Process(target=_batch_worker, args=(cfg, nworld, r, procs, q), daemon=True)
+        self.frames = ctx.Array("i", [-1] * procs, lock=False)  # per worker: -1 starting, else frames simulated
+        self.workers = [ctx.Process(target=_batch_worker, args=(cfg, nworld, r, procs, q, self.frames, os.getpid()),
+                                    daemon=True)
                         for r, q in enumerate(self.queues)]
         for w in self.workers:
             w.start()
         self.timing = Counter()
 
-    def batches(self) -> Iterator[Batch]:
+    def batches(self, waiting=None) -> Iterator[Batch]:
+        """Batches in episode-index order; while one is not ready, `waiting(frames)` is called every 0.25 s
+        with its worker's frames simulated (-1: still starting)."""
         b = 0
         while True:
-            item = self.queues[b % self.procs].get()
+            item = self._next(b % self.procs, waiting)
             if isinstance(item, BaseException):
                 raise item
             self.timing.update(item.seconds)
             yield item
             b += 1
+
+    def _next(self, rank: int, waiting):
+        while True:
+            try:
+                return self.queues[rank].get(timeout=0.25 if waiting else None)
+            except queue_mod.Empty:
+                waiting(self.frames[rank])
 
     def close(self) -> None:
         for w in self.workers:
@@ -432,32 +463,45 @@ def generate(cfg: GenerateConfig, out, *, overwrite: bool = False, rerun: str | 
             encoder; the stats are the same exact counts either way). One simulator process only.
     """
     from bindgen.dataset import DatasetWriter, check_output
+    from bindgen.preflight import check_device, check_memory, check_rrd_path, check_scene_model
 
     check_output(out, overwrite)
     choice("image_format", image_format, IMAGE_FORMATS)
     if rerun is not None:
-        _check_rrd_path(rerun)
-    from bindgen.sim import default_device
+        check_rrd_path(rerun)
     from scenes import get_scene
 
     t_start = time.perf_counter()
     summary = Summary(out=str(out))
     task = get_scene(cfg.scene)
-    device = cfg.device or default_device()
+    device = check_device(cfg.device)  # before any simulation: the device, the MJCF, the memory of a batch
+    check_scene_model(task)
     procs = sim_procs or default_sim_procs(device)
     if procs > 1:  # each process takes an equal share of one batch's worth of episodes
         nworld = cfg.nworld or max(1, -(-cfg.resolved_nworld(device, task) // procs))
-        gen = ParallelBatches(cfg, procs, nworld)
+        nworld = check_memory(task, cfg.res, device, nworld, procs, bytes_per_world(task, cfg.res, True),
+                              given=cfg.nworld is not None)
     else:
-        gen = Generator(cfg)
-        nworld = gen.nworld
+        nworld = check_memory(task, cfg.res, device, cfg.resolved_nworld(device, task), 1,
+                              bytes_per_world(task, cfg.res, True), given=cfg.nworld is not None)
+    bar = GenerationProgress(cfg.n, task.n_frames, task.fps, progress)  # after the checks: a refusal is one line
+    try:
+        if procs > 1:
+            gen = ParallelBatches(cfg, procs, nworld)
+        else:
+            gen = Generator(cfg, nworld=nworld)
+            bar.simulating(None)  # the simulator is up (compiled in Generator)
+            if not gen.sim.device.is_cuda:  # frames run synchronously: the bar can follow them
+                gen.on_frame = bar.simulating
+    except BaseException:
+        bar.close()
+        raise
     if image_workers is None:  # PNG encoding in parallel only where cores are plentiful (GPU hosts)
         image_workers = 0 if device == "cpu" else max(0, usable_cpus() - 2)
     if image_hist is None:  # on a GPU the encoders' pixel counts are made on the device
         image_hist = not str(device).startswith("cpu")
     max_episodes = cfg.max_episodes or 4 * cfg.n + procs * nworld
     logged = []
-    bar = _progress(cfg.n, progress)
     try:
         # A batch encodes while the next one simulates (its frames wait in shared memory); `add` of the next
         # batch blocks until the previous one is written, which bounds host memory (`resolved_nworld`).
@@ -480,7 +524,8 @@ def generate(cfg: GenerateConfig, out, *, overwrite: bool = False, rerun: str | 
                     buffers.append(writer.frame_buffer(shapes))
                     return None if buffers[-1] is None else buffers[-1].images
 
-            batches = gen.batches(image_out=image_out, image_hist=image_hist) if procs == 1 else gen.batches()
+            batches = (gen.batches(image_out=image_out, image_hist=image_hist) if procs == 1
+                       else gen.batches(waiting=bar.simulating))
             t = time.perf_counter()
             for batch in batches:
                 timing["wait_batches" if summary.simulated else "first_batch"] += time.perf_counter() - t
@@ -504,8 +549,7 @@ def generate(cfg: GenerateConfig, out, *, overwrite: bool = False, rerun: str | 
                                copy=False)  # a batch's arrays are fresh and never reused
                 timing["write_add"] += time.perf_counter() - t
                 summary.written += len(acc)
-                bar.update(len(acc))
-                bar.set_postfix(simulated=summary.simulated, rejected=sum(summary.rejected.values()))
+                bar.written(len(acc), summary.simulated, sum(summary.rejected.values()))
                 if summary.written >= cfg.n:
                     break
                 if summary.simulated >= max_episodes:
@@ -518,6 +562,11 @@ def generate(cfg: GenerateConfig, out, *, overwrite: bool = False, rerun: str | 
             t = time.perf_counter()
         timing["write_close"] = time.perf_counter() - t
         summary.timing = timing
+    except OSError as err:  # the writer has removed its temporary directory (and nothing is at `out`)
+        if err.errno in (errno.ENOSPC, errno.EDQUOT):
+            raise ConfigError(f"no space left on the file system of out={str(out)!r} ({os.strerror(err.errno)}); "
+                              "nothing was written: free some space there or choose another out=") from None
+        raise
     finally:
         bar.close()
         gen.close()
@@ -532,18 +581,52 @@ def generate(cfg: GenerateConfig, out, *, overwrite: bool = False, rerun: str | 
     return summary
 
 
-def _check_rrd_path(path) -> None:
-    from pathlib import Path
+class GenerationProgress:
+    """The progress bar of `generate`: demos written of n, and until each batch is in, what the run is doing:
+    starting (loading the scene, compiling Warp kernels: minutes on a first run, seconds once Warp's kernel
+    cache holds them), then the batch being simulated, per simulated second where the frames can be followed
+    (the CPU; on CUDA a batch's frames are only enqueued).
 
-    p = Path(path)
-    if p.suffix != ".rrd":
-        raise ConfigError(f"rerun must be a path ending in .rrd, got {str(path)!r}")
-    parent = p.parent if str(p.parent) else Path(".")
-    if parent.exists() and not os.access(parent, os.W_OK):
-        raise ConfigError(f"rerun: cannot write {str(path)!r} (directory {str(parent)!r} is not writable)")
+    Args:
+        total: n.
+        n_frames: Frames per episode.
+        fps: Frames per simulated second.
+        enabled: False: no output.
+    """
 
+    STARTING = "starting: loading the scene, compiling Warp kernels (the first run: minutes)"
 
-def _progress(total: int, enabled: bool):
-    from tqdm.auto import tqdm
+    def __init__(self, total: int, n_frames: int, fps: float, enabled: bool):
+        from tqdm.auto import tqdm
 
-    return tqdm(total=total, desc="demos", unit="demo", disable=not enabled, dynamic_ncols=True)
+        self.bar = tqdm(total=total, desc=self.STARTING, unit="demo", disable=not enabled, dynamic_ncols=True)
+        self.n_frames, self.fps = int(n_frames), float(fps)
+        self.batches = 0  # batches in
+        self.shown = self.STARTING
+
+    def simulating(self, frames: int | None) -> None:
+        """Frames of the awaited batch simulated so far (-1: its simulator is still starting; None: not known)."""
+        which = "first batch" if self.batches == 0 else f"batch {self.batches + 1}"
+        if frames is None:
+            text = f"{which}: simulating"
+        elif frames < 0:
+            text = self.STARTING
+        else:
+            text = f"{which}: {int(frames / self.fps)} of {self.n_frames / self.fps:g} s simulated"
+        if text != self.shown:
+            self.shown = text
+            self.bar.set_description_str(text)
+        else:
+            self.bar.refresh()  # the elapsed time moves
+
+    def written(self, n: int, simulated: int, rejected: int) -> None:
+        """A batch is in: `n` of its demos were written."""
+        self.batches += 1
+        self.shown = "demos"
+        self.bar.set_description_str("demos", refresh=False)
+        self.bar.set_postfix(simulated=simulated, rejected=rejected, refresh=False)
+        self.bar.update(n)
+        self.bar.refresh()
+
+    def close(self) -> None:
+        self.bar.close()

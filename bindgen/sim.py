@@ -13,7 +13,8 @@ Open loop (`simulate`), observe and act are replayed once per recorded frame; ke
 tick counter from device memory, so no host round trip happens during an episode. Closed loop
 (evaluation), the caller reads the observation between the two and writes the next ticks'
 commands with `set_ctrl`. Per-world model fields (scene camera
-pose and field of view, target body position) are batched through `put_model(batch_sizes=...)`
+pose and field of view, target body position, and its orientation for a scene with
+`SceneTask.target_yaw`) are batched through `put_model(batch_sizes=...)`
 and assigned in place, never replaced (the graphs hold their pointers).
 
 Divergence (NaN/Inf in qpos/qvel) and contact/constraint overflow are flagged per world; the
@@ -33,11 +34,12 @@ from bindgen.camera import intrinsics_from_fovy
 from bindgen.errors import ConfigError, ShapeError
 from bindgen.expert import plan_action
 from bindgen.mjsim import SceneIndex, initial_qpos, load_model
-from bindgen.rotation import mat_to_quat
+from bindgen.rotation import mat_to_quat, yaw_quat
 from bindgen.types import EEFPlan, EpisodeParams, Rollout, SceneTask
+from bindgen.warp_runtime import init_warp, require_cuda
 
 log = logging.getLogger(__name__)
-wp.config.log_level = wp.LOG_WARNING  # no per-module load lines; warnings and errors still show
+init_warp()  # log level: warnings (no per-module load lines); no missing-CUDA-driver line on CPU-only machines
 
 # Overflow bits that invalidate physics (mujoco_warp OverflowType): nefc, njmax_nnz, broadphase,
 # narrowphase, ccd. Solver iteration limits are not errors.
@@ -49,7 +51,7 @@ CONTACT_DIST_TOL = 1e-4
 
 def default_device() -> str:
     """'cuda' when Warp sees a CUDA device, else 'cpu'."""
-    wp.init()
+    init_warp()
     return "cuda" if wp.is_cuda_available() else "cpu"
 
 
@@ -383,6 +385,8 @@ class BatchSim:
 
         self.task = task
         self.cfg = cfg
+        if isinstance(cfg.device, str) and cfg.device.startswith("cuda"):
+            require_cuda(cfg.device)
         self.device = wp.get_device(cfg.device or default_device())
         self.mjm = load_model(task)
         mjm = self.mjm
@@ -400,7 +404,10 @@ class BatchSim:
         W, H = cfg.res
 
         with wp.ScopedDevice(self.device):
-            self.m = mjw.put_model(mjm, batch_sizes={"cam_pos": nw, "cam_quat": nw, "cam_fovy": nw, "body_pos": nw})
+            batch = {"cam_pos": nw, "cam_quat": nw, "cam_fovy": nw, "body_pos": nw}
+            if task.target_yaw is not None:
+                batch["body_quat"] = nw  # the target's yaw; other scenes keep the shared field
+            self.m = mjw.put_model(mjm, batch_sizes=batch)
             self.m.opt.warn_overflow = 0  # we read d.overflow per world instead of printing
             if cfg.deterministic:
                 self.m.opt.deterministic = 7  # DeterminismType.ALL
@@ -562,6 +569,10 @@ class BatchSim:
         cam_quat[:, sc] = full.cam_quat
         cam_fovy[:, sc] = full.cam_fovy
         body_pos[:, self.idx.target_body] = full.target_pos
+        if self.task.target_yaw is not None:
+            body_quat = self.m.body_quat.numpy()
+            body_quat[:, self.idx.target_body] = yaw_quat(full.target_yaw)
+            self.m.body_quat.assign(body_quat)
         self.m.cam_pos.assign(cam_pos)
         self.m.cam_quat.assign(cam_quat)
         self.m.cam_fovy.assign(cam_fovy)
@@ -569,12 +580,19 @@ class BatchSim:
         self.params = params
         self.n_active = B
 
-    def simulate(self) -> None:
-        """Runs the loaded batch to the end of the episode (asynchronous on CUDA)."""
+    def simulate(self, on_frame=None) -> None:
+        """Runs the loaded batch to the end of the episode (asynchronous on CUDA).
+
+        Args:
+            on_frame: Called with the number of frames done after each frame's ticks were launched (on the
+                CPU: simulated; on CUDA: only enqueued), e.g. for a progress bar.
+        """
         self.reset()
-        for _ in range(self.n_frames):
+        for f in range(self.n_frames):
             self.observe()
             self.act()
+            if on_frame is not None:
+                on_frame(f + 1)
 
     # Closed-loop stepping: reset(), then per frame observe() -> (read obs, set_ctrl) -> act().
 
@@ -731,6 +749,7 @@ class BatchSim:
             object_quat=o["object_quat"].reshape(B, T, 4).astype(np.float64),  # mujoco-warp stores wxyz
             object_linvel=o["object_linvel"].reshape(B, T, 3).astype(np.float64),
             target_pos=np.asarray(self.params.target_pos, dtype=np.float64),
+            target_yaw=np.asarray(self.params.target_yaw, dtype=np.float64),
             contacts=o["contacts"][..., : len(self.task.contact_pairs)].astype(bool),
             action=action,
             intrinsics=np.broadcast_to(K[:, None], (B, T, ncam, 3, 3)).astype(np.float32),

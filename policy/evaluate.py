@@ -32,7 +32,8 @@ Observation (`policy.base` format) at frame f, for the policy's views (by camera
 images uint8 (B, N, H, W, 3) (a strided view of the simulator's image buffer when the views are the
 task's cameras in order), intrinsics (B, N, 3, 3) [px], extrinsics (B, N, 4, 4) world -> camera
 (the wrist camera moves), state (B, 10) = [TCP pos, rot6d, gripper opening] measured at frame f,
-plus "frame" (B,) and "episode_index" (B,) int64 (used by scripted policies, ignored by learned ones).
+plus "frame" (B,) and "episode_index" (B,) int64 (used by scripted policies, and by the diffusion policy to
+seed its sampling noise per episode and frame, so repeated evaluations give the same episodes).
 
 Outputs (`write_summary`): summary.json, episodes.jsonl and, for the viewpoint grid, grid.png, a
 14 x 14 heatmap of mean progress indexed [elevation row, azimuth column] as `grid_viewpoints`.
@@ -79,7 +80,7 @@ from bindgen.randomize import (
     sample_episodes,
 )
 from bindgen.rotation import mat_to_quat, mat_to_rot6d, quat_to_mat, rot6d_to_mat
-from bindgen.types import STAGES, EEFPlan, EpisodeParams, Outcome, Rollout, SceneTask
+from bindgen.types import EEFPlan, EpisodeParams, Outcome, Rollout, SceneTask
 from policy.servo import SERVO_MAX_S, SERVO_TICKS, SERVO_TOL, check_servo_config, run_servo_batch
 
 log = logging.getLogger(__name__)
@@ -303,12 +304,13 @@ class EvalResult:
         """One JSON-safe record per episode (what episodes.jsonl holds)."""
         p, o = self.params, self.outcome
         az, el = grid_viewpoints() if self.grid is not None else (None, None)
-        frame_s = self.config.scene_task().frame_dt
+        task = self.config.scene_task()
+        frame_s = task.frame_dt
         rows = []
         for i in range(len(p)):
             r = {
                 "index": int(p.index[i]), "progress": float(o.progress[i]), "success": bool(o.success[i]),
-                "stages": {s: bool(o.stages[s][i]) for s in STAGES},
+                "stages": {s: bool(o.stages[s][i]) for s in task.stages},
                 **({"stage_s": {s: (round(float(f[i]) * frame_s, 3) if f[i] >= 0 else None)
                                 for s, f in o.first_frame.items()}} if o.first_frame else {}),
                 "diverged": bool(self.diverged[i]), "overflow": bool(self.overflow[i]),
@@ -319,6 +321,8 @@ class EvalResult:
             }
             if self.end_frame is not None:
                 r.update(end_s=round(float(self.end_frame[i]) * frame_s, 3), chunks=int(self.chunks[i]))
+            if task.target_yaw is not None:
+                r["target_yaw"] = round(float(p.target_yaw[i]), 5)
             if az is not None:
                 cell = int(p.index[i]) % (GRID_SIZE * GRID_SIZE)
                 r.update(cell=cell, row=cell // GRID_SIZE, col=cell % GRID_SIZE,
@@ -687,7 +691,7 @@ class Evaluator:
         finally:
             if training:
                 policy.train()
-        outcome = Outcome(stages={s: np.concatenate([o.stages[s] for o in outcomes]) for s in STAGES},
+        outcome = Outcome(stages={s: np.concatenate([o.stages[s] for o in outcomes]) for s in self.task.stages},
                           progress=np.concatenate([o.progress for o in outcomes]),
                           success=np.concatenate([o.success for o in outcomes]),
                           first_frame={s: np.concatenate([o.first_frame[s] for o in outcomes])
@@ -738,25 +742,34 @@ class Evaluator:
             "episode_index": index,
         }
 
+    def start_batch(self, policy, params: EpisodeParams, cams: list[int]):
+        """Loads and resets the batch's worlds and the policy -> (views, K (B, N, 3, 3) of the policy's views on
+        its device, episode indices (B,) there, joint commands (B, nq) at the home pose); every protocol's start."""
+        import torch
+
+        from bindgen.sim import camera_intrinsics
+
+        sim, dev = self.sim, self.torch_device
+        sim.load(params)
+        sim.reset()
+        if hasattr(policy, "reset"):
+            policy.reset()
+        K_all = camera_intrinsics(sim.mjm, sim.idx, params, self.res)
+        K = torch.as_tensor(K_all[:, cams], dtype=torch.float32, device=dev)
+        index = torch.as_tensor(np.asarray(params.index, np.int64), device=dev)
+        q_cmd = np.tile(np.asarray(self.task.home_qpos, np.float64), (len(params), 1))
+        return sim.torch_views(), K, index, q_cmd
+
     def _run_batch(self, policy, params: EpisodeParams, chunk: int, n_act: int, cams: list[int],
                    log_rows: list[int], timing: dict, stride: int = 1):
         import torch
 
         from bindgen.mjsim import plan_to_ctrl
-        from bindgen.sim import camera_intrinsics
 
         task, sim = self.task, self.sim
         B, R, F = len(params), task.record_every, task.n_frames
         dev = self.torch_device
-        sim.load(params)
-        sim.reset()
-        if hasattr(policy, "reset"):
-            policy.reset()
-        views = sim.torch_views()
-        K_all = camera_intrinsics(sim.mjm, sim.idx, params, self.res)
-        K = torch.as_tensor(K_all[:, cams], dtype=torch.float32, device=dev)
-        index = torch.as_tensor(np.asarray(params.index, np.int64), device=dev)
-        q_cmd = np.tile(np.asarray(task.home_qpos, np.float64), (B, 1))
+        views, K, index, q_cmd = self.start_batch(policy, params, cams)
         grip_range = tuple(sorted((task.gripper_closed, task.gripper_open)))
         unreachable = np.zeros(B, bool)
         preds = []  # (frame, pos (L, T, 3), candidates (L, v, 3) or None, probs (L, v) or None) of logged rows
@@ -823,7 +836,7 @@ class Evaluator:
         return outcome, (rollout.diverged.copy(), rollout.overflow.copy(), unreachable), rec, rollout
 
 
-_PER_EPISODE = ("target_pos", "diverged", "overflow")
+_PER_EPISODE = ("target_pos", "target_yaw", "diverged", "overflow")
 
 
 def _concat_rollouts(parts: list[Rollout]) -> Rollout:
@@ -834,7 +847,7 @@ def _concat_rollouts(parts: list[Rollout]) -> Rollout:
     for f in dataclasses.fields(Rollout):
         vals = [getattr(p, f.name) for p in parts]
         if isinstance(vals[0], np.ndarray):
-            if f.name not in _PER_EPISODE:
+            if f.name not in _PER_EPISODE and vals[0].ndim >= 2:
                 vals = [np.concatenate([v, np.repeat(v[:, -1:], T - v.shape[1], 1)], 1) if v.shape[1] < T else v
                         for v in vals]
             out[f.name] = np.concatenate(vals)
@@ -911,7 +924,7 @@ def _summary(ev: Evaluator, policy, params, outcome, diverged, overflow, unreach
         "mean_progress": round(float(np.mean(outcome.progress)), 3),
         "progress_std": round(float(np.std(outcome.progress)), 3),
         "success_rate": _rate(outcome.success),
-        "stage_rates": {st: _rate(outcome.stages[st]) for st in STAGES},
+        "stage_rates": {st: _rate(outcome.stages[st]) for st in task.stages},
         "stage_median_s": {st: (round(float(np.median(f[f >= 0])) * task.frame_dt, 3)
                                 if (f >= 0).any() else None) for st, f in outcome.first_frame.items()},
         "diverged": int(diverged.sum()), "overflow": int(overflow.sum()), "ik_unreachable": int(unreachable.sum()),
@@ -1093,12 +1106,13 @@ def _eval_options():
         _scene_name,
         _split,
         device_name,
+        int_in,
         nonneg_float,
-        nonneg_int,
         one_of,
         positive_float,
         positive_int,
     )
+    from bindgen.types import MAX_SEED
 
     return {
         "ckpt": Option(str, None, "checkpoint file or run directory (required)"),
@@ -1106,7 +1120,7 @@ def _eval_options():
         "split": Option(_split, None, "object split full|left|right (default: the checkpoint's training split)"),
         "cameras": Option(_cameras, None, "fixed|wide|grid|heldout (default: the checkpoint's training cameras)"),
         "n": Option(positive_int("n"), None, f"episodes (default {DEFAULT_N}; grid: {GRID_SIZE ** 2})"),
-        "seed": Option(nonneg_int("seed"), DEFAULT_SEED, "episode seed (must differ from the training seed)"),
+        "seed": Option(int_in("seed", 0, MAX_SEED), DEFAULT_SEED, "episode seed (must differ from the training seed)"),
         "nworld": Option(positive_int("nworld"), None, "parallel worlds (default: n, at most 64 CPU / 1024 GPU)"),
         "device": Option(device_name, None, "auto, cpu, cuda, cuda:N"),
         "out": Option(str, None, "output directory (default: RUN_DIR/eval-SPLIT-CAMERAS)"),
@@ -1164,10 +1178,18 @@ def cmd_eval(words: list[str]) -> int:
         raise ConfigError(f"eval: checkpoint {str(ckpt)!r} does not exist (give a checkpoint file or a run directory)")
     if v["rerun"] is not None and Path(v["rerun"]).suffix != ".rrd":
         raise ConfigError(f"eval: rerun must be a path ending in .rrd, got {v['rerun']!r}")
+    if v["rerun"] is not None:  # a directory, or one that does not exist: refused before the evaluation
+        from bindgen.preflight import check_rrd_path
+
+        check_rrd_path(v["rerun"])
     import torch
 
     from policy.checkpoint import load_policy
 
+    if v["device"] is not None:  # before loading anything onto it: one line, not torch's traceback
+        from bindgen.preflight import check_device
+
+        check_device(v["device"], torch_too=True)
     device = v["device"] or ("cuda" if torch.cuda.is_available() else "cpu")
     policy, meta = load_policy(ckpt, device)
     meta = meta or {}

@@ -103,13 +103,8 @@ def score_volume(
     Returns:
         logits (B, T, V) float32.
     """
-    H, W = ops._check_image_size(image_size)
-    dims: dict[str, int] = {}
-    dt, dev = scorer._check_inputs(points, feats, K, T_w2c, dims)
-    ops._check("z", z, ("B", "V"), dims, dtype=dt, device=dev)
-    ops._check("valid", valid, ("B", "V"), dims, dtype=torch.bool, device=dev)
-    dims["D_out"] = scorer.out_dim
-    ops._check("queries", queries, ("B", "T", "D_out"), dims, dtype=dt, device=dev)
+    H, W = scorer.check_score_inputs(points, z, valid, feats, K, T_w2c, image_size, queries)
+    dev = points.device
     B, V = points.shape[:2]
     N, C, P, D = scorer.n_views, scorer.feat_dim, int(grid), int(n_heights)
     if V != N * D * P * P:
@@ -148,7 +143,7 @@ def score_volume(
         """Logits (B, T, (d1 - d0) * P * P) of view n's heights [d0, d1)."""
         w_oth, w_hid = weights[: N - 1], weights[N - 1 :]
         p = pts[:, n, d0:d1].reshape(B, -1, 3)
-        a1 = (a_pe_n[:, :, None, :] + a_own_n[:, None, :, :]).to(cdt)  # (B, Dc, P*P, H1)
+        a1 = a_pe_n.to(cdt)[:, :, None, :] + a_own_n.to(cdt)[:, None, :, :]  # (B, Dc, P*P, H1), no fp32 copy
         a1 = a1.flatten(1, 2)
         for k, m in enumerate(mm for mm in range(N) if mm != n):
             with torch.autocast(dev.type, enabled=False):

@@ -10,10 +10,10 @@ JOBS = [
      "cmd": "python3 -m pytest -q -p no:cacheprovider tests/test_factored.py 2>&1 | tail -30"},
     {"name": "ref_gather", "est_s": 40, "done": None,
      "cmd": f"python3 {REF} | tee $Q/ref_gather.jsonl"},
-    {"name": "scorer_bench", "est_s": 60, "done": None,
-     "cmd": "OUT=$Q python3 bench/scorer.py --iters 10"},
-    {"name": "policy_speed", "est_s": 120, "done": None,
-     "cmd": "OUT=$Q python3 bench/policy_speed.py --policies bind act motion_tracks --batch 64 --steps 20 "
+    {"name": "scorer_bench", "est_s": 45, "done": None,
+     "cmd": "OUT=$Q python3 bench/scorer.py --iters 5 --shapes reference train_b64_p32"},
+    {"name": "policy_speed", "est_s": 90, "done": None,
+     "cmd": "OUT=$Q python3 bench/policy_speed.py --policies bind act motion_tracks diffusion --batch 64 --steps 10 "
             "--backend torch torch+amp factored+amp factored+amp+keep | tee $Q/policy_speed.jsonl"},
     {"name": "policy_speed_p56", "est_s": 60, "done": None,
      "cmd": "python3 bench/policy_speed.py --policies bind --batch 64 --steps 10 --grid 56 "
@@ -21,6 +21,10 @@ JOBS = [
     {"name": "policy_speed_profile", "est_s": 60, "done": None,
      "cmd": "OUT=$Q python3 bench/policy_speed.py --policies bind --batch 64 --steps 10 --profile 3 "
             "--backend factored+amp factored+amp+keep | tee $Q/policy_speed_profile.jsonl"},
+    # ---- issue 16: the lever ablation (needs the staged packages: `. dev/device/inst.sh`) -----------------
+    {"name": "ablation", "est_s": 300, "done": None,
+     "cmd": "python3 bench/ablation.py --root $Q/abl --jobs 6 --steps 2000 --levers baseline factored height_data "
+            "tcp_query stride2 all --study-words 'eval_n=50 grid_n=98 ood=false' 2>&1 | tail -40"},
     {"name": "policy_speed_compile", "est_s": 120, "done": None,
      "cmd": "python3 bench/policy_speed.py --policies bind act --batch 64 --steps 20 "
             "--backend factored+amp+keep+compile | tee $Q/policy_speed_compile.jsonl"},
