@@ -563,6 +563,28 @@ def test_height_range_sources_in_order_checkpoint_scene_data():
     assert got.z_range == (0.0, 0.45) and info["from"] == "z_range= (given)"
 
 
+def test_scene_height_ranges_hold_their_experts_tcp():
+    """Every scene's SceneTask.z_range (what an endless stream's volume spans) holds the expert's commanded TCP z
+    of 300 episodes (both object splits), with room for the measured TCP (a few mm off the command)."""
+    from bindgen.expert import plan_action
+    from bindgen.randomize import sample_episodes
+    from scenes import available_scenes, get_scene
+
+    checked = 0
+    for name in available_scenes():
+        task = get_scene(name)
+        if task.z_range is None:
+            continue
+        lo, hi = task.z_range
+        for split in ("left", "right"):
+            a = plan_action(task.expert(task, sample_episodes(task, 0, range(150), split=split)), task.record_every,
+                            task.n_frames)
+            z = a[..., 2]
+            assert lo + 0.002 < z.min() and z.max() < hi - 0.002, (name, split, z.min(), z.max(), task.z_range)
+        checked += 1
+    assert checked >= 2
+
+
 def test_budget_arrives_spread_over_training_and_before_its_end():
     """A demo budget reaches the trainer in batches spread over training, so a curriculum's schedule
     shapes every demo (one batch of 1024 worlds would spend a budget of 200 at step 0)."""
