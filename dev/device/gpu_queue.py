@@ -78,7 +78,7 @@ def pack(out: Path) -> None:
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--budget", type=float, default=540, help="seconds this call may use")
-    ap.add_argument("--only", nargs="*", default=None)
+    ap.add_argument("--only", nargs="*", default=None, help="these jobs, in this order")
     ap.add_argument("--skip", nargs="*", default=[])
     args = ap.parse_args()
     t0 = time.time()
@@ -88,9 +88,14 @@ def main() -> int:
     runner = Runner(t0 + args.budget)
     status = []
     try:
-        for job in JOBS:
+        by_name = {j["name"]: j for j in JOBS}
+        unknown = [n for n in (args.only or []) + args.skip if n not in by_name]
+        if unknown:
+            raise SystemExit(f"unknown job(s) {unknown}; jobs: {', '.join(by_name)}")
+        order = [by_name[n] for n in args.only] if args.only is not None else JOBS  # --only: in its order
+        for job in order:
             name = job["name"]
-            if (args.only is not None and name not in args.only) or name in args.skip:
+            if name in args.skip:
                 continue
             if job.get("done") and Path(job["done"]).exists():
                 status.append(f"{name}: done earlier")
