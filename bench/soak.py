@@ -57,14 +57,9 @@ def tree_rss(root: int | None = None) -> tuple[int, int]:
 
         peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
         return peak, peak
-    parent: dict[int, int] = {}
-    for d in os.listdir("/proc"):
-        if d.isdigit():
-            try:
-                stat = Path(f"/proc/{d}/stat").read_text()
-            except OSError:
-                continue
-            parent[int(d)] = int(stat.rsplit(")", 1)[1].split()[1])
+    from bindgen.procs import parent_pids
+
+    parent = parent_pids()
     tree, frontier = {root}, [root]
     while frontier:
         p = frontier.pop()

@@ -22,6 +22,22 @@ the *thread* that started the worker exits, so a worker started from a helper th
 too: the worker's handler exits only when its parent process is really gone (its parent pid changed)."""
 
 
+def parent_pids() -> dict[int, int]:
+    """{pid: parent pid} of every process this one can see, from /proc (Linux; {} elsewhere)."""
+    out: dict[int, int] = {}
+    if not os.path.isdir("/proc"):
+        return out
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                with open(f"/proc/{d}/stat") as f:
+                    stat = f.read()
+            except OSError:  # the process ended meanwhile
+                continue
+            out[int(d)] = int(stat.rsplit(")", 1)[1].split()[1])  # the field after the (command name)
+    return out
+
+
 def set_pdeathsig(signum: int) -> bool:
     """Asks Linux to send `signum` to this process when its parent dies; False where that is not possible
     (not Linux, no libc)."""

@@ -176,16 +176,9 @@ def test_eval_rerun_path_checked_before_the_evaluation(tmp_path, capsys):
 
 
 def _children(pid: int) -> list[int]:
-    kids = []
-    for d in os.listdir("/proc"):
-        if d.isdigit():
-            try:
-                stat = Path(f"/proc/{d}/stat").read_text()
-            except OSError:
-                continue
-            if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
-                kids.append(int(d))
-    return kids
+    from bindgen.procs import parent_pids
+
+    return [c for c, p in parent_pids().items() if p == pid]
 
 
 def _alive(pid: int) -> bool:
