@@ -7,9 +7,10 @@ table) into the existing buffers, then *run* by replaying captured graphs:
 
   reset graph:    reset_data -> set initial qpos -> forward (kinematics for frame 0)
   observe graph:  record frame f (state, cameras, contact flags) -> render -> pack images
-  act graph:      record_every x [apply ctrl(tick) -> substeps x step -> contact flags -> tick += 1]
+  tick graph:     apply ctrl(tick) -> substeps x step -> contact flags -> tick += 1
 
-Open loop (`simulate`), observe and act are replayed once per recorded frame; kernels read the
+Open loop (`simulate`), per recorded frame the observe graph is replayed once and the tick graph
+record_every times (`act`); kernels read the
 tick counter from device memory, so no host round trip happens during an episode. Closed loop
 (evaluation), the caller reads the observation between the two and writes the next ticks'
 commands with `set_ctrl`. Per-world model fields (scene camera
@@ -453,13 +454,14 @@ class BatchSim:
             # Per-episode pixel-value counts of the stored images (`rollout(image_hist=True)`), zeroed per use.
             self._hist = wp.zeros((ncam, nw, 3, 256), dtype=int) if cfg.render and cfg.store_images else None
 
-            # Warm up (compiles and loads every kernel), then capture.
+            # Warm up (compiles and loads every kernel), then capture. A frame's control ticks replay the one
+            # tick graph (`act`): capturing them as one graph would record record_every x substeps steps'
+            # launches (seconds of host work on the CPU) for a graph that does the same.
             self._reset_ops()
             self._observe_ops()
-            self._act_ops()
+            self._tick_ops()
             self.reset_graph = self._capture(self._reset_ops)
             self.observe_graph = self._capture(self._observe_ops)
-            self.act_graph = self._capture(self._act_ops)
             self.tick_graph = self._capture(self._tick_ops)
         self.params: EpisodeParams | None = None
         self.n_active = 0
@@ -532,10 +534,6 @@ class BatchSim:
                     outputs=[self.flags],
                 )
         wp.launch(_advance_tick, dim=1, outputs=[self.tick])
-
-    def _act_ops(self):
-        for _ in range(self.task.record_every):
-            self._tick_ops()
 
     # ---------------------------------------------------------------- batches
 
@@ -617,7 +615,8 @@ class BatchSim:
         """Runs the `record_every` control ticks that follow the current frame."""
         if self.ticks % self.task.record_every:
             raise ConfigError(f"act at tick {self.ticks}, between frames; finish the frame with act_tick")
-        wp.capture_launch(self.act_graph)
+        for _ in range(self.task.record_every):
+            wp.capture_launch(self.tick_graph)
         self.frame += 1
         self.ticks += self.task.record_every
 
