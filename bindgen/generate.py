@@ -22,7 +22,7 @@ import os
 import queue as queue_mod
 import time
 from collections import Counter
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 
@@ -222,7 +222,8 @@ class Generator:
     """Produces batches of simulated episodes for one configuration (see module docstring)."""
 
     def __init__(self, cfg: GenerateConfig, *, render: bool = True, store_images: bool = True,
-                 nworld: int | None = None, stride: int | None = None, prefetch: bool | None = None):
+                 nworld: int | None = None, stride: int | None = None, prefetch: bool | None = None,
+                 may_plan: Callable[[int], bool] | None = None):
         """Args:
             cfg: What to generate.
             render, store_images: See `SimConfig`.
@@ -231,6 +232,9 @@ class Generator:
                 share a run interleave their batches with stride = processes x nworld.
             prefetch: `batches` launches the next batch from a thread while the caller consumes this one
                 (default: on CUDA; on the CPU the simulation would compete with the caller for the cores).
+            may_plan: Called with k before the k-th batch (0, 1, ...) is planned (its IK started): False holds
+                it back until a later call says True (`ParallelBatches`: no simulator process works on a batch
+                the run will not need). Default: always.
         """
         from bindgen.mjsim import plan_to_ctrl
         from bindgen.sim import BatchSim, SimConfig, default_device
@@ -246,6 +250,7 @@ class Generator:
         self._pool = ThreadPoolExecutor(max_workers=1)  # drives IK for the next batch meanwhile
         self._launcher = ThreadPoolExecutor(max_workers=1)  # enqueues the next batch's graphs (`batches`)
         self._next_index = cfg.first_index
+        self._may_plan, self._planned = may_plan, 0
         self._pending = self._submit_plan()  # IK of batch 0 overlaps the simulator's compile
         self.sim = BatchSim(self.task, SimConfig(nworld=self.nworld, device=self.device, res=cfg.res, render=render,
                                                  store_images=store_images, deterministic=cfg.deterministic,
@@ -254,7 +259,10 @@ class Generator:
         self.prefetch = self.sim.device.is_cuda if prefetch is None else bool(prefetch)
         self.on_frame = None  # BatchSim.simulate's callback (progress on the CPU, where frames run synchronously)
 
-    def _submit_plan(self) -> Future:
+    def _submit_plan(self) -> Future | None:
+        if self._may_plan is not None and not self._may_plan(self._planned):
+            return None
+        self._planned += 1
         index = np.arange(self._next_index, self._next_index + self.nworld)
         self._next_index += self.stride
         return self._pool.submit(self._plan, index)
@@ -271,6 +279,9 @@ class Generator:
 
     def launch(self) -> None:
         """Starts simulating the next batch (asynchronous on CUDA; `harvest` waits for it)."""
+        while self._pending is None:  # held back by `may_plan`
+            time.sleep(0.02)
+            self._pending = self._submit_plan()
         params, plan, ik, ctrl, t_ik = self._pending.result()
         self.timing["ik"] += t_ik
         self._t_ik = t_ik
@@ -344,7 +355,8 @@ class Generator:
 
     def close(self):
         self._launcher.shutdown(wait=True)  # a batch being enqueued finishes enqueueing
-        self._pending.cancel()
+        if self._pending is not None:
+            self._pending.cancel()
         self._pool.shutdown(wait=False, cancel_futures=True)
         close = getattr(self.ik, "close", None)
         if close:
@@ -352,17 +364,19 @@ class Generator:
 
 
 def _batch_worker(cfg: GenerateConfig, nworld: int, rank: int, procs: int, queue, frames=None,
-                  parent_pid: int | None = None) -> None:
+                  parent_pid: int | None = None, allowed=None) -> None:
     """Process `rank` of `procs`: simulates batches rank, rank + procs, ... and queues them; `frames[rank]`
-    (shared memory) is -1 while it starts, then the frames its current batch has simulated; exits when the
+    (shared memory) is -1 while it starts, then the frames its current batch has simulated; a batch is only
+    planned once its number is below `allowed.value` (shared memory; None: no limit); exits when the
     process `parent_pid` dies (`bindgen.procs.die_with_parent`)."""
     if parent_pid is not None:
         from bindgen.procs import die_with_parent
 
         die_with_parent(parent_pid, at_once=True)  # `generate` starts and stops them in one call
     try:
+        may_plan = None if allowed is None else (lambda k: rank + k * procs < allowed.value)
         gen = Generator(dataclasses.replace(cfg, first_index=cfg.first_index + rank * nworld), nworld=nworld,
-                        stride=procs * nworld)
+                        stride=procs * nworld, may_plan=may_plan)
         if frames is not None:
             gen.on_frame = functools.partial(frames.__setitem__, rank)
             frames[rank] = 0
@@ -375,16 +389,24 @@ def _batch_worker(cfg: GenerateConfig, nworld: int, rank: int, procs: int, queue
 class ParallelBatches:
     """Batches of one configuration simulated by `procs` processes (one simulator each; Warp's CPU
     kernels use one core per process), yielded in episode-index order, so the accepted set is the
-    same as with one process."""
+    same as with one process.
 
-    def __init__(self, cfg: GenerateConfig, procs: int, nworld: int):
+    Args:
+        allowed: Batches the processes may plan and simulate ahead of being asked (None: no limit); `allow`
+            raises it. With a limit, no core is spent on batches a run does not need (on a 2-core machine
+            they would compete with the dataset writer).
+    """
+
+    def __init__(self, cfg: GenerateConfig, procs: int, nworld: int, allowed: int | None = None):
         import multiprocessing as mp
 
         ctx = mp.get_context("spawn")
         self.nworld, self.procs = nworld, procs
         self.queues = [ctx.Queue(maxsize=1) for _ in range(procs)]
         self.frames = ctx.Array("i", [-1] * procs, lock=False)  # per worker: -1 starting, else frames simulated
-        self.workers = [ctx.Process(target=_batch_worker, args=(cfg, nworld, r, procs, q, self.frames, os.getpid()),
+        self._allowed = None if allowed is None else ctx.Value("i", int(allowed), lock=False)
+        self.workers = [ctx.Process(target=_batch_worker,
+                                    args=(cfg, nworld, r, procs, q, self.frames, os.getpid(), self._allowed),
                                     daemon=True)
                         for r, q in enumerate(self.queues)]
         for w in self.workers:
@@ -402,6 +424,16 @@ class ParallelBatches:
             self.timing.update(item.seconds)
             yield item
             b += 1
+
+    @property
+    def allowed(self) -> int | None:
+        """Batches the processes may simulate (None: no limit)."""
+        return None if self._allowed is None else int(self._allowed.value)
+
+    def allow(self, batches: int) -> None:
+        """Lets the processes plan and simulate the first `batches` batches (never lowers the limit)."""
+        if self._allowed is not None and batches > self._allowed.value:
+            self._allowed.value = int(batches)
 
     def _next(self, rank: int, waiting):
         while True:
@@ -436,6 +468,42 @@ def usable_cpus(cpu_max: str = CGROUP_CPU_MAX) -> int:
     except (OSError, ValueError):  # no cgroup v2 quota file, or an unreadable one
         pass
     return max(1, n)
+
+
+CPU_BATCH_MAX = 16
+"""Largest default batch of one CPU simulator process. A CPU batch costs the same per world at any size (Warp runs
+a launch's threads one after another), and smaller ones let the dataset writer encode a batch while the
+simulators make the next, instead of after the last."""
+
+EXPECTED_SUCCESS = 0.98
+"""The expert's success rate a run plans with (cube and stack: 100 of 100 in the tests' seeds)."""
+
+
+def planned_episodes(n: int) -> int:
+    """Episodes a CPU run plans to simulate for n demos: n and 2 % more (at least 2) for the expert's failures;
+    a run that falls short plans more as it goes (`ParallelBatches.allow`)."""
+    return n + max(2, math.ceil(round((1 - EXPECTED_SUCCESS) * n, 6)))
+
+
+def cpu_batches(n: int, procs: int, nworld: int | None = None) -> tuple[int, int]:
+    """(worlds per batch, batches planned up front) of a run of n demos on `procs` CPU simulator processes:
+    the planned episodes in as few rounds of at most CPU_BATCH_MAX worlds a process as they fit, split
+    evenly (n = 50 on 2 processes: 4 batches of 13); `nworld` fixes the batch size instead."""
+    need = planned_episodes(n)
+    if nworld is None:
+        rounds = math.ceil(need / (procs * CPU_BATCH_MAX))
+        nworld = math.ceil(need / (procs * rounds))
+    return int(nworld), max(procs, math.ceil(need / nworld))
+
+
+def _plan_more(gen, batches_in: int, written: int, n: int, nworld: int) -> None:
+    """Lets `gen` (ParallelBatches) simulate more batches when those already allowed are not expected to bring
+    the run to n demos at EXPECTED_SUCCESS."""
+    if not isinstance(gen, ParallelBatches) or gen.allowed is None:
+        return
+    short = n - written - (gen.allowed - batches_in) * nworld * EXPECTED_SUCCESS
+    if short > 0:
+        gen.allow(gen.allowed + math.ceil(short / (nworld * EXPECTED_SUCCESS)))
 
 
 def default_sim_procs(device: str) -> int:
@@ -477,7 +545,12 @@ def generate(cfg: GenerateConfig, out, *, overwrite: bool = False, rerun: str | 
     device = check_device(cfg.device)  # before any simulation: the device, the MJCF, the memory of a batch
     check_scene_model(task)
     procs = sim_procs or default_sim_procs(device)
-    if procs > 1:  # each process takes an equal share of one batch's worth of episodes
+    allowed = None
+    if procs > 1 and device == "cpu":  # batches of the planned episodes, no more simulated unless needed
+        nworld, allowed = cpu_batches(cfg.n, procs, cfg.nworld)
+        nworld = check_memory(task, cfg.res, device, nworld, procs, bytes_per_world(task, cfg.res, True),
+                              given=cfg.nworld is not None)
+    elif procs > 1:  # each process takes an equal share of one batch's worth of episodes
         nworld = cfg.nworld or max(1, -(-cfg.resolved_nworld(device, task) // procs))
         nworld = check_memory(task, cfg.res, device, nworld, procs, bytes_per_world(task, cfg.res, True),
                               given=cfg.nworld is not None)
@@ -487,7 +560,7 @@ def generate(cfg: GenerateConfig, out, *, overwrite: bool = False, rerun: str | 
     bar = GenerationProgress(cfg.n, task.n_frames, task.fps, progress)  # after the checks: a refusal is one line
     try:
         if procs > 1:
-            gen = ParallelBatches(cfg, procs, nworld)
+            gen = ParallelBatches(cfg, procs, nworld, allowed)
         else:
             gen = Generator(cfg, nworld=nworld)
             bar.simulating(None)  # the simulator is up (compiled in Generator)
@@ -549,6 +622,7 @@ def generate(cfg: GenerateConfig, out, *, overwrite: bool = False, rerun: str | 
                                copy=False)  # a batch's arrays are fresh and never reused
                 timing["write_add"] += time.perf_counter() - t
                 summary.written += len(acc)
+                _plan_more(gen, summary.simulated // nworld, summary.written, cfg.n, nworld)
                 bar.written(len(acc), summary.simulated, sum(summary.rejected.values()))
                 if summary.written >= cfg.n:
                     break

@@ -31,6 +31,8 @@ def check_device(device: str | None, *, torch_too: bool = False) -> str:
     Raises:
         ConfigError: CUDA was asked for and Warp (or torch) sees no CUDA device, or cuda:N does not exist.
     """
+    if device == "cpu":  # Warp is not even loaded here: on the CPU path the simulator processes load it
+        return device
     from bindgen.warp_runtime import init_warp, require_cuda
 
     init_warp()  # Warp's own missing-driver line is ours to say, once, and only where CUDA was asked for
@@ -38,8 +40,6 @@ def check_device(device: str | None, *, torch_too: bool = False) -> str:
 
     if device is None:
         return "cuda" if wp.is_cuda_available() else "cpu"
-    if device == "cpu":
-        return device
     require_cuda(device)  # the one CUDA check (warp_runtime): no CUDA at all, or no such cuda:N
     index = int(device[5:]) if device.startswith("cuda:") else 0
     if torch_too:

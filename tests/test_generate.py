@@ -107,3 +107,35 @@ def test_progress_says_what_start_up_does_then_follows_simulated_seconds(capsys)
     p.close()
     text = capsys.readouterr().err
     assert "compiling Warp kernels" in text and "first batch: 1 of 8 s simulated" in text and "50/50" in text
+
+
+def test_cpu_runs_plan_the_episodes_they_need_in_even_batches():
+    from bindgen.generate import CPU_BATCH_MAX, cpu_batches, planned_episodes
+
+    assert planned_episodes(50) == 52 and planned_episodes(2) == 4 and planned_episodes(1000) == 1020
+    assert cpu_batches(50, 2) == (13, 4)  # 52 episodes: two rounds of 13 a process, not 2 x 28
+    assert cpu_batches(2, 2) == (2, 2)
+    for n in (1, 7, 50, 333, 5000):
+        for procs in (1, 2, 3):
+            nworld, batches = cpu_batches(n, procs)
+            assert 1 <= nworld <= CPU_BATCH_MAX and batches >= procs
+            assert planned_episodes(n) <= nworld * batches < planned_episodes(n) + nworld
+    assert cpu_batches(50, 2, nworld=8) == (8, 7)
+
+
+def test_a_run_that_falls_short_plans_more_batches_early():
+    from bindgen.generate import ParallelBatches, _plan_more
+
+    class Shared:
+        value = 4
+
+    gen = ParallelBatches.__new__(ParallelBatches)
+    gen._allowed = Shared()
+    _plan_more(gen, batches_in=1, written=13, n=50, nworld=13)  # on course: 3 more batches bring 38 of 37
+    assert gen.allowed == 4
+    _plan_more(gen, batches_in=2, written=24, n=50, nworld=13)  # 2 failures: 2 x 13 x 0.98 < 26
+    assert gen.allowed == 5
+    _plan_more(gen, batches_in=2, written=0, n=50, nworld=13)  # every episode failed so far
+    assert gen.allowed == 2 + 4  # 50 / (13 x 0.98) = 3.9 -> 4 batches ahead
+    gen.allow(3)  # never lowered
+    assert gen.allowed == 6
