@@ -18,6 +18,7 @@ With --cli, the wall time of `just generate scene=cube n=50` (a subprocess; warm
   python bench/generate.py --device cuda --ik warp --nworld 8192 32768 --variants default flat
   python bench/generate.py --device cuda --ik warp --nworld 32768 --skip-stages --stream 2 --variants flat
   python bench/generate.py --device cpu --nworld 16 --cli
+  python bench/generate.py --device cpu --nworld 13 --write    (the CPU path stage by stage, writing included)
 """
 
 from __future__ import annotations
@@ -68,9 +69,20 @@ def _timed(sim, params, ctrl) -> float:
     return time.perf_counter() - t
 
 
+def import_seconds() -> float:
+    """Seconds a fresh Python process takes to import Warp, mujoco-warp and the simulator module (what every
+    simulator process pays before its first kernel loads)."""
+    code = "import time; t = time.perf_counter(); import mujoco_warp, bindgen.sim; print(time.perf_counter() - t)"
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                       cwd=Path(__file__).resolve().parents[1], check=True)
+    return float(p.stdout.strip().splitlines()[-1])
+
+
 def bench_nworld(task, device: str, nworld: int, res: int, ik_name: str, ik_workers: int, variants: list[str],
-                 seed: int = 0) -> list[dict]:
-    """One JSON row per render variant for a batch of `nworld` episodes (planning, IK and physics shared)."""
+                 seed: int = 0, write: bool = False) -> list[dict]:
+    """One JSON row per render variant for a batch of `nworld` episodes (planning, IK and physics shared).
+    With `write`, the first variant's images are kept and the batch goes through the dataset writer too
+    (PNG encoding and Parquet, one process: the CPU path's writer), timed as `copy_images` and `encode_write`."""
     import warp as wp
 
     from bindgen.generate import make_ik
@@ -98,14 +110,17 @@ def bench_nworld(task, device: str, nworld: int, res: int, ik_name: str, ik_work
         close()
     ctrl = plan_to_ctrl(task, plan, ikr)
 
+    t0 = time.perf_counter()
     phys = BatchSim(task, SimConfig(nworld=nworld, device=device, render=False))
+    t_init_phys = time.perf_counter() - t0  # the first simulator of the process: module loading included
     t_phys = _timed(phys, params, ctrl)
     del phys
     rows = []
     for name in variants:
+        keep = write and name == variants[0]
         free0 = _free_bytes(dev)
         t0 = time.perf_counter()
-        sim = BatchSim(task, SimConfig(nworld=nworld, device=device, res=(res, res), store_images=False,
+        sim = BatchSim(task, SimConfig(nworld=nworld, device=device, res=(res, res), store_images=keep,
                                        **VARIANTS[name]))
         t_init = time.perf_counter() - t0
         free1 = _free_bytes(dev)
@@ -115,6 +130,9 @@ def bench_nworld(task, device: str, nworld: int, res: int, ik_name: str, ik_work
         outcome = task.evaluate(task, rollout)
         t_eval = time.perf_counter() - t0
         ok = int((outcome.success & ikr.reachable & ~rollout.diverged & ~rollout.overflow).sum())
+        extra = {}
+        if keep:
+            extra = _time_write(task, sim, plan, params, outcome)
         steps = nworld * task.n_frames * task.record_every * sim.substeps
         images = nworld * task.n_frames * len(task.cameras.names)
         t_render = max(t_sim - t_phys, 1e-9)
@@ -128,11 +146,29 @@ def bench_nworld(task, device: str, nworld: int, res: int, ik_name: str, ik_work
             "share_ik": t_ik / total, "share_physics": t_phys / total, "share_render": t_render / total,
             "share_other": (t_plan + t_eval) / total,
             "seconds": {"plan": t_plan, "ik": t_ik, "simulate": t_sim, "physics_only": t_phys, "copy_score": t_eval,
-                        "init": t_init},
+                        "init_physics": t_init_phys, "init": t_init, **extra},
             "gpu_bytes_per_world": (free0 - free1) / nworld if free0 is not None else None,
         })
         del sim
     return rows
+
+
+def _time_write(task, sim, plan, params, outcome) -> dict:
+    """Seconds to bring a batch's images to the host and to write the batch as a dataset (in this process)."""
+    from bindgen.dataset import DatasetWriter
+
+    t0 = time.perf_counter()
+    rollout = sim.rollout(plan, with_images=True)
+    t_copy = time.perf_counter() - t0
+    tmp = Path(tempfile.mkdtemp())
+    try:
+        t0 = time.perf_counter()
+        with DatasetWriter(tmp / "ds", task) as writer:
+            writer.add(rollout, params, outcome, copy=False)
+        t_write = time.perf_counter() - t0
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return {"copy_images": t_copy, "encode_write": t_write}
 
 
 def bench_stream(task_name: str, device: str, nworld: int, res: int, variant: str, batches: int) -> dict:
@@ -199,6 +235,8 @@ def main():
     ap.add_argument("--stream", type=int, default=0, metavar="K",
                     help="also time K batches of the Generator end to end (pipelined, in memory) per case")
     ap.add_argument("--skip-stages", action="store_true", help="only the --stream measurement")
+    ap.add_argument("--write", action="store_true",
+                    help="also time the first variant's batch through the dataset writer, and the imports")
     ap.add_argument("--variants", nargs="+", default=["default"], choices=sorted(VARIANTS),
                     help="render variants to time (physics, planning and IK are shared)")
     args = ap.parse_args()
@@ -218,9 +256,12 @@ def main():
             with open(Path(out_dir) / "generate.jsonl", "a") as f:
                 f.write(line + "\n")
 
+    if args.write:
+        emit({"bench": "generate_imports", "seconds": import_seconds()})
     for nw in nworlds:
         if not args.skip_stages:
-            for row in bench_nworld(task, device, nw, args.res, args.ik, args.ik_workers, args.variants):
+            for row in bench_nworld(task, device, nw, args.res, args.ik, args.ik_workers, args.variants,
+                                    write=args.write):
                 rows.append(row)
                 emit(row)
         if args.stream:
