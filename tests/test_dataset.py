@@ -514,7 +514,7 @@ def test_unwritable_parent(tmp_path, task):
 
 
 def _shm_files() -> set[str]:
-    return set(glob.glob(os.path.join(dataset_mod.SHM_DIR, "bindgen-frames-*")))
+    return set(glob.glob(os.path.join(dataset_mod.SHM_DIR, f"bindgen-frames-{os.getpid()}-*")))
 
 
 def test_shared_memory_batches_are_removed_when_written_or_aborted(tmp_path, task, batches):

@@ -18,10 +18,10 @@ def test_frames_straight_to_shared_memory_write_the_same_dataset(tmp_path, monke
     lent = []
     real = DatasetWriter.frame_buffer
     monkeypatch.setattr(DatasetWriter, "frame_buffer", lambda self, shapes: lent.append(real(self, shapes)) or lent[-1])
-    before = set(glob.glob(os.path.join(dataset_mod.SHM_DIR, "bindgen-frames-*")))
+    before = set(glob.glob(os.path.join(dataset_mod.SHM_DIR, f"bindgen-frames-{os.getpid()}-*")))
     got = generate(cfg, tmp_path / "shared", progress=False, image_workers=2, sim_procs=1)
     assert lent and all(b is not None for b in lent)  # the frames did go through the writer's buffers
-    assert set(glob.glob(os.path.join(dataset_mod.SHM_DIR, "bindgen-frames-*"))) == before
+    assert set(glob.glob(os.path.join(dataset_mod.SHM_DIR, f"bindgen-frames-{os.getpid()}-*"))) == before
     assert got.written == ref.written == 3 and got.timing["write_close"] > 0
     a, b = load_dataset(tmp_path / "inline"), load_dataset(tmp_path / "shared")
     np.testing.assert_array_equal(a.episodes["bindgen/episode_seed_index"], b.episodes["bindgen/episode_seed_index"])
@@ -58,11 +58,11 @@ def test_a_failed_run_leaves_no_dataset_and_no_shared_memory(tmp_path, monkeypat
         return np.array(["task_failed"] * len(rollout.tcp_pos), dtype=object)
 
     monkeypatch.setattr(gen_mod, "reject_reasons", reject_all)
-    before = set(glob.glob(os.path.join(dataset_mod.SHM_DIR, "bindgen-frames-*")))
+    before = set(glob.glob(os.path.join(dataset_mod.SHM_DIR, f"bindgen-frames-{os.getpid()}-*")))
     cfg = GenerateConfig(n=2, seed=5, nworld=2, device="cpu", res=(16, 16), max_episodes=4)
     with pytest.raises(ConfigError, match="only 0 of n=2 demos succeeded after 4 episodes"):
         generate(cfg, tmp_path / "out", progress=False, image_workers=2, sim_procs=1)
-    assert set(glob.glob(os.path.join(dataset_mod.SHM_DIR, "bindgen-frames-*"))) == before
+    assert set(glob.glob(os.path.join(dataset_mod.SHM_DIR, f"bindgen-frames-{os.getpid()}-*"))) == before
     assert sorted(p.name for p in tmp_path.iterdir()) == []
 
 
