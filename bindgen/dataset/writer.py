@@ -1,4 +1,4 @@
-"""Writing and reading bindgen datasets in the LeRobot v3.0 layout.
+"""Writing and reading bindgen datasets in the LeRobot v3.0 layout (the whole of it, before the split).
 
 Layout (one directory; everything is written to a temporary sibling directory and renamed into
 place only once complete)::
