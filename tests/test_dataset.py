@@ -452,7 +452,7 @@ def test_output_independent_of_workers_and_batching(tmp_path, task):
     c = write(tmp_path / "c", task, b2, workers=1, start_method="fork")
     d = write(tmp_path / "d", task, b1, workers=2, pool="thread")
     with pytest.MonkeyPatch.context() as mp:  # no room in shared memory: frames pickled per episode
-        mp.setattr(dataset_mod.writer, "SHM_HEADROOM", 0.0)
+        mp.setattr(dataset_mod.frames, "SHM_HEADROOM", 0.0)
         e = write(tmp_path / "e", task, b2, workers=2)
     ta = tree_bytes(a)
     for other in (tree_bytes(b), tree_bytes(c), tree_bytes(d), tree_bytes(e)):

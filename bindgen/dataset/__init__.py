@@ -36,12 +36,19 @@ Episode indices: LeRobot's `episode_index` must be 0..N-1 in row order, so it co
 episodes; the generator's (seed, episode index) pair that produced each episode is stored in the
 episodes metadata as `bindgen/seed` and `bindgen/episode_seed_index`.
 
-The code is in `bindgen.dataset.writer` for now (moved there whole so its history follows; the next
-commit cuts it along its seams). Patch attributes on the module that reads them, e.g.
-`bindgen.dataset.writer.SHM_HEADROOM`.
+Modules (this package re-exports the names other modules use; patch an attribute on the module that
+reads it, e.g. `bindgen.dataset.frames.SHM_HEADROOM`):
+
+* `format`: constants and path templates of the layout, feature names, `build_features`, `DatasetError`.
+* `schema`: the data files' Arrow schema and numpy <-> Arrow column conversion.
+* `stats`: numeric and image statistics, their dataset-level aggregation.
+* `frames`: PNG/JPEG encoding and the shared-memory frame batches the encoder processes read.
+* `output`: `check_output`, and the writers of the JSON and tasks metadata files.
+* `writer`: `DatasetWriter`.
+* `reader`: `load_dataset` and `EpisodeStore`.
 """
 
-from bindgen.dataset.writer import (
+from bindgen.dataset.format import (
     BINDGEN_PATH,
     BINDGEN_PREFIX,
     CHUNK_FILE_PATTERN,
@@ -59,74 +66,31 @@ from bindgen.dataset.writer import (
     POOLS,
     QUANTILE_KEYS,
     QUANTILES,
-    SHM_DIR,
-    SHM_HEADROOM,
     START_METHODS,
     STAT_KEYS,
     STATS_PATH,
     TASKS_PATH,
     DatasetError,
-    DatasetWriter,
-    EpisodeStore,
-    FrameBuffer,
-    _mkdirs,
-    aggregate_stats,
     build_features,
-    channel_histograms,
-    check_output,
-    data_schema,
-    decode_image,
     extrinsics_key,
     image_key,
-    image_stats,
     intrinsics_key,
-    load_dataset,
-    numeric_stats,
-    remove_stale_frames,
     update_chunk_file_indices,
 )
+from bindgen.dataset.frames import SHM_DIR, SHM_HEADROOM, FrameBuffer, decode_image, remove_stale_frames
+from bindgen.dataset.output import _mkdirs, check_output
+from bindgen.dataset.reader import EpisodeStore, load_dataset
+from bindgen.dataset.schema import data_schema
+from bindgen.dataset.stats import aggregate_stats, channel_histograms, image_stats, numeric_stats
+from bindgen.dataset.writer import DatasetWriter
 
 __all__ = [
-    "BINDGEN_PATH",
-    "BINDGEN_PREFIX",
-    "CHUNK_FILE_PATTERN",
-    "CODEBASE_VERSION",
-    "DATA_DIR",
-    "DATA_PATH",
-    "DEFAULT_CHUNK_SIZE",
-    "DEFAULT_DATA_FILE_SIZE_IN_MB",
-    "DEFAULT_FEATURES",
-    "DEFAULT_VIDEO_FILE_SIZE_IN_MB",
-    "DatasetError",
-    "DatasetWriter",
-    "EPISODES_DIR",
-    "EPISODES_PATH",
-    "EpisodeStore",
-    "FrameBuffer",
-    "IMAGE_LOADING",
-    "INFO_PATH",
-    "POOLS",
-    "QUANTILES",
-    "QUANTILE_KEYS",
-    "SHM_DIR",
-    "SHM_HEADROOM",
-    "START_METHODS",
-    "STATS_PATH",
-    "STAT_KEYS",
-    "TASKS_PATH",
-    "_mkdirs",
-    "aggregate_stats",
-    "build_features",
-    "channel_histograms",
-    "check_output",
-    "data_schema",
-    "decode_image",
-    "extrinsics_key",
-    "image_key",
-    "image_stats",
-    "intrinsics_key",
-    "load_dataset",
-    "numeric_stats",
-    "remove_stale_frames",
-    "update_chunk_file_indices",
+    "BINDGEN_PATH", "BINDGEN_PREFIX", "CHUNK_FILE_PATTERN", "CODEBASE_VERSION", "DATA_DIR", "DATA_PATH",
+    "DEFAULT_CHUNK_SIZE", "DEFAULT_DATA_FILE_SIZE_IN_MB", "DEFAULT_FEATURES", "DEFAULT_VIDEO_FILE_SIZE_IN_MB",
+    "EPISODES_DIR", "EPISODES_PATH", "IMAGE_LOADING", "INFO_PATH", "POOLS", "QUANTILE_KEYS", "QUANTILES",
+    "SHM_DIR", "SHM_HEADROOM", "START_METHODS", "STAT_KEYS", "STATS_PATH", "TASKS_PATH",
+    "DatasetError", "DatasetWriter", "EpisodeStore", "FrameBuffer",
+    "_mkdirs", "aggregate_stats", "build_features", "channel_histograms", "check_output", "data_schema",
+    "decode_image", "extrinsics_key", "image_key", "image_stats", "intrinsics_key", "load_dataset", "numeric_stats",
+    "remove_stale_frames", "update_chunk_file_indices",
 ]
