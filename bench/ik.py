@@ -64,7 +64,7 @@ def bench_mink(task, k: int) -> tuple[dict, object]:
 def bench_warp(task, device: str, nworld: int, reps: int, mink_res, mink_k: int, block_dim: int = 64) -> dict:
     import warp as wp
 
-    from bindgen.ik_warp import WarpIK
+    from bindgen.ik import WarpIK
 
     plan, q0 = _plans(task, nworld)
     N = plan.pos.shape[1]

@@ -195,7 +195,7 @@ def make_ik(name: str, task: SceneTask, workers: int, *, device: str | None = No
     if name == "auto":
         name = "mink" if (device or "cpu") == "cpu" else "warp"
     if name == "warp":
-        from bindgen.ik_warp import WarpIK
+        from bindgen.ik import WarpIK
 
         return WarpIK(task, nworld_max=nworld or 1024, device=device)
     from bindgen.ik import MinkIK

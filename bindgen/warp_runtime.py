@@ -9,7 +9,7 @@ runs `wp.init()` with file descriptor 2 sent to a temporary file and writes back
 except that line; `require_cuda` says it once, in our words, when a `device=` asked for CUDA.
 
 Every bindgen module that starts Warp calls `init_warp` first (`bindgen.sim`, `bindgen.kernels`,
-`bindgen.ik_warp`); later `wp.init()` calls are no-ops.
+`bindgen.ik.warp`); later `wp.init()` calls are no-ops.
 """
 
 from __future__ import annotations

@@ -18,8 +18,7 @@ import warp as wp
 import scenes
 from bindgen.errors import ConfigError, ShapeError
 from bindgen.expert import home_tcp, min_jerk, pick_place_expert
-from bindgen.ik import MinkIK, arm_kinematic_model
-from bindgen.ik_warp import WarpIK
+from bindgen.ik import MinkIK, WarpIK, arm_kinematic_model
 from bindgen.randomize import sample_episodes
 from bindgen.rotation import mat_to_quat, quat_mul, quat_to_mat, rotation_angle, yaw_quat
 from bindgen.types import EEFPlan
