@@ -1,13 +1,17 @@
-"""Inverse kinematics behind one small interface: EEF targets in, arm joint commands out.
+"""Inverse kinematics behind one small interface: EEF targets in, arm joint commands out (mink's shape).
 
-`IKSolver` is what the generator and closed-loop evaluation call; `MinkIK` (`bindgen.ik.mink`) solves with
-mink on the CPU, `WarpIK` (`bindgen.ik.warp`) the same QP batched in Warp. `WarpIK` is imported on first use,
-so a mink-only caller never starts Warp.
+* `base`: `IKSolver`, the interface the generator and closed-loop evaluation call; `IKSettings`, the one
+  settings type (QP weights, limits, tolerances); `arm_kinematic_model`.
+* `mink`: `MinkIK`, mink itself on the CPU, one QP per tick and episode (`MinkSettings` adds mink's QP backend).
+* `warp`: `WarpIK`, the same QP for every episode at once in one Warp kernel (se3, qp, kinematics, solver).
+
+`WarpIK` is imported on first use, so a mink-only caller never starts Warp.
 """
 
-from bindgen.ik.mink import IKSolver, MinkIK, MinkSettings, arm_kinematic_model
+from bindgen.ik.base import IKSettings, IKSolver, arm_kinematic_model
+from bindgen.ik.mink import MinkIK, MinkSettings
 
-__all__ = ["IKSolver", "MinkIK", "MinkSettings", "WarpIK", "arm_kinematic_model"]
+__all__ = ["IKSettings", "IKSolver", "MinkIK", "MinkSettings", "WarpIK", "arm_kinematic_model"]
 
 
 def __getattr__(name: str):

@@ -1,13 +1,7 @@
-"""Inverse kinematics behind one small interface: EEF targets in, arm joint commands out.
+"""`MinkIK`: per-episode differential IK with mink (one QP per control tick and episode, on the CPU).
 
-`IKSolver` is what the generator and closed-loop evaluation call; `MinkIK` implements it with mink
-(one differential-IK QP per control tick and episode, on the CPU). A batched GPU IK can replace it
-without touching the expert's phases.
-
-mink saturates silently on unreachable targets (the QP returns the best step within the joint
-limits), so every solve is followed by a check of the TCP error against the tolerances, measured
-by forward kinematics at the new configuration; an episode with any tick beyond them is marked
-unreachable.
+The solver builds its mink objects (arm model, Configuration, tasks, limits) once per process; with
+`workers` > 1 episodes are solved in spawned worker processes, in contiguous chunks.
 """
 
 from __future__ import annotations
@@ -15,111 +9,21 @@ from __future__ import annotations
 import concurrent.futures
 import multiprocessing
 import os
-from abc import ABC, abstractmethod
 from dataclasses import dataclass
 
 import numpy as np
 
-from bindgen.errors import ConfigError, ShapeError
+from bindgen.errors import ConfigError
+from bindgen.ik.base import IKSettings, IKSolver, arm_kinematic_model
 from bindgen.rotation import quat_to_mat, rotation_angle
 from bindgen.types import EEFPlan, IKResult, SceneTask
 
 
-class IKSolver(ABC):
-    """Maps TCP targets to arm joint commands for B episodes at once.
+@dataclass(frozen=True, kw_only=True)
+class MinkSettings(IKSettings):
+    """`IKSettings` plus the QP backend mink hands the problem to (see `MinkIK`)."""
 
-    Implementations keep their tolerances in `self.settings.pos_tol` [m] and `.rot_tol` [rad].
-    """
-
-    def _check(self, pos: np.ndarray, quat: np.ndarray, q: np.ndarray, what: str) -> tuple[int, int]:
-        """(B, N) of targets pos (B, N, 3), quat (B, N, 4) and start configurations q (B, n_arm), or ShapeError."""
-        B = q.shape[0] if q.ndim == 2 else -1
-        if q.ndim != 2 or q.shape[1] != self.n_arm:
-            raise ShapeError(f"{what}: q must be (B, {self.n_arm}), got {q.shape}")
-        N = pos.shape[1] if pos.ndim == 3 else -1
-        if pos.shape != (B, N, 3) or quat.shape != (B, N, 4):
-            raise ShapeError(f"{what}: targets must be pos (B={B}, N, 3) and quat (B, N, 4), "
-                             f"got {pos.shape} and {quat.shape}")
-        return B, N
-
-    def _result(self, qpos: np.ndarray, pos_err: np.ndarray, rot_err: np.ndarray) -> IKResult:
-        """IKResult with per-episode reachability: every tick within both tolerances."""
-        s = self.settings
-        reachable = np.all((pos_err <= s.pos_tol) & (rot_err <= s.rot_tol), axis=1)
-        return IKResult(qpos=qpos, pos_err=pos_err, rot_err=rot_err, reachable=reachable)
-
-    @abstractmethod
-    def solve(self, plan: EEFPlan, q0: np.ndarray) -> IKResult:
-        """Solves a whole plan, tick by tick, each tick warm-started from the previous one.
-
-        Args:
-            plan: B plans of N ticks (pos (B, N, 3) [m], quat (B, N, 4) wxyz).
-            q0: (B, n_arm) [rad] arm configuration before the first tick.
-
-        Returns:
-            IKResult with qpos (B, N, n_arm) [rad], per-tick errors and per-episode reachability.
-        """
-
-    @abstractmethod
-    def solve_tick(self, q: np.ndarray, pos: np.ndarray, quat: np.ndarray) -> IKResult:
-        """One control tick: from the current configuration toward one target per episode.
-
-        For closed-loop evaluation, where a policy issues TCP targets online.
-
-        Args:
-            q: (B, n_arm) [rad] current arm configuration (e.g. measured).
-            pos: (B, 3) [m] TCP target positions.
-            quat: (B, 4) TCP target orientations (wxyz).
-
-        Returns:
-            IKResult with N = 1: qpos (B, 1, n_arm) [rad], errors (B, 1), reachable (B,).
-        """
-
-
-@dataclass(frozen=True)
-class MinkSettings:
-    """Weights and tolerances of `MinkIK` (see its docstring)."""
-
-    pos_tol: float
-    rot_tol: float
-    position_cost: float
-    orientation_cost: float
-    posture_cost: float
-    lm_damping: float
-    damping: float
-    solver: str
-
-
-def arm_kinematic_model(task: SceneTask):
-    """The task's MJCF reduced to the arm's kinematics: only the arm joints keep their dofs.
-
-    Every other joint (the object's free joint, the fingers) is removed, with the equalities,
-    tendons, actuators, sensors, contact pairs/excludes and keyframes that could refer to them,
-    so mink works on nv = n_arm and needs no frozen dofs. Bodies and sites keep their frames.
-
-    Returns:
-        mujoco.MjModel whose qpos is the arm configuration in `task.arm_joints` order.
-    """
-    import mujoco
-
-    spec = mujoco.MjSpec.from_file(str(task.mjcf))
-    for group in (spec.equalities, spec.actuators, spec.sensors, spec.tendons, spec.pairs, spec.excludes,
-                  spec.keys):
-        for element in list(group):
-            spec.delete(element)
-    names = [j.name for j in spec.joints]
-    missing = [n for n in task.arm_joints if n not in names]
-    if missing:
-        raise ConfigError(f"scene {task.name!r}: arm joints {missing} not in the MJCF; it has {names}")
-    for joint in list(spec.joints):
-        if joint.name not in task.arm_joints:
-            spec.delete(joint)
-    model = spec.compile()
-    order = [model.joint(i).name for i in range(model.njnt)]
-    if tuple(order) != tuple(task.arm_joints):
-        raise ConfigError(f"scene {task.name!r}: arm joints appear in the MJCF as {order}, "
-                          f"but task.arm_joints is {task.arm_joints}")
-    return model
+    solver: str = "daqp"
 
 
 class _EpisodeSolver:
@@ -137,7 +41,7 @@ class _EpisodeSolver:
                                     orientation_cost=s.orientation_cost, lm_damping=s.lm_damping)
         self.posture = mink.PostureTask(self.model, cost=s.posture_cost)
         self.posture.set_target(np.asarray(task.home_qpos, dtype=np.float64))
-        self.limits = [mink.ConfigurationLimit(self.model)]
+        self.limits = [mink.ConfigurationLimit(self.model, gain=s.limit_gain)]
         self.site_id = self.model.site(self.site).id
 
     def _step(self, pos: np.ndarray, rot: np.ndarray, dt: float) -> tuple[bool, np.ndarray, float, float]:
@@ -229,14 +133,6 @@ class MinkIK(IKSolver):
         self._local: _EpisodeSolver | None = None
         self._pool: concurrent.futures.ProcessPoolExecutor | None = None
 
-    @property
-    def pos_tol(self) -> float:
-        return self.settings.pos_tol
-
-    @property
-    def rot_tol(self) -> float:
-        return self.settings.rot_tol
-
     def _solver(self) -> _EpisodeSolver:
         if self._local is None:
             self._local = _EpisodeSolver(self.task, self.settings)
@@ -270,12 +166,6 @@ class MinkIK(IKSolver):
         if self._pool is not None:
             self._pool.shutdown()
             self._pool = None
-
-    def __enter__(self) -> MinkIK:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
 
     def __del__(self):
         pool = getattr(self, "_pool", None)

@@ -1,5 +1,5 @@
 """Batched differential IK in Warp with mink's task formulation (see `bindgen.ik.warp.solver`)."""
 
-from bindgen.ik.warp.solver import WarpIK, WarpIKOutputs, WarpIKSettings
+from bindgen.ik.warp.solver import WarpIK, WarpIKOutputs
 
-__all__ = ["WarpIK", "WarpIKOutputs", "WarpIKSettings"]
+__all__ = ["WarpIK", "WarpIKOutputs"]

@@ -63,7 +63,7 @@ import numpy as np
 import warp as wp
 
 from bindgen.errors import ConfigError, ShapeError
-from bindgen.ik.mink import IKSolver, arm_kinematic_model
+from bindgen.ik.base import IKSettings, IKSolver, arm_kinematic_model
 from bindgen.types import EEFPlan, IKResult, SceneTask
 from bindgen.warp_runtime import init_warp, require_cuda
 
@@ -77,21 +77,6 @@ _SERIES_THETA = 0.5
 
 _JLOG_IDENTITY_THETA2 = 1.0e-10
 """mink returns jlog = I when the squared rotation angle of T_tb is below this (its EPS) [rad^2]."""
-
-
-@dataclass(frozen=True)
-class WarpIKSettings:
-    """Weights, limits and tolerances of `WarpIK` (see its docstring)."""
-
-    pos_tol: float
-    rot_tol: float
-    position_cost: float
-    orientation_cost: float
-    posture_cost: float
-    lm_damping: float
-    damping: float
-    limit_gain: float
-    max_velocity: tuple[float, ...] | None
 
 
 @dataclass(frozen=True)
@@ -624,7 +609,7 @@ class WarpIK(IKSolver):
                 raise ConfigError(f"WarpIK max_velocity must be a positive scalar or {n} positive values "
                                   f"(one per arm joint {task.arm_joints}), got {max_velocity!r}")
             max_velocity = tuple(float(v) for v in vmax)
-        self.settings = WarpIKSettings(pos_tol=float(pos_tol), rot_tol=float(rot_tol),
+        self.settings = IKSettings(pos_tol=float(pos_tol), rot_tol=float(rot_tol),
                                        position_cost=float(position_cost), orientation_cost=float(orientation_cost),
                                        posture_cost=float(posture_cost), lm_damping=float(lm_damping),
                                        damping=float(damping), limit_gain=float(limit_gain),
@@ -684,16 +669,6 @@ class WarpIK(IKSolver):
         with wp.ScopedCapture(device=d, stream=self.stream, force_module_load=False) as cap:
             self._launch(self.stream)
         self.graph = cap.graph
-
-    # ---------------------------------------------------------------- properties
-
-    @property
-    def pos_tol(self) -> float:
-        return self.settings.pos_tol
-
-    @property
-    def rot_tol(self) -> float:
-        return self.settings.rot_tol
 
     # ---------------------------------------------------------------- device API
 
@@ -859,12 +834,3 @@ class WarpIK(IKSolver):
         self._check(pos, quat, q, "WarpIK.solve_tick")
         return self.solve(EEFPlan(pos=pos, quat=quat, gripper=np.zeros(pos.shape[:2]),
                                   phase=np.zeros(pos.shape[:2], np.int8)), q)
-
-    def close(self) -> None:
-        """Nothing to release (buffers are freed with the object); for symmetry with MinkIK."""
-
-    def __enter__(self) -> "WarpIK":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
