@@ -1,49 +1,8 @@
-"""Batched differential IK in Warp with mink's task formulation: every episode at once, on CUDA or Warp's CPU.
+"""`WarpIK`: the kernel that solves a whole plan per world (one thread per world, one launch per plan) and the
+host class around it (buffers allocated once, a captured graph, device and host APIs).
 
-`WarpIK` is an `bindgen.ik.IKSolver` that solves, per world and per control tick, the same QP as
-`bindgen.ik.MinkIK` (mink's `solve_ik` with a FrameTask on the TCP site, a PostureTask toward the
-home configuration and a ConfigurationLimit, optionally a VelocityLimit):
-
-    min_dq  1/2 dq^T H dq + c^T dq   s.t.  lo <= dq <= hi
-    H = A^T C^2 A + (damping + lm_damping |C e|^2 + w_p^2) I,   c = -A^T C^2 e + w_p^2 (q - q_home)
-    lo = max(-g (q - q_lower), -v_max dt),   hi = min(g (q_upper - q), v_max dt)
-
-with e = log(T_bt) the frame error (SE(3) log of the current-to-target transform, a body twist
-[v; w]), A = jlog(T_tb) J_b (mink's frame Jacobian is -A: J_b the site's body Jacobian, jlog the
-right-Jacobian inverse of SE(3) at log(T_tb)), C = diag(position_cost I3, orientation_cost I3),
-w_p the posture cost and g the configuration limit's gain; then q += dq (= v dt). mink's
-small-angle branch is kept: jlog is the identity when |w|^2 < 1e-10.
-
-Kinematics: the kernel evaluates the TCP site's pose and Jacobian itself, from the chain of bodies
-and hinge/slide joints between the world and the site, read from the model (`_site_chain`):
-MuJoCo's `mj_kinematics` recursion (parent frame * body offset, then each joint's rotation about
-its anchor) and `mj_jacSite`'s columns (hinge: [axis x (p - anchor); axis], slide: [axis; 0]).
-This keeps a whole tick - kinematics, Jacobian, QP, integration, kinematics at the new q and the
-TCP errors - in one thread per world (registers and ~200 B of local memory), and a whole plan in
-ONE kernel launch that loops over its ticks, instead of several mujoco-warp launches per tick over
-every body of the scene (`mjw.kinematics`, `mjw.com_pos`, `support.jac`) with their state in
-global memory.
-`tests/test_ik_warp.py` compares it with `mj_kinematics`/`mj_jacSite` on the full scene.
-
-QP: a primal active-set method on the box (Nocedal & Wright, Alg. 16.3), exact for this strictly
-convex QP: start at clip(0, lo, hi); solve the equality-constrained QP on the free variables (the
-bound ones held at their bounds) by Cholesky of the masked 6x6 H; if the step leaves the box, go
-as far as the first bound, fix it and repeat; else release the bound variable with the most
-negative multiplier (gradient sign), if any. Most ticks have no active bound and cost one
-Cholesky. It finds the same unique minimizer as mink's daqp (a dual active-set method); they
-differ only by float32 vs float64 rounding, by daqp's primal tolerance (it may sit up to ~1e-6
-outside a bound, ours is exactly on it) and by our multiplier tolerance (1e-6 of |c|_inf).
-Iterations are capped at 4 n = 24 (expert plans need 1; at most 10 seen with all six joints pushed
-past their limits); the iterate is feasible throughout.
-
-Precision: float32, like mujoco-warp (mink runs in float64). A world's result is a function of
-its own inputs only (one thread per world, no atomics), so it is bitwise the same whatever
-nworld, batch padding or chunking; CPU and CUDA agree to float32 rounding, not bitwise.
-
-Unreachable targets: like mink, the QP saturates silently; after every tick the TCP error at the
-new configuration is measured and an episode with any tick beyond `pos_tol`/`rot_tol` is marked
-unreachable. A tick whose box is empty (only possible with velocity limits from outside the joint
-range; mink raises NoSolutionFound there) keeps q and reports an infinite error.
+The QP, its kinematics and its SE(3) algebra are in the sibling modules; the formulation is in the package
+docstring (`bindgen.ik.warp`).
 
 Threads and streams: `solve`/`solve_tick` (the host API) run on a private CUDA stream and, on the
 CPU device, touch the buffers only through numpy views, so they may run in a worker thread while
@@ -64,19 +23,14 @@ import warp as wp
 
 from bindgen.errors import ConfigError, ShapeError
 from bindgen.ik.base import IKSettings, IKSolver, arm_kinematic_model
+from bindgen.ik.warp.kinematics import site_chain, site_kinematics_func
+from bindgen.ik.warp.qp import qp_funcs
+from bindgen.ik.warp.se3 import JLOG_IDENTITY_THETA2, rotation_angle, se3_q, so3_ljacinv, so3_log, target_quat
 from bindgen.types import EEFPlan, IKResult, SceneTask
 from bindgen.warp_runtime import init_warp, require_cuda
 
 _UNLIMITED = 1.0e10
 """Stand-in for an absent bound [rad] or [m] (mink uses mjMAXVAL = 1e10 for unlimited joints)."""
-
-_CHAIN_BODY, _CHAIN_HINGE, _CHAIN_SLIDE = 0, 1, 2
-
-_SERIES_THETA = 0.5
-"""Below this rotation angle [rad] the SE(3) Jacobian coefficients use their Taylor series (float32)."""
-
-_JLOG_IDENTITY_THETA2 = 1.0e-10
-"""mink returns jlog = I when the squared rotation angle of T_tb is below this (its EPS) [rad^2]."""
 
 
 @dataclass(frozen=True)
@@ -101,254 +55,12 @@ class WarpIKOutputs:
 # --------------------------------------------------------------------------------------------
 
 
-@wp.func
-def _series_or(theta: float, direct: float, s0: float, s1: float, s2: float, s3: float) -> float:
-    if theta < _SERIES_THETA:
-        t2 = theta * theta
-        return s0 + t2 * (s1 + t2 * (s2 + t2 * s3))
-    return direct
-
-
-@wp.func
-def _cot_coeff(theta: float) -> float:
-    """(1 - (theta/2) cot(theta/2)) / theta^2, the W^2 coefficient of SO(3)'s ljacinv (= SE(3)'s V^-1)."""
-    direct = 0.0
-    if theta >= _SERIES_THETA:
-        half = 0.5 * theta
-        direct = (1.0 - half * wp.cos(half) / wp.sin(half)) / (theta * theta)
-    return _series_or(theta, direct, 1.0 / 12.0, 1.0 / 720.0, 1.0 / 30240.0, 1.0 / 1209600.0)
-
-
-@wp.func
-def _so3_log(r: wp.quat) -> wp.vec3:
-    """Rotation vector [rad] of a unit quaternion (mink's SO3.log: w >= 0, 2 atan2(|v|, w) v/|v|)."""
-    v = wp.vec3(r[0], r[1], r[2])
-    w = r[3]
-    if w < 0.0:
-        v = -v
-        w = -w
-    n = wp.length(v)
-    if n < 1.0e-30:
-        return wp.vec3(0.0)
-    return (2.0 * wp.atan2(n, w) / n) * v
-
-
-@wp.func
-def _so3_ljacinv(omega: wp.vec3) -> wp.mat33:
-    """SO(3) left-Jacobian inverse I - W/2 + k W^2 (also SE(3) log's V^-1)."""
-    W = wp.skew(omega)
-    return wp.identity(3, float) - 0.5 * W + _cot_coeff(wp.length(omega)) * (W @ W)
-
-
-@wp.func
-def _se3_q(rho: wp.vec3, omega: wp.vec3) -> wp.mat33:
-    """The Q(rho, omega) block of SE(3)'s left Jacobian (mink's _getQ, Sola et al. eq. 180)."""
-    theta = wp.length(omega)
-    b = 0.0
-    c = 0.0
-    d = 0.0
-    if theta >= _SERIES_THETA:
-        t2 = theta * theta
-        t4 = t2 * t2
-        st = wp.sin(theta)
-        ct = wp.cos(theta)
-        b = (theta - st) / (t2 * theta)
-        c = (1.0 - 0.5 * t2 - ct) / t4
-        d = (2.0 * theta - 3.0 * st + theta * ct) / (2.0 * t4 * theta)
-    b = _series_or(theta, b, 1.0 / 6.0, -1.0 / 120.0, 1.0 / 5040.0, -1.0 / 362880.0)
-    c = _series_or(theta, c, -1.0 / 24.0, 1.0 / 720.0, -1.0 / 40320.0, 1.0 / 3628800.0)
-    d = _series_or(theta, d, 1.0 / 120.0, -1.0 / 2520.0, 1.0 / 120960.0, -1.0 / 9979200.0)
-    V = wp.skew(rho)
-    W = wp.skew(omega)
-    VW = V @ W
-    WV = wp.transpose(VW)
-    WVW = WV @ W
-    VWW = VW @ W
-    return 0.5 * V + b * (WV + VW + WVW) - c * (VWW - wp.transpose(VWW) - 3.0 * WVW) + d * (WVW @ W + W @ WVW)
-
-
-@wp.func
-def _target_quat(quat_in: wp.array3d[float], tick: int, worldid: int) -> wp.quat:
-    """Target orientation (wxyz in memory) as a normalized Warp quaternion (xyzw)."""
-    return wp.normalize(wp.quat(quat_in[tick, worldid, 1], quat_in[tick, worldid, 2], quat_in[tick, worldid, 3],
-                                quat_in[tick, worldid, 0]))
-
-
-@wp.func
-def _rotation_angle(a: wp.quat, b: wp.quat) -> float:
-    """Angle [rad] of the rotation between two unit quaternions, accurate near 0."""
-    rel = wp.quat_inverse(a) * b
-    return 2.0 * wp.atan2(wp.length(wp.vec3(rel[0], rel[1], rel[2])), wp.abs(rel[3]))
-
-
 @functools.cache
 def _kernels(nv: int) -> SimpleNamespace:
     """Kernels for an arm of `nv` dofs (fixed-size vector and matrix types)."""
     vecn = wp.types.vector(nv, float)
-    veci = wp.types.vector(nv, int)
-    matn = wp.types.matrix((nv, nv), float)
-    mat3n = wp.types.matrix((3, nv), float)
-    max_qp_iter = 4 * nv
-
-    @wp.func
-    def site_kinematics(
-        # Model:
-        chain_type: wp.array[int],
-        chain_dof: wp.array[int],
-        chain_pos: wp.array[wp.vec3],
-        chain_axis: wp.array[wp.vec3],
-        chain_quat: wp.array[wp.quat],
-        chain_qpos0: wp.array[float],
-        site_pos: wp.vec3,
-        site_quat: wp.quat,
-        # In:
-        q: vecn,
-    ):
-        """Site position, orientation and world-aligned Jacobian (jacp, jacr) at q, as mj_kinematics/mj_jacSite."""
-        p = wp.vec3(0.0)
-        r = wp.quat_identity(float)
-        jacp = mat3n()
-        jacr = mat3n()
-        for e in range(chain_type.shape[0]):
-            kind = chain_type[e]
-            if kind == _CHAIN_BODY:
-                p = p + wp.quat_rotate(r, chain_pos[e])
-                r = wp.normalize(r * chain_quat[e])
-            else:
-                dof = chain_dof[e]
-                axis = wp.quat_rotate(r, chain_axis[e])
-                anchor = p + wp.quat_rotate(r, chain_pos[e])
-                angle = q[dof] - chain_qpos0[e]
-                if kind == _CHAIN_HINGE:
-                    r = wp.normalize(r * wp.quat_from_axis_angle(chain_axis[e], angle))
-                    p = anchor - wp.quat_rotate(r, chain_pos[e])
-                    lin = -wp.cross(axis, anchor)  # + axis x p_site, added below
-                    for k in range(3):
-                        jacp[k, dof] = lin[k]
-                        jacr[k, dof] = axis[k]
-                else:
-                    p = p + angle * axis
-                    for k in range(3):
-                        jacp[k, dof] = axis[k]
-        p_site = p + wp.quat_rotate(r, site_pos)
-        r_site = wp.normalize(r * site_quat)
-        for i in range(nv):
-            lin = wp.cross(wp.vec3(jacr[0, i], jacr[1, i], jacr[2, i]), p_site)
-            for k in range(3):
-                jacp[k, i] = jacp[k, i] + lin[k]
-        return p_site, r_site, jacp, jacr
-
-    @wp.func
-    def chol_solve(M: matn, b: vecn) -> vecn:
-        """x = M^-1 b for a symmetric positive definite M (Cholesky, forward and back substitution)."""
-        L = matn()
-        for j in range(nv):
-            s = M[j, j]
-            for k in range(j):
-                s = s - L[j, k] * L[j, k]
-            djj = wp.sqrt(wp.max(s, 1.0e-30))
-            L[j, j] = djj
-            for i in range(j + 1, nv):
-                t = M[i, j]
-                for k in range(j):
-                    t = t - L[i, k] * L[j, k]
-                L[i, j] = t / djj
-        y = vecn()
-        for i in range(nv):
-            s = b[i]
-            for k in range(i):
-                s = s - L[i, k] * y[k]
-            y[i] = s / L[i, i]
-        x = vecn()
-        for ii in range(nv):
-            i = nv - 1 - ii
-            s = y[i]
-            for k in range(i + 1, nv):
-                s = s - L[k, i] * x[k]
-            x[i] = s / L[i, i]
-        return x
-
-    @wp.func
-    def solve_fixed(H: matn, c: vecn, x: vecn, fixed: veci) -> vecn:
-        """Minimizer of 1/2 y^T H y + c^T y subject to y_i = x_i for every fixed i."""
-        M = matn()
-        b = vecn()
-        for i in range(nv):
-            if fixed[i] != 0:
-                M[i, i] = 1.0
-                b[i] = x[i]
-            else:
-                s = -c[i]
-                for j in range(nv):
-                    if fixed[j] != 0:
-                        s = s - H[i, j] * x[j]
-                    else:
-                        M[i, j] = H[i, j]
-                b[i] = s
-        return chol_solve(M, b)
-
-    @wp.func
-    def box_qp(H: matn, c: vecn, lo: vecn, hi: vecn) -> vecn:
-        """argmin 1/2 x^T H x + c^T x on lo <= x <= hi (lo <= hi), primal active set (module docstring)."""
-        x = vecn()
-        fixed = veci()  # 0 free, -1 at lo, +1 at hi
-        cmax = wp.float32(0.0)
-        for i in range(nv):
-            cmax = wp.max(cmax, wp.abs(c[i]))
-            if lo[i] > 0.0:
-                x[i] = lo[i]
-                fixed[i] = -1
-            elif hi[i] < 0.0:
-                x[i] = hi[i]
-                fixed[i] = 1
-        lam_tol = 1.0e-6 * cmax
-        for _it in range(max_qp_iter):
-            y = solve_fixed(H, c, x, fixed)
-            alpha = wp.float32(1.0)
-            block = wp.int32(-1)
-            side = wp.int32(0)
-            for i in range(nv):
-                if fixed[i] == 0:
-                    if y[i] < lo[i]:
-                        a = (lo[i] - x[i]) / (y[i] - x[i])
-                        if a < alpha:
-                            alpha = a
-                            block = i
-                            side = -1
-                    elif y[i] > hi[i]:
-                        a = (hi[i] - x[i]) / (y[i] - x[i])
-                        if a < alpha:
-                            alpha = a
-                            block = i
-                            side = 1
-            if block >= 0:
-                for i in range(nv):
-                    if fixed[i] == 0:
-                        x[i] = x[i] + alpha * (y[i] - x[i])
-                if side < 0:
-                    x[block] = lo[block]
-                else:
-                    x[block] = hi[block]
-                fixed[block] = side
-                continue
-            x = y
-            # Optimality: the gradient must push every bound variable into its bound.
-            g = H @ x + c
-            worst = -lam_tol
-            release = wp.int32(-1)
-            for i in range(nv):
-                lam = wp.float32(0.0)
-                if fixed[i] < 0:
-                    lam = g[i]
-                elif fixed[i] > 0:
-                    lam = -g[i]
-                if lam < worst:
-                    worst = lam
-                    release = i
-            if release < 0:
-                break
-            fixed[release] = 0
-        return x
+    site_kinematics = site_kinematics_func(nv)
+    box_qp = qp_funcs(nv).box_qp
 
     @wp.kernel(module="unique", enable_backward=False)
     def solve_plan(
@@ -399,12 +111,12 @@ def _kernels(nv: int) -> SimpleNamespace:
         reachable = wp.int32(1)
         for t in range(nticks):
             p_t = wp.vec3(pos_in[t, worldid, 0], pos_in[t, worldid, 1], pos_in[t, worldid, 2])
-            r_t = _target_quat(quat_in, t, worldid)
+            r_t = target_quat(quat_in, t, worldid)
 
             # Frame error e = log(T_bt) = [V^-1 p_bt; omega] (body twist from the site to the target).
             r_inv = wp.quat_inverse(r)
-            omega = _so3_log(r_inv * r_t)
-            linv = _so3_ljacinv(omega)
+            omega = so3_log(r_inv * r_t)
+            linv = so3_ljacinv(omega)
             rho = linv @ wp.quat_rotate(r_inv, p_t - p)
 
             # A = jlog(T_tb) J_b; jlog = ljacinv_SE3(e) = [[L, -L Q L], [0, L]] (mink: I below its EPS).
@@ -413,8 +125,8 @@ def _kernels(nv: int) -> SimpleNamespace:
             jbr = rt @ jacr
             a_lin = jbp
             a_ang = jbr
-            if wp.dot(omega, omega) >= _JLOG_IDENTITY_THETA2:
-                a_lin = linv @ jbp - (linv @ _se3_q(rho, omega) @ linv) @ jbr
+            if wp.dot(omega, omega) >= JLOG_IDENTITY_THETA2:
+                a_lin = linv @ jbp - (linv @ se3_q(rho, omega) @ linv) @ jbr
                 a_ang = linv @ jbr
             a_lin = position_cost * a_lin
             a_ang = orientation_cost * a_ang
@@ -442,7 +154,7 @@ def _kernels(nv: int) -> SimpleNamespace:
                 p, r, jacp, jacr = site_kinematics(chain_type, chain_dof, chain_pos, chain_axis, chain_quat,
                                                    chain_qpos0, site_pos, site_quat, q)
                 pos_err = wp.length(p - p_t)
-                rot_err = _rotation_angle(r, r_t)
+                rot_err = rotation_angle(r, r_t)
             if not (pos_err <= pos_tol and rot_err <= rot_tol):
                 reachable = 0
             for i in range(nv):
@@ -499,37 +211,6 @@ def _fill_float(
 # --------------------------------------------------------------------------------------------
 # Host side
 # --------------------------------------------------------------------------------------------
-
-
-def _site_chain(model: mujoco.MjModel, site_id: int) -> dict[str, np.ndarray]:
-    """The bodies and joints from the world to a site's body, in kinematic order.
-
-    Returns:
-        type (E,) int (0 body offset, 1 hinge, 2 slide), dof (E,) int, pos (E, 3) (body offset or
-        joint anchor in its body), axis (E, 3) (joint axis in its body), quat (E, 4) xyzw (body
-        offset rotation), qpos0 (E,) (joint reference position).
-    """
-    path = []
-    b = int(model.site_bodyid[site_id])
-    while b != 0:
-        path.append(b)
-        b = int(model.body_parentid[b])
-    rows = []
-    for b in reversed(path):
-        w, x, y, z = model.body_quat[b]
-        rows.append((_CHAIN_BODY, -1, model.body_pos[b], np.zeros(3), (x, y, z, w), 0.0))
-        for j in range(model.body_jntadr[b], model.body_jntadr[b] + model.body_jntnum[b]):
-            kind = {int(mujoco.mjtJoint.mjJNT_HINGE): _CHAIN_HINGE, int(mujoco.mjtJoint.mjJNT_SLIDE): _CHAIN_SLIDE}.get(
-                int(model.jnt_type[j]))
-            if kind is None:
-                raise ConfigError(f"WarpIK supports hinge and slide arm joints; joint {model.joint(j).name!r} "
-                                  f"has type {mujoco.mjtJoint(model.jnt_type[j]).name}")
-            rows.append((kind, int(model.jnt_dofadr[j]), model.jnt_pos[j], model.jnt_axis[j], (0.0, 0.0, 0.0, 1.0),
-                         float(model.qpos0[model.jnt_qposadr[j]])))
-    cols = list(zip(*rows, strict=True))
-    return dict(type=np.array(cols[0], np.int32), dof=np.array(cols[1], np.int32),
-                pos=np.array(cols[2], np.float32), axis=np.array(cols[3], np.float32),
-                quat=np.array(cols[4], np.float32), qpos0=np.array(cols[5], np.float32))
 
 
 def _positive_int(name: str, v) -> int:
@@ -623,7 +304,7 @@ class WarpIK(IKSolver):
         site_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, task.tcp_site)
         if site_id < 0:
             raise ConfigError(f"scene {task.name!r}: TCP site {task.tcp_site!r} not in the MJCF")
-        chain = _site_chain(model, site_id)
+        chain = site_chain(model, site_id)
         lower = np.full(n, -_UNLIMITED)
         upper = np.full(n, _UNLIMITED)
         for j in range(model.njnt):
