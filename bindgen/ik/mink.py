@@ -102,13 +102,8 @@ class MinkIK(IKSolver):
         workers: Processes solving episodes in parallel (1 = in this process). Each worker builds
             its own model and Configuration once; episodes are split into contiguous chunks, so
             results do not depend on `workers`.
-        pos_tol: Largest accepted TCP position error [m].
-        rot_tol: Largest accepted TCP orientation error [rad].
-        position_cost: FrameTask position cost [1/m].
-        orientation_cost: FrameTask orientation cost [1/rad].
-        posture_cost: PostureTask cost [1/rad].
-        lm_damping: FrameTask Levenberg-Marquardt damping.
-        damping: solve_ik's global damping.
+        pos_tol, rot_tol, position_cost, orientation_cost, posture_cost, lm_damping, damping: The
+            `IKSettings` fields of the same name (tolerances [m], [rad]; costs; dampings).
         solver: QP solver passed to mink (e.g. "daqp").
     """
 

@@ -247,14 +247,9 @@ class WarpIK(IKSolver):
             batches into chunks of this size (results do not depend on it).
         device: Warp device ('cpu', 'cuda', 'cuda:1'); None = CUDA when present, else CPU.
         max_ticks: Longest plan [ticks] (buffers are allocated for it); None = task.episode_ticks.
-        pos_tol: Largest accepted TCP position error [m].
-        rot_tol: Largest accepted TCP orientation error [rad].
-        position_cost: FrameTask position cost [1/m].
-        orientation_cost: FrameTask orientation cost [1/rad].
-        posture_cost: PostureTask cost [1/rad].
-        lm_damping: FrameTask Levenberg-Marquardt damping.
-        damping: solve_ik's global damping.
-        limit_gain: ConfigurationLimit gain in (0, 1] (mink's default 0.95).
+        pos_tol, rot_tol, position_cost, orientation_cost, posture_cost, lm_damping, damping, limit_gain:
+            The `IKSettings` fields of the same name (tolerances [m], [rad]; costs; dampings; the
+            ConfigurationLimit gain in (0, 1]).
         max_velocity: Joint speed limits [rad/s] (mink's VelocityLimit): a scalar for every arm
             joint, one per joint, or None for none (MinkIK has none).
         block_dim: CUDA threads per block. One thread runs a world's whole plan, so a batch is
