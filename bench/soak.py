@@ -158,9 +158,10 @@ class Sampler:
 def soak(words: list[str], jsonl: Path, *, warmup: int = 3, flat_pct: float = 5.0, keep: bool = False,
          scratch: str | None = None) -> dict:
     """One `just generate WORDS` with a `Sampler` on every batch; returns the summary row."""
-    from bindgen.cli import GENERATE_OPTIONS, parse_kv
+    from bindgen.cli import GENERATE_OPTIONS
     from bindgen.dataset import DatasetWriter
     from bindgen.generate import GenerateConfig, generate
+    from bindgen.options import parse_kv
     from bindgen.preflight import check_device
 
     v = parse_kv("generate", words, GENERATE_OPTIONS)

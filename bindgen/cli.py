@@ -2,186 +2,57 @@
 
 Every command takes `key=value` words only. Unknown keys, malformed words and bad values end with
 one line on stderr naming the value and the valid choices, and exit status 2; nothing is written.
+
+The commands are the table `COMMANDS`: the engine's (generate, view) here, the policy's (train, eval, study)
+named "module:function" and imported only when run, so the engine imports no policy module. The option
+parsers live in `bindgen.options`, which both sides import.
 """
 
 from __future__ import annotations
 
 import errno
+import importlib
 import json
 import logging
-import math
-import os
 import signal
 import sys
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 
 from bindgen.errors import BindgenError, ConfigError, Interrupted
+from bindgen.options import (
+    HELP_WORDS,
+    Option,
+    boolean,
+    cameras,
+    device_name,
+    int_in,
+    nonneg_int,
+    one_of,
+    parse_kv,
+    positive_int,
+    print_options,
+    resolution,
+    scene_name,
+    split,
+    wants_help,
+)
+from bindgen.procs import follow_parent
 from bindgen.types import IMAGE_FORMATS, MAX_SEED
 
-
-@dataclass(frozen=True)
-class Option:
-    """One key of a command: a parser from the string value and a default (None: unset)."""
-
-    parse: Callable[[str], object]
-    default: object
-    help: str
-
-
-def _int_in(what: str, lo: int, hi: float, expected: str) -> Callable[[str], int]:
-    def parse(s: str) -> int:
-        try:
-            v = int(s)
-        except ValueError:
-            v = lo - 1
-        if not lo <= v <= hi:
-            raise ConfigError(f"{what} must be {expected}, got {s!r}")
-        return v
-
-    return parse
-
-
-def positive_int(what: str) -> Callable[[str], int]:
-    return _int_in(what, 1, math.inf, "a positive integer")
-
-
-def nonneg_int(what: str) -> Callable[[str], int]:
-    return _int_in(what, 0, math.inf, "a non-negative integer")
-
-
-def int_in(what: str, lo: int, hi: int) -> Callable[[str], int]:
-    return _int_in(what, lo, hi, f"an integer in [{lo}, {hi}]")
-
-
-def _float_at_least(what: str, lo: float, strict: bool) -> Callable[[str], float]:
-    rel = ">" if strict else ">="
-
-    def parse(s: str) -> float:
-        try:
-            v = float(s)
-        except ValueError:
-            v = math.nan
-        if not (math.isfinite(v) and (v > lo if strict else v >= lo)):
-            raise ConfigError(f"{what} must be a number {rel} {lo:g}, got {s!r}")
-        return v
-
-    return parse
-
-
-def positive_float(what: str) -> Callable[[str], float]:
-    return _float_at_least(what, 0.0, strict=True)
-
-
-def nonneg_float(what: str) -> Callable[[str], float]:
-    return _float_at_least(what, 0.0, strict=False)
-
-
-def boolean(what: str) -> Callable[[str], bool]:
-    def parse(s: str) -> bool:
-        t = s.strip().lower()
-        if t in ("1", "true", "yes", "on"):
-            return True
-        if t in ("0", "false", "no", "off"):
-            return False
-        raise ConfigError(f"{what} must be true or false, got {s!r}")
-
-    return parse
-
-
-def one_of(what: str, choices: tuple[str, ...]) -> Callable[[str], str]:
-    from bindgen.errors import choice
-
-    return lambda s: choice(what, s, choices)
-
-
-def resolution(s: str) -> tuple[int, int]:
-    """'128' -> (128, 128); '160x120' -> (160, 120) (width x height)."""
-    try:
-        parts = [int(p) for p in s.lower().split("x")]
-    except ValueError:
-        raise ConfigError(f"res must be N or WxH in pixels (e.g. 128 or 160x120), got {s!r}") from None
-    if len(parts) == 1:
-        parts = parts * 2
-    if len(parts) != 2 or not all(8 <= p <= 2048 for p in parts):
-        raise ConfigError(f"res must be N or WxH with each in [8, 2048], got {s!r}")
-    return parts[0], parts[1]
-
-
-def device_name(s: str) -> str | None:
-    if s == "auto":
-        return None
-    if s == "cpu" or s == "cuda" or (s.startswith("cuda:") and s[5:].isdigit()):
-        return s
-    raise ConfigError(f"device must be one of auto, cpu, cuda, cuda:N; got {s!r}")
-
-
-HELP_WORDS = ("-h", "--help", "help")
-
-
-def wants_help(words: list[str]) -> bool:
-    """Whether a command's words ask for its help (the first word is -h, --help or help)."""
-    return bool(words) and words[0] in HELP_WORDS
-
-
-def print_options(usage: str, options: dict[str, Option]) -> int:
-    """Prints a command's usage line, then each key with its default and what it does; returns 0."""
-    print(f"usage: {usage}")
-    for k, o in options.items():
-        print(f"  {k}={o.default!r}: {o.help}")
-    return 0
-
-
-def parse_kv(command: str, words: list[str], options: dict[str, Option]) -> dict[str, object]:
-    """Parses `key=value` words against `options`; returns every option (defaults filled)."""
-    values: dict[str, object] = {k: o.default for k, o in options.items()}
-    seen = set()
-    for w in words:
-        if "=" not in w:
-            raise ConfigError(f"{command}: expected key=value, got {w!r}; valid keys: {', '.join(options)}")
-        k, v = w.split("=", 1)
-        if k not in options:
-            raise ConfigError(f"{command}: unknown key {k!r}; valid keys: {', '.join(options)}")
-        if k in seen:
-            raise ConfigError(f"{command}: key {k!r} given twice")
-        seen.add(k)
-        values[k] = options[k].parse(v)
-    return values
-
-
-def _scene_name(s: str) -> str:
-    from scenes import get_scene
-
-    get_scene(s)  # raises UnknownChoiceError listing the scenes
-    return s
-
-
-def _cameras(s: str):
-    from bindgen.randomize import CAMERA_DISTRIBUTIONS
-
-    return one_of("cameras", CAMERA_DISTRIBUTIONS)(s)
-
-
-def _split(s: str):
-    from bindgen.randomize import OBJECT_SPLITS
-
-    return one_of("split", OBJECT_SPLITS)(s)
-
-
 GENERATE_OPTIONS = {
-    "scene": Option(_scene_name, "cube", "registered scene"),
+    "scene": Option(scene_name, "cube", "registered scene"),
     "n": Option(positive_int("n"), 50, "number of successful demos to write"),
     "seed": Option(int_in("seed", 0, MAX_SEED), 0, "dataset seed (an int64)"),
     "nworld": Option(positive_int("nworld"), None, "parallel worlds (default: <= 64 on CPU, from free memory on GPU)"),
     "out": Option(str, None, "output dataset directory (default: data/SCENE)"),
-    "split": Option(_split, "full", "object positions: full, left, right"),
-    "cameras": Option(_cameras, "fixed", "scene camera: fixed, wide, grid, heldout"),
+    "split": Option(split, "full", "object positions: full, left, right"),
+    "cameras": Option(cameras, "fixed", "scene camera: fixed, wide, grid, heldout"),
     "res": Option(resolution, (128, 128), "image size N or WxH"),
     "device": Option(device_name, None, "auto, cpu, cuda, cuda:N"),
     "rerun": Option(str, None, "also log the first episodes to this .rrd file"),
     "overwrite": Option(boolean("overwrite"), False, "replace an existing output"),
-    "ik": Option(lambda s: one_of("ik", ("auto", "mink", "warp"))(s), "auto",
+    "ik": Option(one_of("ik", ("auto", "mink", "warp")), "auto",
                  "IK solver: auto (Warp IK on CUDA, mink on CPU), mink, warp"),
     "ik_workers": Option(nonneg_int("ik_workers"), 1, "mink IK worker processes"),
     "deterministic": Option(boolean("deterministic"), False, "mujoco-warp deterministic mode"),
@@ -269,26 +140,35 @@ def cmd_view(words: list[str]) -> int:
     return 0
 
 
-COMMANDS: dict[str, Callable[[list[str]], int]] = {"generate": cmd_generate, "view": cmd_view}
+Command = Callable[[list[str]], int]
+
+COMMANDS: dict[str, Command | str] = {
+    "generate": cmd_generate,
+    "view": cmd_view,
+    # The policy's commands, imported only when run ("module:function"), so `bindgen generate` imports no torch.
+    "train": "policy.train:cmd_train",
+    "eval": "policy.evaluate:cmd_eval",
+    "study": "policy.study:cmd_study",
+}
+"""Every command: its function, or "module:function" for one imported when it runs."""
 
 
-def register(name: str, fn: Callable[[list[str]], int]) -> None:
-    """Adds a command (the policy package registers train, eval and study)."""
+def register(name: str, fn: Command | str) -> None:
+    """Adds a command: a function, or "module:function" imported when it runs."""
     COMMANDS[name] = fn
 
 
-def _load_plugins():
-    try:
-        import policy.cli  # noqa: F401  (registers train/eval/study)
-    except ModuleNotFoundError as e:  # policy package not installed or no CLI yet
-        if e.name not in ("policy", "policy.cli"):
-            raise
+def _command(name: str) -> Command:
+    fn = COMMANDS[name]
+    if isinstance(fn, str):
+        module, _, attr = fn.partition(":")
+        fn = getattr(importlib.import_module(module), attr)
+    return fn
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    _load_plugins()
     if not argv or argv[0] in HELP_WORDS:
         print(f"usage: bindgen COMMAND key=value ...   (bindgen COMMAND --help lists its keys)\n"
               f"commands: {', '.join(COMMANDS)}")
@@ -298,7 +178,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: unknown command {cmd!r}; valid commands: {', '.join(COMMANDS)}", file=sys.stderr)
         return 2
     try:
-        return COMMANDS[cmd](words)
+        return _command(cmd)(words)
     except Interrupted as e:
         print(f"interrupted: {e}", file=sys.stderr)
         return 128 + e.signum
@@ -317,29 +197,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
 
 
-PARENT_ENV = "BINDGEN_PARENT_PID"
-"""Set by a study for its cells' processes (they run in their own sessions, out of reach of a signal to the
-study's process group): such a process gets SIGTERM when the study dies, also by SIGKILL."""
-
-
-def follow_parent() -> None:
-    """With `PARENT_ENV` set (to the parent's pid), asks Linux for SIGTERM when the parent dies
-    (`PR_SET_PDEATHSIG`), so no cell outlives its study; a training then saves its step as on any SIGTERM.
-    Linux sends it each time the thread that is the parent exits, so a multi-threaded parent dying can
-    deliver it more than once. Elsewhere (not Linux, no libc) a no-op."""
-    from bindgen.procs import set_pdeathsig
-
-    pid = os.environ.get(PARENT_ENV)
-    if not pid or not set_pdeathsig(signal.SIGTERM):
-        return
-    if os.getppid() != int(pid):  # the parent died before the request: too late for the kernel to tell
-        os.kill(os.getpid(), signal.SIGTERM)
-
-
 if __name__ == "__main__":
-    # Run the imported module's main, not __main__'s: plugins register into `bindgen.cli`.
-    from bindgen.cli import follow_parent as _follow_parent
+    # Run the imported module's main, not __main__'s: `register` adds commands to `bindgen.cli`'s table.
     from bindgen.cli import main as _main
 
-    _follow_parent()
+    follow_parent()
     sys.exit(_main())

@@ -3,7 +3,7 @@
 A worker (simulator, PNG encoder, IK solver) that outlives its parent blocks forever on a queue nobody reads
 and holds its memory (hundreds of MB a simulator). On Linux a process can ask the kernel for a signal when
 its parent dies (`PR_SET_PDEATHSIG`), also when the parent is killed outright (SIGKILL); that is what
-`die_with_parent` arranges for the generator's workers, and `bindgen.cli.follow_parent` for a study's cells.
+`die_with_parent` arranges for the generator's workers, and `follow_parent` for a study's cells.
 """
 
 from __future__ import annotations
@@ -107,3 +107,20 @@ def sigterm_as_interrupt():
         yield
     finally:
         signal.signal(signal.SIGTERM, old)
+
+
+PARENT_ENV = "BINDGEN_PARENT_PID"
+"""Set by a study for its cells' processes (they run in their own sessions, out of reach of a signal to the
+study's process group): such a process gets SIGTERM when the study dies, also by SIGKILL."""
+
+
+def follow_parent() -> None:
+    """With `PARENT_ENV` set (to the parent's pid), asks Linux for SIGTERM when the parent dies
+    (`PR_SET_PDEATHSIG`), so no cell outlives its study; a training then saves its step as on any SIGTERM.
+    Linux sends it each time the thread that is the parent exits, so a multi-threaded parent dying can
+    deliver it more than once. Elsewhere (not Linux, no libc) a no-op. `python -m bindgen.cli` calls it."""
+    pid = os.environ.get(PARENT_ENV)
+    if not pid or not set_pdeathsig(signal.SIGTERM):
+        return
+    if os.getppid() != int(pid):  # the parent died before the request: too late for the kernel to tell
+        os.kill(os.getpid(), signal.SIGTERM)

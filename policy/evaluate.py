@@ -1100,25 +1100,25 @@ def _write_rerun(path: str, task: SceneTask, logged: list) -> Path:
 
 
 def _eval_options():
-    from bindgen.cli import (
+    from bindgen.options import (
         Option,
-        _cameras,
-        _scene_name,
-        _split,
+        cameras,
         device_name,
         int_in,
         nonneg_float,
         one_of,
         positive_float,
         positive_int,
+        scene_name,
+        split,
     )
     from bindgen.types import MAX_SEED
 
     return {
         "ckpt": Option(str, None, "checkpoint file or run directory (required)"),
-        "scene": Option(_scene_name, None, "scene (default: the checkpoint's)"),
-        "split": Option(_split, None, "object split full|left|right (default: the checkpoint's training split)"),
-        "cameras": Option(_cameras, None, "fixed|wide|grid|heldout (default: the checkpoint's training cameras)"),
+        "scene": Option(scene_name, None, "scene (default: the checkpoint's)"),
+        "split": Option(split, None, "object split full|left|right (default: the checkpoint's training split)"),
+        "cameras": Option(cameras, None, "fixed|wide|grid|heldout (default: the checkpoint's training cameras)"),
         "n": Option(positive_int("n"), None, f"episodes (default {DEFAULT_N}; grid: {GRID_SIZE ** 2})"),
         "seed": Option(int_in("seed", 0, MAX_SEED), DEFAULT_SEED, "episode seed (must differ from the training seed)"),
         "nworld": Option(positive_int("nworld"), None, "parallel worlds (default: n, at most 64 CPU / 1024 GPU)"),
@@ -1166,7 +1166,7 @@ def _check_writable(out: Path) -> None:
 
 def cmd_eval(words: list[str]) -> int:
     """`bindgen eval ckpt=PATH [split= cameras= n= seed= nworld= device= out= rerun= n_action_steps= ik=]`."""
-    from bindgen.cli import parse_kv, print_options, wants_help
+    from bindgen.options import parse_kv, print_options, wants_help
 
     if wants_help(words):
         return print_options("bindgen eval ckpt=PATH [key=value ...]", _eval_options())

@@ -46,8 +46,9 @@ from pathlib import Path
 
 import numpy as np
 
-from bindgen.cli import PARENT_ENV, Option, _scene_name, boolean, parse_kv, positive_int, print_options, wants_help
 from bindgen.errors import ConfigError, Interrupted, choice
+from bindgen.options import Option, boolean, parse_kv, positive_int, print_options, scene_name, wants_help
+from bindgen.procs import PARENT_ENV
 
 STUDIES = ("data-scaling", "viewpoint")
 PAPER_DEMOS = (3, 5, 10, 20, 30, 40, 50, 60, 70)
@@ -83,7 +84,7 @@ def _scene_list(what: str):
         v = tuple(dict.fromkeys(x for x in s.split(",") if x))
         if not v:
             raise ConfigError(f"{what} must be a comma-separated list of scenes, got {s!r}")
-        return tuple(_scene_name(x) for x in v)
+        return tuple(scene_name(x) for x in v)
 
     return parse
 
@@ -148,7 +149,7 @@ def _train_words(s: str) -> tuple[str, ...]:
 
 COMMON = {
     "out": Option(str, None, "study directory (default: runs/study-KIND)"),
-    "scene": Option(_scene_name, "cube", "scene of every cell (cube_relative: plate placed relative to the cube)"),
+    "scene": Option(scene_name, "cube", "scene of every cell (cube_relative: plate placed relative to the cube)"),
     "steps": Option(positive_int("steps"), 3000, "training steps per cell"),
     "batch": Option(positive_int("batch"), 64, "training batch size"),
     "eval_n": Option(positive_int("eval_n"), 100, "evaluation episodes per cell and split"),
@@ -360,7 +361,7 @@ class _Children:
     Cells run in their own sessions (a Ctrl-C or `timeout` hits the study alone, not its cells directly);
     the study forwards the signal, each training saves its current step and exits, and nothing new starts.
     A study killed outright (SIGKILL) takes its cells with it: they get SIGTERM from Linux
-    (`bindgen.cli.follow_parent`).
+    (`bindgen.procs.follow_parent`).
     """
 
     def __init__(self):

@@ -561,7 +561,7 @@ class StopSignal:
     Installed only in the main thread (signal handlers cannot be set elsewhere); the previous handlers
     come back on exit. A second Ctrl-C (SIGINT) while the flag is set raises `KeyboardInterrupt` at once;
     further SIGTERMs change nothing (a dying study's threads can deliver its cells several, see
-    `bindgen.cli.follow_parent`, and the step must still be saved).
+    `bindgen.procs.follow_parent`, and the step must still be saved).
 
     Args:
         on_signal: Called with the signal's number on the first signal (the study forwards it to its
@@ -837,7 +837,7 @@ def _z_range(s: str) -> tuple[float, float]:
 
 def train_options() -> dict:
     """The `bindgen train` keys: (option, where it goes: a TrainConfig field or an override path)."""
-    from bindgen.cli import (
+    from bindgen.options import (
         Option,
         boolean,
         device_name,
@@ -927,7 +927,7 @@ def train_options() -> dict:
 
 def config_from_words(words: list[str]) -> TrainConfig:
     """TrainConfig from `key=value` words (ConfigError naming the first bad option)."""
-    from bindgen.cli import parse_kv
+    from bindgen.options import parse_kv
 
     table = train_options()
     values = parse_kv("train", words, {k: o for k, (o, _) in table.items()})
@@ -947,7 +947,7 @@ def config_from_words(words: list[str]) -> TrainConfig:
 
 def cmd_train(words: list[str]) -> int:
     """`bindgen train key=value ...`: trains, prints the run directory and the final metrics as one JSON line."""
-    from bindgen.cli import print_options, wants_help
+    from bindgen.options import print_options, wants_help
 
     if wants_help(words):
         return print_options("bindgen train key=value ...", {k: o for k, (o, _) in train_options().items()})
