@@ -18,6 +18,10 @@ the new dataset. Elsewhere it is the two-step fallback
 A process killed between 2 and 3 leaves no `NAME`; the next run for that output (`remove_stale`) finishes the
 swap (the new dataset was complete before step 1) or, if the new one is gone, puts the old one back, and says
 which on stderr.
+
+A single output file is replaced the same way, by `atomic_write` / `write_text_atomic` (temp file in the same
+directory, then one rename): reports, metrics, checkpoints, study records. `json_safe` makes a value
+JSON-writable (arrays and tensors as lists, NaN and infinities as null).
 """
 
 from __future__ import annotations
@@ -25,11 +29,15 @@ from __future__ import annotations
 import errno
 import fcntl
 import glob
+import json
 import logging
+import math
 import os
 import shutil
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 log = logging.getLogger(__name__)
 
@@ -204,3 +212,50 @@ def replace_dir(new: LockedDir, root: str | Path, *, two_step: bool = False) -> 
         os.rename(new.path, root)
         trash.remove()
     new.release()
+
+
+def atomic_write(path: str | Path, write: Callable[[str], object], *, fsync: bool = False) -> Path:
+    """Calls `write(tmp)` on a temp file next to `path`, then renames it over `path` in one step.
+
+    A reader sees the old file or the new one, never a part; a failing `write` (or Ctrl-C) removes the temp
+    file. The file gets the permissions of a plain `open` (0o666 less the umask). With `fsync`, its data are
+    on disk before the rename (checkpoints). Returns `path`.
+    """
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        write(tmp)
+        if fsync:
+            with open(tmp, "rb+") as f:
+                os.fsync(f.fileno())
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def write_text_atomic(path: str | Path, text: str) -> Path:
+    """Writes `text` to `path` through `atomic_write`."""
+    return atomic_write(path, lambda tmp: Path(tmp).write_text(text))
+
+
+def json_safe(x: Any) -> Any:
+    """`x` as plain JSON values: arrays, tensors and NumPy scalars as lists/numbers (`tolist`), tuples as
+    lists, other objects as their `str`, and non-finite floats (NaN, +-inf) as None, so `json.dumps` of the
+    result is strict JSON and two results compare equal when their JSON does."""
+
+    def finite(v: Any) -> Any:
+        if isinstance(v, float) and not math.isfinite(v):
+            return None
+        if isinstance(v, dict):
+            return {k: finite(w) for k, w in v.items()}
+        if isinstance(v, list):
+            return [finite(w) for w in v]
+        return v
+
+    return finite(json.loads(json.dumps(x, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o))))

@@ -20,9 +20,7 @@ never leaves a half-written checkpoint.
 
 from __future__ import annotations
 
-import os
 import random
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -30,6 +28,7 @@ import numpy as np
 import torch
 
 from bindgen.errors import ConfigError
+from bindgen.outdir import atomic_write
 
 CHECKPOINT_FORMAT = "bindgen-policy-checkpoint/1"
 LAST = "last.pt"
@@ -104,17 +103,7 @@ def save_checkpoint(path: str | Path, *, policy: torch.nn.Module, optimizer: tor
         "extra": extra or {},
         "versions": {"torch": str(torch.__version__)},
     }
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(payload, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    return atomic_write(path, lambda tmp: torch.save(payload, tmp), fsync=True)
 
 
 def checkpoint_path(path: str | Path) -> Path:

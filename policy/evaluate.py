@@ -62,7 +62,6 @@ import json
 import logging
 import math
 import os
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -71,6 +70,7 @@ from typing import Any
 import numpy as np
 
 from bindgen.errors import ConfigError, ShapeError, choice
+from bindgen.outdir import atomic_write, json_safe, write_text_atomic
 from bindgen.randomize import (
     CAMERA_DISTRIBUTIONS,
     GRID_SIZE,
@@ -966,40 +966,6 @@ def evaluate(policy, cfg: EvalConfig, params: EpisodeParams | None = None) -> Ev
 # --------------------------------------------------------------------------------------------
 
 
-def _atomic_write(path: Path, write) -> None:
-    """Calls write(tmp_path) on a temp file next to `path`, then renames it into place."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        write(tmp)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def _write_text(path: Path, text: str) -> None:
-    def write(tmp):
-        with open(tmp, "w") as fh:
-            fh.write(text)
-
-    _atomic_write(path, write)
-
-
-def _json_safe(x):
-    if isinstance(x, float) and not np.isfinite(x):
-        return None
-    if isinstance(x, dict):
-        return {k: _json_safe(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_json_safe(v) for v in x]
-    return x
-
-
 def write_summary(result: EvalResult, out_dir: str | Path) -> dict[str, Path]:
     """Writes summary.json, episodes.jsonl and, for the viewpoint grid, grid.png into `out_dir`.
 
@@ -1023,9 +989,9 @@ def write_summary(result: EvalResult, out_dir: str | Path) -> dict[str, Path]:
                       title=f"{result.summary['policy']}: progress over the viewpoint grid "
                             f"(mean {result.summary['mean_progress']:.1f})")
     paths["episodes.jsonl"] = out / "episodes.jsonl"
-    _write_text(paths["episodes.jsonl"], "".join(json.dumps(_json_safe(r)) + "\n" for r in result.episodes()))
+    write_text_atomic(paths["episodes.jsonl"], "".join(json.dumps(json_safe(r)) + "\n" for r in result.episodes()))
     paths["summary.json"] = out / "summary.json"
-    _write_text(paths["summary.json"], json.dumps(_json_safe(doc), indent=1) + "\n")
+    write_text_atomic(paths["summary.json"], json.dumps(json_safe(doc), indent=1) + "\n")
     return paths
 
 
@@ -1072,7 +1038,7 @@ def write_heatmap(grid: np.ndarray, path: str | Path, azimuth_deg: np.ndarray, e
     fig.colorbar(im, ax=ax, label="progress", fraction=0.04)
     fig.tight_layout()
     path = Path(path)
-    _atomic_write(path, lambda tmp: fig.savefig(tmp, format="png"))
+    atomic_write(path, lambda tmp: fig.savefig(tmp, format="png"))
     return path
 
 
@@ -1222,5 +1188,5 @@ def cmd_eval(words: list[str]) -> int:
           f"{s['mean_progress']:.1f}, success {100 * s['success_rate']:.0f}% -> {paths['summary.json']}"
           + (f", heatmap {paths['grid.png']}" if "grid.png" in paths else "")
           + (f", rerun {cfg.rerun}" if cfg.rerun else ""))
-    print(json.dumps(_json_safe({"summary": s, "out": str(out)})))
+    print(json.dumps(json_safe({"summary": s, "out": str(out)})))
     return 0

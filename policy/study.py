@@ -48,6 +48,7 @@ import numpy as np
 
 from bindgen.errors import ConfigError, Interrupted, choice
 from bindgen.options import Option, boolean, parse_kv, positive_int, print_options, scene_name, wants_help
+from bindgen.outdir import write_text_atomic
 from bindgen.procs import PARENT_ENV
 
 STUDIES = ("data-scaling", "viewpoint")
@@ -296,9 +297,7 @@ def _shell(cmd: str, words: list[str]) -> str:
 
 
 def _atomic_json(path: Path, obj) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(obj, indent=1, default=float))
-    os.replace(tmp, path)
+    write_text_atomic(path, json.dumps(obj, indent=1, default=float))
 
 
 def run_cell(cell: Cell, root: Path, log, device: str = "") -> dict:

@@ -48,7 +48,6 @@ import json
 import math
 import os
 import signal
-import tempfile
 import threading
 import time
 from contextlib import nullcontext
@@ -59,6 +58,7 @@ from typing import Any
 import torch
 
 from bindgen.errors import ConfigError, Interrupted, OutputExistsError, UnknownChoiceError, choice
+from bindgen.outdir import json_safe, write_text_atomic
 from policy.checkpoint import LAST, load_checkpoint, rng_state, save_checkpoint, set_rng_state, unwrap
 from policy.curriculum import LINEAR_RAMP
 
@@ -288,17 +288,6 @@ def default_run_dir(cfg: TrainConfig) -> Path:
     return Path("runs") / f"{cfg.policy}-{tag}-seed{cfg.seed}"
 
 
-def _atomic_text(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    os.replace(tmp, path)
-
-
-def _json_safe(x: Any) -> Any:
-    return json.loads(json.dumps(x, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o)))
-
-
 def find_resume(cfg: TrainConfig, run_dir: Path) -> Path | None:
     """The checkpoint to resume from, or None for a fresh run (raises if a fresh run would clobber one)."""
     last = run_dir / LAST
@@ -320,7 +309,7 @@ def check_resumable(saved: dict[str, Any] | None, cfg: TrainConfig, ckpt_path: P
                           f"load it with policy.checkpoint.load_policy instead")
     now = cfg.to_dict()
     diff = [f"{k}: checkpoint {saved.get(k)!r} vs now {now[k]!r}" for k in now
-            if k not in RESUMABLE_CHANGES and _json_safe(saved.get(k)) != _json_safe(now[k])]
+            if k not in RESUMABLE_CHANGES and json_safe(saved.get(k)) != json_safe(now[k])]
     if diff:
         raise ConfigError(f"cannot resume from {ckpt_path}: it was trained with a different config ("
                           + "; ".join(diff) + "); use another out= or overwrite=true")
@@ -513,7 +502,7 @@ def _shard_info(source, dist: Dist, step: int, policy) -> dict[str, Any]:
     """What a rank reports at the end: steps taken, its data shard and a parameter fingerprint."""
     ids = source.buffer.episode_id
     ids = ids[ids >= 0]
-    return {"rank": dist.rank, "steps": step, "source": _json_safe(source.describe()),
+    return {"rank": dist.rank, "steps": step, "source": json_safe(source.describe()),
             "episode_id_range": [int(ids.min()), int(ids.max())] if len(ids) else None,
             "episodes_held": int(len(ids)), "params": param_fingerprint(policy)}
 
@@ -547,7 +536,7 @@ def _trim_metrics(path: Path, step: int) -> None:
     if not path.is_file():
         return
     keep = [ln for ln in path.read_text().splitlines() if ln.strip() and json.loads(ln).get("step", 0) <= step]
-    _atomic_text(path, "".join(ln + "\n" for ln in keep))
+    write_text_atomic(path, "".join(ln + "\n" for ln in keep))
 
 
 # -------------------------------------------------------------------------------------------------
@@ -652,7 +641,7 @@ def train(cfg: TrainConfig, source=None) -> Path:
         # A checkpoint written before a config field existed has it at its default (config_from_dict fills it).
         old_pcfg = (config_to_dict(config_from_dict(ckpt.get("policy", cfg.policy), ckpt["policy_config"]))
                     if ckpt is not None else None)
-        if ckpt is not None and _json_safe(old_pcfg) != _json_safe(config_to_dict(pcfg)):
+        if ckpt is not None and json_safe(old_pcfg) != json_safe(config_to_dict(pcfg)):
             raise ConfigError(f"cannot resume from {ckpt_path}: its policy config differs from this data's "
                               f"({ckpt['policy_config']} vs {config_to_dict(pcfg)})")
         policy = make_policy(cfg.policy, pcfg, stats=stats).to(dist.device)
@@ -675,13 +664,13 @@ def train(cfg: TrainConfig, source=None) -> Path:
         autocast = (lambda: torch.autocast(dist.device.type, dtype=torch.bfloat16)) if amp else nullcontext
         train_dict = cfg.to_dict()
         if dist.main:
-            _atomic_text(run_dir / "config.json", json.dumps(_json_safe(
+            write_text_atomic(run_dir / "config.json", json.dumps(json_safe(
                 {"train": train_dict, "policy": cfg.policy, "policy_config": config_to_dict(pcfg),
                  "source": source.describe(), "height_range": height_info, "world_size": dist.world_size}),
                 indent=2) + "\n")
 
         def curriculum_state():
-            return _json_safe(curriculum.state_dict()) if curriculum is not None else None
+            return json_safe(curriculum.state_dict()) if curriculum is not None else None
 
         def update_curriculum(step: int) -> None:
             """Adaptive curriculum: rank 0 evaluates the policy in closed loop, every rank takes its weights."""
@@ -689,7 +678,7 @@ def train(cfg: TrainConfig, source=None) -> Path:
             if dist.main:
                 rec = curriculum.update(policy, step)
                 if metrics_file is not None:
-                    metrics_file.write(json.dumps(_json_safe({"step": step, "curriculum": rec})) + "\n")
+                    metrics_file.write(json.dumps(json_safe({"step": step, "curriculum": rec})) + "\n")
                     metrics_file.flush()
             curriculum.load_state_dict(_broadcast(curriculum_state(), dist))
             model.train()
@@ -699,7 +688,7 @@ def train(cfg: TrainConfig, source=None) -> Path:
             if dist.main:
                 save_checkpoint(run_dir / LAST, policy=policy, optimizer=optimizer, scheduler=scheduler, step=step,
                                 train_config=train_dict,
-                                extra={"source": _json_safe(source.describe()), "data": _json_safe(data_info(cfg)),
+                                extra={"source": json_safe(source.describe()), "data": json_safe(data_info(cfg)),
                                        "world_size": dist.world_size, "curriculum": curriculum_state(),
                                        "rng_states": [r for r, _ in states], "sampler_states": [g for _, g in states]})
 
@@ -777,7 +766,7 @@ def train(cfg: TrainConfig, source=None) -> Path:
         if dist.main:
             summary = {"run_dir": str(run_dir), "policy": cfg.policy, "steps": cfg.steps, "resumed_from": start,
                        "world_size": dist.world_size, "final": last, "ranks": ranks}
-            _atomic_text(run_dir / "summary.json", json.dumps(_json_safe(summary)) + "\n")
+            write_text_atomic(run_dir / "summary.json", json.dumps(json_safe(summary)) + "\n")
         return run_dir
     except BaseException:
         for d in reversed(created):  # a bad source or policy option leaves no empty run directory behind
