@@ -44,7 +44,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bindgen.camera import extrinsics_from_mujoco, intrinsics_from_fovy, look_at_quat  # noqa: E402
 from bindgen.rotation import quat_to_mat  # noqa: E402
-from policy import ops  # noqa: E402
+from policy import bind_ops as ops  # noqa: E402
+from policy.bind_ops import reference, warp_adapter  # noqa: E402
 
 IMAGE = (224, 224)
 N_QUERIES = 8
@@ -114,7 +115,7 @@ def cameras(B: int, device, gen) -> tuple[torch.Tensor, torch.Tensor]:
 
 def grids_for(points, K, T):
     """grid_sample grids (B, 1, V, 2) per view, from our points (behind the camera -> outside), precomputed."""
-    u, v, front, _ = ops._project_torch(points, K, T, *IMAGE)
+    u, v, front, _ = reference._project_torch(points, K, T, *IMAGE)
     gx = torch.where(front, 2 * u / IMAGE[1] - 1, torch.full_like(u, 5.0)).clamp(-5, 5)
     gy = torch.where(front, 2 * v / IMAGE[0] - 1, torch.full_like(v, 5.0)).clamp(-5, 5)
     return [torch.stack([gx[:, n], gy[:, n]], -1)[:, None].contiguous() for n in range(K.shape[1])]
@@ -157,7 +158,7 @@ def bench_shape(name, B, N, P, D, C, hw, device, timer, out_path, quick):
         fwd = lambda f=f: ops.gather_features(points, f, K, T, IMAGE, backend="warp")
         rec = dict(case=f"gather/warp_{layout}", **shape, fwd_ms=timer(fwd), bytes=gather_bytes)
         if layout == "cl":  # the forward variant with one quad (4 channels) per thread (default: two)
-            from bindgen.kernels import gather as gather_kernels
+            from policy.bind_ops.kernels import gather as gather_kernels
 
             default_quads, gather_kernels.VEC_QUADS = gather_kernels.VEC_QUADS, 1
             rec["fwd_1quad_ms"] = timer(fwd)
@@ -304,9 +305,9 @@ def binned_stages(shape, points, f, K, T, timer, out_path, reps: int = 10) -> No
     g = torch.ones(B, V, f.shape[1] * f.shape[2], device=points.device)
 
     def bwd():
-        ops._scatter_to_maps(points, K, T, g, f.shape[2], IMAGE, tuple(f.shape), f.stride(), True)
+        warp_adapter._scatter_to_maps(points, K, T, g, f.shape[2], IMAGE, tuple(f.shape), f.stride(), True)
 
-    from bindgen.kernels import gather as gather_kernels
+    from policy.bind_ops.kernels import gather as gather_kernels
 
     default = gather_kernels.CELL_UNROLL
     try:
@@ -331,15 +332,15 @@ def fused_parts(shape, points, z, valid, feats, K, T, queries, device, timer, ou
     (atomic scatter), backward kernel storing dL/da1 + the binned scatter (deterministic)."""
     import warp as wp
 
-    from bindgen.kernels import fused
+    from policy.bind_ops.kernels import fused
 
     B, V = points.shape[:2]
     scorer = ops.CandidateScorer(shape["N"], shape["C"], (64, 64), 32, 16, 0.0, 0.5, backend="fused").to(device)
     f = channel_last(feats)
     with torch.no_grad():
-        G, params = ops._fused_weights(scorer, f)
+        G, params = warp_adapter._fused_weights(scorer, f)
     w = lambda t: wp.from_torch(t)
-    wts = ops._fused_wp_weights(list(params))
+    wts = warp_adapter._fused_wp_weights(list(params))
     h, wd = G.shape[2], G.shape[3]
     logits = torch.empty(B, N_QUERIES, V, device=device)
     grad_logits = torch.randn_like(logits)
@@ -354,25 +355,25 @@ def fused_parts(shape, points, z, valid, feats, K, T, queries, device, timer, ou
     common = [w(points), w(z), w(valid), w(K), w(T), w(G.view(-1)), (h, wd), IMAGE, 0.0, 0.5]
 
     def run_fwd():
-        with ops._torch_stream(device):
+        with warp_adapter._torch_stream(device):
             fused.fused_forward(*common, wts, w(queries), w(logits))
 
     def run_bwd(store):
-        with ops._torch_stream(device):
+        with warp_adapter._torch_stream(device):
             fused.fused_backward(*common, wts, w(queries), w(grad_logits), store, w(grad_G.view(-1)), w(da1), parts)
 
     def run_binned():
         cl = G.permute(0, 1, 4, 2, 3)
-        ops._scatter_to_maps(points, K, T, da1, 0, IMAGE, tuple(cl.shape), cl.stride(), True)
+        warp_adapter._scatter_to_maps(points, K, T, da1, 0, IMAGE, tuple(cl.shape), cl.stride(), True)
 
     def run_shared():
         cl = grad_G.permute(0, 1, 4, 2, 3).flatten(0, 1)
-        with ops._torch_stream(device):
-            ops._kernels().gather_backward_scatter(w(points), w(K), w(T), w(da1), 0, IMAGE, w(cl))
+        with warp_adapter._torch_stream(device):
+            warp_adapter._kernels().gather_backward_scatter(w(points), w(K), w(T), w(da1), 0, IMAGE, w(cl))
 
     def run_premultiply():
         with torch.no_grad():
-            ops._fused_weights(scorer, f)
+            warp_adapter._fused_weights(scorer, f)
 
     emit(out_path, case="fused/parts", **shape, premultiply_ms=timer(run_premultiply), fwd_kernel_ms=timer(run_fwd),
          bwd_kernel_atomic_ms=timer(lambda: run_bwd(False)), bwd_kernel_store_da1_ms=timer(lambda: run_bwd(True)),

@@ -1,4 +1,5 @@
-"""The factored BIND scorer (policy/factored.py) against the torch reference path, at the kernel bench's shapes.
+"""The factored BIND scorer (policy/bind_ops/factored.py) against the torch reference path, at the kernel bench's
+shapes.
 
 One JSON line per case (also appended to $OUT/scorer.jsonl when OUT is set): median forward, forward+backward
 [ms] (CUDA events on a GPU), peak memory above the inputs [GiB], and the error of its logits and feature-map
@@ -7,7 +8,7 @@ gradient against the float32 torch reference (relative error and cosine similari
 * ref: `CandidateScorer(backend="torch")` in float32 (grid_sample per view + concat + MLP + einsum: the
   reference's path; `shared/bench/ref_gather.py` is the issue's baseline, run it in the same call);
 * ref_bf16: the same under bf16 autocast;
-* factored / factored_keep: policy/factored.py in float32, recomputing activations per chunk / keeping them;
+* factored / factored_keep: policy/bind_ops/factored.py in float32, recomputing activations per chunk / keeping them;
 * factored_bf16 / factored_bf16_keep: the same under bf16 autocast (tensor-core GEMMs).
 
     python bench/scorer.py                       # GPU: reference shape (B16 N2 P56 D32 C32, 56 x 56) and B64 P32
@@ -29,7 +30,8 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from kernels import IMAGE, N_QUERIES, Timer, cameras  # noqa: E402
 
-from policy import factored, ops  # noqa: E402
+from policy import bind_ops as ops  # noqa: E402
+from policy.bind_ops import factored  # noqa: E402
 
 SHAPES = {  # name: (B, N, P, D, C, map side)
     "reference": (16, 2, 56, 32, 32, 56),

@@ -8,7 +8,7 @@ two simulator processes). On such a machine running on the CPU is what is expect
 runs `wp.init()` with file descriptor 2 sent to a temporary file and writes back everything Warp printed
 except that line; `require_cuda` says it once, in our words, when a `device=` asked for CUDA.
 
-Every bindgen module that starts Warp calls `init_warp` first (`bindgen.sim`, `bindgen.kernels`,
+Every bindgen module that starts Warp calls `init_warp` first (`bindgen.sim`, `policy.bind_ops.kernels`,
 `bindgen.ik_warp`); later `wp.init()` calls are no-ops.
 """
 

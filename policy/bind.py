@@ -3,15 +3,15 @@
 Forward pass (paper, Sec. 3):
 
 1. The shared backbone encodes every view into pixel-aligned feature maps F_k (B, N, C, h, w).
-2. Candidate volume (`policy.ops.candidate_volume`): each view's P x P pixel grid is unprojected
+2. Candidate volume (`policy.bind_ops.candidate_volume`): each view's P x P pixel grid is unprojected
    along its rays to D heights z in `z_range` -> V = N * D * P * P world points (+ a validity mask:
    in front of the camera, inside the height range).
-3. Binding + scoring (`policy.ops.CandidateScorer`): every candidate is projected into every view,
+3. Binding + scoring (`policy.bind_ops.CandidateScorer`): every candidate is projected into every view,
    each F_k is bilinearly sampled there, the samples are concatenated with a 16-d sin/cos encoding
    of the candidate's height and passed through a small MLP -> phi (V, phi_dim); the logit of
    candidate v at chunk step t is <q_t, phi_v>.
 4. Translation: cross-entropy of the logits against the nearest valid candidate of the ground-truth
-   position (`policy.ops.nearest_candidate`), padded steps ignored; argmax at inference.
+   position (`policy.bind_ops.nearest_candidate`), padded steps ignored; argmax at inference.
 5. Rotation and gripper: phi at the chunk's T chosen candidates (ground truth while training, the
    argmax at inference) is flattened (T * phi_dim) and an MLP outputs T * (rotation bins) +
    T * (gripper bins) logits (+ T * 3 sub-candidate offsets when `offset` is on).
@@ -21,7 +21,7 @@ MLP of the conditioning inputs (gripper opening, normalized state and/or global 
 layer starts at zero. The default "gripper" gives the head the grasp phase while staying invariant
 to object position and camera viewpoint (which the paper's OOD studies rely on). "tcp_global" is the
 BIND reference's: no per-step embedding; an MLP maps [every view's feature map sampled at the current
-TCP's projection (`policy.ops.gather_features`, as the candidates), the views' visibility flags of the
+TCP's projection (`policy.bind_ops.gather_features`, as the candidates), the views' visibility flags of the
 TCP, the global token, the gripper opening] to the T queries, so the queries see what the hand is at.
 
 Rotation bins: Euler angles of R R_ref^T (see `policy.processing.RotationBins`); by default only yaw
@@ -38,8 +38,9 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from bindgen.errors import ConfigError
-from policy import factored, ops
+from policy import bind_ops as ops
 from policy.base import Policy, masked_mean, mlp
+from policy.bind_ops import factored
 from policy.config import BindConfig
 from policy.processing import GripperBins, RotationBins, fp32, rot6d_to_mat, rotation_angle
 
@@ -85,7 +86,7 @@ class BindPolicy(Policy):
         self.grip_bins = GripperBins(config.gripper_bins, config.gripper_values)
         self._n_rot, self._n_grip = self.rot_bins.n_logits, config.gripper_bins
         # Volume / nearest-candidate ops follow the scorer's backend ("warp" and "fused" use the Warp kernels,
-        # "factored" uses them where bindgen.kernels imports, else torch).
+        # "factored" uses them where policy.bind_ops.kernels imports, else torch).
         self._ops_backend = {"torch": "torch", "factored": "auto"}.get(config.backend, "warp")
         n_out = T * (self._n_rot + self._n_grip + (3 if config.offset else 0))
         self.head = mlp(T * P, config.head_hidden, n_out)

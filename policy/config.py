@@ -241,8 +241,8 @@ class BindConfig(PolicyConfig):
         rot_weight: Weight of the rotation cross-entropy in the loss.
         gripper_weight: Weight of the gripper cross-entropy in the loss.
         offset_weight: Weight of the offset L1 loss.
-        backend: How the candidates are scored: "torch", "warp" or "fused" (`policy.ops.CandidateScorer`'s
-            backends), or "factored" (`policy.factored`: the first layer split into per-ray, per-height and
+        backend: How the candidates are scored: "torch", "warp" or "fused" (`policy.bind_ops.CandidateScorer`'s
+            backends), or "factored" (`policy.bind_ops.factored`: the first layer split into per-ray, per-height and
             other-view terms, the last folded into the queries; same weights and results).
         scorer_amp: Run the per-candidate MLP under the trainer's autocast (bf16 on CUDA) instead of
             float32 (with "factored": its hidden activations and GEMMs, on tensor cores). Projection,

@@ -1,4 +1,4 @@
-"""The factored candidate scorer (policy/factored.py) against the BIND reference scoring path.
+"""The factored candidate scorer (policy/bind_ops/factored.py) against the BIND reference scoring path.
 
 Tolerances: float32 against the float64 reference, relative error ||err|| / ||ref|| < 1e-5 and
 max |err| / max |ref| < 1e-4 (the same as the other scorer backends); bf16 (autocast) against the float64
@@ -15,7 +15,8 @@ import torch
 from test_kernels_reference import IMAGE, devices, max_rel_err, random_rig, ref_logits, rel_err
 
 from bindgen.errors import ShapeError
-from policy import factored, ops
+from policy import bind_ops as ops
+from policy.bind_ops import factored
 
 N, C, HID, OUT, PE, NQ = 2, 5, (16, 16), 8, 4, 3
 P, D = 6, 5

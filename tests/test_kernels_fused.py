@@ -11,7 +11,8 @@ from test_kernels_gather import scene
 from test_kernels_reference import IMAGE, devices, max_rel_err, ref_gather, ref_logits, ref_pe, rel_err
 
 from bindgen.errors import ConfigError, ShapeError, UnknownChoiceError
-from policy import ops
+from policy import bind_ops as ops
+from policy.bind_ops import warp_adapter
 
 TOL = 1e-5  # float32 relative error ||err|| / ||ref||
 TOL_MAX = 1e-4  # float32 max |err| / max |ref|
@@ -143,7 +144,7 @@ def test_fused_block_tiling_on_cpu_blocks(monkeypatch, deterministic):
     Warp's cooperative CPU blocks: same results as the reference."""
     import warp as wp
 
-    from bindgen.kernels import fused
+    from policy.bind_ops.kernels import fused
 
     monkeypatch.setattr(wp.config, "enable_cpu_blocks", True)
     monkeypatch.setattr(fused, "CPU_TILE_BLOCKS", True)
@@ -166,12 +167,12 @@ def test_fused_chunked_shared_scatter_on_cpu_blocks(monkeypatch):
     view stride 0 run by cooperative CPU blocks of 32 threads, candidates split over 2 blocks): same gradients."""
     import warp as wp
 
-    from bindgen.kernels import gather
+    from policy.bind_ops.kernels import gather
 
     monkeypatch.setattr(wp.config, "enable_cpu_blocks", True)
     monkeypatch.setattr(gather, "CPU_SCATTER_BLOCK", 32)
     monkeypatch.setattr(gather, "CPU_SCATTER_SPLITS", 2)
-    monkeypatch.setattr(ops, "FUSED_DA1_BYTES", 1)  # one sample per chunk
+    monkeypatch.setattr(warp_adapter, "FUSED_DA1_BYTES", 1)  # one sample per chunk
     data = inputs("cpu")
     scorer = make("cpu", "fused")
     grad_logits = torch.randn(2, NQ, data[0].shape[1], dtype=torch.float64)
@@ -196,16 +197,16 @@ def test_scorer_gradcheck_float64_torch_backend():
 def test_fused_kernel_writes_every_element():
     import warp as wp
 
-    from bindgen.kernels import fused
+    from policy.bind_ops.kernels import fused
 
     pts, z, valid, feats, K, T, queries = [x.float() if x.is_floating_point() else x for x in inputs("cpu")]
     scorer = make("cpu", "fused")
-    G, params = ops._fused_weights(scorer, feats)
+    G, params = warp_adapter._fused_weights(scorer, feats)
     logits = torch.full((2, NQ, pts.shape[1]), float("nan"))
     w = wp.from_torch
     fused.fused_forward(
         w(pts), w(z), w(valid), w(K), w(T), w(G.detach().reshape(-1)), feats.shape[3:], IMAGE, Z_LO, Z_HI - Z_LO,
-        ops._fused_wp_weights(list(params)), w(queries), w(logits),
+        warp_adapter._fused_wp_weights(list(params)), w(queries), w(logits),
     )  # fmt: skip
     assert bool(torch.isfinite(logits).all())
 

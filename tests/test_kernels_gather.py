@@ -1,4 +1,4 @@
-"""Projection + bilinear gathering (policy.ops.gather_features, bindgen.kernels.gather) against grid_sample."""
+"""Projection + bilinear gathering (policy.bind_ops.gather_features, kernels.gather) against grid_sample."""
 
 from __future__ import annotations
 
@@ -8,7 +8,8 @@ import torch
 from test_kernels_reference import IMAGE, devices, max_rel_err, random_rig, ref_gather, ref_unproject, rel_err
 
 from bindgen.errors import ShapeError
-from policy import ops
+from policy import bind_ops as ops
+from policy.bind_ops import warp_adapter
 
 TOL = 1e-5  # float32 relative error ||err|| / ||ref||
 TOL_MAX = 1e-4  # float32 max |err| / max |ref|
@@ -52,7 +53,7 @@ def test_gather_forward_matches_grid_sample(device, backend, channel_last, C):
 def test_gather_forward_one_quad_per_thread(device, monkeypatch):
     """The vectorized forward variant with 4 channels per thread (one quad; the default is two) matches
     grid_sample."""
-    from bindgen.kernels import gather
+    from policy.bind_ops.kernels import gather
 
     monkeypatch.setattr(gather, "VEC_QUADS", 1)
     pts, feats, K, T = scene(C=16, device=device)
@@ -86,7 +87,7 @@ def test_shared_scatter_block_logic_on_cpu_blocks(monkeypatch, channel_last, sme
     reference; vector (16-byte) and scalar gradient loads."""
     import warp as wp
 
-    from bindgen.kernels import gather
+    from policy.bind_ops.kernels import gather
 
     monkeypatch.setattr(wp.config, "enable_cpu_blocks", True)
     monkeypatch.setattr(gather, "CPU_SCATTER_BLOCK", 32)
@@ -131,7 +132,7 @@ def test_gather_deterministic_backward_is_bitwise_reproducible(device):
 def test_binned_backward_unrolled_walk_is_bitwise_equal(device, monkeypatch):
     """The binned backward's 4-sample walk adds in the same order as the 1-sample walk: identical bits. Coarse
     3 x 4 maps put many samples (and every remainder of 4) into each cell."""
-    from bindgen.kernels import gather
+    from policy.bind_ops.kernels import gather
 
     pts, feats, K, T = scene(B=2, C=8, h=3, w=4, device=device)
     feats = feats.float().requires_grad_()
@@ -193,7 +194,7 @@ def test_gather_kernels_write_every_element():
     pts, feats, K, T = [x.float() for x in scene(B=2, C=3)]
     B, V = pts.shape[:2]
     w = lambda t: wp.from_torch(t)
-    for maps in (feats, ops._channel_last(feats.repeat(1, 1, 4, 1, 1))):  # generic (C=3), vectorized (C=12)
+    for maps in (feats, warp_adapter._channel_last(feats.repeat(1, 1, 4, 1, 1))):  # generic (C=3), vectorized (C=12)
         vectorized = kernels.gather._channel_last_flat(w(maps.flatten(0, 1))) is not None
         assert vectorized == (maps.shape[2] == 12)
         samples = torch.full((B, V, 2 * maps.shape[2]), float("nan"))

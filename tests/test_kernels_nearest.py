@@ -1,4 +1,4 @@
-"""Nearest-candidate targets (policy.ops.nearest_candidate, bindgen.kernels.nearest) against brute force."""
+"""Nearest-candidate targets (policy.bind_ops.nearest_candidate, kernels.nearest) against brute force."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import torch
 from test_kernels_reference import devices
 
 from bindgen.errors import ShapeError
-from policy import ops
+from policy import bind_ops as ops
 
 
 def brute_force(points, targets, valid):

@@ -2,7 +2,7 @@
 
 The functions below follow cameronosmith/BIND `bind/model.py` (`_unproject_grid`, `_v4_per_view_bin_centers`,
 `_sample_view_feat`, `_v4_fourier_pe_meters`, the voxel MLP and the einsum scoring), written independently of
-`policy.ops` and run in float64. The tests in this file check the reference itself against hand-made cases.
+`policy.bind_ops` and run in float64. The tests in this file check the reference itself against hand-made cases.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ import torch.nn.functional as F
 from bindgen.camera import extrinsics_from_mujoco, intrinsics_from_fovy, look_at_quat, project
 from bindgen.rotation import quat_to_mat
 
-MIN_DEPTH = 1e-4  # [m], policy.ops.MIN_DEPTH
+MIN_DEPTH = 1e-4  # [m], policy.bind_ops.MIN_DEPTH
 IMAGE = (48, 64)  # (H, W) [px]
 
 

@@ -1,4 +1,4 @@
-"""Candidate volume (policy.ops.candidate_volume, bindgen.kernels.volume) against the BIND reference."""
+"""Candidate volume (policy.bind_ops.candidate_volume, policy.bind_ops.kernels.volume) against the BIND reference."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from test_kernels_reference import IMAGE, devices, random_rig, ref_unproject
 from bindgen.camera import extrinsics_from_mujoco, intrinsics_from_fovy, look_at_quat, project
 from bindgen.errors import ShapeError
 from bindgen.rotation import quat_to_mat
-from policy import ops
+from policy import bind_ops as ops
 
 TOL_POS = 1e-5  # [m] float32 positions of a ~1 m scene
 TOL_REL = 5e-6  # float32 positions relative to their distance from the camera

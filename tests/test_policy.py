@@ -471,7 +471,7 @@ def test_tcp_global_queries_sample_the_tcp_projection(batch, stats, backend):
     """query_cond="tcp_global": the MLP's input is every view's map sampled at the TCP's projection (equal to a
     projection and grid_sample by hand), and the queries' gradient reaches the maps only around that point."""
     if backend == "warp" and not _warp_ok():
-        pytest.skip("Warp kernels (bindgen.kernels) not importable")
+        pytest.skip("Warp kernels (policy.bind_ops.kernels) not importable")
     torch.manual_seed(0)
     pol = make_policy("bind", tiny("bind", query_cond="tcp_global", backend=backend), stats=stats)
     assert pol.uses_token and pol.query_embed is None and pol.backbone.token is not None
@@ -790,7 +790,7 @@ def test_scorer_amp_runs_only_the_candidate_mlp_in_bf16(batch, stats, backend):
     """scorer_amp: under autocast the candidate MLP computes in bf16 while the sampled features (projection)
     and the logits stay float32 and close to the float32 model's; without it the whole scorer is float32."""
     if backend == "warp" and not _warp_ok():
-        pytest.skip("Warp kernels (bindgen.kernels) not importable")
+        pytest.skip("Warp kernels (policy.bind_ops.kernels) not importable")
     seen = {}
 
     def run(amp: bool):
@@ -817,13 +817,13 @@ def test_scorer_amp_runs_only_the_candidate_mlp_in_bf16(batch, stats, backend):
 
 def _warp_ok() -> bool:
     try:
-        import bindgen.kernels  # noqa: F401
+        import policy.bind_ops.kernels  # noqa: F401
     except ImportError:
         return False
     return True
 
 
-@pytest.mark.skipif(not _warp_ok(), reason="Warp kernels (bindgen.kernels) not importable")
+@pytest.mark.skipif(not _warp_ok(), reason="Warp kernels (policy.bind_ops.kernels) not importable")
 @pytest.mark.parametrize("backend", ["warp", "fused", "factored"])
 def test_bind_backends_agree_with_torch(batch, stats, backend):
     """Same weights, same batch: loss, backbone gradients and probabilities match the torch reference."""

@@ -46,7 +46,8 @@ def test_init_drops_only_the_missing_driver_line(monkeypatch, capfd):
 
 def test_a_process_that_starts_warp_prints_nothing():
     """The modules that start Warp (simulator, kernels, Warp IK) go through init_warp: stderr stays empty."""
-    code = "import bindgen.sim, bindgen.kernels, bindgen.ik_warp, warp as wp; wp.zeros(3); print(wp.get_device())"
+    code = ("import bindgen.sim, policy.bind_ops.kernels, bindgen.ik_warp, warp as wp; wp.zeros(3); "
+            "print(wp.get_device())")
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
                          cwd=Path(__file__).resolve().parents[1])  # this checkout's bindgen
     assert res.returncode == 0, res.stderr

@@ -30,7 +30,8 @@ import torch.nn.functional as F
 from torch.utils.checkpoint import checkpoint
 
 from bindgen.errors import ConfigError, ShapeError
-from policy import ops
+from policy import bind_ops as ops
+from policy.bind_ops.reference import _project_torch
 
 CHUNK_ELEMS = 1 << 25
 """Hidden activations (B * candidates * width) processed per chunk when recomputing (64 MiB in bf16)."""
@@ -52,7 +53,7 @@ def _sample(feats_m: torch.Tensor, gx: torch.Tensor, gy: torch.Tensor) -> torch.
 
 def _other_coords(points_n, K, T_w2c, m: int, H: int, W: int):
     """Normalized sampling coordinates (B, L) of points (B, L, 3) in view m (zero sample behind the camera)."""
-    u, v, _, _ = ops._project_torch(points_n, K[:, m : m + 1], T_w2c[:, m : m + 1], H, W)
+    u, v, _, _ = _project_torch(points_n, K[:, m : m + 1], T_w2c[:, m : m + 1], H, W)
     gx = torch.clamp(2.0 * u[:, 0] / W - 1.0, -4.0, 4.0)
     gy = torch.clamp(2.0 * v[:, 0] / H - 1.0, -4.0, 4.0)
     return gx, gy

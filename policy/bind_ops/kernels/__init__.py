@@ -1,9 +1,11 @@
 """Warp kernels for BIND: candidate volume, projection + bilinear gathering (forward and backward), the fused
 candidate scorer and nearest-candidate targets. Host functions take Warp arrays and are short sequences of
-`wp.launch`; the torch adapter (zero-copy, autograd) is `policy.ops`. Design and determinism: docs/kernels.md.
+`wp.launch`; the torch adapter (zero-copy, autograd) is `policy.bind_ops.warp_adapter`. Design and determinism:
+docs/kernels.md.
 """
 
-from bindgen.kernels.gather import (
+from bindgen.warp_runtime import init_warp
+from policy.bind_ops.kernels.gather import (
     binned_scratch_sizes,
     gather_backward_atomic,
     gather_backward_binned,
@@ -11,9 +13,8 @@ from bindgen.kernels.gather import (
     gather_forward,
     scatter_plan,
 )
-from bindgen.kernels.nearest import n_chunks, nearest_candidate
-from bindgen.kernels.volume import candidate_volume
-from bindgen.warp_runtime import init_warp
+from policy.bind_ops.kernels.nearest import n_chunks, nearest_candidate
+from policy.bind_ops.kernels.volume import candidate_volume
 
 init_warp()
 

@@ -21,7 +21,7 @@ per block. On CPU block_dim = M = 1 (Warp's CPU tile semantics); the same code r
 Determinism: the forward has no atomics (deterministic). Weight and query gradients are written per block / per
 tile and reduced by the caller in a fixed order (deterministic for a fixed launch configuration). The gradient
 w.r.t. G uses float atomics (not run-to-run deterministic on CUDA) unless `deterministic`: then the kernel stores
-dL/da1 (B, V, H1) and the binned gather of `bindgen.kernels.gather` scatters it without atomics.
+dL/da1 (B, V, H1) and the binned gather of `policy.bind_ops.kernels.gather` scatters it without atomics.
 """
 
 from __future__ import annotations
@@ -30,11 +30,12 @@ import math
 
 import warp as wp
 
-from bindgen.kernels.geometry import bilinear_weights, corner_inside, load_mat33, load_rt, map_coords
+from policy.bind_ops import constants
+from policy.bind_ops.kernels.geometry import bilinear_weights, corner_inside, load_mat33, load_rt, map_coords
 
 INV_SQRT2 = wp.constant(0.7071067811865476)
 INV_SQRT_2PI = wp.constant(0.3989422804014327)
-INVALID_LOGIT = wp.constant(-1.0e9)
+INVALID_LOGIT = wp.constant(constants.INVALID_LOGIT)
 PI = wp.constant(math.pi)
 
 

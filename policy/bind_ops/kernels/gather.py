@@ -5,7 +5,7 @@ Layout: feature maps are one 4D array (B * N, C, h, w) with arbitrary strides, s
 
 Forward, two kernels:
 
-* `gather_forward_vec_kernel` (channel-last contiguous maps, C % 4 == 0, 16-byte aligned; `policy.ops` makes the
+* `gather_forward_vec_kernel` (channel-last contiguous maps, C % 4 == 0, 16-byte aligned; `policy.bind_ops` makes the
   small channel-last copy when needed): one thread per (b, v, n, quad of 4 channels), quad fastest; 16-byte loads
   of each corner pixel's quad and one 16-byte store, so a warp reads 128 contiguous bytes per corner (C = 32) and
   writes 512 contiguous bytes of samples.
@@ -34,7 +34,7 @@ from __future__ import annotations
 
 import warp as wp
 
-from bindgen.kernels.geometry import bilinear_weights, corner_inside, load_mat33, load_rt, map_coords
+from policy.bind_ops.kernels.geometry import bilinear_weights, corner_inside, load_mat33, load_rt, map_coords
 
 GROUP = 4  # channels per thread in the generic (strided) forward
 VEC_RUN = wp.constant(8)  # candidates per thread in the vectorized forward

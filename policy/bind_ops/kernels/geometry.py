@@ -3,15 +3,17 @@
 Every kernel that projects a world point into a feature map goes through `map_coords` and `bilinear_weights`, so the
 forward, the backward and the fused kernels agree bit for bit on where a point samples. The arithmetic mirrors
 `torch.nn.functional.grid_sample(align_corners=False)` applied to the grid ``2 u / W - 1`` (clamped to [-4, 4]),
-which is what the torch backend in `policy.ops` computes.
+which is what the torch reference in `policy.bind_ops.reference` computes.
 """
 
 from __future__ import annotations
 
 import warp as wp
 
-MIN_DEPTH = wp.constant(1.0e-4)  # [m] smallest depth that counts as in front of a camera
-PARALLEL_EPS = wp.constant(1.0e-6)  # |dir_z| <= PARALLEL_EPS |dir|: ray parallel to the height planes
+from policy.bind_ops import constants
+
+MIN_DEPTH = wp.constant(constants.MIN_DEPTH)  # [m] smallest depth that counts as in front of a camera
+PARALLEL_EPS = wp.constant(constants.PARALLEL_EPS)  # |dir_z| <= PARALLEL_EPS |dir|: ray parallel to the height planes
 GRID_CLAMP = wp.constant(4.0)  # normalized grid coordinates are clamped to [-GRID_CLAMP, GRID_CLAMP]
 
 

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import warp as wp
 
-from bindgen.kernels.geometry import MIN_DEPTH, PARALLEL_EPS, load_mat33, load_rt
+from policy.bind_ops.kernels.geometry import MIN_DEPTH, PARALLEL_EPS, load_mat33, load_rt
 
 wp.set_module_options({"enable_backward": False})  # hand-written backward; halves compile time
 
@@ -83,7 +83,7 @@ def candidate_volume(
     z: wp.array2d,
     valid: wp.array2d,
 ) -> None:
-    """Fills points (B, V, 3) [m], z (B, V) [m], valid (B, V) for V = N * D * P * P (see policy.ops)."""
+    """Fills points (B, V, 3) [m], z (B, V) [m], valid (B, V) for V = N * D * P * P (see policy.bind_ops.functional)."""
     B, N = K.shape[0], K.shape[1]
     H, W = image_size
     V = N * n_heights * grid * grid
