@@ -34,14 +34,17 @@ class Option:
 # Validators of parsed values --------------------------------------------------------------------------------
 
 
-def is_int(v: Any, lo: float = -math.inf, hi: float = math.inf) -> bool:
-    """Whether `v` is an integer (Python or NumPy, not a bool) in [lo, hi]."""
-    return isinstance(v, numbers.Integral) and not isinstance(v, bool) and lo <= v <= hi
+def is_int(v: Any, lo: float = -math.inf, hi: float = math.inf, *, numpy: bool = True) -> bool:
+    """Whether `v` is an integer in [lo, hi]: a Python int or (with `numpy`) a NumPy integer, never a bool.
+    Configs that end up in checkpoints pass numpy=False (a NumPy scalar does not load with weights_only)."""
+    kinds = numbers.Integral if numpy else int
+    return isinstance(v, kinds) and not isinstance(v, bool) and lo <= v <= hi
 
 
-def is_number(v: Any) -> bool:
-    """Whether `v` is a finite real number (int or float, not a bool)."""
-    return isinstance(v, numbers.Real) and not isinstance(v, bool) and math.isfinite(v)
+def is_number(v: Any, *, numpy: bool = True) -> bool:
+    """Whether `v` is a finite real number, never a bool: int or float, or (with `numpy`) any NumPy real."""
+    kinds = numbers.Real if numpy else (int, float)
+    return isinstance(v, kinds) and not isinstance(v, bool) and math.isfinite(v)
 
 
 # Parsers of option strings ----------------------------------------------------------------------------------

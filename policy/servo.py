@@ -146,7 +146,7 @@ def run_servo_batch(ev, policy, params, chunk: int, cams: list[int], log_rows: l
 
     from bindgen.mjsim import plan_to_ctrl
     from bindgen.rotation import mat_to_quat, rot6d_to_mat
-    from policy.evaluate import _check_chunk
+    from policy.evaluate.execution import check_chunk
 
     cfg, task, sim = ev.cfg, ev.task, ev.sim
     B, R, F = len(params), task.record_every, task.n_frames
@@ -198,7 +198,7 @@ def run_servo_batch(ev, policy, params, chunk: int, cams: list[int], log_rows: l
                 obs = ev._observation(views, f, B, cams, K, index)
                 obs = {k: v[rows_t] for k, v in obs.items()}
                 out = policy.predict_action_chunk(obs)
-                _check_chunk(out, len(need), chunk)
+                check_chunk(out, len(need), chunk)
                 pos = out["pos"].double().cpu().numpy()
                 quat = mat_to_quat(rot6d_to_mat(out["rot6d"].double().cpu().numpy()))
                 grip = out["gripper"].double().cpu().numpy()
@@ -262,9 +262,9 @@ def _log_prediction(preds: list, f: int, out: dict, pos: np.ndarray, need: np.nd
                     log_rows: list[int]) -> None:
     """Records, for the logged episodes among `need`, a prediction in the rerun layout of the timed protocol
     (rows of all logged episodes; those that did not predict at this frame get NaN)."""
-    from policy.evaluate import _prediction_record
+    from policy.evaluate.execution import prediction_record
 
-    _, p, cand, probs = _prediction_record(f, out, pos, logged)
+    _, p, cand, probs = prediction_record(f, out, pos, logged)
     L = len(log_rows)
     full = np.full((L,) + p.shape[1:], np.nan)
     where = [log_rows.index(int(need[i])) for i in logged]

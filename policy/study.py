@@ -136,14 +136,14 @@ def _protocols():
 
 def _eval_extra(s: str) -> tuple[str, ...]:
     """`eval="episode_s=12"`: extra `bindgen eval` words for every evaluation of every cell."""
-    from policy.evaluate import _eval_options
+    from policy.evaluate.cli import eval_options
 
-    return _extra_words("eval", s, _eval_options(), EVAL_CONTROLLED)
+    return _extra_words("eval", s, eval_options(), EVAL_CONTROLLED)
 
 
 def _train_words(s: str) -> tuple[str, ...]:
     """`train="grid=48 heights=48"`: extra `bindgen train` words for every cell (an ablation of the model)."""
-    from policy.train import train_options
+    from policy.train.cli import train_options
 
     return _extra_words("train", s, {k: o for k, (o, _) in train_options().items()}, STUDY_CONTROLLED)
 
@@ -278,7 +278,7 @@ def viewpoint_study_cells(v: dict) -> list[Cell]:
 def _check_cells(cells: list[Cell]) -> None:
     """Every cell's training words build a valid config (e.g. train=grid=48 with policies=act fails here)."""
     from policy.config import config_from_dict
-    from policy.train import config_from_words
+    from policy.train.cli import config_from_words
 
     for pol in dict.fromkeys(c.meta["policy"] for c in cells):
         try:

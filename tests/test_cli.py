@@ -150,12 +150,12 @@ def _options_listed(out: str) -> list[str]:
 
 def test_every_command_lists_its_keys_on_help(capsys):
     from bindgen.cli import VIEW_OPTIONS
-    from policy.evaluate import _eval_options
+    from policy.evaluate import eval_options
     from policy.study import DATA_SCALING_OPTIONS, STUDIES, VIEWPOINT_OPTIONS
     from policy.train import train_options
 
     expected = {("generate",): GENERATE_OPTIONS, ("view",): VIEW_OPTIONS, ("train",): train_options(),
-                ("eval",): _eval_options(), ("study", "data-scaling"): DATA_SCALING_OPTIONS,
+                ("eval",): eval_options(), ("study", "data-scaling"): DATA_SCALING_OPTIONS,
                 ("study", "viewpoint"): VIEWPOINT_OPTIONS}
     for words, options in expected.items():
         for flag in ("--help", "-h", "help"):

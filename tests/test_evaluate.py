@@ -620,7 +620,7 @@ def test_untrained_baselines_run(ev, name):
 
 
 def test_candidate_subsample_keeps_the_mass():
-    from policy.evaluate import MAX_CANDIDATE_POINTS, _prediction_record
+    from policy.evaluate import MAX_CANDIDATE_POINTS, prediction_record
 
     V, T = 70_000, 3
     g = torch.Generator().manual_seed(0)
@@ -628,7 +628,7 @@ def test_candidate_subsample_keeps_the_mass():
     probs = torch.rand((2, T, V), generator=g) ** 8
     probs = probs / probs.sum(-1, keepdim=True)
     pos = np.zeros((2, T, 3))
-    f, p, c, pr = _prediction_record(7, {"candidates": cand, "probs": probs}, pos, [1])
+    f, p, c, pr = prediction_record(7, {"candidates": cand, "probs": probs}, pos, [1])
     assert f == 7 and p.shape == (1, T, 3) and c.shape[:2] == pr.shape and c.shape[2] == 3
     assert 0.9 * MAX_CANDIDATE_POINTS <= pr.shape[1] <= MAX_CANDIDATE_POINTS
     top = torch.topk(probs[1, 0], 100).indices

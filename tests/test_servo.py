@@ -234,10 +234,10 @@ def test_cmd_eval_servo(tmp_path, capsys, monkeypatch):
 
 
 def test_batches_of_different_lengths_concatenate_padded_with_their_last_frame(expert):
-    from policy.evaluate import _concat_rollouts
+    from policy.evaluate import concat_rollouts
 
     a, b = prefix(expert.rollout.take([0]), 10), prefix(expert.rollout.take([1, 2]), 20)
-    c = _concat_rollouts([a, b])
+    c = concat_rollouts([a, b])
     assert c.tcp_pos.shape == (3, 20, 3) and c.contacts.shape[:2] == (3, 20) and c.target_pos.shape == (3, 3)
     np.testing.assert_array_equal(c.tcp_pos[0, :10], a.tcp_pos[0])
     np.testing.assert_array_equal(c.tcp_pos[0, 10:], np.repeat(a.tcp_pos[0, -1:], 10, 0))

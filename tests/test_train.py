@@ -1,4 +1,4 @@
-"""The trainer (policy/train.py) and checkpoints (policy/checkpoint.py), on CPU.
+"""The trainer (policy/train/) and checkpoints (policy/checkpoint.py), on CPU.
 
 Real data throughout: the streaming simulator (fixed pools of 2 demos at 32 x 32) and a dataset
 written by `bindgen.cli generate`. Tiny policy configs keep the file within a few CPU minutes.
@@ -18,7 +18,7 @@ from pathlib import Path
 import pytest
 import torch
 
-import policy.train as train_module
+import policy.train.loop as train_module  # the loop looks build_source up here
 from bindgen import cli
 from bindgen.errors import ConfigError, Interrupted, OutputExistsError
 from bindgen.generate import GenerateConfig

@@ -1,0 +1,216 @@
+"""`TrainConfig` (validated on construction), the run directory and the resume checks."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from bindgen.errors import ConfigError, OutputExistsError, UnknownChoiceError, choice
+from bindgen.options import is_int, is_number
+from bindgen.outdir import json_safe
+from policy.checkpoint import LAST
+
+AMP_MODES = ("auto", "bf16", "off")
+RUN_FILES = ("config.json", "metrics.jsonl", "summary.json", LAST)
+DEFAULT_RES = (128, 128)
+
+# Train-config fields that may change between a checkpoint and its resumption (the rest must match).
+RESUMABLE_CHANGES = ("steps", "out", "resume", "overwrite", "device", "log_every", "ckpt_every", "progress",
+                     "amp", "ik_workers", "nworld", "refresh")
+
+
+@dataclass
+class TrainConfig:
+    """Everything a training run depends on (validated on construction).
+
+    Attributes:
+        policy: "bind", "act", "motion_tracks" or "diffusion".
+        source: "stream" (the batched simulator on the trainer's device) or a dataset directory
+            written by `just generate`.
+        steps: Optimizer steps in total (resume continues up to this count).
+        batch_size: Samples per step and rank.
+        lr: Peak learning rate (AdamW).
+        weight_decay: AdamW weight decay on weight matrices (not on biases, norms, embeddings).
+        warmup: Linear warmup steps, then cosine decay to `min_lr_ratio * lr` at `steps`.
+        min_lr_ratio: Final learning rate as a fraction of `lr`.
+        grad_clip: Max global grad norm (0: no clipping; the norm is still logged).
+        seed: Seed of the model init, the sampler and (stream) the demos.
+        out: Run directory (None: runs/{policy}-{stream|dataset name}-seed{seed}).
+        log_every: Steps between two log lines (the only host syncs).
+        ckpt_every: Steps between two checkpoints (0: only at the end).
+        resume: True: continue from the run directory's last checkpoint (start fresh when there is
+            none); a path: continue from that checkpoint file or run directory.
+        overwrite: Replace a run directory that already has a checkpoint (instead of an error).
+        device: "cpu", "cuda", "cuda:N" or None (CUDA when available); under torchrun cuda:LOCAL_RANK.
+        amp: "auto" (bf16 autocast on CUDA, off on CPU), "bf16" or "off".
+        scene: Registered scene of the stream source.
+        pool: Stream: a fixed pool of exactly this many demos (the first successful ones of the
+            seed, the same every run), or None for an endless stream of new demos.
+        episodes: Dataset: use only the first N episodes (None: all).
+        split: Stream: object split ("full", "left", "right"; None: "full").
+        cameras: Stream: scene-camera distribution ("fixed", "wide", "grid", "heldout"; None: "fixed").
+        res: Stream: image (width, height) [px] (None: 128 x 128).
+        nworld: Stream: worlds simulated per batch (None: the source's default for the device).
+        curriculum: Endless stream: viewpoint curriculum ("fixed", "wide", "linear", "adaptive"; see
+            `policy.curriculum`), instead of a fixed `cameras` distribution. None: no curriculum.
+        budget: Endless stream: stop simulating after this many accepted demos (then train on them). Unless
+            `nworld` is given, the demos arrive spread over the first BUDGET_SPREAD of training (batches of
+            `budget_nworld` worlds every `refresh` steps), so a curriculum's schedule shapes all of them and
+            every run with the same budget sees its demos arrive at the same pace.
+        ik_workers: Stream: IK worker processes (0: in the trainer's process).
+        refresh: Endless stream: training steps between two simulated batches.
+        progress: Show a tqdm progress bar (rank 0).
+        overrides: Policy-config fields, e.g. {"grid": 16, "n_heights": 16, "chunk": 8, "backend": "warp",
+            "backbone": {"name": "vit"}}. views, image_size and gripper_values come from the data.
+    """
+
+    policy: str = "bind"
+    source: str = "stream"
+    steps: int = 20000
+    batch_size: int = 64
+    lr: float = 3e-4
+    weight_decay: float = 0.01
+    warmup: int = 500
+    min_lr_ratio: float = 0.1
+    grad_clip: float = 1.0
+    seed: int = 0
+    out: str | None = None
+    log_every: int = 50
+    ckpt_every: int = 2000
+    resume: bool | str = False
+    overwrite: bool = False
+    device: str | None = None
+    amp: str = "auto"
+    scene: str = "cube"
+    pool: int | None = None
+    episodes: int | None = None
+    split: str | None = None
+    cameras: str | None = None
+    res: tuple[int, int] | None = None
+    nworld: int | None = None
+    curriculum: str | None = None
+    budget: int | None = None
+    ik_workers: int = 1
+    refresh: int = 50
+    progress: bool = True
+    overrides: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self):
+        from bindgen.randomize import CAMERA_DISTRIBUTIONS, OBJECT_SPLITS
+        from policy import POLICIES
+        from policy.config import config_from_dict
+
+        def bad(name: str, valid: str) -> ConfigError:
+            return ConfigError(f"TrainConfig.{name} = {getattr(self, name)!r} is invalid: {valid}")
+
+        if self.policy not in POLICIES:
+            raise UnknownChoiceError("policy", self.policy, POLICIES)
+        if not isinstance(self.source, str) or not self.source:
+            raise bad("source", "expected 'stream' or a dataset directory")
+        if self.source != "stream" and not Path(self.source).is_dir():
+            raise ConfigError(f"source {self.source!r} is neither 'stream' nor an existing dataset directory")
+        for name in ("steps", "batch_size", "log_every", "refresh"):
+            if not is_int(getattr(self, name), numpy=False) or getattr(self, name) < 1:
+                raise bad(name, "expected an integer >= 1")
+        for name in ("warmup", "seed", "ckpt_every", "ik_workers"):
+            if not is_int(getattr(self, name), numpy=False) or getattr(self, name) < 0:
+                raise bad(name, "expected an integer >= 0")
+        if not is_number(self.lr, numpy=False) or self.lr <= 0:
+            raise bad("lr", "expected a finite number > 0")
+        for name in ("weight_decay", "grad_clip"):
+            if not is_number(getattr(self, name), numpy=False) or getattr(self, name) < 0:
+                raise bad(name, "expected a finite number >= 0")
+        if not is_number(self.min_lr_ratio, numpy=False) or not 0 <= self.min_lr_ratio <= 1:
+            raise bad("min_lr_ratio", "expected a number in [0, 1]")
+        if self.out is not None and (not isinstance(self.out, str) or not self.out):
+            raise bad("out", "expected a directory path or None")
+        if not (isinstance(self.resume, bool) or (isinstance(self.resume, str) and self.resume)):
+            raise bad("resume", "expected true, false or a checkpoint path")
+        if isinstance(self.resume, str) and not Path(self.resume).exists():
+            raise ConfigError(f"resume={self.resume!r}: no such checkpoint file or run directory")
+        if self.device is not None and not (self.device in ("cpu", "cuda") or (
+                isinstance(self.device, str) and self.device.startswith("cuda:") and self.device[5:].isdigit())):
+            raise bad("device", "expected cpu, cuda, cuda:N or None (auto)")
+        choice("amp", self.amp, AMP_MODES)
+        stream = self.source == "stream"
+        for name in ("pool", "nworld", "budget"):
+            v = getattr(self, name)
+            if v is not None and (not is_int(v, numpy=False) or v < 1):
+                raise bad(name, "expected an integer >= 1 or None")
+        if self.episodes is not None and (not is_int(self.episodes, numpy=False) or self.episodes < 1):
+            raise bad("episodes", "expected an integer >= 1 or None")
+        if isinstance(self.res, list):
+            self.res = tuple(self.res)
+        if self.res is not None and not (isinstance(self.res, tuple) and len(self.res) == 2
+                                         and all(is_int(r, numpy=False) and r >= 8 for r in self.res)):
+            raise bad("res", "expected (width, height) [px], each >= 8, or None")
+        if self.split is not None:
+            choice("split", self.split, OBJECT_SPLITS)
+        if self.cameras is not None:
+            choice("cameras", self.cameras, CAMERA_DISTRIBUTIONS)
+        if self.curriculum is not None:
+            from policy.curriculum import CURRICULA
+
+            choice("curriculum", self.curriculum, CURRICULA)
+        if stream:
+            if self.episodes is not None:
+                raise ConfigError("episodes applies to a dataset source; for source=stream use pool=N")
+            if self.pool is not None and (self.curriculum is not None or self.budget is not None):
+                raise ConfigError("curriculum and budget apply to the endless stream; pool=N fixes the demos (and "
+                                  "their cameras) up front: drop pool or them")
+            if self.curriculum is not None and self.cameras is not None:
+                raise ConfigError(f"give either cameras={self.cameras} or curriculum={self.curriculum}, not both "
+                                  f"(the curriculum picks the cameras)")
+        else:
+            given = [n for n in ("pool", "split", "cameras", "res", "nworld", "curriculum", "budget")
+                     if getattr(self, n) is not None]
+            if given:
+                raise ConfigError(f"{', '.join(given)} apply to source=stream only; a dataset's demos, cameras and "
+                                  f"image size are fixed when it is generated (use episodes=N to take fewer)")
+        if not isinstance(self.overrides, dict):
+            raise bad("overrides", "expected a dict of policy-config fields")
+        for k in ("image_size", "gripper_values"):
+            if k in self.overrides:
+                raise ConfigError(f"policy override {k!r} is not allowed: it comes from the training data")
+        config_from_dict(self.policy, self.overrides)  # unknown / bad policy fields fail here, before any data
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @property
+    def stream(self) -> bool:
+        return self.source == "stream"
+
+
+def default_run_dir(cfg: TrainConfig) -> Path:
+    tag = "stream" if cfg.stream else Path(cfg.source).resolve().name
+    return Path("runs") / f"{cfg.policy}-{tag}-seed{cfg.seed}"
+
+
+def find_resume(cfg: TrainConfig, run_dir: Path) -> Path | None:
+    """The checkpoint to resume from, or None for a fresh run (raises if a fresh run would clobber one)."""
+    last = run_dir / LAST
+    if isinstance(cfg.resume, str):
+        p = Path(cfg.resume)
+        return p / LAST if p.is_dir() else p
+    if cfg.resume:
+        return last if last.is_file() else None
+    if last.is_file() and not cfg.overwrite:
+        raise OutputExistsError(f"run directory {run_dir} already has a checkpoint; pass resume=true to continue it "
+                                f"or overwrite=true to start over")
+    return None
+
+
+def check_resumable(saved: dict[str, Any] | None, cfg: TrainConfig, ckpt_path: Path) -> None:
+    """ConfigError naming every field where the checkpoint's train config differs from `cfg`."""
+    if saved is None:
+        raise ConfigError(f"checkpoint {ckpt_path} was not written by the trainer (no train config); "
+                          f"load it with policy.checkpoint.load_policy instead")
+    now = cfg.to_dict()
+    diff = [f"{k}: checkpoint {saved.get(k)!r} vs now {now[k]!r}" for k in now
+            if k not in RESUMABLE_CHANGES and json_safe(saved.get(k)) != json_safe(now[k])]
+    if diff:
+        raise ConfigError(f"cannot resume from {ckpt_path}: it was trained with a different config ("
+                          + "; ".join(diff) + "); use another out= or overwrite=true")
