@@ -2,6 +2,15 @@
 
 Heavy optional parts (rerun, the renderer, torch) are imported lazily by the modules that
 need them, so `import bindgen` stays fast and works on a machine without rerun.
+
+What lives where, in pipeline order: `types` (shapes and units of every record), `randomize` (episode
+parameters: objects, cameras, timing), `expert` (the scripted plan), `ik` / `ik_warp` (mink and Warp IK),
+`mjsim` (MuJoCo model helpers) and `sim` (batched mujoco-warp simulation and rendering), `predicates`
+(stage scoring), `generate` (the pipeline), `dataset` / `features` (LeRobot-format output), `viz` (rerun).
+Around them: `cli` (the command table) and `options` (its parsers, shared with the policy commands),
+`preflight` (checks before any simulation), `outdir` (output directories, atomic files, JSON), `procs`
+(worker lifetimes), `warp_runtime`, `camera` / `rotation` (geometry), `errors`. Nothing here imports
+`policy`; the policy's commands are named in `cli.COMMANDS` and imported only when run.
 """
 
 __version__ = "0.1.0"

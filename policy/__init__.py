@@ -6,6 +6,12 @@
 
 The policy modules (torch) are imported when a policy is made, so `import policy` and its configs
 stay light.
+
+What lives where: `config` (every policy's config), `bind` (BIND) with `bind_ops/` (its geometry ops,
+scorers, torch reference and Warp kernels), `act`, `motion_tracks`, `diffusion` + `ddim`, shared by
+`base` (the Policy interface) / `backbone` / `processing` (normalization, rotation and gripper bins);
+`data` (dataset and streaming sources), `checkpoint`, `curriculum`, `train/` (the trainer), `evaluate/`
+(closed-loop evaluation) with `servo` (the reference's protocol), `study` (the studies).
 """
 
 from __future__ import annotations

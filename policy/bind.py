@@ -66,9 +66,9 @@ class BindPolicy(Policy):
                               "before the policy is built: give make_policy the data's stats, or an explicit z_range")
         self.uses_token = config.query_cond.startswith("global") or config.query_cond == "tcp_global"
         super().__init__(config)
-        T, P = config.chunk, config.phi_dim
+        T, phi = config.chunk, config.phi_dim
         self.scorer = ops.CandidateScorer(
-            n_views=config.n_views, feat_dim=self.backbone.feature_dim, hidden=config.scorer_hidden, out_dim=P,
+            n_views=config.n_views, feat_dim=self.backbone.feature_dim, hidden=config.scorer_hidden, out_dim=phi,
             pe_dim=config.pe_dim, z_lo=config.z_range[0], z_hi=config.z_range[1],
             backend="torch" if config.backend == "factored" else config.backend)
         N, C, D = config.n_views, self.backbone.feature_dim, self.backbone.token_dim
@@ -76,12 +76,12 @@ class BindPolicy(Policy):
             # The reference's queries: an MLP's output, no per-step embedding (and no zero-initialized last
             # layer: there is nothing for it to start as a residual on).
             self.query_embed = None
-            self.query_mlp = mlp(N * C + N + D + 1, (config.query_hidden,) * 2, T * P)
+            self.query_mlp = mlp(N * C + N + D + 1, (config.query_hidden,) * 2, T * phi)
         else:
-            self.query_embed = nn.Parameter(torch.randn(T, P) / P ** 0.5)
+            self.query_embed = nn.Parameter(torch.randn(T, phi) / phi ** 0.5)
             cond = {"none": 0, "gripper": 1, "state": config.state_dim, "global": D,
                     "global_state": D + config.state_dim}[config.query_cond]
-            self.query_mlp = mlp(cond, (config.query_hidden,), T * P, zero_last=True) if cond else None
+            self.query_mlp = mlp(cond, (config.query_hidden,), T * phi, zero_last=True) if cond else None
         self.rot_bins = RotationBins(config.rot_bins, config.rot_range_deg, config.rot_reference)
         self.grip_bins = GripperBins(config.gripper_bins, config.gripper_values)
         self._n_rot, self._n_grip = self.rot_bins.n_logits, config.gripper_bins
@@ -89,7 +89,7 @@ class BindPolicy(Policy):
         # "factored" uses them where policy.bind_ops.kernels imports, else torch).
         self._ops_backend = {"torch": "torch", "factored": "auto"}.get(config.backend, "warp")
         n_out = T * (self._n_rot + self._n_grip + (3 if config.offset else 0))
-        self.head = mlp(T * P, config.head_hidden, n_out)
+        self.head = mlp(T * phi, config.head_hidden, n_out)
 
     # ---------------------------------------------------------------------------------------
     # Pieces

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from bindgen.errors import ConfigError, UnknownChoiceError
+from bindgen.options import is_int, is_number
 
 BACKBONES = ("cnn", "vit")
 NORMALIZATIONS = ("mean_std", "min_max")
@@ -40,30 +41,30 @@ def _fail(cls: str, name: str, value: Any, valid: str) -> ConfigError:
 
 
 def _check_int(cls: str, name: str, value: Any, lo: int = 1) -> None:
-    if isinstance(value, bool) or not isinstance(value, int) or value < lo:
+    if not is_int(value, lo, numpy=False):
         raise _fail(cls, name, value, f"expected an integer >= {lo}")
 
 
 def _check_pos(cls: str, name: str, value: Any) -> None:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0 or not math.isfinite(value):
+    if not is_number(value, numpy=False) or not value > 0:
         raise _fail(cls, name, value, "expected a finite number > 0")
 
 
 def _check_nonneg(cls: str, name: str, value: Any) -> None:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not value >= 0 or not math.isfinite(value):
+    if not is_number(value, numpy=False) or not value >= 0:
         raise _fail(cls, name, value, "expected a finite number >= 0")
 
 
 def _check_widths(cls: str, name: str, value: Any, allow_empty: bool = False) -> None:
     ok = isinstance(value, tuple) and (allow_empty or len(value) > 0)
-    ok = ok and all(isinstance(w, int) and not isinstance(w, bool) and w >= 1 for w in value)
+    ok = ok and all(is_int(w, 1, numpy=False) for w in value)
     if not ok:
         raise _fail(cls, name, value, "expected a tuple of integers >= 1" + ("" if allow_empty else " (non-empty)"))
 
 
 def _check_range(cls: str, name: str, value: Any, strict: bool = True) -> None:
     ok = isinstance(value, tuple) and len(value) == 2
-    ok = ok and all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in value)
+    ok = ok and all(is_number(v, numpy=False) for v in value)
     if not ok or not (value[0] < value[1] if strict else value[0] <= value[1]):
         raise _fail(cls, name, value, f"expected (lo, hi) with lo {'<' if strict else '<='} hi")
 

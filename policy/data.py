@@ -127,7 +127,11 @@ class EpisodeBuffer:
 
 
 class Source:
-    """An endless iterator of training batches with a fixed batch size, chunk and chunk stride [frames]."""
+    """An endless iterator of training batches with a fixed batch size, chunk and chunk stride [frames].
+
+    Attributes:
+        sample_rng: The `torch.Generator` batches are sampled with (its state is checkpointed).
+    """
 
     buffer: EpisodeBuffer
 
@@ -136,14 +140,14 @@ class Source:
             raise ConfigError(f"batch_size, chunk and stride must be positive, got {batch_size}, {chunk}, {stride}")
         self.batch_size, self.chunk, self.stride = int(batch_size), int(chunk), int(stride)
         self.device = torch.device(device)
-        self.generator = torch.Generator(device=self.device)
-        self.generator.manual_seed(int(seed))
+        self.sample_rng = torch.Generator(device=self.device)
+        self.sample_rng.manual_seed(int(seed))
 
     def __iter__(self):
         return self
 
     def __next__(self) -> dict[str, torch.Tensor]:
-        return self.buffer.sample(self.batch_size, self.chunk, self.generator, self.stride)
+        return self.buffer.sample(self.batch_size, self.chunk, self.sample_rng, self.stride)
 
     def stats(self):
         return self.buffer.stats()
@@ -223,6 +227,10 @@ class StreamSource(Source):
             refresh with the number of batches drawn so far.
         budget: Endless stream only: stop simulating once this many demos were accepted (then keep
             training on the ring), so runs with different curricula see the same number of demos.
+
+    Attributes:
+        demos: The `bindgen.generate.Generator` simulating the demos (None once closed, or once a fixed pool
+            or the budget is filled).
     """
 
     SHARD_STRIDE = 1 << 40  # rank r uses episode indices [r * stride, (r + 1) * stride)
@@ -246,9 +254,9 @@ class StreamSource(Source):
         nworld = gen.nworld or (min(64, (pool or 64) + 8) if dev.type == "cpu" else
                                 min(1024, 2 * (pool or 512)))
         self.gen_cfg = dataclasses.replace(gen, device=warp_device, first_index=first, nworld=nworld)
-        self.generator_ = Generator(self.gen_cfg, store_images=True)
+        self.demos = Generator(self.gen_cfg, store_images=True)
         self._intrinsics = camera_intrinsics
-        self.task = self.generator_.task
+        self.task = self.demos.task
         if budget is not None and budget < 1:
             raise ConfigError(f"budget must be a positive number of demos, got {budget}")
         self.pool, self.refresh, self.rank, self.budget = pool, int(refresh), rank, budget
@@ -262,29 +270,29 @@ class StreamSource(Source):
         self.accepted = 0
         self.episode_ids: list[int] = []
         self._drawn = 0
-        self.generator_.launch()
+        self.demos.launch()
         if pool is not None:
             while self.accepted < pool:
                 self._harvest()
                 if self.accepted < pool:
-                    self.generator_.launch()
+                    self.demos.launch()
                 if self.simulated > 4 * pool + 4 * nworld:
                     raise ConfigError(f"only {self.accepted} of pool={pool} demos succeeded after "
                                       f"{self.simulated} episodes")
-            self.generator_.close()
-            self.generator_ = None
+            self.demos.close()
+            self.demos = None
         else:
             self._harvest()  # first batch fills part of the ring
             self._launch()
 
     def _launch(self):
         if self.camera_schedule is not None:
-            self.generator_.set_cameras(self.camera_schedule(self._drawn))
-        self.generator_.launch()
+            self.demos.set_cameras(self.camera_schedule(self._drawn))
+        self.demos.launch()
 
     def _harvest(self) -> None:
         """Waits for the launched batch and copies its accepted episodes into the buffer (device to device)."""
-        g = self.generator_
+        g = self.demos
         batch = g.harvest(host_images=False)
         acc = np.flatnonzero(batch.accepted)
         limit = self.pool if self.pool is not None else self.budget
@@ -318,7 +326,7 @@ class StreamSource(Source):
             self.accepted += len(acc)
 
     def __next__(self) -> dict[str, torch.Tensor]:
-        if self.generator_ is not None and self._drawn > 0 and self._drawn % self.refresh == 0:
+        if self.demos is not None and self._drawn > 0 and self._drawn % self.refresh == 0:
             self._harvest()
             if self.budget is not None and self.accepted >= self.budget:
                 self.close()  # demo budget spent: train on the ring from now on
@@ -333,9 +341,9 @@ class StreamSource(Source):
                 "rank": self.rank, "first_index": self.gen_cfg.first_index, "nworld": self.gen_cfg.nworld}
 
     def close(self) -> None:
-        if self.generator_ is not None:
-            self.generator_.close()
-            self.generator_ = None
+        if self.demos is not None:
+            self.demos.close()
+            self.demos = None
 
 
 def make_source(spec: str, *, batch_size: int, chunk: int, seed: int = 0, device="cpu", views=None,

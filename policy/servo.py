@@ -36,6 +36,7 @@ import time
 import numpy as np
 
 from bindgen.errors import ConfigError
+from bindgen.options import is_int, is_number
 from bindgen.types import EEFPlan, Outcome, Rollout
 
 SERVO_TOL = 0.005
@@ -279,7 +280,6 @@ def _log_prediction(preds: list, f: int, out: dict, pos: np.ndarray, need: np.nd
 
 def check_servo_config(cfg) -> None:
     """ConfigError for options of the timed protocol given with protocol=servo, and for bad servo parameters."""
-    import math
 
     for name in ("n_action_steps", "temporal_ensemble", "episode_s"):
         if getattr(cfg, name) is not None:
@@ -287,8 +287,8 @@ def check_servo_config(cfg) -> None:
                               f"runs up to max_s (give one or the other)")
     for name in ("servo_tol", "max_s"):
         v = getattr(cfg, name)
-        if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0):
+        if not (is_number(v, numpy=False) and v > 0):
             raise ConfigError(f"EvalConfig.{name} must be a positive number, got {v!r}")
     v = cfg.servo_ticks
-    if not (isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= 1):
+    if not is_int(v, 1):
         raise ConfigError(f"EvalConfig.servo_ticks must be a positive integer, got {v!r}")

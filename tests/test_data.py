@@ -118,7 +118,7 @@ def test_endless_stream_shards_refresh_and_budget():
     b = StreamSource(GEN, batch_size=4, chunk=4, refresh=1, budget=4)
     for _ in range(6):
         next(b)
-    assert b.accepted == 4 and b.generator_ is None and b.buffer.n_episodes == 4
+    assert b.accepted == 4 and b.demos is None and b.buffer.n_episodes == 4
 
 
 def test_curricula():

@@ -108,7 +108,7 @@ def train(cfg: TrainConfig, source=None) -> Path:
             same_world = len(rngs) == len(samplers) == dist.world_size
             set_rng_state(rngs[dist.rank] if same_world else ckpt["rng"])
             if same_world:  # else each rank keeps its fresh sampler seed
-                source.generator.set_state(samplers[dist.rank])
+                source.sample_rng.set_state(samplers[dist.rank])
         amp = cfg.amp == "bf16" or (cfg.amp == "auto" and dist.device.type == "cuda")
         autocast = (lambda: torch.autocast(dist.device.type, dtype=torch.bfloat16)) if amp else nullcontext
         train_dict = cfg.to_dict()
@@ -133,7 +133,7 @@ def train(cfg: TrainConfig, source=None) -> Path:
             model.train()
 
         def checkpoint(step: int) -> None:
-            states = _all_gather((rng_state(), source.generator.get_state()), dist)  # collective: all ranks
+            states = _all_gather((rng_state(), source.sample_rng.get_state()), dist)  # collective: all ranks
             if dist.main:
                 save_checkpoint(run_dir / LAST, policy=policy, optimizer=optimizer, scheduler=scheduler, step=step,
                                 train_config=train_dict,
