@@ -87,7 +87,7 @@ def bench(name: str, B: int, backend: str, device: torch.device, steps: int, war
     if name == "bind" and "keep" in flags:
         cfg["scorer_recompute"] = False
     if name == "bind" and grid:
-        cfg["grid"] = grid
+        cfg["pixel_grid"] = grid
     batch = synthetic_batch(B, config_from_dict(name, cfg), device)
     # the stats also give BIND its (data-driven) height range
     pol = make_policy(name, cfg, stats=compute_stats(batch["state"], batch["action"])).to(device)
@@ -140,7 +140,7 @@ def bench(name: str, B: int, backend: str, device: torch.device, steps: int, war
         "peak_GiB": round(torch.cuda.max_memory_allocated() / 2**30, 2) if cuda else None,
         "params": sum(p.numel() for p in pol.parameters()),
         "candidates": pol.config.n_candidates if name == "bind" else None,
-        "grid": pol.config.grid if name == "bind" else None,
+        "grid": pol.config.pixel_grid if name == "bind" else None,
         "infer_steps": pol.config.infer_steps if name == "diffusion" else None,
         **extra,
     }

@@ -32,7 +32,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 SMALL_BACKBONE = dict(name="cnn", feature_dim=16, widths=(16, 32, 32), norm_groups=4, token_dim=16, stride=4)
 SMALL = {
-    "bind": dict(backbone=SMALL_BACKBONE, grid=8, n_heights=8, scorer_hidden=(32, 32), phi_dim=16, head_hidden=(32,),
+    "bind": dict(backbone=SMALL_BACKBONE, pixel_grid=8, n_heights=8, scorer_hidden=(32, 32), phi_dim=16,
+                 head_hidden=(32,),
                  query_hidden=16),
     "act": dict(backbone=SMALL_BACKBONE, hidden=(32,)),
     "motion_tracks": dict(backbone=SMALL_BACKBONE, hidden=(32,)),

@@ -47,7 +47,7 @@ GENERATE_OPTIONS = {
     "nworld": Option(positive_int("nworld"), None, "parallel worlds (default: <= 64 on CPU, from free memory on GPU)"),
     "out": Option(str, None, "output dataset directory (default: data/SCENE)"),
     "split": Option(split, "full", "object positions: full, left, right"),
-    "cameras": Option(cameras, "fixed", "scene camera: fixed, wide, grid, heldout"),
+    "cameras": Option(cameras, "fixed", "scene camera: fixed, wide, viewgrid (the 14 x 14 viewpoints), heldout"),
     "res": Option(resolution, (128, 128), "image size N or WxH"),
     "device": Option(device_name, None, "auto, cpu, cuda, cuda:N"),
     "rerun": Option(str, None, "also log the first episodes to this .rrd file"),

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 import numbers
+import sys
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -24,11 +25,13 @@ from bindgen.errors import ConfigError, choice
 
 @dataclass(frozen=True)
 class Option:
-    """One key of a command: a parser from the string value and a default (None: unset)."""
+    """One key of a command: a parser from the string value and a default (None: unset). A key with
+    `renamed_to` is the old name of that key: still accepted, with a deprecation line on stderr."""
 
     parse: Callable[[str], object]
     default: object
     help: str
+    renamed_to: str | None = None
 
 
 # Validators of parsed values --------------------------------------------------------------------------------
@@ -144,10 +147,11 @@ def scene_name(s: str) -> str:
 
 
 def cameras(s: str) -> str:
-    """A camera distribution's name, one of `bindgen.randomize.CAMERA_DISTRIBUTIONS`."""
-    from bindgen.randomize import CAMERA_DISTRIBUTIONS
+    """A camera distribution's name, one of `bindgen.randomize.CAMERA_DISTRIBUTIONS` (an old name is read as
+    its new one, `bindgen.randomize.camera_name`)."""
+    from bindgen.randomize import camera_name
 
-    return choice("cameras", s, CAMERA_DISTRIBUTIONS)
+    return camera_name(s)
 
 
 def split(s: str) -> str:
@@ -176,7 +180,8 @@ def print_options(usage: str, options: dict[str, Option]) -> int:
 
 
 def parse_kv(command: str, words: list[str], options: dict[str, Option]) -> dict[str, object]:
-    """Parses `key=value` words against `options`; returns every option (defaults filled)."""
+    """Parses `key=value` words against `options`; returns every option (defaults filled). An old key
+    (`Option.renamed_to`) is stored under its new name, after one deprecation line on stderr."""
     values: dict[str, object] = {k: o.default for k, o in options.items()}
     seen = set()
     for w in words:
@@ -185,8 +190,12 @@ def parse_kv(command: str, words: list[str], options: dict[str, Option]) -> dict
         k, v = w.split("=", 1)
         if k not in options:
             raise ConfigError(f"{command}: unknown key {k!r}; valid keys: {', '.join(options)}")
-        if k in seen:
-            raise ConfigError(f"{command}: key {k!r} given twice")
-        seen.add(k)
-        values[k] = options[k].parse(v)
+        key = options[k].renamed_to or k
+        if key in seen:
+            old = f" (once as {k!r}, its old name)" if key != k else ""
+            raise ConfigError(f"{command}: key {key!r} given twice{old}")
+        seen.add(key)
+        if key != k:
+            print(f"{command}: {k}= is deprecated and goes in the next release; use {key}=", file=sys.stderr)
+        values[key] = options[k].parse(v)
     return values

@@ -13,8 +13,9 @@ with `SceneTask.target_yaw` draws the target's yaw from a stream of its own, so 
 episodes do not change.
 
 Camera distributions for the scene camera, around the task's nominal rig:
-`fixed` (the single training camera), `wide` (the widest training distribution), `grid` (14 x 14
-= 196 held-out viewpoints; episode i takes cell i mod 196), `heldout` (random cameras from outside
+`fixed` (the single training camera), `wide` (the widest training distribution), `viewgrid` (14 x 14
+= 196 held-out viewpoints; episode i takes cell i mod 196; formerly `grid`, still read with a deprecation
+line), `heldout` (random cameras from outside
 the `wide` ranges), or any `CameraDistribution` (e.g. `CameraDistribution.WIDE.scaled(0.5)` for a
 curriculum).
 """
@@ -22,6 +23,7 @@ curriculum).
 from __future__ import annotations
 
 import dataclasses
+import sys
 from dataclasses import dataclass
 
 import numpy as np
@@ -120,7 +122,23 @@ GRID_AZIMUTH_DEG = (-75.0, 75.0)
 GRID_ELEVATION_DEG = (15.0, 80.0)
 """Extent of the held-out 14 x 14 grid (azimuth offsets and absolute elevations, inclusive)."""
 
-CAMERA_DISTRIBUTIONS = ("fixed", "wide", "grid", "heldout")
+CAMERA_DISTRIBUTIONS = ("fixed", "wide", "viewgrid", "heldout")
+
+OLD_CAMERA_NAMES = {"grid": "viewgrid"}
+"""Old camera-distribution names -> current ones (read for one more release, with a deprecation line)."""
+_told_old_names: set[str] = set()
+
+
+def camera_name(name: str, what: str = "cameras") -> str:
+    """A camera distribution's current name: one of CAMERA_DISTRIBUTIONS (UnknownChoiceError listing them
+    otherwise), an old name (OLD_CAMERA_NAMES) mapped to its new one after one line on stderr per process."""
+    new = OLD_CAMERA_NAMES.get(name)
+    if new is not None:
+        if name not in _told_old_names:
+            _told_old_names.add(name)
+            print(f"cameras={name} is deprecated and goes in the next release; use cameras={new}", file=sys.stderr)
+        return new
+    return choice(what, name, CAMERA_DISTRIBUTIONS)
 
 
 @dataclass(frozen=True)
@@ -208,8 +226,8 @@ def sample_cameras(task: SceneTask, seed: int, index: np.ndarray,
         return pos, quat, fovy
     look_at = np.broadcast_to(np.asarray(rig.look_at, dtype=np.float64), (B, 3)).copy()
     if isinstance(cameras, str):
-        choice("camera distribution", cameras, CAMERA_DISTRIBUTIONS)
-        if cameras == "grid":
+        cameras = camera_name(cameras, "camera distribution")
+        if cameras == "viewgrid":
             az_all, el_all = grid_viewpoints()
             cell = index % (GRID_SIZE * GRID_SIZE)
             dist = np.full(B, rig.distance)

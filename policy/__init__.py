@@ -1,6 +1,6 @@
 """Policies: BIND and the ACT / Motion Tracks / diffusion baselines on a shared backbone.
 
-    policy = make_policy("bind", {"grid": 32, "n_heights": 32}, stats=compute_stats(...))
+    policy = make_policy("bind", {"pixel_grid": 32, "n_heights": 32}, stats=compute_stats(...))
     loss, logs = policy(batch)
     chunk = policy.predict_action_chunk(obs)
 

@@ -99,7 +99,7 @@ class BindPolicy(Policy):
     def volume(self, K: torch.Tensor, T_w2c: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Candidate volume of the batch's cameras: points (B, V, 3) [m], z (B, V) [m], valid (B, V)."""
         c = self.config
-        return ops.candidate_volume(K, T_w2c, c.image_size, c.grid, c.n_heights, c.z_range[0], c.z_range[1],
+        return ops.candidate_volume(K, T_w2c, c.image_size, c.pixel_grid, c.n_heights, c.z_range[0], c.z_range[1],
                                     cam_margin=c.cam_margin, backend=self._ops_backend)
 
     def tcp_features(self, state: torch.Tensor, feats: torch.Tensor, K: torch.Tensor,
@@ -169,7 +169,7 @@ class BindPolicy(Policy):
         with self._scorer_precision(points):
             if c.backend == "factored":
                 logits = factored.score_volume(self.scorer, points, z, valid, feats, K, T_w2c, c.image_size, q,
-                                               c.grid, c.n_heights, recompute=c.scorer_recompute)
+                                               c.pixel_grid, c.n_heights, recompute=c.scorer_recompute)
             else:
                 logits = self.scorer(points, z, valid, feats, K, T_w2c, c.image_size, q).float()
         return feats, K, T_w2c, points, z, valid, logits

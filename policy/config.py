@@ -203,7 +203,8 @@ class BindConfig(PolicyConfig):
     """BIND: classification over a candidate volume bound to image features by projection.
 
     Attributes:
-        grid: P, the low-res P x P pixel grid of each view that is unprojected into candidate rays.
+        pixel_grid: P, the low-res P x P pixel grid of each view that is unprojected into candidate rays
+            (formerly `grid`; old dicts are renamed by `config_from_dict`).
         n_heights: D, the candidate heights per ray, evenly spaced over `z_range`.
         z_range: (lo, hi) world heights [m] of the candidate volume, or None (default): from the training
             data, the TCP z range of its frames +- Z_PAD of the span (`height_range`), resolved by the trainer
@@ -255,7 +256,7 @@ class BindConfig(PolicyConfig):
             scorer compute).
     """
 
-    grid: int = 32
+    pixel_grid: int = 32
     n_heights: int = 32
     z_range: tuple[float, float] | None = None
     cam_margin: float = 0.01
@@ -282,7 +283,7 @@ class BindConfig(PolicyConfig):
         super().__post_init__()
         c = "BindConfig"
         _tuplify(self, "z_range", "scorer_hidden", "rot_bins", "rot_range_deg", "rot_reference", "head_hidden")
-        _check_int(c, "grid", self.grid, lo=2)
+        _check_int(c, "pixel_grid", self.pixel_grid, lo=2)
         _check_int(c, "n_heights", self.n_heights)
         if self.z_range is not None:
             _check_range(c, "z_range", self.z_range, strict=self.n_heights > 1)
@@ -332,7 +333,7 @@ class BindConfig(PolicyConfig):
     @property
     def n_candidates(self) -> int:
         """V = N views * D heights * P * P."""
-        return self.n_views * self.n_heights * self.grid * self.grid
+        return self.n_views * self.n_heights * self.pixel_grid * self.pixel_grid
 
 
 @dataclass
@@ -471,6 +472,21 @@ def config_to_dict(config: PolicyConfig) -> dict[str, Any]:
     return dataclasses.asdict(config)
 
 
+RENAMED_FIELDS: dict[str, dict[str, str]] = {"bind": {"grid": "pixel_grid"}}
+"""Per policy, old config keys -> their current names. Checkpoints and config.json files store config dicts,
+so `config_from_dict` reads the old names too."""
+
+
+def renamed_fields(name: str, data: dict[str, Any]) -> dict[str, Any]:
+    """`data` (a policy-config dict or overrides) with the old keys of policy `name` under their current names."""
+    renames = {old: new for old, new in RENAMED_FIELDS.get(name, {}).items() if old in data}
+    for old, new in renames.items():
+        if new in data:
+            raise ConfigError(f"policy {name!r} config gives both {old!r} and {new!r} ({old!r} is the old name of "
+                              f"{new!r}); give only {new!r}")
+    return {renames.get(k, k): v for k, v in data.items()} if renames else data
+
+
 def config_from_dict(name: str, data: dict[str, Any] | PolicyConfig | None) -> PolicyConfig:
     """The config of policy `name` from a dict (unknown keys are an error), a config or None (defaults)."""
     if name not in CONFIGS:
@@ -484,6 +500,7 @@ def config_from_dict(name: str, data: dict[str, Any] | PolicyConfig | None) -> P
         return data
     if not isinstance(data, dict):
         raise ConfigError(f"policy {name!r} config must be a dict or {cls.__name__}, got {type(data).__name__}")
+    data = renamed_fields(name, data)
     valid = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(data) - valid)
     if unknown:

@@ -243,7 +243,7 @@ def data_scaling_cells(v: dict) -> list[Cell]:
                     train=[f"policy={pol}", "source=stream", f"pool={n}", f"seed={s}", "split=full",
                            "cameras=fixed", *_common_train(v)],
                     evals={**_evals(v, v["eval_n"], "full", split="full", cameras="fixed"),
-                           **(_evals(v, v["grid_n"], "grid", split="full", cameras="grid")
+                           **(_evals(v, v["grid_n"], "grid", split="full", cameras="viewgrid")
                               if v["view_eval"] and n == v["ood_demos"] else {})}))
         if v["ood"]:
             for scene in v["ood_scenes"]:
@@ -270,7 +270,7 @@ def viewpoint_study_cells(v: dict) -> list[Cell]:
                                                     "budget": v["budget"]},
                     train=[f"policy={pol}", "source=stream", f"curriculum={cur}", f"budget={v['budget']}",
                            f"seed={s}", "split=full", *_common_train(v)],
-                    evals={**_evals(v, v["grid_n"], "grid", split="full", cameras="grid"),
+                    evals={**_evals(v, v["grid_n"], "grid", split="full", cameras="viewgrid"),
                            **_evals(v, v["heldout_n"], "heldout", split="full", cameras="heldout")}))
     return cells
 

@@ -34,7 +34,7 @@ def _leftovers(parent: Path) -> list[str]:
         (["n=five"], "n must be a positive integer, got 'five'"),
         (["n=-3"], "n must be a positive integer, got '-3'"),
         (["split=middle"], "unknown split 'middle'; valid choices: full, left, right"),
-        (["cameras=orbit"], "unknown cameras 'orbit'; valid choices: fixed, grid, heldout, wide"),
+        (["cameras=orbit"], "unknown cameras 'orbit'; valid choices: fixed, heldout, viewgrid, wide"),
         (["res=4"], "res must be N or WxH with each in [8, 2048]"),
         (["device=tpu"], "device must be one of auto, cpu, cuda, cuda:N; got 'tpu'"),
         (["overwrite=maybe"], "overwrite must be true or false, got 'maybe'"),

@@ -503,11 +503,11 @@ def test_heatmap_png(tmp_path):
 
 def test_grid_run_writes_heatmap_and_summary(tmp_path):
     n = 3
-    cfg = EvalConfig(cameras="grid", n=n, device="cpu", res=RES, first_index=GRID_SIZE * GRID_SIZE + 20)
+    cfg = EvalConfig(cameras="viewgrid", n=n, device="cpu", res=RES, first_index=GRID_SIZE * GRID_SIZE + 20)
     r = evaluate(FrozenPolicy(TASK), cfg)
     cells = (np.arange(n) + 20)
     # Episode i is viewed from grid cell i % 196.
-    cam_pos, _, _ = sample_cameras(TASK, cfg.seed, cells, "grid")
+    cam_pos, _, _ = sample_cameras(TASK, cfg.seed, cells, "viewgrid")
     np.testing.assert_allclose(r.params.cam_pos, cam_pos, atol=1e-12)
     assert r.grid.shape == (GRID_SIZE, GRID_SIZE)
     for c in range(GRID_SIZE * GRID_SIZE):
@@ -526,7 +526,7 @@ def test_grid_run_writes_heatmap_and_summary(tmp_path):
     assert g["count"][1][6] == 1 and len(g["azimuth_deg"]) == len(g["elevation_deg"]) == GRID_SIZE
     eps = [json.loads(line) for line in paths["episodes.jsonl"].read_text().splitlines()]
     assert [e["cell"] for e in eps] == cells.tolist() and [(e["row"], e["col"]) for e in eps][0] == (1, 6)
-    assert doc["summary"]["cameras"] == "grid" and doc["summary"]["n"] == n
+    assert doc["summary"]["cameras"] == "viewgrid" and doc["summary"]["n"] == n
 
 
 # --------------------------------------------------------------------------------------------
@@ -644,7 +644,7 @@ def test_candidate_subsample_keeps_the_mass():
 
 @pytest.mark.parametrize("kw, message", [
     (dict(split="middle"), "unknown split 'middle'; valid choices: full, left, right"),
-    (dict(cameras="orbit"), "unknown cameras 'orbit'; valid choices: fixed, grid, heldout, wide"),
+    (dict(cameras="orbit"), "unknown cameras 'orbit'; valid choices: fixed, heldout, viewgrid, wide"),
     (dict(scene="pyramid"), "unknown scene 'pyramid'; valid choices: cube"),
     (dict(n=0), "EvalConfig.n must be a positive integer or None, got 0"),
     (dict(nworld=-1), "EvalConfig.nworld must be a positive integer or None, got -1"),

@@ -44,7 +44,7 @@ TINY_BACKBONE = dict(name="cnn", feature_dim=8, widths=(8, 16, 16), norm_groups=
 TINY = {
     # a fixed height range and camera margin (the defaults before the data-driven range): the tests below were
     # set on this geometry (the tiny volume has near-ties that float noise breaks differently per backend)
-    "bind": dict(grid=4, n_heights=4, scorer_hidden=(16,), phi_dim=8, head_hidden=(16,), query_hidden=16,
+    "bind": dict(pixel_grid=4, n_heights=4, scorer_hidden=(16,), phi_dim=8, head_hidden=(16,), query_hidden=16,
                  z_range=(0.0, 0.45), cam_margin=0.05),
     "act": dict(hidden=(32,)),
     "motion_tracks": dict(hidden=(32,)),
@@ -78,7 +78,7 @@ def stats(batch):
 @pytest.mark.parametrize(
     "cls, kwargs, field",
     [
-        (BindConfig, dict(grid=0), "grid"),
+        (BindConfig, dict(pixel_grid=0), "pixel_grid"),
         (BindConfig, dict(z_range=(0.4, 0.1)), "z_range"),
         (BindConfig, dict(rot_bins=(1, 1)), "rot_bins"),
         (BindConfig, dict(rot_reference=(1, 0, 0, 2, 0, 0)), "rot_reference"),
@@ -124,7 +124,7 @@ def test_make_policy_unknown_name_lists_choices():
 
 
 def test_config_dict_round_trip_and_unknown_fields():
-    cfg = BindConfig(grid=8, n_heights=6, backbone=BackboneConfig(feature_dim=16, widths=(16, 32)))
+    cfg = BindConfig(pixel_grid=8, n_heights=6, backbone=BackboneConfig(feature_dim=16, widths=(16, 32)))
     d = config_to_dict(cfg)
     assert isinstance(d["backbone"], dict) and isinstance(d["rot_range_deg"], tuple)
     back = config_from_dict("bind", d)
@@ -560,7 +560,7 @@ def _bruteforce_nearest(points, targets, valid):
 
 
 def test_nearest_candidate_matches_bruteforce_on_policy_volume(batch):
-    pol = make_policy("bind", tiny("bind", grid=8, n_heights=8, query_cond="none"))
+    pol = make_policy("bind", tiny("bind", pixel_grid=8, n_heights=8, query_cond="none"))
     K, Tw = pol.cameras(batch)
     points, z, valid = pol.volume(K, Tw)
     assert points.shape == (2, 2 * 8 * 8 * 8, 3)
@@ -640,7 +640,7 @@ def test_candidate_volume_quantization_on_realistic_cameras(capsys):
         Kw, Tw = wrist_camera(tcp, Hc, Wc)
         K = torch.tensor(np.stack([Ks, Kw]), dtype=torch.float32)[None]
         Tt = torch.tensor(np.stack([Ts, Tw]), dtype=torch.float32)[None]
-        pts, _, valid = ops.candidate_volume(K, Tt, cfg.image_size, cfg.grid, cfg.n_heights, *cfg.z_range,
+        pts, _, valid = ops.candidate_volume(K, Tt, cfg.image_size, cfg.pixel_grid, cfg.n_heights, *cfg.z_range,
                                              cam_margin=cfg.cam_margin, backend="torch")
         off = rng.normal(size=(200, 3))
         off *= rng.uniform(0, 0.1, (200, 1)) / np.linalg.norm(off, axis=1, keepdims=True)
@@ -651,7 +651,7 @@ def test_candidate_volume_quantization_on_realistic_cameras(capsys):
             acc.append(d.amin(-1))
     e, es = torch.cat(errs) * 1000, torch.cat(errs_scene) * 1000
     with capsys.disabled():
-        print(f"\n[quantization P={cfg.grid} D={cfg.n_heights}] both views: median {e.median():.1f} mm, "
+        print(f"\n[quantization P={cfg.pixel_grid} D={cfg.n_heights}] both views: median {e.median():.1f} mm, "
               f"p95 {e.quantile(0.95):.1f} mm, max {e.max():.1f} mm; scene grid only: median {es.median():.1f} mm, "
               f"p95 {es.quantile(0.95):.1f} mm")
     assert e.median() < 5.0 and e.quantile(0.95) < 16.0 and e.max() < 25.0
@@ -708,11 +708,22 @@ def test_default_configs_build(batch, stats):
     for name in POLICIES:
         pol = make_policy(name, stats=stats)
         assert sum(p.numel() for p in pol.parameters()) > 1e5
-    assert dataclasses.asdict(BindConfig())["grid"] == 32
+    assert dataclasses.asdict(BindConfig())["pixel_grid"] == 32
     # BIND's default height range comes from the data: without stats it cannot be built, and says why
     assert BindConfig().z_range is None
     with pytest.raises(ConfigError, match="z_range = None.*stats"):
         make_policy("bind")
+
+
+def test_old_config_key_grid_loads_as_pixel_grid():
+    """Checkpoints and config.json files written before the rename hold "grid": config_from_dict renames it."""
+    from policy.config import config_from_dict
+
+    assert config_from_dict("bind", {"grid": 8}).pixel_grid == 8
+    with pytest.raises(ConfigError, match="old name"):
+        config_from_dict("bind", {"grid": 8, "pixel_grid": 8})
+    with pytest.raises(ConfigError, match=r"unknown ACTConfig field\(s\) \['grid'\]"):
+        config_from_dict("act", {"grid": 8})
 
 
 @pytest.mark.parametrize("offset", [False, True])
@@ -726,7 +737,7 @@ def test_bind_overfits_two_consistent_demos(offset):
     torch.manual_seed(0)
     b = make_batch(2, 2, H, W, seed=3, pad_last=False)
     cfg = dict(backbone=dict(name="cnn", feature_dim=16, widths=(16, 32, 32), norm_groups=4, token_dim=16, stride=4),
-               image_size=(H, W), chunk=2, grid=8, n_heights=8, scorer_hidden=(32, 32), phi_dim=16,
+               image_size=(H, W), chunk=2, pixel_grid=8, n_heights=8, scorer_hidden=(32, 32), phi_dim=16,
                head_hidden=(32,), query_cond="none", rot_bins=(1, 1, 36), offset=offset, z_range=(0.0, 0.45),
                cam_margin=0.05)
     pol = make_policy("bind", cfg)

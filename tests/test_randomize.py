@@ -25,7 +25,7 @@ def _fields(p):
                                         "approach_height", "speed")}
 
 
-@pytest.mark.parametrize("cameras", ["fixed", "wide", "grid", "heldout"])
+@pytest.mark.parametrize("cameras", ["fixed", "wide", "viewgrid", "heldout"])
 def test_episode_is_pure_function_of_seed_and_index(cameras):
     full = sample_episodes(TASK, 7, range(40), cameras=cameras, split="full")
     order = np.random.default_rng().permutation(40)  # fresh order every run
@@ -121,7 +121,7 @@ def test_fixed_camera_is_the_nominal_rig():
 def test_grid_has_196_distinct_viewpoints_that_see_the_workspace():
     az, el = grid_viewpoints()
     assert az.shape == (GRID_SIZE * GRID_SIZE,) and len(set(zip(az, el, strict=False))) == 196
-    p = sample_episodes(TASK, 0, range(196), cameras="grid")
+    p = sample_episodes(TASK, 0, range(196), cameras="viewgrid")
     assert len(np.unique(np.round(p.cam_pos, 9), axis=0)) == 196
     assert _look_at_error(p).max() < 1e-6
     # The look-at point projects to the image center, and the workspace corners are in view.
@@ -137,8 +137,21 @@ def test_grid_has_196_distinct_viewpoints_that_see_the_workspace():
             uv, depth = project(np.broadcast_to([x, y, 0.0], (196, 3)), K, T)
             assert (depth > 0).all() and (uv >= 0).all() and (uv <= 128).all()
     # Episode i takes cell i mod 196.
-    q = sample_episodes(TASK, 5, [3, 199], cameras="grid")
+    q = sample_episodes(TASK, 5, [3, 199], cameras="viewgrid")
     np.testing.assert_allclose(q.cam_pos[0], q.cam_pos[1])
+
+
+def test_old_name_grid_is_the_viewgrid_with_one_deprecation_line(capsys):
+    """`cameras=grid` was renamed `viewgrid` (BIND's pixel grid is `pixel_grid`); read for one more release."""
+    import bindgen.randomize as randomize
+
+    randomize._told_old_names.clear()
+    old = sample_episodes(TASK, 5, range(4), cameras="grid")
+    sample_episodes(TASK, 5, range(4), cameras="grid")
+    new = sample_episodes(TASK, 5, range(4), cameras="viewgrid")
+    np.testing.assert_array_equal(old.cam_pos, new.cam_pos)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["cameras=grid is deprecated and goes in the next release; use cameras=viewgrid"], err
 
 
 def test_wide_within_ranges_and_heldout_outside():
@@ -172,7 +185,7 @@ def test_curriculum_scaling():
 def test_bad_inputs():
     with pytest.raises(UnknownChoiceError, match="left, right"):
         sample_episodes(TASK, 0, range(2), split="middle")
-    with pytest.raises(UnknownChoiceError, match="fixed, grid, heldout, wide"):
+    with pytest.raises(UnknownChoiceError, match="fixed, heldout, viewgrid, wide"):
         sample_episodes(TASK, 0, range(2), cameras="orbit")
     with pytest.raises(ConfigError, match="seed"):
         sample_episodes(TASK, -1, range(2))

@@ -32,7 +32,7 @@ def test_data_scaling_study_end_to_end_and_resume(tmp_path):
             assert 0 <= summary["mean_progress"] <= 100 and summary["n"] == (3 if name == "grid" else 2)
         assert c["commands"]["train"].startswith("just train policy=act source=stream pool=")
     assert "split=right" in cells["act-left-d1-s0"]["commands"]["eval_right"]
-    assert "cameras=grid" in cells["act-d1-s0"]["commands"]["eval_grid"] and "eval_grid" not in cells["act-d2-s0"][
+    assert "cameras=viewgrid" in cells["act-d1-s0"]["commands"]["eval_grid"] and "eval_grid" not in cells["act-d2-s0"][
         "commands"]
     assert res["results"]["ood_viewpoint"]["act"]["seeds"] == 2
     md = (out / "results.md").read_text()

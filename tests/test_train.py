@@ -31,7 +31,7 @@ REPO = Path(__file__).resolve().parents[1]
 RES = (32, 32)
 TINY_BACKBONE = dict(name="cnn", feature_dim=16, widths=(16, 32, 32), norm_groups=4, token_dim=16, stride=4)
 TINY = {
-    "bind": dict(backbone=TINY_BACKBONE, chunk=4, grid=8, n_heights=8, scorer_hidden=(32, 32), phi_dim=16,
+    "bind": dict(backbone=TINY_BACKBONE, chunk=4, pixel_grid=8, n_heights=8, scorer_hidden=(32, 32), phi_dim=16,
                  head_hidden=(32,), query_hidden=16, query_cond="gripper", offset=False),
     "act": dict(backbone=TINY_BACKBONE, chunk=4, hidden=(32,)),
     "motion_tracks": dict(backbone=TINY_BACKBONE, chunk=4, hidden=(32,)),
@@ -251,7 +251,7 @@ def test_resume_refuses_other_configs_and_fresh_runs_refuse_to_clobber(tmp_path,
         train(tiny_cfg(tmp_path / "r", "act", **{**common, "steps": 4}, resume=True))
     with pytest.raises(ConfigError, match="overrides"):
         train(tiny_cfg(tmp_path / "r", **{**common, "steps": 4}, resume=True,
-                       overrides={**TINY["bind"], "grid": 4}))
+                       overrides={**TINY["bind"], "pixel_grid": 4}))
     assert load_checkpoint(run)["step"] == 2  # untouched
     again = train(tiny_cfg(tmp_path / "r", **common, overwrite=True))
     assert [m["step"] for m in metrics(again)] == [1, 2]
@@ -272,7 +272,7 @@ def test_resume_refuses_other_configs_and_fresh_runs_refuse_to_clobber(tmp_path,
     (["steps=0"], "steps must be a positive integer, got '0'"),
     (["source=/no/such/dataset"], "'/no/such/dataset'"),
     (["lr=-1"], "lr must be a number > 0"),
-    (["policy=act", "grid=8"], "unknown ACTConfig field(s) ['grid']"),
+    (["policy=act", "pixel_grid=8"], "unknown ACTConfig field(s) ['pixel_grid']"),
     (["source=stream", "episodes=3"], "episodes applies to a dataset source"),
     (["backend=cuda"], "unknown backend 'cuda'"),
     (["res=7"], "res must be"),
@@ -296,10 +296,29 @@ def test_dataset_only_options_on_a_dataset(capsys, dataset):
 
 
 def test_cli_words_map_to_train_config():
-    cfg = config_from_words(["policy=bind", "steps=10", "batch=4", "grid=16", "heights=12", "chunk=6",
+    cfg = config_from_words(["policy=bind", "steps=10", "batch=4", "pixel_grid=16", "heights=12", "chunk=6",
                              "backbone=vit", "res=64x48", "pool=50", "resume=false", "amp=off"])
     assert (cfg.steps, cfg.batch_size, cfg.res, cfg.pool, cfg.resume, cfg.amp) == (10, 4, (64, 48), 50, False, "off")
-    assert cfg.overrides == {"grid": 16, "n_heights": 12, "chunk": 6, "backbone": {"name": "vit"}}
+    assert cfg.overrides == {"pixel_grid": 16, "n_heights": 12, "chunk": 6, "backbone": {"name": "vit"}}
+
+
+def test_old_grid_word_still_works_with_one_deprecation_line(capsys):
+    """`grid=` was renamed `pixel_grid=` (BIND's P x P grid, not the 14 x 14 viewpoint grid); kept one release."""
+    cfg = config_from_words(["policy=bind", "grid=16"])
+    assert cfg.overrides == {"pixel_grid": 16}
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["train: grid= is deprecated and goes in the next release; use pixel_grid="], err
+    with pytest.raises(ConfigError, match="given twice"):
+        config_from_words(["grid=16", "pixel_grid=16"])
+
+
+def test_resume_accepts_a_checkpoint_with_the_old_grid_key(tmp_path):
+    """Runs saved before the rename store overrides {"grid": P}: the same run resumes."""
+    from policy.train import check_resumable
+
+    cfg = TrainConfig(policy="bind", overrides={"pixel_grid": 8})
+    saved = {**cfg.to_dict(), "overrides": {"grid": 8}}
+    check_resumable(saved, cfg, tmp_path / "last.pt")  # no error
 
 
 def test_cli_height_range_words():
@@ -343,10 +362,10 @@ def test_cli_process_exit_status():
 
 def test_just_train_process_exit_status():
     """`python -m bindgen.cli train` (what `just train` runs)."""
-    r = subprocess.run([sys.executable, "-m", "bindgen.cli", "train", "policy=act", "grid=8"], cwd=REPO,
+    r = subprocess.run([sys.executable, "-m", "bindgen.cli", "train", "policy=act", "pixel_grid=8"], cwd=REPO,
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
-    assert r.stderr.startswith("error: unknown ACTConfig field(s) ['grid']"), r.stderr
+    assert r.stderr.startswith("error: unknown ACTConfig field(s) ['pixel_grid']"), r.stderr
 
 
 def test_curriculum_drives_stream_cameras_from_the_resumed_step():
@@ -411,8 +430,8 @@ def test_ddp_two_ranks_gloo(tmp_path):
     episode ids are disjoint, their parameters end bit-identical; the checkpoint then resumes on 1 process."""
     run = tmp_path / "ddp"
     words = ["policy=bind", "source=stream", "steps=4", "batch=4", "log_every=2", "ckpt_every=2", "device=cpu",
-             "res=32", "nworld=4", "ik_workers=0", "refresh=2", "chunk=4", "grid=8", "heights=8", "progress=false",
-             f"out={run}"]
+             "res=32", "nworld=4", "ik_workers=0", "refresh=2", "chunk=4", "pixel_grid=8", "heights=8",
+             "progress=false", f"out={run}"]
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO)}
     r = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
                         "-m", "policy.train", *words], cwd=REPO, env=env, capture_output=True, text=True,

@@ -39,7 +39,7 @@ def eval_options():
         "ckpt": Option(str, None, "checkpoint file or run directory (required)"),
         "scene": Option(scene_name, None, "scene (default: the checkpoint's)"),
         "split": Option(split, None, "object split full|left|right (default: the checkpoint's training split)"),
-        "cameras": Option(cameras, None, "fixed|wide|grid|heldout (default: the checkpoint's training cameras)"),
+        "cameras": Option(cameras, None, "fixed|wide|viewgrid|heldout (default: the checkpoint's training cameras)"),
         "n": Option(positive_int("n"), None, f"episodes (default {DEFAULT_N}; grid: {GRID_SIZE ** 2})"),
         "seed": Option(int_in("seed", 0, MAX_SEED), DEFAULT_SEED, "episode seed (must differ from the training seed)"),
         "nworld": Option(positive_int("nworld"), None, "parallel worlds (default: n, at most 64 CPU / 1024 GPU)"),

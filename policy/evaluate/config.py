@@ -13,10 +13,10 @@ import numpy as np
 from bindgen.errors import ConfigError, choice
 from bindgen.options import is_int
 from bindgen.randomize import (
-    CAMERA_DISTRIBUTIONS,
     GRID_SIZE,
     OBJECT_SPLITS,
     CameraDistribution,
+    camera_name,
     grid_viewpoints,
 )
 from bindgen.types import EpisodeParams, Outcome, Rollout, SceneTask
@@ -51,7 +51,7 @@ class EvalConfig:
     Attributes:
         scene: Registered scene name.
         split: Object split: "full", "left" or "right" (OOD position: train left, evaluate right).
-        cameras: Scene camera: "fixed", "wide", "grid" (the 14 x 14 held-out viewpoints; episode i takes
+        cameras: Scene camera: "fixed", "wide", "viewgrid" (the 14 x 14 held-out viewpoints; episode i takes
             cell i % 196), "heldout" or a `CameraDistribution`.
         n: Episodes; None = 196 for the grid (one per cell), else DEFAULT_N.
         seed: Episode seed (held out from training: DEFAULT_SEED).
@@ -107,7 +107,7 @@ class EvalConfig:
         task = get_scene(self.scene)  # UnknownChoiceError listing the scenes
         choice("split", self.split, OBJECT_SPLITS)
         if not isinstance(self.cameras, CameraDistribution):
-            choice("cameras", self.cameras, CAMERA_DISTRIBUTIONS)
+            object.__setattr__(self, "cameras", camera_name(self.cameras))  # the old "grid" -> "viewgrid"
         for name in ("n", "nworld", "n_action_steps"):
             v = getattr(self, name)
             if v is not None and not is_int(v, 1):
@@ -168,7 +168,7 @@ class EvalConfig:
 
     @property
     def is_grid(self) -> bool:
-        return isinstance(self.cameras, str) and self.cameras == "grid"
+        return isinstance(self.cameras, str) and self.cameras == "viewgrid"
 
     @property
     def n_episodes(self) -> int:
@@ -205,7 +205,7 @@ class EvalResult:
             boundary does not count).
         summary: JSON-safe aggregate: mean_progress, success_rate, stage_rates, n, timings, ...
         grid: (14, 14) mean progress per viewpoint cell [elevation row, azimuth column] (NaN: cell not
-            evaluated), for cameras="grid"; else None.
+            evaluated), for cameras="viewgrid"; else None.
         grid_count: (14, 14) episodes per cell (grid only).
         timing: Seconds spent in the simulator, the policy and the IK, and in total.
         rollout: The n recorded episodes without images, when `run(..., keep_rollout=True)` (servo: the frames

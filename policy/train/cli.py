@@ -54,6 +54,7 @@ def train_options() -> dict:
     from bindgen.options import (
         Option,
         boolean,
+        cameras,
         device_name,
         int_in,
         nonneg_float,
@@ -63,7 +64,7 @@ def train_options() -> dict:
         positive_int,
         resolution,
     )
-    from bindgen.randomize import CAMERA_DISTRIBUTIONS, OBJECT_SPLITS
+    from bindgen.randomize import OBJECT_SPLITS
     from bindgen.types import MAX_SEED
     from policy import POLICIES
     from policy.config import BACKBONES, BETA_SCHEDULES, BIND_BACKENDS, NORMALIZATIONS, PREDICTIONS, QUERY_CONDITIONS
@@ -93,7 +94,7 @@ def train_options() -> dict:
         "pool": (Option(positive_int("pool"), None, "stream: fixed pool of N demos (default endless)"), "pool"),
         "episodes": (Option(positive_int("episodes"), None, "dataset: first N episodes"), "episodes"),
         "split": (Option(one_of("split", OBJECT_SPLITS), None, "stream: full, left, right"), "split"),
-        "cameras": (Option(one_of("cameras", CAMERA_DISTRIBUTIONS), None, "stream: fixed, wide, grid, heldout"),
+        "cameras": (Option(cameras, None, "stream: fixed, wide, viewgrid, heldout"),
                     "cameras"),
         "res": (Option(resolution, None, "stream: image size N or WxH"), "res"),
         "nworld": (Option(positive_int("nworld"), None, "stream: worlds per simulated batch"), "nworld"),
@@ -112,7 +113,9 @@ def train_options() -> dict:
         "backbone": (Option(one_of("backbone", BACKBONES), None, "cnn or vit"), ("backbone", "name")),
         "vit_model": (Option(str, None, "timm model name"), ("backbone", "vit_model")),
         "pretrained_path": (Option(str, None, "local ViT weights"), ("backbone", "pretrained_path")),
-        "grid": (Option(positive_int("grid"), None, "bind: P x P pixel grid per view"), ("grid",)),
+        "pixel_grid": (Option(positive_int("pixel_grid"), None, "bind: P x P pixel grid per view"), ("pixel_grid",)),
+        "grid": (Option(positive_int("grid"), None, "deprecated: pixel_grid", renamed_to="pixel_grid"),
+                 ("pixel_grid",)),
         "heights": (Option(positive_int("heights"), None, "bind: candidate heights D"), ("n_heights",)),
         "backend": (Option(one_of("backend", BIND_BACKENDS), None, "bind: " + ", ".join(BIND_BACKENDS)),
                     ("backend",)),

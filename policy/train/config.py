@@ -50,7 +50,7 @@ class TrainConfig:
             seed, the same every run), or None for an endless stream of new demos.
         episodes: Dataset: use only the first N episodes (None: all).
         split: Stream: object split ("full", "left", "right"; None: "full").
-        cameras: Stream: scene-camera distribution ("fixed", "wide", "grid", "heldout"; None: "fixed").
+        cameras: Stream: scene-camera distribution ("fixed", "wide", "viewgrid", "heldout"; None: "fixed").
         res: Stream: image (width, height) [px] (None: 128 x 128).
         nworld: Stream: worlds simulated per batch (None: the source's default for the device).
         curriculum: Endless stream: viewpoint curriculum ("fixed", "wide", "linear", "adaptive"; see
@@ -62,7 +62,7 @@ class TrainConfig:
         ik_workers: Stream: IK worker processes (0: in the trainer's process).
         refresh: Endless stream: training steps between two simulated batches.
         progress: Show a tqdm progress bar (rank 0).
-        overrides: Policy-config fields, e.g. {"grid": 16, "n_heights": 16, "chunk": 8, "backend": "warp",
+        overrides: Policy-config fields, e.g. {"pixel_grid": 16, "n_heights": 16, "chunk": 8, "backend": "warp",
             "backbone": {"name": "vit"}}. views, image_size and gripper_values come from the data.
     """
 
@@ -98,7 +98,7 @@ class TrainConfig:
     overrides: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self):
-        from bindgen.randomize import CAMERA_DISTRIBUTIONS, OBJECT_SPLITS
+        from bindgen.randomize import OBJECT_SPLITS, camera_name
         from policy import POLICIES
         from policy.config import config_from_dict
 
@@ -149,7 +149,7 @@ class TrainConfig:
         if self.split is not None:
             choice("split", self.split, OBJECT_SPLITS)
         if self.cameras is not None:
-            choice("cameras", self.cameras, CAMERA_DISTRIBUTIONS)
+            self.cameras = camera_name(self.cameras)  # the old "grid" -> "viewgrid"
         if self.curriculum is not None:
             from policy.curriculum import CURRICULA
 
@@ -208,7 +208,15 @@ def check_resumable(saved: dict[str, Any] | None, cfg: TrainConfig, ckpt_path: P
     if saved is None:
         raise ConfigError(f"checkpoint {ckpt_path} was not written by the trainer (no train config); "
                           f"load it with policy.checkpoint.load_policy instead")
+    from bindgen.randomize import OLD_CAMERA_NAMES
+    from policy.config import renamed_fields
+
     now = cfg.to_dict()
+    # A run from before a rename: its policy-config keys and camera name under their current names.
+    if isinstance(saved.get("overrides"), dict):
+        saved = {**saved, "overrides": renamed_fields(saved.get("policy", cfg.policy), saved["overrides"])}
+    if saved.get("cameras") in OLD_CAMERA_NAMES:
+        saved = {**saved, "cameras": OLD_CAMERA_NAMES[saved["cameras"]]}
     diff = [f"{k}: checkpoint {saved.get(k)!r} vs now {now[k]!r}" for k in now
             if k not in RESUMABLE_CHANGES and json_safe(saved.get(k)) != json_safe(now[k])]
     if diff:
