@@ -1,11 +1,17 @@
 """Policies: BIND and the ACT / Motion Tracks / diffusion baselines on a shared backbone.
 
-    policy = make_policy("bind", {"grid": 32, "n_heights": 32}, stats=compute_stats(...))
+    policy = make_policy("bind", {"pixel_grid": 32, "n_heights": 32}, stats=compute_stats(...))
     loss, logs = policy(batch)
     chunk = policy.predict_action_chunk(obs)
 
 The policy modules (torch) are imported when a policy is made, so `import policy` and its configs
 stay light.
+
+What lives where: `config` (every policy's config), `bind` (BIND) with `bind_ops/` (its geometry ops,
+scorers, torch reference and Warp kernels), `act`, `motion_tracks`, `diffusion` + `ddim`, shared by
+`base` (the Policy interface) / `backbone` / `processing` (normalization, rotation and gripper bins);
+`data` (dataset and streaming sources), `checkpoint`, `curriculum`, `train/` (the trainer), `evaluate/`
+(closed-loop evaluation) with `servo` (the reference's protocol), `study` (the studies).
 """
 
 from __future__ import annotations

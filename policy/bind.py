@@ -3,15 +3,15 @@
 Forward pass (paper, Sec. 3):
 
 1. The shared backbone encodes every view into pixel-aligned feature maps F_k (B, N, C, h, w).
-2. Candidate volume (`policy.ops.candidate_volume`): each view's P x P pixel grid is unprojected
+2. Candidate volume (`policy.bind_ops.candidate_volume`): each view's P x P pixel grid is unprojected
    along its rays to D heights z in `z_range` -> V = N * D * P * P world points (+ a validity mask:
    in front of the camera, inside the height range).
-3. Binding + scoring (`policy.ops.CandidateScorer`): every candidate is projected into every view,
+3. Binding + scoring (`policy.bind_ops.CandidateScorer`): every candidate is projected into every view,
    each F_k is bilinearly sampled there, the samples are concatenated with a 16-d sin/cos encoding
    of the candidate's height and passed through a small MLP -> phi (V, phi_dim); the logit of
    candidate v at chunk step t is <q_t, phi_v>.
 4. Translation: cross-entropy of the logits against the nearest valid candidate of the ground-truth
-   position (`policy.ops.nearest_candidate`), padded steps ignored; argmax at inference.
+   position (`policy.bind_ops.nearest_candidate`), padded steps ignored; argmax at inference.
 5. Rotation and gripper: phi at the chunk's T chosen candidates (ground truth while training, the
    argmax at inference) is flattened (T * phi_dim) and an MLP outputs T * (rotation bins) +
    T * (gripper bins) logits (+ T * 3 sub-candidate offsets when `offset` is on).
@@ -21,7 +21,7 @@ MLP of the conditioning inputs (gripper opening, normalized state and/or global 
 layer starts at zero. The default "gripper" gives the head the grasp phase while staying invariant
 to object position and camera viewpoint (which the paper's OOD studies rely on). "tcp_global" is the
 BIND reference's: no per-step embedding; an MLP maps [every view's feature map sampled at the current
-TCP's projection (`policy.ops.gather_features`, as the candidates), the views' visibility flags of the
+TCP's projection (`policy.bind_ops.gather_features`, as the candidates), the views' visibility flags of the
 TCP, the global token, the gripper opening] to the T queries, so the queries see what the hand is at.
 
 Rotation bins: Euler angles of R R_ref^T (see `policy.processing.RotationBins`); by default only yaw
@@ -38,8 +38,9 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from bindgen.errors import ConfigError
-from policy import factored, ops
+from policy import bind_ops as ops
 from policy.base import Policy, masked_mean, mlp
+from policy.bind_ops import factored
 from policy.config import BindConfig
 from policy.processing import GripperBins, RotationBins, fp32, rot6d_to_mat, rotation_angle
 
@@ -65,9 +66,9 @@ class BindPolicy(Policy):
                               "before the policy is built: give make_policy the data's stats, or an explicit z_range")
         self.uses_token = config.query_cond.startswith("global") or config.query_cond == "tcp_global"
         super().__init__(config)
-        T, P = config.chunk, config.phi_dim
+        T, phi = config.chunk, config.phi_dim
         self.scorer = ops.CandidateScorer(
-            n_views=config.n_views, feat_dim=self.backbone.feature_dim, hidden=config.scorer_hidden, out_dim=P,
+            n_views=config.n_views, feat_dim=self.backbone.feature_dim, hidden=config.scorer_hidden, out_dim=phi,
             pe_dim=config.pe_dim, z_lo=config.z_range[0], z_hi=config.z_range[1],
             backend="torch" if config.backend == "factored" else config.backend)
         N, C, D = config.n_views, self.backbone.feature_dim, self.backbone.token_dim
@@ -75,20 +76,20 @@ class BindPolicy(Policy):
             # The reference's queries: an MLP's output, no per-step embedding (and no zero-initialized last
             # layer: there is nothing for it to start as a residual on).
             self.query_embed = None
-            self.query_mlp = mlp(N * C + N + D + 1, (config.query_hidden,) * 2, T * P)
+            self.query_mlp = mlp(N * C + N + D + 1, (config.query_hidden,) * 2, T * phi)
         else:
-            self.query_embed = nn.Parameter(torch.randn(T, P) / P ** 0.5)
+            self.query_embed = nn.Parameter(torch.randn(T, phi) / phi ** 0.5)
             cond = {"none": 0, "gripper": 1, "state": config.state_dim, "global": D,
                     "global_state": D + config.state_dim}[config.query_cond]
-            self.query_mlp = mlp(cond, (config.query_hidden,), T * P, zero_last=True) if cond else None
+            self.query_mlp = mlp(cond, (config.query_hidden,), T * phi, zero_last=True) if cond else None
         self.rot_bins = RotationBins(config.rot_bins, config.rot_range_deg, config.rot_reference)
         self.grip_bins = GripperBins(config.gripper_bins, config.gripper_values)
         self._n_rot, self._n_grip = self.rot_bins.n_logits, config.gripper_bins
         # Volume / nearest-candidate ops follow the scorer's backend ("warp" and "fused" use the Warp kernels,
-        # "factored" uses them where bindgen.kernels imports, else torch).
+        # "factored" uses them where policy.bind_ops.kernels imports, else torch).
         self._ops_backend = {"torch": "torch", "factored": "auto"}.get(config.backend, "warp")
         n_out = T * (self._n_rot + self._n_grip + (3 if config.offset else 0))
-        self.head = mlp(T * P, config.head_hidden, n_out)
+        self.head = mlp(T * phi, config.head_hidden, n_out)
 
     # ---------------------------------------------------------------------------------------
     # Pieces
@@ -98,7 +99,7 @@ class BindPolicy(Policy):
     def volume(self, K: torch.Tensor, T_w2c: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Candidate volume of the batch's cameras: points (B, V, 3) [m], z (B, V) [m], valid (B, V)."""
         c = self.config
-        return ops.candidate_volume(K, T_w2c, c.image_size, c.grid, c.n_heights, c.z_range[0], c.z_range[1],
+        return ops.candidate_volume(K, T_w2c, c.image_size, c.pixel_grid, c.n_heights, c.z_range[0], c.z_range[1],
                                     cam_margin=c.cam_margin, backend=self._ops_backend)
 
     def tcp_features(self, state: torch.Tensor, feats: torch.Tensor, K: torch.Tensor,
@@ -168,7 +169,7 @@ class BindPolicy(Policy):
         with self._scorer_precision(points):
             if c.backend == "factored":
                 logits = factored.score_volume(self.scorer, points, z, valid, feats, K, T_w2c, c.image_size, q,
-                                               c.grid, c.n_heights, recompute=c.scorer_recompute)
+                                               c.pixel_grid, c.n_heights, recompute=c.scorer_recompute)
             else:
                 logits = self.scorer(points, z, valid, feats, K, T_w2c, c.image_size, q).float()
         return feats, K, T_w2c, points, z, valid, logits

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from bindgen.errors import ConfigError, UnknownChoiceError
+from bindgen.options import is_int, is_number
 
 BACKBONES = ("cnn", "vit")
 NORMALIZATIONS = ("mean_std", "min_max")
@@ -40,30 +41,30 @@ def _fail(cls: str, name: str, value: Any, valid: str) -> ConfigError:
 
 
 def _check_int(cls: str, name: str, value: Any, lo: int = 1) -> None:
-    if isinstance(value, bool) or not isinstance(value, int) or value < lo:
+    if not is_int(value, lo, numpy=False):
         raise _fail(cls, name, value, f"expected an integer >= {lo}")
 
 
 def _check_pos(cls: str, name: str, value: Any) -> None:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0 or not math.isfinite(value):
+    if not is_number(value, numpy=False) or not value > 0:
         raise _fail(cls, name, value, "expected a finite number > 0")
 
 
 def _check_nonneg(cls: str, name: str, value: Any) -> None:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not value >= 0 or not math.isfinite(value):
+    if not is_number(value, numpy=False) or not value >= 0:
         raise _fail(cls, name, value, "expected a finite number >= 0")
 
 
 def _check_widths(cls: str, name: str, value: Any, allow_empty: bool = False) -> None:
     ok = isinstance(value, tuple) and (allow_empty or len(value) > 0)
-    ok = ok and all(isinstance(w, int) and not isinstance(w, bool) and w >= 1 for w in value)
+    ok = ok and all(is_int(w, 1, numpy=False) for w in value)
     if not ok:
         raise _fail(cls, name, value, "expected a tuple of integers >= 1" + ("" if allow_empty else " (non-empty)"))
 
 
 def _check_range(cls: str, name: str, value: Any, strict: bool = True) -> None:
     ok = isinstance(value, tuple) and len(value) == 2
-    ok = ok and all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in value)
+    ok = ok and all(is_number(v, numpy=False) for v in value)
     if not ok or not (value[0] < value[1] if strict else value[0] <= value[1]):
         raise _fail(cls, name, value, f"expected (lo, hi) with lo {'<' if strict else '<='} hi")
 
@@ -202,7 +203,8 @@ class BindConfig(PolicyConfig):
     """BIND: classification over a candidate volume bound to image features by projection.
 
     Attributes:
-        grid: P, the low-res P x P pixel grid of each view that is unprojected into candidate rays.
+        pixel_grid: P, the low-res P x P pixel grid of each view that is unprojected into candidate rays
+            (formerly `grid`; old dicts are renamed by `config_from_dict`).
         n_heights: D, the candidate heights per ray, evenly spaced over `z_range`.
         z_range: (lo, hi) world heights [m] of the candidate volume, or None (default): from the training
             data, the TCP z range of its frames +- Z_PAD of the span (`height_range`), resolved by the trainer
@@ -241,8 +243,8 @@ class BindConfig(PolicyConfig):
         rot_weight: Weight of the rotation cross-entropy in the loss.
         gripper_weight: Weight of the gripper cross-entropy in the loss.
         offset_weight: Weight of the offset L1 loss.
-        backend: How the candidates are scored: "torch", "warp" or "fused" (`policy.ops.CandidateScorer`'s
-            backends), or "factored" (`policy.factored`: the first layer split into per-ray, per-height and
+        backend: How the candidates are scored: "torch", "warp" or "fused" (`policy.bind_ops.CandidateScorer`'s
+            backends), or "factored" (`policy.bind_ops.factored`: the first layer split into per-ray, per-height and
             other-view terms, the last folded into the queries; same weights and results).
         scorer_amp: Run the per-candidate MLP under the trainer's autocast (bf16 on CUDA) instead of
             float32 (with "factored": its hidden activations and GEMMs, on tensor cores). Projection,
@@ -254,7 +256,7 @@ class BindConfig(PolicyConfig):
             scorer compute).
     """
 
-    grid: int = 32
+    pixel_grid: int = 32
     n_heights: int = 32
     z_range: tuple[float, float] | None = None
     cam_margin: float = 0.01
@@ -281,7 +283,7 @@ class BindConfig(PolicyConfig):
         super().__post_init__()
         c = "BindConfig"
         _tuplify(self, "z_range", "scorer_hidden", "rot_bins", "rot_range_deg", "rot_reference", "head_hidden")
-        _check_int(c, "grid", self.grid, lo=2)
+        _check_int(c, "pixel_grid", self.pixel_grid, lo=2)
         _check_int(c, "n_heights", self.n_heights)
         if self.z_range is not None:
             _check_range(c, "z_range", self.z_range, strict=self.n_heights > 1)
@@ -331,7 +333,7 @@ class BindConfig(PolicyConfig):
     @property
     def n_candidates(self) -> int:
         """V = N views * D heights * P * P."""
-        return self.n_views * self.n_heights * self.grid * self.grid
+        return self.n_views * self.n_heights * self.pixel_grid * self.pixel_grid
 
 
 @dataclass
@@ -470,6 +472,21 @@ def config_to_dict(config: PolicyConfig) -> dict[str, Any]:
     return dataclasses.asdict(config)
 
 
+RENAMED_FIELDS: dict[str, dict[str, str]] = {"bind": {"grid": "pixel_grid"}}
+"""Per policy, old config keys -> their current names. Checkpoints and config.json files store config dicts,
+so `config_from_dict` reads the old names too."""
+
+
+def renamed_fields(name: str, data: dict[str, Any]) -> dict[str, Any]:
+    """`data` (a policy-config dict or overrides) with the old keys of policy `name` under their current names."""
+    renames = {old: new for old, new in RENAMED_FIELDS.get(name, {}).items() if old in data}
+    for old, new in renames.items():
+        if new in data:
+            raise ConfigError(f"policy {name!r} config gives both {old!r} and {new!r} ({old!r} is the old name of "
+                              f"{new!r}); give only {new!r}")
+    return {renames.get(k, k): v for k, v in data.items()} if renames else data
+
+
 def config_from_dict(name: str, data: dict[str, Any] | PolicyConfig | None) -> PolicyConfig:
     """The config of policy `name` from a dict (unknown keys are an error), a config or None (defaults)."""
     if name not in CONFIGS:
@@ -483,6 +500,7 @@ def config_from_dict(name: str, data: dict[str, Any] | PolicyConfig | None) -> P
         return data
     if not isinstance(data, dict):
         raise ConfigError(f"policy {name!r} config must be a dict or {cls.__name__}, got {type(data).__name__}")
+    data = renamed_fields(name, data)
     valid = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(data) - valid)
     if unknown:

@@ -36,6 +36,7 @@ import time
 import numpy as np
 
 from bindgen.errors import ConfigError
+from bindgen.options import is_int, is_number
 from bindgen.types import EEFPlan, Outcome, Rollout
 
 SERVO_TOL = 0.005
@@ -146,7 +147,7 @@ def run_servo_batch(ev, policy, params, chunk: int, cams: list[int], log_rows: l
 
     from bindgen.mjsim import plan_to_ctrl
     from bindgen.rotation import mat_to_quat, rot6d_to_mat
-    from policy.evaluate import _check_chunk
+    from policy.evaluate.execution import check_chunk
 
     cfg, task, sim = ev.cfg, ev.task, ev.sim
     B, R, F = len(params), task.record_every, task.n_frames
@@ -198,7 +199,7 @@ def run_servo_batch(ev, policy, params, chunk: int, cams: list[int], log_rows: l
                 obs = ev._observation(views, f, B, cams, K, index)
                 obs = {k: v[rows_t] for k, v in obs.items()}
                 out = policy.predict_action_chunk(obs)
-                _check_chunk(out, len(need), chunk)
+                check_chunk(out, len(need), chunk)
                 pos = out["pos"].double().cpu().numpy()
                 quat = mat_to_quat(rot6d_to_mat(out["rot6d"].double().cpu().numpy()))
                 grip = out["gripper"].double().cpu().numpy()
@@ -262,9 +263,9 @@ def _log_prediction(preds: list, f: int, out: dict, pos: np.ndarray, need: np.nd
                     log_rows: list[int]) -> None:
     """Records, for the logged episodes among `need`, a prediction in the rerun layout of the timed protocol
     (rows of all logged episodes; those that did not predict at this frame get NaN)."""
-    from policy.evaluate import _prediction_record
+    from policy.evaluate.execution import prediction_record
 
-    _, p, cand, probs = _prediction_record(f, out, pos, logged)
+    _, p, cand, probs = prediction_record(f, out, pos, logged)
     L = len(log_rows)
     full = np.full((L,) + p.shape[1:], np.nan)
     where = [log_rows.index(int(need[i])) for i in logged]
@@ -279,7 +280,6 @@ def _log_prediction(preds: list, f: int, out: dict, pos: np.ndarray, need: np.nd
 
 def check_servo_config(cfg) -> None:
     """ConfigError for options of the timed protocol given with protocol=servo, and for bad servo parameters."""
-    import math
 
     for name in ("n_action_steps", "temporal_ensemble", "episode_s"):
         if getattr(cfg, name) is not None:
@@ -287,8 +287,8 @@ def check_servo_config(cfg) -> None:
                               f"runs up to max_s (give one or the other)")
     for name in ("servo_tol", "max_s"):
         v = getattr(cfg, name)
-        if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0):
+        if not (is_number(v, numpy=False) and v > 0):
             raise ConfigError(f"EvalConfig.{name} must be a positive number, got {v!r}")
     v = cfg.servo_ticks
-    if not (isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= 1):
+    if not is_int(v, 1):
         raise ConfigError(f"EvalConfig.servo_ticks must be a positive integer, got {v!r}")

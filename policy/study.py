@@ -46,8 +46,10 @@ from pathlib import Path
 
 import numpy as np
 
-from bindgen.cli import PARENT_ENV, Option, _scene_name, boolean, parse_kv, positive_int, print_options, wants_help
 from bindgen.errors import ConfigError, Interrupted, choice
+from bindgen.options import Option, boolean, parse_kv, positive_int, print_options, scene_name, wants_help
+from bindgen.outdir import write_text_atomic
+from bindgen.procs import PARENT_ENV
 
 STUDIES = ("data-scaling", "viewpoint")
 PAPER_DEMOS = (3, 5, 10, 20, 30, 40, 50, 60, 70)
@@ -83,7 +85,7 @@ def _scene_list(what: str):
         v = tuple(dict.fromkeys(x for x in s.split(",") if x))
         if not v:
             raise ConfigError(f"{what} must be a comma-separated list of scenes, got {s!r}")
-        return tuple(_scene_name(x) for x in v)
+        return tuple(scene_name(x) for x in v)
 
     return parse
 
@@ -134,21 +136,21 @@ def _protocols():
 
 def _eval_extra(s: str) -> tuple[str, ...]:
     """`eval="episode_s=12"`: extra `bindgen eval` words for every evaluation of every cell."""
-    from policy.evaluate import _eval_options
+    from policy.evaluate.cli import eval_options
 
-    return _extra_words("eval", s, _eval_options(), EVAL_CONTROLLED)
+    return _extra_words("eval", s, eval_options(), EVAL_CONTROLLED)
 
 
 def _train_words(s: str) -> tuple[str, ...]:
     """`train="grid=48 heights=48"`: extra `bindgen train` words for every cell (an ablation of the model)."""
-    from policy.train import train_options
+    from policy.train.cli import train_options
 
     return _extra_words("train", s, {k: o for k, (o, _) in train_options().items()}, STUDY_CONTROLLED)
 
 
 COMMON = {
     "out": Option(str, None, "study directory (default: runs/study-KIND)"),
-    "scene": Option(_scene_name, "cube", "scene of every cell (cube_relative: plate placed relative to the cube)"),
+    "scene": Option(scene_name, "cube", "scene of every cell (cube_relative: plate placed relative to the cube)"),
     "steps": Option(positive_int("steps"), 3000, "training steps per cell"),
     "batch": Option(positive_int("batch"), 64, "training batch size"),
     "eval_n": Option(positive_int("eval_n"), 100, "evaluation episodes per cell and split"),
@@ -241,7 +243,7 @@ def data_scaling_cells(v: dict) -> list[Cell]:
                     train=[f"policy={pol}", "source=stream", f"pool={n}", f"seed={s}", "split=full",
                            "cameras=fixed", *_common_train(v)],
                     evals={**_evals(v, v["eval_n"], "full", split="full", cameras="fixed"),
-                           **(_evals(v, v["grid_n"], "grid", split="full", cameras="grid")
+                           **(_evals(v, v["grid_n"], "grid", split="full", cameras="viewgrid")
                               if v["view_eval"] and n == v["ood_demos"] else {})}))
         if v["ood"]:
             for scene in v["ood_scenes"]:
@@ -268,7 +270,7 @@ def viewpoint_study_cells(v: dict) -> list[Cell]:
                                                     "budget": v["budget"]},
                     train=[f"policy={pol}", "source=stream", f"curriculum={cur}", f"budget={v['budget']}",
                            f"seed={s}", "split=full", *_common_train(v)],
-                    evals={**_evals(v, v["grid_n"], "grid", split="full", cameras="grid"),
+                    evals={**_evals(v, v["grid_n"], "grid", split="full", cameras="viewgrid"),
                            **_evals(v, v["heldout_n"], "heldout", split="full", cameras="heldout")}))
     return cells
 
@@ -276,7 +278,7 @@ def viewpoint_study_cells(v: dict) -> list[Cell]:
 def _check_cells(cells: list[Cell]) -> None:
     """Every cell's training words build a valid config (e.g. train=grid=48 with policies=act fails here)."""
     from policy.config import config_from_dict
-    from policy.train import config_from_words
+    from policy.train.cli import config_from_words
 
     for pol in dict.fromkeys(c.meta["policy"] for c in cells):
         try:
@@ -295,9 +297,7 @@ def _shell(cmd: str, words: list[str]) -> str:
 
 
 def _atomic_json(path: Path, obj) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(obj, indent=1, default=float))
-    os.replace(tmp, path)
+    write_text_atomic(path, json.dumps(obj, indent=1, default=float))
 
 
 def run_cell(cell: Cell, root: Path, log, device: str = "") -> dict:
@@ -360,7 +360,7 @@ class _Children:
     Cells run in their own sessions (a Ctrl-C or `timeout` hits the study alone, not its cells directly);
     the study forwards the signal, each training saves its current step and exits, and nothing new starts.
     A study killed outright (SIGKILL) takes its cells with it: they get SIGTERM from Linux
-    (`bindgen.cli.follow_parent`).
+    (`bindgen.procs.follow_parent`).
     """
 
     def __init__(self):

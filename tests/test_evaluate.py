@@ -503,11 +503,11 @@ def test_heatmap_png(tmp_path):
 
 def test_grid_run_writes_heatmap_and_summary(tmp_path):
     n = 3
-    cfg = EvalConfig(cameras="grid", n=n, device="cpu", res=RES, first_index=GRID_SIZE * GRID_SIZE + 20)
+    cfg = EvalConfig(cameras="viewgrid", n=n, device="cpu", res=RES, first_index=GRID_SIZE * GRID_SIZE + 20)
     r = evaluate(FrozenPolicy(TASK), cfg)
     cells = (np.arange(n) + 20)
     # Episode i is viewed from grid cell i % 196.
-    cam_pos, _, _ = sample_cameras(TASK, cfg.seed, cells, "grid")
+    cam_pos, _, _ = sample_cameras(TASK, cfg.seed, cells, "viewgrid")
     np.testing.assert_allclose(r.params.cam_pos, cam_pos, atol=1e-12)
     assert r.grid.shape == (GRID_SIZE, GRID_SIZE)
     for c in range(GRID_SIZE * GRID_SIZE):
@@ -526,7 +526,7 @@ def test_grid_run_writes_heatmap_and_summary(tmp_path):
     assert g["count"][1][6] == 1 and len(g["azimuth_deg"]) == len(g["elevation_deg"]) == GRID_SIZE
     eps = [json.loads(line) for line in paths["episodes.jsonl"].read_text().splitlines()]
     assert [e["cell"] for e in eps] == cells.tolist() and [(e["row"], e["col"]) for e in eps][0] == (1, 6)
-    assert doc["summary"]["cameras"] == "grid" and doc["summary"]["n"] == n
+    assert doc["summary"]["cameras"] == "viewgrid" and doc["summary"]["n"] == n
 
 
 # --------------------------------------------------------------------------------------------
@@ -620,7 +620,7 @@ def test_untrained_baselines_run(ev, name):
 
 
 def test_candidate_subsample_keeps_the_mass():
-    from policy.evaluate import MAX_CANDIDATE_POINTS, _prediction_record
+    from policy.evaluate import MAX_CANDIDATE_POINTS, prediction_record
 
     V, T = 70_000, 3
     g = torch.Generator().manual_seed(0)
@@ -628,7 +628,7 @@ def test_candidate_subsample_keeps_the_mass():
     probs = torch.rand((2, T, V), generator=g) ** 8
     probs = probs / probs.sum(-1, keepdim=True)
     pos = np.zeros((2, T, 3))
-    f, p, c, pr = _prediction_record(7, {"candidates": cand, "probs": probs}, pos, [1])
+    f, p, c, pr = prediction_record(7, {"candidates": cand, "probs": probs}, pos, [1])
     assert f == 7 and p.shape == (1, T, 3) and c.shape[:2] == pr.shape and c.shape[2] == 3
     assert 0.9 * MAX_CANDIDATE_POINTS <= pr.shape[1] <= MAX_CANDIDATE_POINTS
     top = torch.topk(probs[1, 0], 100).indices
@@ -644,7 +644,7 @@ def test_candidate_subsample_keeps_the_mass():
 
 @pytest.mark.parametrize("kw, message", [
     (dict(split="middle"), "unknown split 'middle'; valid choices: full, left, right"),
-    (dict(cameras="orbit"), "unknown cameras 'orbit'; valid choices: fixed, grid, heldout, wide"),
+    (dict(cameras="orbit"), "unknown cameras 'orbit'; valid choices: fixed, heldout, viewgrid, wide"),
     (dict(scene="pyramid"), "unknown scene 'pyramid'; valid choices: cube"),
     (dict(n=0), "EvalConfig.n must be a positive integer or None, got 0"),
     (dict(nworld=-1), "EvalConfig.nworld must be a positive integer or None, got -1"),

@@ -1,4 +1,4 @@
-"""Nearest-candidate targets (policy.ops.nearest_candidate, bindgen.kernels.nearest) against brute force."""
+"""Nearest-candidate targets (policy.bind_ops.nearest_candidate, kernels.nearest) against brute force."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import torch
 from test_kernels_reference import devices
 
 from bindgen.errors import ShapeError
-from policy import ops
+from policy import bind_ops as ops
 
 
 def brute_force(points, targets, valid):
@@ -54,7 +54,7 @@ def test_nearest_ties_take_lowest_index_and_no_valid_gives_minus_one(device, bac
 def test_nearest_kernel_writes_every_element():
     import warp as wp
 
-    from bindgen import kernels
+    from policy.bind_ops import kernels
 
     points, targets = torch.rand(2, 300, 3), torch.rand(2, 4, 3)
     valid = torch.ones(2, 300, dtype=torch.bool)
