@@ -30,10 +30,10 @@ import numpy as np
 
 from bindgen.errors import ConfigError, choice
 from bindgen.randomize import (
-    CAMERA_DISTRIBUTIONS,
     OBJECT_SPLITS,
     CameraDistribution,
     CameraMixture,
+    camera_name,
     sample_episodes,
 )
 from bindgen.types import IMAGE_FORMATS, REJECT_REASONS, EEFPlan, EpisodeParams, IKResult, Outcome, Rollout, SceneTask
@@ -93,8 +93,8 @@ class GenerateConfig:
         if self.nworld is not None and (not isinstance(self.nworld, (int, np.integer)) or self.nworld < 1):
             raise ConfigError(f"nworld must be a positive integer, got {self.nworld!r}")
         choice("split", self.split, OBJECT_SPLITS)
-        if not isinstance(self.cameras, (CameraDistribution, CameraMixture)):
-            choice("cameras", self.cameras, CAMERA_DISTRIBUTIONS)
+        if not isinstance(self.cameras, (CameraDistribution, CameraMixture)):  # an old name becomes its new one
+            object.__setattr__(self, "cameras", camera_name(self.cameras))
         choice("ik", self.ik, IK_SOLVERS)
         if self.ik_workers < 0:
             raise ConfigError(f"ik_workers must be >= 0, got {self.ik_workers}")
@@ -350,7 +350,7 @@ class Generator:
         placement are unaffected (independent random streams).
         """
         if not isinstance(cameras, (CameraDistribution, CameraMixture)):
-            choice("cameras", cameras, CAMERA_DISTRIBUTIONS)
+            cameras = camera_name(cameras)
         self.cfg = dataclasses.replace(self.cfg, cameras=cameras)
 
     def close(self):
@@ -521,7 +521,9 @@ def generate(cfg: GenerateConfig, out, *, overwrite: bool = False, rerun: str | 
     Nothing is left at `out` unless the run completes (the writer renames a temp directory).
 
     Args:
-        image_workers: PNG encoder processes (default: 0 on the CPU, all cores but two on GPU hosts).
+        image_workers: Image encoder processes (default: all cores but two on GPU hosts; on the CPU one thread a
+            usable core, in this process: the encode of a batch overlaps the next batch's simulation and the
+            last batch's encode uses both cores).
         sim_procs: Simulator processes (default `default_sim_procs`); the written set is the same.
         image_format: "png" (lossless) or "jpeg" (lossy; about 2.7x less encoder CPU a demo, which bounds
             the on-disk rate on GPU hosts: docs/benchmarks.md).
@@ -569,8 +571,12 @@ def generate(cfg: GenerateConfig, out, *, overwrite: bool = False, rerun: str | 
     except BaseException:
         bar.close()
         raise
-    if image_workers is None:  # PNG encoding in parallel only where cores are plentiful (GPU hosts)
-        image_workers = 0 if device == "cpu" else max(0, usable_cpus() - 2)
+    pool = "process"
+    if image_workers is None:
+        if device == "cpu":  # encoder threads (Pillow's encoders release the GIL): no process to start
+            image_workers, pool = usable_cpus(), "thread"
+        else:  # encoder processes where cores are plentiful (GPU hosts)
+            image_workers = max(0, usable_cpus() - 2)
     if image_hist is None:  # on a GPU the encoders' pixel counts are made on the device
         image_hist = not str(device).startswith("cpu")
     max_episodes = cfg.max_episodes or 4 * cfg.n + procs * nworld
@@ -580,7 +586,7 @@ def generate(cfg: GenerateConfig, out, *, overwrite: bool = False, rerun: str | 
         # batch blocks until the previous one is written, which bounds host memory (`resolved_nworld`).
         pending = nworld * procs if image_workers else None
         timing = dict.fromkeys(("first_batch", "wait_batches", "write_add", "write_close"), 0.0)
-        with DatasetWriter(out, task, overwrite=overwrite, workers=image_workers, max_pending=pending,
+        with DatasetWriter(out, task, overwrite=overwrite, workers=image_workers, max_pending=pending, pool=pool,
                            image_format=image_format, jpeg_quality=jpeg_quality,
                            config={"config": cfg.to_dict(), "sim_procs": procs, **(extra_meta or {})}) as writer:
             # One simulator process with encoder processes (GPU hosts): frames go from the device straight

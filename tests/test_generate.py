@@ -139,3 +139,10 @@ def test_a_run_that_falls_short_plans_more_batches_early():
     assert gen.allowed == 2 + 4  # 50 / (13 x 0.98) = 3.9 -> 4 batches ahead
     gen.allow(3)  # never lowered
     assert gen.allowed == 6
+
+
+def test_generate_config_takes_the_old_camera_name_for_one_release(capsys):
+    assert GenerateConfig(cameras="grid").cameras == "viewgrid"
+    assert GenerateConfig(cameras="viewgrid").cameras == "viewgrid"
+    with pytest.raises(Exception, match="viewgrid"):  # the valid choices are listed
+        GenerateConfig(cameras="gird")
