@@ -14,11 +14,8 @@ from policy_fixtures import make_batch, obs_of, scene_camera, wrist_camera
 from bindgen.camera import project  # noqa: E402
 from bindgen.errors import ConfigError, ShapeError, UnknownChoiceError  # noqa: E402
 from bindgen.rotation import mat_to_rot6d, quat_to_mat, rot6d_to_mat  # noqa: E402
-from policy import (  # noqa: E402
-    POLICIES,
-    make_policy,
-    ops,  # noqa: E402
-)
+from policy import POLICIES, make_policy  # noqa: E402
+from policy import bind_ops as ops  # noqa: E402
 from policy.backbone import CNNBackbone, ViTBackbone  # noqa: E402
 from policy.config import (  # noqa: E402
     ACTConfig,
