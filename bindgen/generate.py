@@ -435,6 +435,15 @@ class ParallelBatches:
         if self._allowed is not None and batches > self._allowed.value:
             self._allowed.value = int(batches)
 
+    def plan_more(self, batches_in: int, written: int, n: int) -> None:
+        """Allows more batches when those already allowed but not yet in are not expected to bring the run from
+        `written` to n demos at EXPECTED_SUCCESS (no limit: nothing to do)."""
+        if self._allowed is None:
+            return
+        short = n - written - (self.allowed - batches_in) * self.nworld * EXPECTED_SUCCESS
+        if short > 0:
+            self.allow(self.allowed + math.ceil(short / (self.nworld * EXPECTED_SUCCESS)))
+
     def _next(self, rank: int, waiting):
         while True:
             try:
@@ -481,7 +490,7 @@ EXPECTED_SUCCESS = 0.98
 
 def planned_episodes(n: int) -> int:
     """Episodes a CPU run plans to simulate for n demos: n and 2 % more (at least 2) for the expert's failures;
-    a run that falls short plans more as it goes (`ParallelBatches.allow`)."""
+    a run that falls short plans more as it goes (`ParallelBatches.plan_more`)."""
     return n + max(2, math.ceil(round((1 - EXPECTED_SUCCESS) * n, 6)))
 
 
@@ -494,16 +503,6 @@ def cpu_batches(n: int, procs: int, nworld: int | None = None) -> tuple[int, int
         rounds = math.ceil(need / (procs * CPU_BATCH_MAX))
         nworld = math.ceil(need / (procs * rounds))
     return int(nworld), max(procs, math.ceil(need / nworld))
-
-
-def _plan_more(gen, batches_in: int, written: int, n: int, nworld: int) -> None:
-    """Lets `gen` (ParallelBatches) simulate more batches when those already allowed are not expected to bring
-    the run to n demos at EXPECTED_SUCCESS."""
-    if not isinstance(gen, ParallelBatches) or gen.allowed is None:
-        return
-    short = n - written - (gen.allowed - batches_in) * nworld * EXPECTED_SUCCESS
-    if short > 0:
-        gen.allow(gen.allowed + math.ceil(short / (nworld * EXPECTED_SUCCESS)))
 
 
 def default_sim_procs(device: str) -> int:
@@ -550,15 +549,12 @@ def generate(cfg: GenerateConfig, out, *, overwrite: bool = False, rerun: str | 
     allowed = None
     if procs > 1 and device == "cpu":  # batches of the planned episodes, no more simulated unless needed
         nworld, allowed = cpu_batches(cfg.n, procs, cfg.nworld)
-        nworld = check_memory(task, cfg.res, device, nworld, procs, bytes_per_world(task, cfg.res, True),
-                              given=cfg.nworld is not None)
     elif procs > 1:  # each process takes an equal share of one batch's worth of episodes
         nworld = cfg.nworld or max(1, -(-cfg.resolved_nworld(device, task) // procs))
-        nworld = check_memory(task, cfg.res, device, nworld, procs, bytes_per_world(task, cfg.res, True),
-                              given=cfg.nworld is not None)
     else:
-        nworld = check_memory(task, cfg.res, device, cfg.resolved_nworld(device, task), 1,
-                              bytes_per_world(task, cfg.res, True), given=cfg.nworld is not None)
+        nworld = cfg.resolved_nworld(device, task)
+    nworld = check_memory(task, cfg.res, device, nworld, procs, bytes_per_world(task, cfg.res, True),
+                          given=cfg.nworld is not None)
     bar = GenerationProgress(cfg.n, task.n_frames, task.fps, progress)  # after the checks: a refusal is one line
     try:
         if procs > 1:
@@ -628,7 +624,8 @@ def generate(cfg: GenerateConfig, out, *, overwrite: bool = False, rerun: str | 
                                copy=False)  # a batch's arrays are fresh and never reused
                 timing["write_add"] += time.perf_counter() - t
                 summary.written += len(acc)
-                _plan_more(gen, summary.simulated // nworld, summary.written, cfg.n, nworld)
+                if allowed is not None:
+                    gen.plan_more(summary.simulated // nworld, summary.written, cfg.n)
                 bar.written(len(acc), summary.simulated, sum(summary.rejected.values()))
                 if summary.written >= cfg.n:
                     break

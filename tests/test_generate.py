@@ -124,18 +124,18 @@ def test_cpu_runs_plan_the_episodes_they_need_in_even_batches():
 
 
 def test_a_run_that_falls_short_plans_more_batches_early():
-    from bindgen.generate import ParallelBatches, _plan_more
+    from bindgen.generate import ParallelBatches
 
     class Shared:
         value = 4
 
     gen = ParallelBatches.__new__(ParallelBatches)
-    gen._allowed = Shared()
-    _plan_more(gen, batches_in=1, written=13, n=50, nworld=13)  # on course: 3 more batches bring 38 of 37
+    gen._allowed, gen.nworld = Shared(), 13
+    gen.plan_more(batches_in=1, written=13, n=50)  # on course: 3 more batches bring 38 of 37
     assert gen.allowed == 4
-    _plan_more(gen, batches_in=2, written=24, n=50, nworld=13)  # 2 failures: 2 x 13 x 0.98 < 26
+    gen.plan_more(batches_in=2, written=24, n=50)  # 2 failures: 2 x 13 x 0.98 < 26
     assert gen.allowed == 5
-    _plan_more(gen, batches_in=2, written=0, n=50, nworld=13)  # every episode failed so far
+    gen.plan_more(batches_in=2, written=0, n=50)  # every episode failed so far
     assert gen.allowed == 2 + 4  # 50 / (13 x 0.98) = 3.9 -> 4 batches ahead
     gen.allow(3)  # never lowered
     assert gen.allowed == 6
