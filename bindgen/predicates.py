@@ -124,6 +124,50 @@ def score_stages(conds: dict[str, np.ndarray], credit: dict[str, float], ok: np.
     return stages, first, progress
 
 
+@dataclass(frozen=True)
+class CarryFrames:
+    """The per-frame conditions every pick-and-carry scene shares, each (B, T).
+
+    Attributes:
+        dxy: xy distance of the object center to the target center [m].
+        z: Object center height [m].
+        speed: Object speed [m/s].
+        touch: A finger touches the object.
+        grasp: Both fingers touch it.
+        lifted: Grasped and `lift_height` above its initial height.
+        over: Grasped, `hover_height` above `rest_z` and within target_radius of the target in xy.
+    """
+
+    dxy: np.ndarray
+    z: np.ndarray
+    speed: np.ndarray
+    touch: np.ndarray
+    grasp: np.ndarray
+    lifted: np.ndarray
+    over: np.ndarray
+
+
+def carry_frames(task: SceneTask, rollout: Rollout, rest_z: float, lift_height: float,
+                 hover_height: float) -> CarryFrames:
+    """The touched / grasped / lifted / over-target conditions of B rollouts (see `CarryFrames`).
+
+    Args:
+        rest_z: The object center's height when it rests on the target [m].
+        lift_height: Rise above the initial height that counts as lifted [m].
+        hover_height: Height above `rest_z` that counts as over the target [m].
+    """
+    left, right = finger_contacts(task, rollout)
+    obj = np.asarray(rollout.object_pos, dtype=np.float64)
+    with np.errstate(invalid="ignore"):
+        dxy = np.linalg.norm(obj[..., :2] - np.asarray(rollout.target_pos)[:, None, :2], axis=-1)
+        z = obj[..., 2]
+        grasp = left & right
+        return CarryFrames(
+            dxy=dxy, z=z, speed=np.linalg.norm(np.asarray(rollout.object_linvel), axis=-1), touch=left | right,
+            grasp=grasp, lifted=grasp & (z - z[:, :1] > lift_height),
+            over=grasp & (z - rest_z > hover_height) & (dxy < task.target_radius))
+
+
 def pick_place_outcome(task: SceneTask, rollout: Rollout,
                        tolerances: PickPlaceTolerances = DEFAULT_TOLERANCES) -> Outcome:
     """Scores B pick-and-place rollouts.
@@ -137,23 +181,16 @@ def pick_place_outcome(task: SceneTask, rollout: Rollout,
         Outcome with every stage of `STAGES`, progress in [0, 100] and success. Diverged or
         overflowed episodes (rollout.diverged, rollout.overflow) score 0 and fail.
     """
-    left, right = finger_contacts(task, rollout)
-    obj = np.asarray(rollout.object_pos, dtype=np.float64)
     tol = tolerances
     h = task.object_half_size
     rest_z = task.target_top_z + h
+    f = carry_frames(task, rollout, rest_z, tol.lift_height, tol.hover_height)
+    dxy, touch, speed = f.dxy, f.touch, f.speed
     with np.errstate(invalid="ignore"):
-        dxy = np.linalg.norm(obj[..., :2] - np.asarray(rollout.target_pos)[:, None, :2], axis=-1)
-        z = obj[..., 2]
-        touch = left | right
-        grasp = left & right
-        lifted = grasp & (z - z[:, :1] > tol.lift_height)
-        over = grasp & (z - rest_z > tol.hover_height) & (dxy < task.target_radius)
-        on_target = (np.abs(z - rest_z) < tol.z_tol) & (dxy < task.target_radius)
+        on_target = (np.abs(f.z - rest_z) < tol.z_tol) & (dxy < task.target_radius)
         centered = on_target & (dxy < tol.center_tol)
-        speed = np.linalg.norm(np.asarray(rollout.object_linvel), axis=-1)
 
-    conds = {"touched": touch, "grasped": grasp, "lifted": lifted, "over_target": over, "placed": on_target,
+    conds = {"touched": touch, "grasped": f.grasp, "lifted": f.lifted, "over_target": f.over, "placed": on_target,
              "centered": centered}
     ok = valid_episodes(rollout)
     stages, first, progress = score_stages({name: conds[name] for name in STAGES}, STAGE_CREDIT, ok)

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from bindgen.expert import fold_yaw
-from bindgen.predicates import finger_contacts, score_stages, valid_episodes
+from bindgen.predicates import carry_frames, score_stages, valid_episodes
 from bindgen.rotation import quat_to_mat
 from bindgen.types import Outcome, Rollout, SceneTask
 
@@ -98,24 +98,17 @@ def stack_outcome(task: SceneTask, rollout: Rollout, tolerances: StackTolerances
     Returns:
         Outcome with every stage of `STACK_STAGES`, progress in [0, 100] and success.
     """
-    left, right = finger_contacts(task, rollout)
-    obj = np.asarray(rollout.object_pos, dtype=np.float64)
-    B = obj.shape[0]
+    B = np.asarray(rollout.object_pos).shape[0]
     target_yaw = np.zeros(B) if rollout.target_yaw is None else np.asarray(rollout.target_yaw, dtype=np.float64)
     tol = tolerances
     rest_z = task.target_top_z + task.object_half_size
     yaw, tilt = cube_yaw_and_tilt(rollout.object_quat)
+    f = carry_frames(task, rollout, rest_z, tol.lift_height, tol.hover_height)
+    dxy, touch, speed = f.dxy, f.touch, f.speed
     with np.errstate(invalid="ignore"):
-        dxy = np.linalg.norm(obj[..., :2] - np.asarray(rollout.target_pos)[:, None, :2], axis=-1)
-        z = obj[..., 2]
-        touch = left | right
-        grasp = left & right
-        lifted = grasp & (z - z[:, :1] > tol.lift_height)
-        over = grasp & (z - rest_z > tol.hover_height) & (dxy < task.target_radius)
-        placed = (np.abs(z - rest_z) < tol.z_tol) & (dxy < tol.place_tol) & (tilt < tol.tilt_tol)
+        placed = (np.abs(f.z - rest_z) < tol.z_tol) & (dxy < tol.place_tol) & (tilt < tol.tilt_tol)
         aligned = placed & (np.abs(fold_yaw(yaw - target_yaw[:, None])) < tol.yaw_tol)
-        speed = np.linalg.norm(np.asarray(rollout.object_linvel), axis=-1)
-    conds = {"touched": touch, "grasped": grasp, "lifted": lifted, "over_target": over, "placed": placed,
+    conds = {"touched": touch, "grasped": f.grasp, "lifted": f.lifted, "over_target": f.over, "placed": placed,
              "aligned": aligned}
     ok = valid_episodes(rollout)
     stages, first, progress = score_stages({name: conds[name] for name in STACK_STAGES}, STACK_CREDIT, ok)
