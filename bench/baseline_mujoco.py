@@ -23,7 +23,7 @@ def _worker(args) -> dict:
     rank, n, seed, render = args
     from bindgen.ik import MinkIK
     from bindgen.mjsim import plan_to_ctrl, rollout_mujoco
-    from bindgen.randomize import sample_episodes
+    from bindgen.randomize import WIDE, sample_episodes
     from scenes import get_scene
 
     task = get_scene("cube")
@@ -32,7 +32,7 @@ def _worker(args) -> dict:
     ok = 0
     t0 = time.perf_counter()
     for i in range(n):
-        params = sample_episodes(task, seed, [rank * n + i], cameras="wide")
+        params = sample_episodes(task, seed, [rank * n + i], cameras=WIDE)
         plan = task.expert(task, params)
         t = time.perf_counter()
         res = ik.solve(plan, np.tile(task.home_qpos, (1, 1)))

@@ -22,15 +22,15 @@ SEED, N = 11, 8
 FIRST_SECOND = 10  # frames
 
 
-def _batch(device: str, index, nworld: int, res: int = 64, deterministic: bool = False, cameras="wide"):
+def _batch(device: str, index, nworld: int, res: int = 64, deterministic: bool = False, cameras=None):
     from bindgen.ik import MinkIK
     from bindgen.mjsim import plan_to_ctrl
-    from bindgen.randomize import sample_episodes
+    from bindgen.randomize import WIDE, sample_episodes
     from bindgen.sim import BatchSim, SimConfig
     from scenes import get_scene
 
     task = get_scene("cube")
-    params = sample_episodes(task, SEED, index, cameras=cameras)
+    params = sample_episodes(task, SEED, index, cameras=cameras or WIDE)
     plan = task.expert(task, params)
     ik = MinkIK(task).solve(plan, np.tile(task.home_qpos, (len(params), 1)))
     sim = BatchSim(task, SimConfig(nworld=nworld, device=device, res=(res, res), deterministic=deterministic))

@@ -87,12 +87,12 @@ def bench_nworld(task, device: str, nworld: int, res: int, ik_name: str, ik_work
 
     from bindgen.generate import make_ik
     from bindgen.mjsim import plan_to_ctrl
-    from bindgen.randomize import sample_episodes
+    from bindgen.randomize import WIDE, sample_episodes
     from bindgen.sim import BatchSim, SimConfig
 
     dev = wp.get_device(device)
     t0 = time.perf_counter()
-    params = sample_episodes(task, seed, range(nworld), cameras="wide")
+    params = sample_episodes(task, seed, range(nworld), cameras=WIDE)
     plan = task.expert(task, params)
     t_plan = time.perf_counter() - t0
     ik = make_ik(ik_name, task, ik_workers, device=device, nworld=nworld)

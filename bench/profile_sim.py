@@ -34,14 +34,14 @@ def main() -> None:
 
     from bindgen.generate import make_ik
     from bindgen.mjsim import plan_to_ctrl
-    from bindgen.randomize import sample_episodes
+    from bindgen.randomize import WIDE, sample_episodes
     from bindgen.sim import BatchSim, SimConfig
     from scenes import get_scene
 
     task = get_scene(args.scene)
     nw = args.nworld
     sim = BatchSim(task, SimConfig(nworld=nw, store_images=False, textures=not args.no_textures))
-    params = sample_episodes(task, 0, range(nw), cameras="wide")
+    params = sample_episodes(task, 0, range(nw), cameras=WIDE)
     plan = task.expert(task, params)
     ik = make_ik("warp" if sim.device.is_cuda else "mink", task, 1, device=str(sim.device), nworld=nw)
     ikr = ik.solve(plan, np.tile(np.asarray(task.home_qpos), (nw, 1)))

@@ -30,10 +30,11 @@ import numpy as np
 
 from bindgen.errors import ConfigError, choice
 from bindgen.randomize import (
+    FIXED,
     OBJECT_SPLITS,
-    CameraDistribution,
-    CameraMixture,
-    camera_name,
+    CameraSpec,
+    camera_record,
+    camera_spec,
     sample_episodes,
 )
 from bindgen.types import IMAGE_FORMATS, REJECT_REASONS, EEFPlan, EpisodeParams, IKResult, Outcome, Rollout, SceneTask
@@ -54,7 +55,8 @@ class GenerateConfig:
         seed: Dataset seed; episode i is a pure function of (seed, i).
         nworld: Worlds simulated in parallel; None picks a default for the device.
         split: Object split, one of OBJECT_SPLITS.
-        cameras: Scene-camera distribution, one of CAMERA_DISTRIBUTIONS or a CameraDistribution.
+        cameras: The scene-camera spec (`bindgen.randomize.CameraSpec`); a name (one of CAMERA_DISTRIBUTIONS)
+            is resolved into its spec here, once.
         res: Image size (width, height) [px].
         device: Warp device; None = CUDA when present, else CPU.
         ik: IK solver, one of IK_SOLVERS (auto: Warp IK on CUDA, mink on the CPU).
@@ -72,7 +74,7 @@ class GenerateConfig:
     seed: int = 0
     nworld: int | None = None
     split: str = "full"
-    cameras: str | CameraDistribution | CameraMixture = "fixed"
+    cameras: CameraSpec = FIXED
     res: tuple[int, int] = (128, 128)
     device: str | None = None
     ik: str = "auto"
@@ -93,8 +95,7 @@ class GenerateConfig:
         if self.nworld is not None and (not isinstance(self.nworld, (int, np.integer)) or self.nworld < 1):
             raise ConfigError(f"nworld must be a positive integer, got {self.nworld!r}")
         choice("split", self.split, OBJECT_SPLITS)
-        if not isinstance(self.cameras, (CameraDistribution, CameraMixture)):  # an old name becomes its new one
-            object.__setattr__(self, "cameras", camera_name(self.cameras))
+        object.__setattr__(self, "cameras", camera_spec(self.cameras))  # a name (old names too) -> its spec
         choice("ik", self.ik, IK_SOLVERS)
         if self.ik_workers < 0:
             raise ConfigError(f"ik_workers must be >= 0, got {self.ik_workers}")
@@ -124,10 +125,7 @@ class GenerateConfig:
         return int(max(1, min(fit, MAX_AUTO_NWORLD, max(64, need))))
 
     def to_dict(self) -> dict:
-        d = asdict(self)
-        if isinstance(self.cameras, (CameraDistribution, CameraMixture)):
-            d["cameras"] = asdict(self.cameras)
-        return d
+        return {**asdict(self), "cameras": camera_record(self.cameras)}
 
 
 MAX_AUTO_NWORLD = 32768
@@ -343,15 +341,13 @@ class Generator:
         with wp.ScopedDevice(self.sim.device):
             self.launch()
 
-    def set_cameras(self, cameras: str | CameraDistribution | CameraMixture) -> None:
+    def set_cameras(self, cameras: CameraSpec) -> None:
         """Changes the scene-camera distribution of batches planned from now on (curricula).
 
         The batch already being planned keeps its cameras; episode identity (seed, index) and the object
         placement are unaffected (independent random streams).
         """
-        if not isinstance(cameras, (CameraDistribution, CameraMixture)):
-            cameras = camera_name(cameras)
-        self.cfg = dataclasses.replace(self.cfg, cameras=cameras)
+        self.cfg = dataclasses.replace(self.cfg, cameras=camera_spec(cameras))
 
     def close(self):
         self._launcher.shutdown(wait=True)  # a batch being enqueued finishes enqueueing

@@ -146,12 +146,12 @@ def scene_name(s: str) -> str:
     return s
 
 
-def cameras(s: str) -> str:
-    """A camera distribution's name, one of `bindgen.randomize.CAMERA_DISTRIBUTIONS` (an old name is read as
-    its new one, `bindgen.randomize.camera_name`)."""
-    from bindgen.randomize import camera_name
+def cameras(s: str):
+    """A camera spec by name, one of `bindgen.randomize.CAMERA_DISTRIBUTIONS` (an old name is read as its new
+    one): the one place a command line's camera word becomes a `bindgen.randomize.CameraSpec`."""
+    from bindgen.randomize import camera_spec
 
-    return camera_name(s)
+    return camera_spec(s)
 
 
 def split(s: str) -> str:

@@ -12,12 +12,13 @@ is episode i of `left` reflected about y = mirror_y, yaw reflected too, the targ
 with `SceneTask.target_yaw` draws the target's yaw from a stream of its own, so the other scenes'
 episodes do not change.
 
-Camera distributions for the scene camera, around the task's nominal rig:
-`fixed` (the single training camera), `wide` (the widest training distribution), `viewgrid` (14 x 14
-= 196 held-out viewpoints; episode i takes cell i mod 196; formerly `grid`, still read with a deprecation
-line), `heldout` (random cameras from outside
-the `wide` ranges), or any `CameraDistribution` (e.g. `CameraDistribution.WIDE.scaled(0.5)` for a
-curriculum).
+Camera specs for the scene camera, around the task's nominal rig (one type, `CameraSpec`; every
+sampler takes it, and a name is resolved into one once, by `camera_spec`, where it enters: the command
+line or a config's constructor): `fixed` (the single training camera, `FIXED`), `wide` (the widest
+training distribution, `WIDE`), `viewgrid` (`VIEWGRID`: 14 x 14 = 196 held-out viewpoints; episode i
+takes cell i mod 196; formerly `grid`, still read with a deprecation line), `heldout` (`HELDOUT`: random
+cameras from outside the `wide` ranges), any `CameraDistribution` (e.g. `WIDE.scaled(0.5, task=...)`
+for a curriculum) or a `CameraMixture` of them.
 """
 
 from __future__ import annotations
@@ -108,6 +109,24 @@ class CameraDistribution:
             look_at_jitter=alpha * self.look_at_jitter,
         )
 
+    def sample(self, task: SceneTask, seed: int, index: np.ndarray):
+        """(cam_pos (B, 3) [m], cam_quat (B, 4) wxyz, cam_fovy (B,) [deg]): uniform in every range."""
+        rig = task.cameras
+        B = len(index)
+        u = np.stack([_rng(seed, i, _STREAM_CAMERA).random(8) for i in index]) if B else np.zeros((0, 8))
+
+        def uni(rng, col):
+            return rng[0] + (rng[1] - rng[0]) * u[:, col]
+
+        az = uni(self.azimuth_deg, 0)
+        el = uni(self.elevation_deg, 1) if self.elevation_deg is not None else np.full(B, rig.elevation_deg)
+        dist = rig.distance * uni(self.distance_scale, 2)
+        roll = uni(self.roll_deg, 3)
+        fovy = uni(self.fovy_deg, 4) if self.fovy_deg is not None else np.full(B, rig.fovy_deg)
+        look_at = _look_at(task, B) + self.look_at_jitter * (2.0 * u[:, 5:8] - 1.0)
+        pos, quat = _spherical_camera(task, az, el, dist, roll, look_at)
+        return pos, quat, fovy
+
 
 FIXED = CameraDistribution()
 WIDE = CameraDistribution(
@@ -169,6 +188,88 @@ class CameraMixture:
         u = np.array([_rng(seed, i, _STREAM_MIXTURE).random() for i in np.asarray(index, dtype=np.int64)])
         return np.minimum(np.searchsorted(cdf, u, side="right"), len(cdf) - 1)
 
+    def sample(self, task: SceneTask, seed: int, index: np.ndarray):
+        """(cam_pos (B, 3) [m], cam_quat (B, 4) wxyz, cam_fovy (B,) [deg]): each episode from its component."""
+        B = len(index)
+        comp = self.component_of(seed, index)
+        pos, quat, fovy = np.zeros((B, 3)), np.zeros((B, 4)), np.zeros(B)
+        for k in np.unique(comp):
+            rows = comp == k
+            pos[rows], quat[rows], fovy[rows] = self.components[k].sample(task, seed, index[rows])
+        return pos, quat, fovy
+
+
+@dataclass(frozen=True)
+class ViewGrid:
+    """The held-out 14 x 14 viewpoint grid (`grid_viewpoints`): episode i takes cell i mod 196, at the
+    nominal distance and fovy, no roll."""
+
+    def sample(self, task: SceneTask, seed: int, index: np.ndarray):
+        """(cam_pos (B, 3) [m], cam_quat (B, 4) wxyz, cam_fovy (B,) [deg]); `seed` plays no part."""
+        rig = task.cameras
+        B = len(index)
+        az_all, el_all = grid_viewpoints()
+        cell = index % (GRID_SIZE * GRID_SIZE)
+        pos, quat = _spherical_camera(task, az_all[cell], el_all[cell], np.full(B, rig.distance), np.zeros(B),
+                                      _look_at(task, B))
+        return pos, quat, np.full(B, rig.fovy_deg)
+
+
+@dataclass(frozen=True)
+class HeldOut:
+    """Random cameras outside the `wide` ranges: azimuth offset beyond +-60 deg (up to +-85) or elevation
+    outside [25, 70] deg (15-25 or 70-82), nominal distance and fovy."""
+
+    def sample(self, task: SceneTask, seed: int, index: np.ndarray):
+        """(cam_pos (B, 3) [m], cam_quat (B, 4) wxyz, cam_fovy (B,) [deg])."""
+        rig = task.cameras
+        B = len(index)
+        u = np.stack([_rng(seed, i, _STREAM_CAMERA).random(4) for i in index]) if B else np.zeros((0, 4))
+        side = np.where(u[:, 0] < 0.5, -1.0, 1.0)
+        mode = u[:, 1] < 0.5  # True: out-of-range azimuth, in-range elevation; False: the converse
+        az_out = side * (WIDE.azimuth_deg[1] + 25.0 * u[:, 2])
+        az_in = WIDE.azimuth_deg[0] + (WIDE.azimuth_deg[1] - WIDE.azimuth_deg[0]) * u[:, 2]
+        el_in = WIDE.elevation_deg[0] + (WIDE.elevation_deg[1] - WIDE.elevation_deg[0]) * u[:, 3]
+        el_out = np.where(u[:, 3] < 0.5, 15.0 + 20.0 * u[:, 3], 70.0 + 24.0 * (u[:, 3] - 0.5))
+        az = np.where(mode, az_out, az_in)
+        el = np.where(mode, el_in, el_out)
+        pos, quat = _spherical_camera(task, az, el, np.full(B, rig.distance), np.zeros(B), _look_at(task, B))
+        return pos, quat, np.full(B, rig.fovy_deg)
+
+
+VIEWGRID = ViewGrid()
+HELDOUT = HeldOut()
+CameraSpec = CameraDistribution | CameraMixture | ViewGrid | HeldOut
+"""What every camera sampler takes: a named spec (NAMED_CAMERAS) or a custom distribution or mixture."""
+CAMERA_SPECS = (CameraDistribution, CameraMixture, ViewGrid, HeldOut)
+NAMED_CAMERAS: dict[str, CameraSpec] = {"fixed": FIXED, "wide": WIDE, "viewgrid": VIEWGRID, "heldout": HELDOUT}
+"""The camera specs by name, in CAMERA_DISTRIBUTIONS' order."""
+
+
+def camera_spec(cameras: str | CameraSpec, what: str = "cameras") -> CameraSpec:
+    """The one resolver: a name (one of CAMERA_DISTRIBUTIONS, or an old name, `camera_name`) -> its spec; a
+    spec -> itself. Anything else: ConfigError naming it and the choices."""
+    if isinstance(cameras, CAMERA_SPECS):
+        return cameras
+    if isinstance(cameras, str):
+        return NAMED_CAMERAS[camera_name(cameras, what)]
+    raise ConfigError(f"{what} must be one of {', '.join(CAMERA_DISTRIBUTIONS)}, a CameraDistribution or a "
+                      f"CameraMixture, got {type(cameras).__name__} {cameras!r}")
+
+
+def camera_label(cameras: CameraSpec) -> str:
+    """The spec's name (a distribution equal to a named one takes its name), or `custom`."""
+    for name, spec in NAMED_CAMERAS.items():
+        if type(spec) is type(cameras) and spec == cameras:
+            return name
+    return "custom"
+
+
+def camera_record(cameras: CameraSpec) -> str | dict:
+    """How a spec is written into configs, datasets and checkpoints: its name, or its fields (asdict)."""
+    name = camera_label(cameras)
+    return name if name != "custom" else dataclasses.asdict(cameras)
+
 
 def viewpoint_cells(rows: int, cols: int, base: CameraDistribution | None = None) -> list[CameraDistribution]:
     """The `wide` azimuth x elevation box cut into rows x cols cells (row = elevation band), each keeping
@@ -207,67 +308,20 @@ def _spherical_camera(task: SceneTask, azimuth_off, elevation, distance, roll, l
     return pos, look_at_quat(pos, look_at, roll)
 
 
-def sample_cameras(task: SceneTask, seed: int, index: np.ndarray,
-                   cameras: str | CameraDistribution | CameraMixture):
-    """Scene-camera poses for episodes `index`.
+def _look_at(task: SceneTask, B: int) -> np.ndarray:
+    return np.broadcast_to(np.asarray(task.cameras.look_at, dtype=np.float64), (B, 3)).copy()
+
+
+def sample_cameras(task: SceneTask, seed: int, index: np.ndarray, cameras: CameraSpec):
+    """Scene-camera poses for episodes `index` (a name is resolved first: `camera_spec`).
 
     Returns:
         (cam_pos (B, 3) [m], cam_quat (B, 4) wxyz MuJoCo, cam_fovy (B,) [deg]).
     """
-    rig = task.cameras
-    index = np.asarray(index, dtype=np.int64)
-    B = len(index)
-    if isinstance(cameras, CameraMixture):
-        comp = cameras.component_of(seed, index)
-        pos, quat, fovy = np.zeros((B, 3)), np.zeros((B, 4)), np.zeros(B)
-        for k in np.unique(comp):
-            rows = comp == k
-            pos[rows], quat[rows], fovy[rows] = sample_cameras(task, seed, index[rows], cameras.components[k])
-        return pos, quat, fovy
-    look_at = np.broadcast_to(np.asarray(rig.look_at, dtype=np.float64), (B, 3)).copy()
-    if isinstance(cameras, str):
-        cameras = camera_name(cameras, "camera distribution")
-        if cameras == "viewgrid":
-            az_all, el_all = grid_viewpoints()
-            cell = index % (GRID_SIZE * GRID_SIZE)
-            dist = np.full(B, rig.distance)
-            pos, quat = _spherical_camera(task, az_all[cell], el_all[cell], dist, np.zeros(B), look_at)
-            return pos, quat, np.full(B, rig.fovy_deg)
-        if cameras == "heldout":
-            return _sample_heldout(task, seed, index, look_at)
-        cameras = {"fixed": FIXED, "wide": WIDE}[cameras]
-    d = cameras
-    u = np.stack([_rng(seed, i, _STREAM_CAMERA).random(8) for i in index]) if B else np.zeros((0, 8))
-
-    def uni(rng, col):
-        return rng[0] + (rng[1] - rng[0]) * u[:, col]
-
-    az = uni(d.azimuth_deg, 0)
-    el = uni(d.elevation_deg, 1) if d.elevation_deg is not None else np.full(B, rig.elevation_deg)
-    dist = rig.distance * uni(d.distance_scale, 2)
-    roll = uni(d.roll_deg, 3)
-    fovy = uni(d.fovy_deg, 4) if d.fovy_deg is not None else np.full(B, rig.fovy_deg)
-    look_at = look_at + d.look_at_jitter * (2.0 * u[:, 5:8] - 1.0)
-    pos, quat = _spherical_camera(task, az, el, dist, roll, look_at)
-    return pos, quat, fovy
-
-
-def _sample_heldout(task: SceneTask, seed: int, index: np.ndarray, look_at: np.ndarray):
-    """Random cameras outside the `wide` ranges: azimuth offset beyond +-60 deg (up to +-85) or
-    elevation outside [25, 70] deg (15-25 or 70-82), nominal distance and fovy."""
-    rig = task.cameras
-    B = len(index)
-    u = np.stack([_rng(seed, i, _STREAM_CAMERA).random(4) for i in index]) if B else np.zeros((0, 4))
-    side = np.where(u[:, 0] < 0.5, -1.0, 1.0)
-    mode = u[:, 1] < 0.5  # True: out-of-range azimuth, in-range elevation; False: the converse
-    az_out = side * (WIDE.azimuth_deg[1] + 25.0 * u[:, 2])
-    az_in = WIDE.azimuth_deg[0] + (WIDE.azimuth_deg[1] - WIDE.azimuth_deg[0]) * u[:, 2]
-    el_in = WIDE.elevation_deg[0] + (WIDE.elevation_deg[1] - WIDE.elevation_deg[0]) * u[:, 3]
-    el_out = np.where(u[:, 3] < 0.5, 15.0 + 20.0 * u[:, 3], 70.0 + 24.0 * (u[:, 3] - 0.5))
-    az = np.where(mode, az_out, az_in)
-    el = np.where(mode, el_in, el_out)
-    pos, quat = _spherical_camera(task, az, el, np.full(B, rig.distance), np.zeros(B), look_at)
-    return pos, quat, np.full(B, rig.fovy_deg)
+    if not isinstance(cameras, CAMERA_SPECS):
+        raise ConfigError(f"cameras must be a camera spec ({', '.join(t.__name__ for t in CAMERA_SPECS)}); resolve "
+                          f"a name with bindgen.randomize.camera_spec, got {type(cameras).__name__} {cameras!r}")
+    return cameras.sample(task, seed, np.asarray(index, dtype=np.int64))
 
 
 # --------------------------------------------------------------------------------------------
@@ -362,7 +416,7 @@ def sample_episodes(
     index: np.ndarray | range,
     *,
     split: str = "full",
-    cameras: str | CameraDistribution | CameraMixture = "fixed",
+    cameras: CameraSpec = FIXED,
 ) -> EpisodeParams:
     """Samples the randomized parameters of episodes `index` (see module docstring).
 
@@ -371,7 +425,7 @@ def sample_episodes(
         seed: Dataset seed.
         index: Episode indices, any order.
         split: Object split, one of OBJECT_SPLITS.
-        cameras: One of CAMERA_DISTRIBUTIONS, a CameraDistribution or a CameraMixture.
+        cameras: The scene-camera spec (resolve a name with `camera_spec`).
     """
     if not isinstance(seed, (int, np.integer)) or seed < 0:
         raise ConfigError(f"seed must be a non-negative integer, got {seed!r}")

@@ -18,7 +18,7 @@ from __future__ import annotations
 import numpy as np
 
 from bindgen.errors import ConfigError, choice
-from bindgen.randomize import WIDE, CameraMixture, cell_center, sample_episodes, viewpoint_cells
+from bindgen.randomize import FIXED, WIDE, CameraMixture, cell_center, sample_episodes, viewpoint_cells
 
 CURRICULA = ("fixed", "wide", "linear", "adaptive")
 LINEAR_RAMP = 0.8
@@ -138,7 +138,7 @@ def make_curriculum(name: str, task, steps: int, **kwargs) -> Curriculum:
     """The curriculum `name` (one of CURRICULA) for a run of `steps` training steps."""
     choice("curriculum", name, CURRICULA)
     if name == "fixed":
-        return Curriculum("fixed", "fixed")
+        return Curriculum("fixed", FIXED)
     if name == "wide":
         return Curriculum("wide", WIDE)
     if name == "linear":

@@ -7,6 +7,7 @@ import torch
 from bindgen.cli import main as cli_main
 from bindgen.errors import ConfigError
 from bindgen.generate import GenerateConfig
+from bindgen.randomize import FIXED
 from policy.curriculum import AdaptiveCurriculum, LinearCurriculum, make_curriculum
 from policy.data import DatasetSource, EpisodeBuffer, Source, StreamSource, make_source
 from policy.evaluate import ExpertPolicy, FrozenPolicy
@@ -130,7 +131,7 @@ def test_curricula():
     assert ad.wants_update(10) and not ad.wants_update(5) and not ad.wants_update(0)
     p = ad.evaluation_params()
     assert len(p) == 4 and len(np.unique(np.round(p.cam_pos, 6), axis=0)) == 4
-    assert make_curriculum("fixed", TASK, 10).cameras(5) == "fixed"
+    assert make_curriculum("fixed", TASK, 10).cameras(5) is FIXED
     with pytest.raises(ConfigError, match="adaptive, fixed, linear, wide"):
         make_curriculum("spiral", TASK, 10)
 

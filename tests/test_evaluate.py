@@ -19,7 +19,7 @@ from bindgen.errors import ConfigError, ShapeError, UnknownChoiceError
 from bindgen.expert import home_tcp
 from bindgen.ik import MinkIK
 from bindgen.mjsim import plan_to_ctrl
-from bindgen.randomize import GRID_SIZE, grid_viewpoints, sample_cameras
+from bindgen.randomize import GRID_SIZE, VIEWGRID, grid_viewpoints, sample_cameras
 from bindgen.rotation import quat_mul, quat_to_mat, rotation_angle, yaw_quat
 from bindgen.types import STAGES
 from policy import make_policy
@@ -507,7 +507,7 @@ def test_grid_run_writes_heatmap_and_summary(tmp_path):
     r = evaluate(FrozenPolicy(TASK), cfg)
     cells = (np.arange(n) + 20)
     # Episode i is viewed from grid cell i % 196.
-    cam_pos, _, _ = sample_cameras(TASK, cfg.seed, cells, "viewgrid")
+    cam_pos, _, _ = sample_cameras(TASK, cfg.seed, cells, VIEWGRID)
     np.testing.assert_allclose(r.params.cam_pos, cam_pos, atol=1e-12)
     assert r.grid.shape == (GRID_SIZE, GRID_SIZE)
     for c in range(GRID_SIZE * GRID_SIZE):

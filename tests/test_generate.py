@@ -142,7 +142,10 @@ def test_a_run_that_falls_short_plans_more_batches_early():
 
 
 def test_generate_config_takes_the_old_camera_name_for_one_release(capsys):
-    assert GenerateConfig(cameras="grid").cameras == "viewgrid"
-    assert GenerateConfig(cameras="viewgrid").cameras == "viewgrid"
+    from bindgen.randomize import VIEWGRID
+
+    assert GenerateConfig(cameras="grid").cameras is VIEWGRID  # a name is resolved into its spec, once
+    assert GenerateConfig(cameras="viewgrid").cameras is VIEWGRID
+    assert GenerateConfig(cameras="grid").to_dict()["cameras"] == "viewgrid"
     with pytest.raises(Exception, match="viewgrid"):  # the valid choices are listed
         GenerateConfig(cameras="gird")

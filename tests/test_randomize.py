@@ -6,9 +6,16 @@ import pytest
 from bindgen.camera import extrinsics_from_mujoco, project
 from bindgen.errors import ConfigError, UnknownChoiceError
 from bindgen.randomize import (
+    FIXED,
     GRID_SIZE,
+    HELDOUT,
+    NAMED_CAMERAS,
+    VIEWGRID,
     WIDE,
     CameraDistribution,
+    camera_label,
+    camera_record,
+    camera_spec,
     grid_viewpoints,
     min_object_target_distance,
     sample_episodes,
@@ -25,7 +32,7 @@ def _fields(p):
                                         "approach_height", "speed")}
 
 
-@pytest.mark.parametrize("cameras", ["fixed", "wide", "viewgrid", "heldout"])
+@pytest.mark.parametrize("cameras", [FIXED, WIDE, VIEWGRID, HELDOUT], ids=list(NAMED_CAMERAS))
 def test_episode_is_pure_function_of_seed_and_index(cameras):
     full = sample_episodes(TASK, 7, range(40), cameras=cameras, split="full")
     order = np.random.default_rng().permutation(40)  # fresh order every run
@@ -41,8 +48,8 @@ def test_episode_is_pure_function_of_seed_and_index(cameras):
 
 
 def test_factors_use_independent_streams():
-    a = sample_episodes(TASK, 3, range(20), cameras="fixed")
-    b = sample_episodes(TASK, 3, range(20), cameras="wide")
+    a = sample_episodes(TASK, 3, range(20), cameras=FIXED)
+    b = sample_episodes(TASK, 3, range(20), cameras=WIDE)
     np.testing.assert_array_equal(a.object_pos, b.object_pos)
     np.testing.assert_array_equal(a.speed, b.speed)
     assert not np.allclose(a.cam_pos, b.cam_pos)
@@ -110,7 +117,7 @@ def _look_at_error(p):
 
 
 def test_fixed_camera_is_the_nominal_rig():
-    p = sample_episodes(TASK, 0, range(5), cameras="fixed")
+    p = sample_episodes(TASK, 0, range(5), cameras=FIXED)
     assert np.ptp(p.cam_pos, axis=0).max() == 0 and np.ptp(p.cam_quat, axis=0).max() == 0
     rig = TASK.cameras
     np.testing.assert_allclose(np.linalg.norm(p.cam_pos - rig.look_at, axis=1), rig.distance)
@@ -121,7 +128,7 @@ def test_fixed_camera_is_the_nominal_rig():
 def test_grid_has_196_distinct_viewpoints_that_see_the_workspace():
     az, el = grid_viewpoints()
     assert az.shape == (GRID_SIZE * GRID_SIZE,) and len(set(zip(az, el, strict=False))) == 196
-    p = sample_episodes(TASK, 0, range(196), cameras="viewgrid")
+    p = sample_episodes(TASK, 0, range(196), cameras=VIEWGRID)
     assert len(np.unique(np.round(p.cam_pos, 9), axis=0)) == 196
     assert _look_at_error(p).max() < 1e-6
     # The look-at point projects to the image center, and the workspace corners are in view.
@@ -137,7 +144,7 @@ def test_grid_has_196_distinct_viewpoints_that_see_the_workspace():
             uv, depth = project(np.broadcast_to([x, y, 0.0], (196, 3)), K, T)
             assert (depth > 0).all() and (uv >= 0).all() and (uv <= 128).all()
     # Episode i takes cell i mod 196.
-    q = sample_episodes(TASK, 5, [3, 199], cameras="viewgrid")
+    q = sample_episodes(TASK, 5, [3, 199], cameras=VIEWGRID)
     np.testing.assert_allclose(q.cam_pos[0], q.cam_pos[1])
 
 
@@ -146,23 +153,23 @@ def test_old_name_grid_is_the_viewgrid_with_one_deprecation_line(capsys):
     import bindgen.randomize as randomize
 
     randomize._told_old_names.clear()
-    old = sample_episodes(TASK, 5, range(4), cameras="grid")
-    sample_episodes(TASK, 5, range(4), cameras="grid")
-    new = sample_episodes(TASK, 5, range(4), cameras="viewgrid")
+    old = sample_episodes(TASK, 5, range(4), cameras=camera_spec("grid"))
+    assert camera_spec("grid") is VIEWGRID
+    new = sample_episodes(TASK, 5, range(4), cameras=VIEWGRID)
     np.testing.assert_array_equal(old.cam_pos, new.cam_pos)
     err = capsys.readouterr().err.strip().splitlines()
     assert err == ["cameras=grid is deprecated and goes in the next release; use cameras=viewgrid"], err
 
 
 def test_wide_within_ranges_and_heldout_outside():
-    p = sample_episodes(TASK, 0, range(300), cameras="wide")
+    p = sample_episodes(TASK, 0, range(300), cameras=WIDE)
     rig = TASK.cameras
     off = p.cam_pos - rig.look_at
     dist = np.linalg.norm(off, axis=1)
     assert (dist >= rig.distance * WIDE.distance_scale[0] - 0.1).all()
     assert (p.cam_fovy >= WIDE.fovy_deg[0]).all() and (p.cam_fovy <= WIDE.fovy_deg[1]).all()
     assert np.ptp(p.cam_fovy) > 5.0
-    h = sample_episodes(TASK, 0, range(300), cameras="heldout")
+    h = sample_episodes(TASK, 0, range(300), cameras=HELDOUT)
     off = h.cam_pos - np.asarray(rig.look_at)
     el = np.degrees(np.arcsin(off[:, 2] / np.linalg.norm(off, axis=1)))
     az = np.degrees(np.arctan2(off[:, 1], off[:, 0])) - rig.azimuth_deg
@@ -176,7 +183,7 @@ def test_curriculum_scaling():
     assert half.azimuth_deg == (-30.0, 30.0)
     assert WIDE.scaled(0.0, task=TASK).azimuth_deg == (0.0, 0.0)
     p0 = sample_episodes(TASK, 0, range(4), cameras=WIDE.scaled(0.0, task=TASK))
-    pf = sample_episodes(TASK, 0, range(4), cameras="fixed")
+    pf = sample_episodes(TASK, 0, range(4), cameras=FIXED)
     np.testing.assert_allclose(p0.cam_pos, pf.cam_pos, atol=1e-12)
     with pytest.raises(ConfigError, match="alpha"):
         WIDE.scaled(1.5, task=TASK)
@@ -186,7 +193,11 @@ def test_bad_inputs():
     with pytest.raises(UnknownChoiceError, match="left, right"):
         sample_episodes(TASK, 0, range(2), split="middle")
     with pytest.raises(UnknownChoiceError, match="fixed, heldout, viewgrid, wide"):
-        sample_episodes(TASK, 0, range(2), cameras="orbit")
+        camera_spec("orbit")
+    with pytest.raises(ConfigError, match="got int 3"):
+        camera_spec(3)
+    with pytest.raises(ConfigError, match="resolve a name with bindgen.randomize.camera_spec"):
+        sample_episodes(TASK, 0, range(2), cameras="wide")  # a name is resolved where it enters, not here
     with pytest.raises(ConfigError, match="seed"):
         sample_episodes(TASK, -1, range(2))
     with pytest.raises(ConfigError, match="lo <= hi"):
@@ -220,3 +231,16 @@ def test_camera_mixture_follows_weights_and_components():
         CameraMixture(tuple(cells), (1.0,))
     with pytest.raises(ConfigError, match="not all 0"):
         CameraMixture(tuple(cells[:2]), (0.0, 0.0))
+
+
+def test_camera_specs_resolve_once_and_record_by_name():
+    """A name resolves to its spec (a spec to itself); configs record a named spec by name (a distribution
+    equal to a named one included), any other by its fields."""
+    for name, spec in NAMED_CAMERAS.items():
+        assert camera_spec(name) is spec and camera_spec(spec) is spec
+        assert camera_label(spec) == name and camera_record(spec) == name
+    assert camera_label(CameraDistribution()) == "fixed" and camera_record(WIDE.scaled(1.0, task=TASK)) == "wide"
+    half = WIDE.scaled(0.5, task=TASK)
+    assert camera_label(half) == "custom"
+    assert CameraDistribution(**{k: tuple(v) if isinstance(v, list) else v
+                                 for k, v in camera_record(half).items()}) == half

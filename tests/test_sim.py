@@ -12,7 +12,7 @@ from bindgen.expert import PHASES
 from bindgen.generate import GenerateConfig, Generator
 from bindgen.ik import MinkIK
 from bindgen.mjsim import plan_to_ctrl, rollout_mujoco
-from bindgen.randomize import sample_episodes
+from bindgen.randomize import FIXED, WIDE, sample_episodes
 from bindgen.sim import BatchSim, SimConfig
 from scenes import get_scene
 
@@ -27,7 +27,7 @@ WARP_VS_MUJOCO_QPOS_TOL = 5e-3  # [rad]
 COMPARE_FRAMES = 10  # frames at 10 Hz = 1 s
 
 
-def _episodes(index, cameras="wide"):
+def _episodes(index, cameras=WIDE):
     params = sample_episodes(TASK, 11, index, cameras=cameras)
     plan = TASK.expert(TASK, params)
     ik = MinkIK(TASK).solve(plan, np.tile(TASK.home_qpos, (len(params), 1)))
@@ -200,7 +200,7 @@ def test_target_is_placed_per_world_in_physics_and_images():
     from bindgen.mjsim import load_model
 
     task, n = get_scene("cube_relative"), 4
-    params = sample_episodes(task, 0, np.arange(n), split="right", cameras="fixed")
+    params = sample_episodes(task, 0, np.arange(n), split="right", cameras=FIXED)
     plan = task.expert(task, params)
     ctrl = plan_to_ctrl(task, plan, MinkIK(task).solve(plan, np.tile(task.home_qpos, (n, 1))))
     sim = BatchSim(task, SimConfig(nworld=n, device="cpu", res=RES))

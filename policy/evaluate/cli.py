@@ -9,9 +9,7 @@ from pathlib import Path
 
 from bindgen.errors import ConfigError
 from bindgen.outdir import json_safe
-from bindgen.randomize import (
-    GRID_SIZE,
-)
+from bindgen.randomize import GRID_SIZE, camera_spec
 from policy.evaluate.config import DEFAULT_N, DEFAULT_SEED, IK_CHOICES, PROTOCOLS, EvalConfig
 from policy.evaluate.execution import LAST_ACTION
 from policy.evaluate.report import write_summary
@@ -115,10 +113,13 @@ def cmd_eval(words: list[str]) -> int:
     policy, meta = load_policy(ckpt, device)
     meta = meta or {}
     split = v["split"] or train_setting(meta, "split") or "full"
-    cameras = v["cameras"] or train_setting(meta, "cameras") or "fixed"
-    if not isinstance(cameras, str):
-        cameras = "wide"  # a training camera schedule/distribution: evaluate in the widest training distribution
-        log.warning("the checkpoint trained on a custom camera distribution; evaluating on cameras=wide")
+    cameras = v["cameras"]  # a CameraSpec, or None: the training cameras
+    if cameras is None:
+        trained = train_setting(meta, "cameras") or "fixed"
+        if not isinstance(trained, str):  # a training camera schedule/distribution: the widest training one
+            log.warning("the checkpoint trained on a custom camera distribution; evaluating on cameras=wide")
+            trained = "wide"
+        cameras = camera_spec(trained)
     train_seed = train_setting(meta, "seed")
     if train_seed is not None and int(train_seed) == v["seed"]:
         raise ConfigError(f"eval: seed={v['seed']} is the checkpoint's training seed (evaluation episodes would be "

@@ -13,10 +13,14 @@ import numpy as np
 from bindgen.errors import ConfigError, choice
 from bindgen.options import is_int
 from bindgen.randomize import (
+    FIXED,
     GRID_SIZE,
     OBJECT_SPLITS,
-    CameraDistribution,
-    camera_name,
+    CameraSpec,
+    ViewGrid,
+    camera_label,
+    camera_record,
+    camera_spec,
     grid_viewpoints,
 )
 from bindgen.types import EpisodeParams, Outcome, Rollout, SceneTask
@@ -51,8 +55,9 @@ class EvalConfig:
     Attributes:
         scene: Registered scene name.
         split: Object split: "full", "left" or "right" (OOD position: train left, evaluate right).
-        cameras: Scene camera: "fixed", "wide", "viewgrid" (the 14 x 14 held-out viewpoints; episode i takes
-            cell i % 196), "heldout" or a `CameraDistribution`.
+        cameras: Scene-camera spec (`bindgen.randomize.CameraSpec`: FIXED, WIDE, VIEWGRID, the 14 x 14 held-out
+            viewpoints with episode i in cell i % 196, HELDOUT, or a CameraDistribution); a name is resolved
+            into its spec here, once.
         n: Episodes; None = 196 for the grid (one per cell), else DEFAULT_N.
         seed: Episode seed (held out from training: DEFAULT_SEED).
         first_index: Index of the first episode (episodes are first_index .. first_index + n - 1).
@@ -81,7 +86,7 @@ class EvalConfig:
 
     scene: str = "cube"
     split: str = "full"
-    cameras: str | CameraDistribution = "fixed"
+    cameras: CameraSpec = FIXED
     n: int | None = None
     seed: int = DEFAULT_SEED
     first_index: int = 0
@@ -106,8 +111,7 @@ class EvalConfig:
 
         task = get_scene(self.scene)  # UnknownChoiceError listing the scenes
         choice("split", self.split, OBJECT_SPLITS)
-        if not isinstance(self.cameras, CameraDistribution):
-            object.__setattr__(self, "cameras", camera_name(self.cameras))  # the old "grid" -> "viewgrid"
+        object.__setattr__(self, "cameras", camera_spec(self.cameras))  # a name (old names too) -> its spec
         for name in ("n", "nworld", "n_action_steps"):
             v = getattr(self, name)
             if v is not None and not is_int(v, 1):
@@ -168,7 +172,7 @@ class EvalConfig:
 
     @property
     def is_grid(self) -> bool:
-        return isinstance(self.cameras, str) and self.cameras == "viewgrid"
+        return isinstance(self.cameras, ViewGrid)
 
     @property
     def n_episodes(self) -> int:
@@ -178,12 +182,11 @@ class EvalConfig:
 
     @property
     def cameras_name(self) -> str:
-        return self.cameras if isinstance(self.cameras, str) else "custom"
+        return camera_label(self.cameras)
 
     def to_dict(self) -> dict:
         d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
-        if isinstance(self.cameras, CameraDistribution):
-            d["cameras"] = dataclasses.asdict(self.cameras)
+        d["cameras"] = camera_record(self.cameras)
         if not isinstance(self.ik, str):
             d["ik"] = type(self.ik).__name__
         d["res"] = list(self.res) if self.res is not None else None

@@ -10,6 +10,7 @@ from typing import Any
 from bindgen.errors import ConfigError, OutputExistsError, UnknownChoiceError, choice
 from bindgen.options import is_int, is_number
 from bindgen.outdir import json_safe
+from bindgen.randomize import OBJECT_SPLITS, CameraSpec, camera_label, camera_record, camera_spec
 from policy.checkpoint import LAST
 
 AMP_MODES = ("auto", "bf16", "off")
@@ -50,7 +51,8 @@ class TrainConfig:
             seed, the same every run), or None for an endless stream of new demos.
         episodes: Dataset: use only the first N episodes (None: all).
         split: Stream: object split ("full", "left", "right"; None: "full").
-        cameras: Stream: scene-camera distribution ("fixed", "wide", "viewgrid", "heldout"; None: "fixed").
+        cameras: Stream: scene-camera spec (`bindgen.randomize.CameraSpec`; a name such as "wide" is resolved
+            here, once; None: FIXED).
         res: Stream: image (width, height) [px] (None: 128 x 128).
         nworld: Stream: worlds simulated per batch (None: the source's default for the device).
         curriculum: Endless stream: viewpoint curriculum ("fixed", "wide", "linear", "adaptive"; see
@@ -87,7 +89,7 @@ class TrainConfig:
     pool: int | None = None
     episodes: int | None = None
     split: str | None = None
-    cameras: str | None = None
+    cameras: CameraSpec | None = None
     res: tuple[int, int] | None = None
     nworld: int | None = None
     curriculum: str | None = None
@@ -98,7 +100,6 @@ class TrainConfig:
     overrides: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self):
-        from bindgen.randomize import OBJECT_SPLITS, camera_name
         from policy import POLICIES
         from policy.config import config_from_dict
 
@@ -149,7 +150,7 @@ class TrainConfig:
         if self.split is not None:
             choice("split", self.split, OBJECT_SPLITS)
         if self.cameras is not None:
-            self.cameras = camera_name(self.cameras)  # the old "grid" -> "viewgrid"
+            self.cameras = camera_spec(self.cameras)  # a name (old names too) -> its spec
         if self.curriculum is not None:
             from policy.curriculum import CURRICULA
 
@@ -161,8 +162,8 @@ class TrainConfig:
                 raise ConfigError("curriculum and budget apply to the endless stream; pool=N fixes the demos (and "
                                   "their cameras) up front: drop pool or them")
             if self.curriculum is not None and self.cameras is not None:
-                raise ConfigError(f"give either cameras={self.cameras} or curriculum={self.curriculum}, not both "
-                                  f"(the curriculum picks the cameras)")
+                raise ConfigError(f"give either cameras={camera_label(self.cameras)} or curriculum={self.curriculum}, "
+                                  f"not both (the curriculum picks the cameras)")
         else:
             given = [n for n in ("pool", "split", "cameras", "res", "nworld", "curriculum", "budget")
                      if getattr(self, n) is not None]
@@ -177,7 +178,9 @@ class TrainConfig:
         config_from_dict(self.policy, self.overrides)  # unknown / bad policy fields fail here, before any data
 
     def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        d = dataclasses.asdict(self)
+        d["cameras"] = None if self.cameras is None else camera_record(self.cameras)
+        return d
 
     @property
     def stream(self) -> bool:

@@ -19,6 +19,7 @@ import torch
 
 from bindgen.errors import ConfigError
 from bindgen.outdir import json_safe, write_text_atomic
+from bindgen.randomize import FIXED, camera_record
 from policy.checkpoint import unwrap
 from policy.curriculum import LINEAR_RAMP
 from policy.train.config import DEFAULT_RES, RUN_FILES, TrainConfig
@@ -90,7 +91,7 @@ def build_source(cfg: TrainConfig, dist: Dist, chunk: int, ckpt: dict | None, cu
             # endless stream: continue on episodes not seen yet (a budget regenerates the same demos instead)
             src = (ckpt.get("extra") or {}).get("source") or {}
             first = int(src.get("simulated", 0)) + int(src.get("nworld", 0) or 0)
-        cameras = cfg.cameras or "fixed"
+        cameras = cfg.cameras or FIXED
         if curriculum is not None:
             cameras = curriculum.cameras(start)
             schedule = lambda drawn: curriculum.cameras(start + drawn)  # noqa: E731  (drawn batches = steps)
@@ -143,7 +144,8 @@ def _dataset_task(root: str):
 def data_info(cfg: TrainConfig) -> dict[str, Any]:
     """Scene, object split, cameras, resolution (W, H) and seed of the training demos (for evaluation)."""
     if cfg.stream:
-        cameras = cfg.cameras or ("fixed" if cfg.curriculum in (None, "fixed") else "wide")  # widest seen
+        cameras = camera_record(cfg.cameras) if cfg.cameras is not None else \
+            ("fixed" if cfg.curriculum in (None, "fixed") else "wide")  # the widest seen
         return {"scene": cfg.scene, "split": cfg.split or "full", "cameras": cameras,
                 "res": list(cfg.res or DEFAULT_RES), "seed": cfg.seed, "pool": cfg.pool, "budget": cfg.budget,
                 "curriculum": cfg.curriculum}
