@@ -25,6 +25,10 @@ JOBS = [
     {"name": "ablation", "est_s": 300, "done": None,
      "cmd": "python3 bench/ablation.py --root $Q/abl --jobs 6 --steps 2000 --levers baseline factored height_data "
             "tcp_query stride2 all --study-words 'eval_n=50 grid_n=98 ood=false' 2>&1 | tail -40"},
+    # ---- issue 16: the 3-seed headline with the levers together (resumable: carry $Q/head back to go on) -----
+    {"name": "headline", "est_s": 480, "done": None,
+     "cmd": "python3 bench/ablation.py --root $Q/head --jobs 6 --steps 4000 --levers all "
+            "--study-words 'seeds=0,1,2' 2>&1 | tail -40"},
     {"name": "policy_speed_compile", "est_s": 120, "done": None,
      "cmd": "python3 bench/policy_speed.py --policies bind act --batch 64 --steps 20 "
             "--backend factored+amp+keep+compile | tee $Q/policy_speed_compile.jsonl"},
