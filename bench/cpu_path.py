@@ -28,6 +28,8 @@ import tempfile
 import time
 from pathlib import Path
 
+import benchlog  # bench/ is sys.path[0] when a bench script runs
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -77,14 +79,9 @@ def main() -> None:
     from bindgen.generate import usable_cpus
 
     procs = a.procs or usable_cpus()
-    sink = open(a.jsonl, "a") if a.jsonl else None  # noqa: SIM115
 
     def emit(row: dict) -> None:
-        line = json.dumps(row)
-        print(line, flush=True)
-        if sink:
-            sink.write(line + "\n")
-            sink.flush()
+        benchlog.emit(row, a.jsonl)
 
     run_bindgen(2, list(a.bindgen_args))  # warms Warp's kernel cache (not timed)
     rows = []

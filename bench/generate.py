@@ -33,6 +33,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import benchlog  # bench/ is sys.path[0] when a bench script runs
 import numpy as np
 
 
@@ -248,13 +249,9 @@ def main():
     nworlds = args.nworld or ([16] if device == "cpu" else [64, 1024, 4096])
     task = get_scene(args.scene)
     rows = []
-    out_dir = os.environ.get("OUT")
+
     def emit(row):
-        line = json.dumps(row)
-        print(line, flush=True)
-        if out_dir:
-            with open(Path(out_dir) / "generate.jsonl", "a") as f:
-                f.write(line + "\n")
+        benchlog.emit(row, benchlog.out_path("generate.jsonl"))
 
     if args.write:
         emit({"bench": "generate_imports", "seconds": import_seconds()})

@@ -20,23 +20,16 @@ JSON lines also go to $OUT/ik.jsonl when $OUT is set; a compact table is printed
 """
 
 import argparse
-import json
-import os
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
+from benchlog import emit, out_path  # bench/ is sys.path[0] when a bench script runs
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
-def _emit(rec: dict, out_file) -> None:
-    line = json.dumps(rec)
-    print(line, flush=True)
-    if out_file is not None:
-        out_file.write(line + "\n")
-        out_file.flush()
 
 
 def _plans(task, n: int):
@@ -159,21 +152,16 @@ def main(argv=None) -> None:
     if args.device in ("all", "cpu"):
         cases.append(("cpu", args.nworld[0] if args.device == "cpu" else args.cpu_nworld, 64))
 
-    out_file = None
-    if os.environ.get("OUT"):
-        Path(os.environ["OUT"]).mkdir(parents=True, exist_ok=True)
-        out_file = open(Path(os.environ["OUT"]) / "ik.jsonl", "w")  # noqa: SIM115
+    out_file = out_path("ik.jsonl")
     t_start = time.perf_counter()
     mink_rec, mink_res = bench_mink(task, args.mink_episodes)
-    _emit(mink_rec, out_file)
+    emit(mink_rec, out_file)
     recs = []
     for device, nworld, block_dim in cases:
         rec = bench_warp(task, device, nworld, args.reps, mink_res, args.mink_episodes, block_dim)
         rec["mink_cores_equiv"] = rec["solves_per_s"] / mink_rec["solves_per_s_per_core"]
-        _emit(rec, out_file)
+        emit(rec, out_file)
         recs.append(rec)
-    if out_file is not None:
-        out_file.close()
 
     print(f"\nmink (1 core): {mink_rec['us_per_solve']:.1f} us/solve, {mink_rec['ms_per_plan']:.1f} ms/plan "
           f"({mink_rec['episodes']} episodes x 400 ticks)")

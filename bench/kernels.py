@@ -30,12 +30,12 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import json
 import os
 import sys
 import time
 from pathlib import Path
 
+import benchlog  # bench/ is sys.path[0] when a bench script runs
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -54,11 +54,7 @@ RESULTS: list[dict] = []
 
 def emit(out_path: Path | None, **rec) -> None:
     RESULTS.append(rec)
-    line = json.dumps(rec)
-    print(line, flush=True)
-    if out_path is not None:
-        with out_path.open("a") as f:
-            f.write(line + "\n")
+    benchlog.emit(rec, out_path)
 
 
 class Timer:

@@ -18,12 +18,11 @@ gradient against the float32 torch reference (relative error and cosine similari
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import sys
 import time
 from pathlib import Path
 
+import benchlog  # bench/ is sys.path[0] when a bench script runs
 import numpy as np
 import torch
 
@@ -44,11 +43,7 @@ CASES = ("ref", "ref_bf16", "factored", "factored_keep", "factored_bf16", "facto
 
 
 def emit(rec: dict) -> None:
-    line = json.dumps(rec)
-    print(line, flush=True)
-    if os.environ.get("OUT"):
-        with open(Path(os.environ["OUT"]) / "scorer.jsonl", "a") as f:
-            f.write(line + "\n")
+    benchlog.emit(rec, benchlog.out_path("scorer.jsonl"))
 
 
 def cosine(a: torch.Tensor, b: torch.Tensor) -> float:

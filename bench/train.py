@@ -28,6 +28,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from benchlog import emit, out_path  # bench/ is sys.path[0] when a bench script runs
+
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 SMALL_BACKBONE = dict(name="cnn", feature_dim=16, widths=(16, 32, 32), norm_groups=4, token_dim=16, stride=4)
@@ -50,12 +52,6 @@ def device_name(device: str) -> str:
            f"torch threads)"
 
 
-def emit(rec: dict, out_file) -> None:
-    line = json.dumps(rec)
-    print(line, flush=True)
-    if out_file is not None:
-        out_file.write(line + "\n")
-        out_file.flush()
 
 
 def main() -> int:
@@ -92,8 +88,7 @@ def main() -> int:
     nworld = args.nworld or (4 if small else 256)
     if steps < 2 * window:
         ap.error(f"--steps ({steps}) must cover at least two log windows of --window ({window})")
-    out_dir = os.environ.get("OUT")
-    out_file = open(Path(out_dir) / "train.jsonl", "a") if out_dir else None  # noqa: SIM115
+    out_file = out_path("train.jsonl")
     dist = setup_distributed(device)
     gpu = device_name(str(dist.device))
     cases = [(p, None) for p in args.policies] + [("bind", b) for b in args.bind_backends]
@@ -149,8 +144,6 @@ def main() -> int:
             finally:
                 source.close()
     emit({"bench": "train", "case": "total", "seconds": round(time.perf_counter() - t_start, 1)}, out_file)
-    if out_file is not None:
-        out_file.close()
     return 0
 
 
