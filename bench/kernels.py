@@ -303,12 +303,12 @@ def binned_stages(shape, points, f, K, T, timer, out_path, reps: int = 10) -> No
     def bwd():
         warp_adapter._scatter_to_maps(points, K, T, g, f.shape[2], IMAGE, tuple(f.shape), f.stride(), True)
 
-    from policy.bind_ops.kernels import gather as gather_kernels
+    from policy.bind_ops.kernels import binned
 
-    default = gather_kernels.CELL_UNROLL
+    default = binned.CELL_UNROLL
     try:
         for unroll in (1, 4):  # samples loaded per step of the walk over a cell (bit-identical results)
-            gather_kernels.CELL_UNROLL = unroll
+            binned.CELL_UNROLL = unroll
             total = timer(bwd)
             wp.timing_begin(cuda_filter=wp.TIMING_ALL)
             for _ in range(reps):
@@ -320,7 +320,7 @@ def binned_stages(shape, points, f, K, T, timer, out_path, reps: int = 10) -> No
                  stages_ms={k: round(v, 4) for k, v in stages.items()},
                  untimed_ms=total - sum(stages.values()))  # fmt: skip
     finally:
-        gather_kernels.CELL_UNROLL = default
+        binned.CELL_UNROLL = default
 
 
 def fused_parts(shape, points, z, valid, feats, K, T, queries, device, timer, out_path) -> None:

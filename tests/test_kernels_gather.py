@@ -132,14 +132,14 @@ def test_gather_deterministic_backward_is_bitwise_reproducible(device):
 def test_binned_backward_unrolled_walk_is_bitwise_equal(device, monkeypatch):
     """The binned backward's 4-sample walk adds in the same order as the 1-sample walk: identical bits. Coarse
     3 x 4 maps put many samples (and every remainder of 4) into each cell."""
-    from policy.bind_ops.kernels import gather
+    from policy.bind_ops.kernels import binned
 
     pts, feats, K, T = scene(B=2, C=8, h=3, w=4, device=device)
     feats = feats.float().requires_grad_()
     grad_out = torch.randn(pts.shape[0], pts.shape[1], 2 * 8, device=device)
     grads = {}
     for unroll in (1, 4):
-        monkeypatch.setattr(gather, "CELL_UNROLL", unroll)
+        monkeypatch.setattr(binned, "CELL_UNROLL", unroll)
         out, _ = ops.gather_features(*f32(pts), feats, *f32(K, T), IMAGE, backend="warp", deterministic=True)
         grads[unroll] = torch.autograd.grad(out, feats, grad_out)[0]
     assert torch.equal(grads[1], grads[4]) and float(grads[1].abs().sum()) > 0

@@ -5,10 +5,9 @@ docs/kernels.md.
 """
 
 from bindgen.warp_runtime import init_warp
+from policy.bind_ops.kernels.binned import binned_scratch_sizes, gather_backward_binned
 from policy.bind_ops.kernels.gather import (
-    binned_scratch_sizes,
     gather_backward_atomic,
-    gather_backward_binned,
     gather_backward_scatter,
     gather_forward,
     scatter_plan,
