@@ -44,6 +44,7 @@ reads it, e.g. `bindgen.dataset.frames.SHM_HEADROOM`):
 * `stats`: numeric and image statistics, their dataset-level aggregation.
 * `frames`: PNG/JPEG encoding and the shared-memory frame batches the encoder processes read.
 * `output`: `check_output`, and the writers of the JSON and tasks metadata files.
+* `checks`: `check_batch`, the shape and value checks of a batch handed to the writer.
 * `writer`: `DatasetWriter`.
 * `reader`: `load_dataset` and `EpisodeStore`.
 """
