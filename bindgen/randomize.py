@@ -313,7 +313,7 @@ def _look_at(task: SceneTask, B: int) -> np.ndarray:
 
 
 def sample_cameras(task: SceneTask, seed: int, index: np.ndarray, cameras: CameraSpec):
-    """Scene-camera poses for episodes `index` (a name is resolved first: `camera_spec`).
+    """Scene-camera poses for episodes `index` from a spec (a name is refused: resolve it with `camera_spec`).
 
     Returns:
         (cam_pos (B, 3) [m], cam_quat (B, 4) wxyz MuJoCo, cam_fovy (B,) [deg]).

@@ -19,7 +19,7 @@ import torch
 
 from bindgen.errors import ConfigError
 from bindgen.outdir import json_safe, write_text_atomic
-from bindgen.randomize import FIXED, camera_record
+from bindgen.randomize import FIXED, WIDE, camera_record
 from policy.checkpoint import unwrap
 from policy.curriculum import LINEAR_RAMP
 from policy.train.config import DEFAULT_RES, RUN_FILES, TrainConfig
@@ -144,9 +144,8 @@ def _dataset_task(root: str):
 def data_info(cfg: TrainConfig) -> dict[str, Any]:
     """Scene, object split, cameras, resolution (W, H) and seed of the training demos (for evaluation)."""
     if cfg.stream:
-        cameras = camera_record(cfg.cameras) if cfg.cameras is not None else \
-            ("fixed" if cfg.curriculum in (None, "fixed") else "wide")  # the widest seen
-        return {"scene": cfg.scene, "split": cfg.split or "full", "cameras": cameras,
+        widest = cfg.cameras or (FIXED if cfg.curriculum in (None, "fixed") else WIDE)  # the widest seen
+        return {"scene": cfg.scene, "split": cfg.split or "full", "cameras": camera_record(widest),
                 "res": list(cfg.res or DEFAULT_RES), "seed": cfg.seed, "pool": cfg.pool, "budget": cfg.budget,
                 "curriculum": cfg.curriculum}
     meta = _dataset_meta(cfg.source)
