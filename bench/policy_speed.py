@@ -33,10 +33,11 @@ from policy.config import config_from_dict
 from policy.processing import compute_stats
 
 
-def synthetic_batch(B: int, cfg, device) -> dict[str, torch.Tensor]:
+def synthetic_batch(B: int, cfg, device, seed: int = 0) -> dict[str, torch.Tensor]:
     H, W = cfg.image_size
     T = cfg.chunk
-    rng = np.random.default_rng(0)
+    rng = np.random.default_rng(seed)
+    gen = torch.Generator().manual_seed(seed)
     look = np.array([0.42, 0.0, 0.05])
     eye = look + np.array([np.cos(np.pi / 4), 0.0, np.sin(np.pi / 4)])
     Ks, Ts = intrinsics_from_fovy(45.0, W, H), extrinsics_from_mujoco(eye, quat_to_mat(look_at_quat(eye, look)))
@@ -53,7 +54,7 @@ def synthetic_batch(B: int, cfg, device) -> dict[str, torch.Tensor]:
     grip = rng.choice([0.0, 0.08], size=(B, T, 1))
     f = dict(dtype=torch.float32, device=device)
     return {
-        "images": torch.randint(0, 256, (B, 2, H, W, 3), dtype=torch.uint8, device=device),
+        "images": torch.randint(0, 256, (B, 2, H, W, 3), dtype=torch.uint8, generator=gen).to(device),
         "intrinsics": torch.tensor(K, **f),
         "extrinsics": torch.tensor(Tw, **f),
         "state": torch.tensor(np.concatenate([tcp, rot[:, 0], rng.uniform(0, 0.08, (B, 1))], -1), **f),
@@ -80,14 +81,21 @@ def profile_steps(step, n: int, cuda: bool, top: int = 12) -> tuple[list[dict], 
     return ops, ev.table(sort_by=sort, row_limit=40)
 
 
-def bench(name: str, B: int, backend: str, device: torch.device, steps: int, warmup: int, profile_n: int = 0,
-          grid: int | None = None) -> dict:
+def policy_overrides(name: str, backend: str, grid: int | None = None) -> dict:
+    """The config overrides a backend word names: BACKEND[+amp][+keep][+compile] (BIND's scorer; others: {})."""
     be, *flags = backend.split("+")
     cfg = {"backend": be, "scorer_amp": "amp" in flags} if name == "bind" else {}
     if name == "bind" and "keep" in flags:
         cfg["scorer_recompute"] = False
     if name == "bind" and grid:
         cfg["pixel_grid"] = grid
+    return cfg
+
+
+def bench(name: str, B: int, backend: str, device: torch.device, steps: int, warmup: int, profile_n: int = 0,
+          grid: int | None = None) -> dict:
+    flags = backend.split("+")[1:]
+    cfg = policy_overrides(name, backend, grid)
     batch = synthetic_batch(B, config_from_dict(name, cfg), device)
     # the stats also give BIND its (data-driven) height range
     pol = make_policy(name, cfg, stats=compute_stats(batch["state"], batch["action"])).to(device)

@@ -44,7 +44,10 @@ class Runner:
 
     def run(self, name: str, cmd: str) -> int | None:
         log = open(Q / f"{name}.log", "w")  # noqa: SIM115
-        env = dict(os.environ, Q=str(Q), PYTHONUNBUFFERED="1")
+        # The checkout is not installed on the device: its root goes on the path of every job (a bench script's
+        # sys.path[0] is bench/, so `import bindgen` would fail on a call that did not source inst.sh).
+        path = os.pathsep.join(p for p in (os.environ.get("PYTHONPATH"), os.getcwd()) if p)
+        env = dict(os.environ, Q=str(Q), PYTHONUNBUFFERED="1", PYTHONPATH=path)
         self.child = subprocess.Popen(["bash", "-c", cmd], stdout=log, stderr=subprocess.STDOUT, env=env,
                                       start_new_session=True)
         killed = False

@@ -15,6 +15,8 @@ JOBS = [
     {"name": "policy_speed", "est_s": 90, "done": None,
      "cmd": "OUT=$Q python3 bench/policy_speed.py --policies bind act motion_tracks diffusion --batch 64 --steps 10 "
             "--backend torch torch+amp factored+amp factored+amp+keep | tee $Q/policy_speed.jsonl"},
+    {"name": "equivalence", "est_s": 100, "done": None,
+     "cmd": "OUT=$Q python3 bench/equivalence.py --backends torch factored+amp factored+amp+keep --steps 500"},
     {"name": "policy_speed_p56", "est_s": 60, "done": None,
      "cmd": "python3 bench/policy_speed.py --policies bind --batch 64 --steps 10 --grid 56 "
             "--backend torch factored+amp factored+amp+keep | tee $Q/policy_speed_p56.jsonl"},

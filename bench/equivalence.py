@@ -1,0 +1,116 @@
+"""Does a BIND scorer backend train like the torch reference? The same initial weights, the same batches, the
+same AdamW steps, one loss curve per backend; one JSON line per backend against the first (the reference).
+
+The batches are `--pool` synthetic 128 x 128 batches (bench/policy_speed.py's: the cube scene's camera, a wrist
+camera, random images, targets near the TCP), cycled, so the run needs no simulator and the loss falls by fitting
+them. Each step is the trainer's: bf16 autocast on CUDA (fp32 on CPU), AdamW, no clipping. Reported per backend:
+the loss every `--log-every` steps (the mean of that window), the mean loss of the last window, and its relative
+difference to the reference's (`final_rel_diff`) with the largest such difference over the windows after the
+first (`max_rel_diff`); `within_tol` says whether final_rel_diff <= --tol (issue 17: 2 % after 500 steps).
+
+    PYTHONPATH=$PWD python bench/equivalence.py                       # CUDA: torch vs factored+amp, 500 steps
+    PYTHONPATH=$PWD python bench/equivalence.py --backends torch fused factored+amp --steps 300
+    PYTHONPATH=$PWD python bench/equivalence.py --small --steps 4     # CPU smoke test (tiny config, 32 x 32)
+
+Writes the lines to $OUT/equivalence.jsonl as well when OUT is set.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+import torch
+from benchlog import emit, out_path  # bench/ is sys.path[0] when a bench script runs
+from policy_speed import policy_overrides, synthetic_batch
+
+from bindgen.errors import ConfigError
+from policy import make_policy
+from policy.config import config_from_dict
+from policy.processing import compute_stats
+
+SMALL = dict(backbone=dict(name="cnn", feature_dim=8, widths=(8, 8, 8), norm_groups=2, token_dim=8, stride=4),
+             image_size=(32, 32), pixel_grid=6, n_heights=4, scorer_hidden=(16, 16), phi_dim=8, head_hidden=(16,),
+             query_hidden=8)
+
+
+def train_curve(backend: str, pool: list[dict], stats: dict, steps: int, log_every: int, lr: float, seed: int,
+                device: torch.device, small: bool) -> tuple[list[float], dict, float]:
+    """Trains BIND with `backend` from seed `seed` -> (window-mean losses, initial state dict, seconds)."""
+    cfg = {**(SMALL if small else {}), **policy_overrides("bind", backend)}
+    torch.manual_seed(seed)
+    pol = make_policy("bind", cfg, stats=stats).to(device)
+    init = {k: v.detach().clone() for k, v in pol.state_dict().items()}
+    opt = torch.optim.AdamW(pol.parameters(), lr=lr)
+    cuda = device.type == "cuda"
+    losses = torch.zeros(steps, device=device)
+    t0 = time.perf_counter()
+    for i in range(steps):
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=cuda):
+            loss, _ = pol(pool[i % len(pool)])
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        losses[i] = loss.detach()  # no host sync inside the loop
+    curve = losses.cpu()
+    dt = time.perf_counter() - t0
+    windows = [float(curve[i:i + log_every].mean()) for i in range(0, steps, log_every)]
+    return windows, init, dt
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--backends", nargs="+", default=["torch", "factored+amp"],
+                    help="BIND scorer backends (BACKEND[+amp][+keep], as policy_speed.py); the first is the reference")
+    ap.add_argument("--steps", type=int, default=500)
+    ap.add_argument("--batch", type=int, default=64)
+    ap.add_argument("--pool", type=int, default=8, help="distinct synthetic batches, cycled")
+    ap.add_argument("--log-every", type=int, default=25)
+    ap.add_argument("--lr", type=float, default=3e-4)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--tol", type=float, default=0.02, help="relative difference of the final loss allowed")
+    ap.add_argument("--small", action="store_true", help="tiny config, 32 x 32 (CPU smoke test)")
+    ap.add_argument("--device", default=None, help="cuda (default when present) or cpu")
+    args = ap.parse_args()
+    for name in ("steps", "batch", "pool", "log_every"):
+        if getattr(args, name) < 1:
+            ap.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    for backend in args.backends:
+        try:
+            config_from_dict("bind", policy_overrides("bind", backend))
+        except ConfigError as e:
+            ap.error(f"--backends {backend}: {e}")
+    if args.device not in (None, "cpu", "cuda"):
+        ap.error(f"--device {args.device}: choose cpu or cuda")
+    device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    cfg = config_from_dict("bind", SMALL if args.small else {})
+    pool = [synthetic_batch(args.batch, cfg, device, seed=args.seed + i) for i in range(args.pool)]
+    stats = compute_stats(torch.cat([b["state"] for b in pool]), torch.cat([b["action"] for b in pool]))
+    card = torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu"
+    ref = ref_init = None
+    for backend in args.backends:
+        try:
+            curve, init, dt = train_curve(backend, pool, stats, args.steps, args.log_every, args.lr, args.seed,
+                                          device, args.small)
+        except Exception as e:  # one failing backend (a missing Warp, an OOM) must not hide the others
+            emit({"bench": "equivalence", "backend": backend, "card": card, "error": repr(e)[:300]},
+                 out_path("equivalence.jsonl"))
+            continue
+        rec = {"bench": "equivalence", "backend": backend, "card": card, "steps": args.steps, "batch": args.batch,
+               "pool": args.pool, "lr": args.lr, "seed": args.seed, "log_every": args.log_every,
+               "seconds": round(dt, 2), "curve": [round(x, 5) for x in curve], "final_loss": round(curve[-1], 5)}
+        if ref is None:
+            ref, ref_init, rec["reference"] = curve, init, True
+        else:
+            same = all(torch.equal(init[k], ref_init[k]) for k in ref_init) and init.keys() == ref_init.keys()
+            diffs = [abs(a - b) / max(abs(b), 1e-12) for a, b in zip(curve, ref, strict=True)]
+            rec.update(reference=args.backends[0], same_init=same, final_rel_diff=round(diffs[-1], 5),
+                       max_rel_diff=round(max(diffs[1:] or diffs), 5), tol=args.tol,
+                       within_tol=bool(same and diffs[-1] <= args.tol))
+        emit(rec, out_path("equivalence.jsonl"))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
