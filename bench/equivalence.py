@@ -3,10 +3,11 @@ same AdamW steps, one loss curve per backend; one JSON line per backend against 
 
 The batches are `--pool` synthetic 128 x 128 batches (bench/policy_speed.py's: the cube scene's camera, a wrist
 camera, random images, targets near the TCP), cycled, so the run needs no simulator and the loss falls by fitting
-them. Each step is the trainer's: bf16 autocast on CUDA (fp32 on CPU), AdamW, no clipping. Reported per backend:
-the loss every `--log-every` steps (the mean of that window), the mean loss of the last window, and its relative
-difference to the reference's (`final_rel_diff`) with the largest such difference over the windows after the
-first (`max_rel_diff`); `within_tol` says whether final_rel_diff <= --tol (issue 17: 2 % after 500 steps).
+them. Each step is the trainer's: bf16 autocast on CUDA (fp32 on CPU unless --autocast on), AdamW, no clipping.
+Reported per backend: the loss every `--log-every` steps (the mean of that window), the mean loss of the last
+window, and its relative difference to the reference's (`final_rel_diff`) with the largest such difference over
+the windows after the first (`max_rel_diff`); `within_tol` says whether final_rel_diff <= --tol (issue 17: 2 %
+after 500 steps).
 
     PYTHONPATH=$PWD python bench/equivalence.py                       # CUDA: torch vs factored+amp, 500 steps
     PYTHONPATH=$PWD python bench/equivalence.py --backends torch fused factored+amp --steps 300
@@ -36,18 +37,17 @@ SMALL = dict(backbone=dict(name="cnn", feature_dim=8, widths=(8, 8, 8), norm_gro
 
 
 def train_curve(backend: str, pool: list[dict], stats: dict, steps: int, log_every: int, lr: float, seed: int,
-                device: torch.device, small: bool) -> tuple[list[float], dict, float]:
+                device: torch.device, small: bool, autocast: bool) -> tuple[list[float], dict, float]:
     """Trains BIND with `backend` from seed `seed` -> (window-mean losses, initial state dict, seconds)."""
     cfg = {**(SMALL if small else {}), **policy_overrides("bind", backend)}
     torch.manual_seed(seed)
     pol = make_policy("bind", cfg, stats=stats).to(device)
     init = {k: v.detach().clone() for k, v in pol.state_dict().items()}
     opt = torch.optim.AdamW(pol.parameters(), lr=lr)
-    cuda = device.type == "cuda"
     losses = torch.zeros(steps, device=device)
     t0 = time.perf_counter()
     for i in range(steps):
-        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=cuda):
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=autocast):
             loss, _ = pol(pool[i % len(pool)])
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -72,6 +72,8 @@ def main() -> int:
     ap.add_argument("--tol", type=float, default=0.02, help="relative difference of the final loss allowed")
     ap.add_argument("--small", action="store_true", help="tiny config, 32 x 32 (CPU smoke test)")
     ap.add_argument("--device", default=None, help="cuda (default when present) or cpu")
+    ap.add_argument("--autocast", choices=["auto", "on", "off"], default="auto",
+                    help="bf16 autocast of the step (auto: on CUDA only, as the trainer; on: also on the CPU)")
     args = ap.parse_args()
     for name in ("steps", "batch", "pool", "log_every"):
         if getattr(args, name) < 1:
@@ -87,18 +89,19 @@ def main() -> int:
     cfg = config_from_dict("bind", SMALL if args.small else {})
     pool = [synthetic_batch(args.batch, cfg, device, seed=args.seed + i) for i in range(args.pool)]
     stats = compute_stats(torch.cat([b["state"] for b in pool]), torch.cat([b["action"] for b in pool]))
+    autocast = args.autocast == "on" or (args.autocast == "auto" and device.type == "cuda")
     card = torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu"
     ref = ref_init = None
     for backend in args.backends:
         try:
             curve, init, dt = train_curve(backend, pool, stats, args.steps, args.log_every, args.lr, args.seed,
-                                          device, args.small)
+                                          device, args.small, autocast)
         except Exception as e:  # one failing backend (a missing Warp, an OOM) must not hide the others
             emit({"bench": "equivalence", "backend": backend, "card": card, "error": repr(e)[:300]},
                  out_path("equivalence.jsonl"))
             continue
         rec = {"bench": "equivalence", "backend": backend, "card": card, "steps": args.steps, "batch": args.batch,
-               "pool": args.pool, "lr": args.lr, "seed": args.seed, "log_every": args.log_every,
+               "pool": args.pool, "autocast": autocast, "lr": args.lr, "seed": args.seed, "log_every": args.log_every,
                "seconds": round(dt, 2), "curve": [round(x, 5) for x in curve], "final_loss": round(curve[-1], 5)}
         if ref is None:
             ref, ref_init, rec["reference"] = curve, init, True
