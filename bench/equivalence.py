@@ -59,6 +59,15 @@ def train_curve(backend: str, pool: list[dict], stats: dict, steps: int, log_eve
     return windows, init, dt
 
 
+def compare(curve: list[float], ref: list[float], tol: float) -> dict:
+    """A loss curve against the reference's (window means, same steps) -> the relative differences and the verdict."""
+    if len(curve) != len(ref) or not ref:
+        raise ValueError(f"curves of {len(curve)} and {len(ref)} windows")
+    diffs = [abs(a - b) / max(abs(b), 1e-12) for a, b in zip(curve, ref, strict=True)]
+    return {"final_rel_diff": round(diffs[-1], 5), "max_rel_diff": round(max(diffs[1:] or diffs), 5), "tol": tol,
+            "within_tol": diffs[-1] <= tol}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--backends", nargs="+", default=["torch", "factored+amp"],
@@ -106,11 +115,9 @@ def main() -> int:
         if ref is None:
             ref, ref_init, rec["reference"] = curve, init, True
         else:
-            same = all(torch.equal(init[k], ref_init[k]) for k in ref_init) and init.keys() == ref_init.keys()
-            diffs = [abs(a - b) / max(abs(b), 1e-12) for a, b in zip(curve, ref, strict=True)]
-            rec.update(reference=args.backends[0], same_init=same, final_rel_diff=round(diffs[-1], 5),
-                       max_rel_diff=round(max(diffs[1:] or diffs), 5), tol=args.tol,
-                       within_tol=bool(same and diffs[-1] <= args.tol))
+            same = init.keys() == ref_init.keys() and all(torch.equal(init[k], ref_init[k]) for k in ref_init)
+            rec.update(reference=args.backends[0], same_init=same, **compare(curve, ref, args.tol))
+            rec["within_tol"] = rec["within_tol"] and same
         emit(rec, out_path("equivalence.jsonl"))
     return 0
 
