@@ -113,8 +113,8 @@ def test_recompute_and_chunking_change_only_the_summation_order():
     # The logits of a candidate do not depend on its chunk, up to float32 rounding: BLAS picks its kernel (and so
     # its summation order) by the GEMM's shape, which differs from CPU to CPU; 1e-5 is well above that (~6e-7 seen)
     # and far below what a wrong chunk boundary gives. Invalid candidates hold the same sentinel either way.
-    valid = b > -1e8
-    assert torch.equal(valid, a > -1e8) and torch.equal(a[~valid], b[~valid])
+    valid = data[3][:, None, :].expand_as(b)  # the volume's own mask, (B, V) -> (B, T, V)
+    assert torch.equal(a[~valid], b[~valid])
     assert max_rel_err(a[valid], b[valid]) < 1e-5
     for x, y in zip(ga, gb, strict=True):  # weight gradients are summed over chunks in another order
         assert rel_err(x, y) < 1e-6
