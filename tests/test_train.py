@@ -426,17 +426,29 @@ def test_adaptive_curriculum_re_evaluates_inside_the_training_loop_and_resumes(t
 
 
 def test_ddp_two_ranks_gloo(tmp_path):
-    """torchrun -m policy.train on 2 CPU processes (endless stream): both ranks take every step, their
-    episode ids are disjoint, their parameters end bit-identical; the checkpoint then resumes on 1 process."""
+    """torchrun on 2 CPU processes (endless stream), through `policy.train`'s main: both ranks take every
+    step, their episode ids are disjoint, their parameters end bit-identical, and no gloo thread is left
+    once training has returned (a group that outlives `destroy_process_group` races the interpreter's exit:
+    an occasional SIGABRT); the checkpoint then resumes on 1 process."""
     run = tmp_path / "ddp"
+    entry = tmp_path / "train_entry.py"  # `python -m policy.train`, then a look at the threads still running
+    entry.write_text("import glob, json, sys\n"
+                     "from policy.train.cli import main\n"
+                     "rc = main(sys.argv[1:])\n"
+                     "names = [open(p).read().strip() for p in glob.glob('/proc/self/task/*/comm')]\n"
+                     "print('THREADS_LEFT ' + json.dumps(sorted(n for n in names if 'gloo' in n)), file=sys.stderr)\n"
+                     "raise SystemExit(rc)\n")
     words = ["policy=bind", "source=stream", "steps=4", "batch=4", "log_every=2", "ckpt_every=2", "device=cpu",
              "res=32", "nworld=4", "ik_workers=0", "refresh=2", "chunk=4", "pixel_grid=8", "heights=8",
              "progress=false", f"out={run}"]
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO)}
     r = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
-                        "-m", "policy.train", *words], cwd=REPO, env=env, capture_output=True, text=True,
-                       timeout=300)
+                        str(entry), *words], cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-3000:]
+    if Path("/proc/self/task").is_dir():  # Linux: each rank names the gloo threads it still runs
+        left = [json.loads(line.split("THREADS_LEFT ", 1)[1]) for line in r.stderr.splitlines()
+                if "THREADS_LEFT " in line]
+        assert left == [[], []], left
     final = json.loads(r.stdout.strip().splitlines()[-1])
     assert final["world_size"] == 2 and final["steps"] == 4
     r0, r1 = final["ranks"]

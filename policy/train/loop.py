@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import json
 import signal
 import time
@@ -229,4 +230,11 @@ def train(cfg: TrainConfig, source=None) -> Path:
         if own_source and source is not None:
             source.close()
         if dist.enabled and torch.distributed.is_initialized():
+            # DDP's reducer holds the process group. This frame can outlive the call (an import made during
+            # training may keep its frames, and their `f_back` chain, alive: PyOpenGL's does under
+            # MUJOCO_GL=egl), and DDP sits in a reference cycle; left so, the group's gloo threads outlive
+            # `destroy_process_group` and race the interpreter's exit (an occasional SIGABRT). Freed here,
+            # the group is destroyed, its threads joined, by `destroy_process_group`.
+            model = None  # noqa: F841 - the closures' cell too
+            gc.collect()
             torch.distributed.destroy_process_group()

@@ -56,6 +56,11 @@ def setup_distributed(device: str | None) -> Dist:
     else:
         dev = torch.device(want)
     if world > 1 and not torch.distributed.is_initialized():
+        # Imported first: `torch.distributed.nn` (which DDP imports) binds the default group as a default
+        # argument of its functions when imported after `init_process_group`, and the group, with its gloo
+        # threads, then outlives `destroy_process_group` and races the interpreter's exit.
+        import torch.distributed.nn as _dist_nn  # noqa: F401
+
         torch.distributed.init_process_group(backend="nccl" if dev.type == "cuda" else "gloo",
                                              **({"device_id": dev} if dev.type == "cuda" else {}))
     return Dist(rank, world, local, dev)
