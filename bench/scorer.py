@@ -9,7 +9,9 @@ gradient against the float32 torch reference (relative error and cosine similari
   reference's path; `shared/bench/ref_gather.py` is the issue's baseline, run it in the same call);
 * ref_bf16: the same under bf16 autocast;
 * factored / factored_keep: policy/bind_ops/factored.py in float32, recomputing activations per chunk / keeping them;
-* factored_bf16 / factored_bf16_keep: the same under bf16 autocast (tensor-core GEMMs).
+* factored_bf16 / factored_bf16_keep: the same under bf16 autocast (tensor-core GEMMs);
+* factored_bf16_det: factored_bf16 with `deterministic=True` (gather sampling, ordered backward): the cost of a
+  bit-reproducible backward (`bitwise_repeat`: two backward passes gave the same map gradient bit for bit).
 
     python bench/scorer.py                       # GPU: reference shape (B16 N2 P56 D32 C32, 56 x 56) and B64 P32
     python bench/scorer.py --device cpu --small  # smoke test
@@ -39,7 +41,7 @@ SHAPES = {  # name: (B, N, P, D, C, map side)
 }
 SMALL = {"small": (2, 2, 8, 4, 8, 8)}
 CPU = {"cpu_b4_p32_d8": (4, 2, 32, 8, 32, 32)}  # a CPU-sized shape (the training grid, fewer heights)
-CASES = ("ref", "ref_bf16", "factored", "factored_keep", "factored_bf16", "factored_bf16_keep")
+CASES = ("ref", "ref_bf16", "factored", "factored_keep", "factored_bf16", "factored_bf16_keep", "factored_bf16_det")
 
 
 def emit(rec: dict) -> None:
@@ -72,14 +74,15 @@ def bench_shape(name, B, N, P, D, C, hw, device, timer, cases) -> None:
     for case in cases:
         amp = "bf16" in case
         keep = case.endswith("_keep")
+        det = case.endswith("_det")
         f = feats.clone().requires_grad_()
 
-        def fwd(f=f, case=case, amp=amp, keep=keep):
+        def fwd(f=f, case=case, amp=amp, keep=keep, det=det):
             with torch.autocast(device.type, dtype=torch.bfloat16, enabled=amp):
                 if case.startswith("ref"):
                     return scorer(points, z, valid, f, K, T, IMAGE, queries).float()
                 return factored.score_volume(scorer, points, z, valid, f, K, T, IMAGE, queries, P, D,
-                                             recompute=not keep)
+                                             recompute=not keep, deterministic=det)
 
         def fb(fwd=fwd, f=f):
             out = fwd()
@@ -102,11 +105,11 @@ def bench_shape(name, B, N, P, D, C, hw, device, timer, cases) -> None:
                 out, gf = fb()
             if case == "ref":
                 ref_logits, ref_grad = out.detach(), gf.detach()
-            acc = {}
+            acc = {"bitwise_repeat": bool(torch.equal(gf, fb()[1]))}  # the same map gradient, bit for bit?
             if ref_logits is not None:
                 ok = valid[:, None].expand_as(out)
-                acc = {"logits_rel_err": rel(out[ok], ref_logits[ok]), "logits_cos": cosine(out[ok], ref_logits[ok]),
-                       "dfeats_rel_err": rel(gf, ref_grad), "dfeats_cos": cosine(gf, ref_grad)}
+                acc.update(logits_rel_err=rel(out[ok], ref_logits[ok]), logits_cos=cosine(out[ok], ref_logits[ok]),
+                           dfeats_rel_err=rel(gf, ref_grad), dfeats_cos=cosine(gf, ref_grad))
             emit({"case": f"scorer/{case}", **shape, "fwd_ms": round(t_f, 3), "fwdbwd_ms": round(t_fb, 3),
                   "peak_above_inputs_GiB": None if peak is None else round(peak, 3), **acc})
             del out, gf

@@ -169,7 +169,8 @@ class BindPolicy(Policy):
         with self._scorer_precision(points):
             if c.backend == "factored":
                 logits = factored.score_volume(self.scorer, points, z, valid, feats, K, T_w2c, c.image_size, q,
-                                               c.pixel_grid, c.n_heights, recompute=c.scorer_recompute)
+                                               c.pixel_grid, c.n_heights, recompute=c.scorer_recompute,
+                                               deterministic=c.scorer_deterministic)
             else:
                 logits = self.scorer(points, z, valid, feats, K, T_w2c, c.image_size, q).float()
         return feats, K, T_w2c, points, z, valid, logits

@@ -254,6 +254,10 @@ class BindConfig(PolicyConfig):
         scorer_recompute: Backend "factored": recompute the candidates' hidden activations in the backward,
             a chunk of heights at a time, instead of keeping (B, V, hidden) tensors (less memory, ~1/3 more
             scorer compute).
+        scorer_deterministic: Backend "factored": sample the feature maps by explicit gathers whose backward
+            adds in a fixed order, so gradients are bit-reproducible run to run on CUDA too (grid_sample's
+            backward adds with atomics); slower (`bench/scorer.py`'s `*_det` cases). The Warp backends are
+            deterministic already.
     """
 
     pixel_grid: int = 32
@@ -278,6 +282,7 @@ class BindConfig(PolicyConfig):
     backend: str = "torch"
     scorer_amp: bool = False
     scorer_recompute: bool = True
+    scorer_deterministic: bool = False
 
     def __post_init__(self):
         super().__post_init__()
@@ -324,6 +329,8 @@ class BindConfig(PolicyConfig):
             raise _fail(c, "scorer_hidden", self.scorer_hidden, "backend 'fused' needs exactly 2 hidden layers")
         if not isinstance(self.scorer_recompute, bool):
             raise _fail(c, "scorer_recompute", self.scorer_recompute, "expected True or False")
+        if not isinstance(self.scorer_deterministic, bool):
+            raise _fail(c, "scorer_deterministic", self.scorer_deterministic, "expected True or False")
         if not isinstance(self.scorer_amp, bool):
             raise _fail(c, "scorer_amp", self.scorer_amp, "expected True or False")
         if self.scorer_amp and self.backend == "fused":

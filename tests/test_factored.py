@@ -126,3 +126,61 @@ def test_rejects_points_that_are_not_a_volume():
         factored.score_volume(scorer, points[:, :-1], z[:, :-1], valid[:, :-1], feats, K, T, IMAGE, queries, P, D)
     with pytest.raises(ShapeError, match="queries"):
         factored.score_volume(scorer, points, z, valid, feats, K, T, IMAGE, queries[..., :-1], P, D)
+
+
+@pytest.mark.parametrize("hw", [(12, 16), (3, 5)])
+def test_gather_sampling_equals_grid_sample(hw):
+    """The deterministic sampler is grid_sample(bilinear, zeros, align_corners=False), values and map gradient,
+    inside and outside the map (float64: to 1e-12); its coordinates take no gradient."""
+    torch.manual_seed(0)
+    f = torch.randn(3, 4, *hw, dtype=torch.float64, requires_grad=True)
+    gx, gy = (torch.rand(2, 3, 200, dtype=torch.float64) * 3.0 - 1.5).unbind(0)  # a third outside [-1, 1]
+    gx[0, :4] = torch.tensor([-1.0, 1.0, 0.0, -1.0 + 1.0 / hw[1]], dtype=torch.float64)  # edges, a pixel center
+    a, b = factored._sample(f, gx, gy), factored._sample(f, gx, gy, deterministic=True)
+    assert float((a - b).detach().abs().max()) < 1e-12
+    g = torch.randn_like(a)
+    (ga,), (gb,) = torch.autograd.grad(a, [f], g), torch.autograd.grad(b, [f], g)
+    assert float((ga - gb).abs().max()) < 1e-12
+    assert not torch.are_deterministic_algorithms_enabled()  # the backward restored torch's setting
+
+
+@pytest.mark.parametrize("device", devices())
+def test_deterministic_scoring_matches_the_default_path(device):
+    """deterministic=True changes how the maps are sampled and their gradient summed, not the result."""
+    data = setup(device, seed=4)
+    a, ga = factored_run(*data)
+    b, gb = factored_run(*data, deterministic=True)
+    valid = data[3][:, None, :].expand_as(a)
+    assert torch.equal(a[~valid], b[~valid])
+    assert max_rel_err(b[valid].cpu(), a[valid].cpu()) < 1e-5
+    for x, y in zip(gb, ga, strict=True):
+        assert rel_err(x.cpu(), y.cpu()) < 1e-5
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_deterministic_backward_is_bitwise_reproducible_on_cuda():
+    """On CUDA grid_sample's backward adds with atomics; deterministic=True gives the same gradients bit for bit
+    run to run (at a size where many candidates share map pixels)."""
+    gen = np.random.default_rng(5)
+    torch.manual_seed(5)
+    scorer = ops.CandidateScorer(N, C, HID, OUT, PE, Z_LO, Z_HI, backend="torch").cuda()
+    K, T = (x.float().cuda() for x in random_rig(4, gen))
+    P2, D2 = 16, 8
+    points, z, valid = ops.candidate_volume(K, T, IMAGE, P2, D2, Z_LO, Z_HI, 0.05, backend="torch")
+    feats = torch.randn(4, N, C, 6, 8, device="cuda")
+    queries = torch.randn(4, NQ, OUT, device="cuda")
+    grad = torch.randn(4, NQ, points.shape[1], device="cuda")
+
+    def run():
+        f = feats.clone().requires_grad_()
+        with torch.autocast("cuda", dtype=torch.bfloat16):
+            logits = factored.score_volume(scorer, points, z, valid, f, K, T, IMAGE, queries, P2, D2,
+                                           deterministic=True)
+        return torch.autograd.grad(logits, [f, *scorer.parameters()], grad)
+
+    first = run()
+    for _ in range(3):
+        for x, y in zip(run(), first, strict=True):
+            assert torch.equal(x, y)
+

@@ -86,6 +86,7 @@ def stats(batch):
         (BindConfig, dict(backend="fused", scorer_hidden=(64,)), "scorer_hidden"),
         (BindConfig, dict(backend="fused", scorer_amp=True), "scorer_amp"),
         (BindConfig, dict(scorer_amp="yes"), "scorer_amp"),
+        (BindConfig, dict(scorer_deterministic=1), "scorer_deterministic"),
         (BindConfig, dict(image_size=(130, 128)), "image_size"),
         (ACTConfig, dict(dropout=1.5), "dropout"),
         (ACTConfig, dict(loss="huber"), "loss"),
@@ -829,6 +830,19 @@ def _warp_ok() -> bool:
     except ImportError:
         return False
     return True
+
+
+def test_bind_factored_deterministic_agrees_with_the_default(batch, stats):
+    """scorer_deterministic=True (gather sampling, ordered backward) reaches the scorer and changes no result."""
+    out = {}
+    for det in (False, True):
+        torch.manual_seed(0)
+        pol = make_policy("bind", tiny("bind", backend="factored", scorer_deterministic=det), stats=stats)
+        loss, _ = pol(batch)
+        loss.backward()
+        out[det] = (loss.detach(), pol.backbone.stem[0].weight.grad.clone())
+    torch.testing.assert_close(out[True][0], out[False][0], atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(out[True][1], out[False][1], atol=1e-5, rtol=1e-4)
 
 
 @pytest.mark.skipif(not _warp_ok(), reason="Warp kernels (policy.bind_ops.kernels) not importable")

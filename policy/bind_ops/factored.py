@@ -25,6 +25,8 @@ The result equals `CandidateScorer(backend="torch")` with the same weights up to
 
 from __future__ import annotations
 
+from contextlib import contextmanager
+
 import torch
 import torch.nn.functional as F
 from torch.utils.checkpoint import checkpoint
@@ -44,11 +46,72 @@ def _grid_coords(P: int, dtype, device) -> torch.Tensor:
     return torch.stack([gx, gy], dim=-1)
 
 
-def _sample(feats_m: torch.Tensor, gx: torch.Tensor, gy: torch.Tensor) -> torch.Tensor:
-    """Bilinear zero-padded samples of maps (B, C, h, w) at normalized coords (B, L) -> (B, L, C) (a view)."""
+def _sample(feats_m: torch.Tensor, gx: torch.Tensor, gy: torch.Tensor, deterministic: bool = False) -> torch.Tensor:
+    """Bilinear zero-padded samples of maps (B, C, h, w) at normalized coords (B, L) -> (B, L, C) (a view);
+    `deterministic`: by `_GatherSample` (bit-reproducible map gradient on CUDA too)."""
+    if deterministic:
+        return _GatherSample.apply(feats_m, gx, gy)
     grid = torch.stack([gx, gy], dim=-1)[:, None]  # (B, 1, L, 2)
     s = F.grid_sample(feats_m, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
     return s[:, :, 0].transpose(1, 2)
+
+
+@contextmanager
+def _deterministic_algorithms():
+    """Within: torch's deterministic algorithms (the previous setting comes back on exit)."""
+    prev = torch.are_deterministic_algorithms_enabled()
+    warn_only = torch.is_deterministic_algorithms_warn_only_enabled()
+    torch.use_deterministic_algorithms(True)
+    try:
+        yield
+    finally:
+        torch.use_deterministic_algorithms(prev, warn_only=warn_only)
+
+
+class _GatherSample(torch.autograd.Function):
+    """`grid_sample(bilinear, zeros, align_corners=False)` as four explicit corner gathers from a channel-last
+    copy of the maps. Its backward adds the map gradient with `index_put_(accumulate=True)` under torch's
+    deterministic algorithms (sorted indices, a fixed summation order), where grid_sample's CUDA backward adds
+    with atomics, whose order (and so the gradient's last bits) changes from run to run. The coordinates take
+    no gradient (the candidates are not learned).
+
+    Cost: the corner indices and weights (B, L, 4) are kept for the backward, and the backward sorts 4 B L
+    indices, so it is slower and needs more memory than grid_sample's (`bench/scorer.py`, `*_det` cases)."""
+
+    @staticmethod
+    def forward(ctx, feats_m, gx, gy):
+        B, C, h, w = feats_m.shape
+        x = ((gx + 1.0) * w - 1.0) * 0.5  # pixel coordinates, align_corners=False
+        y = ((gy + 1.0) * h - 1.0) * 0.5
+        x0, y0 = torch.floor(x), torch.floor(y)
+        fx, fy = x - x0, y - y0
+        base = (torch.arange(B, device=feats_m.device) * (h * w))[:, None]
+        idx, wts = [], []
+        # grid_sample's corner order (nw, ne, sw, se), so the sum is formed in the same order
+        for dy, dx, wt in ((0, 0, (1 - fx) * (1 - fy)), (0, 1, fx * (1 - fy)), (1, 0, (1 - fx) * fy), (1, 1, fx * fy)):
+            xi, yi = x0 + dx, y0 + dy
+            inside = (xi >= 0) & (xi <= w - 1) & (yi >= 0) & (yi <= h - 1)
+            flat = yi.clamp(0, h - 1).long() * w + xi.clamp(0, w - 1).long()
+            idx.append(flat + base)
+            wts.append(wt * inside)
+        maps = feats_m.permute(0, 2, 3, 1).reshape(B * h * w, C)
+        out = None
+        for i, wt in zip(idx, wts, strict=True):
+            term = maps[i] * wt[..., None]
+            out = term if out is None else out + term
+        ctx.save_for_backward(torch.stack(idx), torch.stack(wts))
+        ctx.shape = (B, C, h, w)
+        return out
+
+    @staticmethod
+    def backward(ctx, grad_out):
+        idx, wts = ctx.saved_tensors
+        B, C, h, w = ctx.shape
+        grad = grad_out.new_zeros(B * h * w, C)
+        with _deterministic_algorithms():
+            for i, wt in zip(idx, wts, strict=True):  # one corner after the other: a fixed order
+                grad.index_put_((i.reshape(-1),), (grad_out * wt[..., None]).reshape(-1, C), accumulate=True)
+        return grad.view(B, h, w, C).permute(0, 3, 1, 2).contiguous(), None, None
 
 
 def _other_coords(points_n, K, T_w2c, m: int, H: int, W: int):
@@ -82,6 +145,7 @@ def score_volume(
     *,
     recompute: bool = True,
     chunk_elems: int = CHUNK_ELEMS,
+    deterministic: bool = False,
 ) -> torch.Tensor:
     """Logits of every candidate of a candidate volume for every chunk step, with `scorer`'s weights.
 
@@ -100,6 +164,9 @@ def score_volume(
         n_heights: D, its heights per ray.
         recompute: Recompute each chunk's activations in the backward instead of keeping them.
         chunk_elems: Activation elements per chunk (B * candidates * hidden width) when recomputing.
+        deterministic: Sample the maps by explicit gathers whose backward adds in a fixed order
+            (`_GatherSample`): the feature-map gradient is bit-reproducible on CUDA too, where grid_sample's
+            backward adds with atomics. Slower; the same values up to float rounding.
 
     Returns:
         logits (B, T, V) float32.
@@ -122,7 +189,7 @@ def score_volume(
         W1_views, W1_pe = W1[:, : N * C].unflatten(1, (N, C)), W1[:, N * C :]
         # Own view: each ray's pixel, sampled once -> (B, N, P*P, H1).
         g = _grid_coords(P, points.dtype, dev).reshape(1, P * P, 2).expand(B, -1, -1)
-        own = torch.stack([_sample(f32[:, n], g[..., 0], g[..., 1]) for n in range(N)], 1)  # (B, N, P*P, C)
+        own = torch.stack([_sample(f32[:, n], g[..., 0], g[..., 1], deterministic) for n in range(N)], 1)  # (B,N,PP,C)
         a_own = torch.einsum("bnlc,onc->bnlo", own, W1_views)
         # Height: one encoding per (sample, view, height) -> (B, N, D, H1).
         z_nd = z.view(B, N, D, P * P)[..., 0]
@@ -149,7 +216,7 @@ def score_volume(
         for k, m in enumerate(mm for mm in range(N) if mm != n):
             with torch.autocast(dev.type, enabled=False):
                 gx, gy = _other_coords(p, K, T_w2c, m, H, W)
-                s = _sample(f32[:, m], gx, gy)  # (B, L, C) float32
+                s = _sample(f32[:, m], gx, gy, deterministic)  # (B, L, C) float32
             a1 = torch.baddbmm(a1, s.to(cdt), w_oth[k].T.expand(B, -1, -1))
         h = F.gelu(a1)
         for i in range(0, len(w_hid), 2):
