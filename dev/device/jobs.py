@@ -10,7 +10,7 @@ JOBS = [
      "cmd": "python3 -m pytest -q -p no:cacheprovider tests/test_factored.py 2>&1 | tail -30"},
     {"name": "ref_gather", "est_s": 40, "done": None,
      "cmd": f"python3 {REF} | tee $Q/ref_gather.jsonl"},
-    {"name": "scorer_bench", "est_s": 45, "done": None,
+    {"name": "scorer_bench", "est_s": 55, "done": None,  # 7 cases x 2 shapes
      "cmd": "OUT=$Q python3 bench/scorer.py --iters 5 --shapes reference train_b64_p32"},
     {"name": "policy_speed", "est_s": 90, "done": None,
      "cmd": "OUT=$Q python3 bench/policy_speed.py --policies bind act motion_tracks diffusion --batch 64 --steps 10 "
