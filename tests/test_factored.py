@@ -183,4 +183,3 @@ def test_deterministic_backward_is_bitwise_reproducible_on_cuda():
     for _ in range(3):
         for x, y in zip(run(), first, strict=True):
             assert torch.equal(x, y)
-

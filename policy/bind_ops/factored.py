@@ -75,7 +75,7 @@ class _GatherSample(torch.autograd.Function):
     with atomics, whose order (and so the gradient's last bits) changes from run to run. The coordinates take
     no gradient (the candidates are not learned).
 
-    Cost: the corner indices and weights (B, L, 4) are kept for the backward, and the backward sorts 4 B L
+    Cost: the corner indices and weights (4, B, L) are kept for the backward, and the backward sorts 4 B L
     indices, so it is slower and needs more memory than grid_sample's (`bench/scorer.py`, `*_det` cases)."""
 
     @staticmethod
