@@ -1,10 +1,11 @@
-"""BIND's fidelity levers, one `just study data-scaling` per lever against today's defaults (issue 16).
+"""BIND's fidelity levers, one `just study data-scaling` per lever against the earlier defaults (issue 16).
 
 Each lever is one study directory `ROOT/LEVER` holding BIND cells (50 demos, one seed by default) trained with
-the lever's extra words; the studies run `--jobs` at a time on one device (each is resumable, so the same
-command on the same machine, or with the finished `cells/*/cell.json` carried to another one, goes on), then
-the table is written from the cell records: `ROOT/ablation.md` and `ROOT/ablation.json`, one row per lever,
-one column per evaluation (in distribution, OOD object, OOD viewpoint, each protocol).
+the lever's extra words. `--jobs` trainings run at a time on one device: studies side by side, or one study's
+cells side by side when there are fewer levers than jobs. Each study is resumable: the same command on the same
+machine, or with the finished `cells/*/cell.json` carried to another one, goes on. Then the table is written
+from the cell records: `ROOT/ablation.md` and `ROOT/ablation.json`, one row per lever, one column per
+evaluation (in distribution, OOD object, OOD viewpoint, each protocol).
 
     python bench/ablation.py --root runs/ablation --device cuda --jobs 6          # every lever
     python bench/ablation.py --root runs/ablation --levers baseline tcp_query     # some
@@ -30,33 +31,45 @@ from pathlib import Path
 COMMON = ["policies=bind", "demos=50", "seeds=0", "batch=32"]
 """Study words shared by every lever (the previous H100/H200 runs' setting)."""
 
-OLD = ["z_range=0,0.45", "cam_margin=0.05"]
-"""The height range of the earlier results (fixed 0-0.45 m, 5 cm below each camera): every lever but
-`height_data` keeps it, so each row changes one thing against the baseline."""
+OLD = ["z_range=0,0.45", "cam_margin=0.05", "query_cond=gripper", "chunk_stride=1"]
+"""The earlier defaults (before 2026-12-21's ablation picked today's): fixed heights 0-0.45 m, 5 cm below each
+camera, queries from the gripper opening, consecutive frames. Every lever but `defaults` and `all` starts from
+them, so each row changes one thing against the baseline whatever today's defaults are."""
+
+
+def _train(*words: str) -> list[str]:
+    """OLD with `words` on top; a later word replaces an earlier one with the same key."""
+    merged = {w.split("=", 1)[0]: w for w in (*OLD, *words)}
+    return list(merged.values())
+
 
 LEVERS: dict[str, dict] = {
     # name: study words (on top of COMMON and --study-words) and training words (train="...")
-    "baseline": {"study": [], "train": [*OLD], "what": "the earlier defaults (backend torch, fixed heights)"},
-    "factored": {"study": [], "train": [*OLD, "backend=factored", "scorer_amp=true"],
+    "baseline": {"study": [], "train": _train(), "what": "the earlier defaults (backend torch, fixed heights)"},
+    "factored": {"study": [], "train": _train("backend=factored", "scorer_amp=true"),
                  "what": "the factored scorer in bf16 (speed lever; its loss must track the baseline's)"},
-    "height_data": {"study": [], "train": [], "what": "heights from the data (TCP z +-5 %, 1 cm below cameras)"},
-    "tcp_query": {"study": [], "train": [*OLD, "query_cond=tcp_global"], "what": "queries from the TCP's features"},
-    "stride2": {"study": [], "train": [*OLD, "chunk_stride=2"], "what": "chunk of 8 waypoints 0.2 s apart"},
-    "grid48": {"study": [], "train": [*OLD, "pixel_grid=48"], "what": "P = 48"},
-    "grid56": {"study": [], "train": [*OLD, "pixel_grid=56"], "what": "P = 56 (the reference's)"},
-    "lr_ref": {"study": [], "train": [*OLD, "lr=5e-5", "warmup=0", "min_lr_ratio=1", "weight_decay=0.0001"],
+    "height_data": {"study": [], "train": ["query_cond=gripper", "chunk_stride=1"],
+                    "what": "heights from the data (TCP z +-5 %, 1 cm below cameras)"},
+    "tcp_query": {"study": [], "train": _train("query_cond=tcp_global"), "what": "queries from the TCP's features"},
+    "stride2": {"study": [], "train": _train("chunk_stride=2"), "what": "chunk of 8 waypoints 0.2 s apart"},
+    "grid48": {"study": [], "train": _train("pixel_grid=48"), "what": "P = 48"},
+    "grid56": {"study": [], "train": _train("pixel_grid=56"), "what": "P = 56 (the reference's)"},
+    "lr_ref": {"study": [], "train": _train("lr=5e-5", "warmup=0", "min_lr_ratio=1", "weight_decay=0.0001"),
                "what": "the reference's AdamW 5e-5 constant, weight decay 1e-4"},
-    "steps2x": {"study": ["steps=8000"], "train": [*OLD], "what": "twice the steps"},
+    "steps2x": {"study": ["steps=8000"], "train": _train(), "what": "twice the steps"},
     "all": {"study": [], "train": ["backend=factored", "scorer_amp=true", "query_cond=tcp_global", "chunk_stride=2"],
             "what": "the levers together (heights from the data, factored, TCP queries, stride 2)"},
+    "defaults": {"study": [], "train": [],
+                 "what": "today's defaults (heights from the data, TCP queries, stride 2, backend torch)"},
 }
 
 
-def study_words(lever: str, root: Path, extra: list[str], steps: int, device: str) -> list[str]:
-    """The lever's study command; later words replace earlier ones with the same key (COMMON < extra < lever)."""
+def study_words(lever: str, root: Path, extra: list[str], steps: int, device: str, cell_jobs: int = 1) -> list[str]:
+    """The lever's study command, `cell_jobs` of its cells at a time; later words replace earlier ones with the
+    same key (COMMON < extra < lever)."""
     spec = LEVERS[lever]
     merged: dict[str, str] = {}
-    for w in [*COMMON, f"steps={steps}", f"device={device}", "jobs=1", *extra, *spec["study"]]:
+    for w in [*COMMON, f"steps={steps}", f"device={device}", f"jobs={cell_jobs}", *extra, *spec["study"]]:
         merged[w.split("=", 1)[0]] = w
     words = ["study", "data-scaling", f"out={root / lever}", *merged.values()]
     if spec["train"]:
@@ -65,7 +78,10 @@ def study_words(lever: str, root: Path, extra: list[str], steps: int, device: st
 
 
 def run(levers: list[str], root: Path, extra: list[str], steps: int, device: str, jobs: int) -> None:
+    """Runs the levers' studies, `jobs` trainings at a time on the device: min(jobs, levers) studies at once,
+    each running jobs // that many of its cells at a time (the 3-seed headline is one study of 6 cells)."""
     pending, running = list(levers), {}
+    cell_jobs = max(1, jobs // max(1, min(jobs, len(levers))))
     stopping = []
 
     def stop(signum, frame):
@@ -82,7 +98,7 @@ def run(levers: list[str], root: Path, extra: list[str], steps: int, device: str
     while pending or running:
         while pending and len(running) < jobs and not stopping:
             lever = pending.pop(0)
-            words = study_words(lever, root, extra, steps, device)
+            words = study_words(lever, root, extra, steps, device, cell_jobs)
             (root / lever).mkdir(parents=True, exist_ok=True)
             log = open(root / lever / "study.log", "a")  # noqa: SIM115
             print(f"start {lever}: bindgen " + " ".join(shlex.quote(w) for w in words), flush=True)

@@ -6,31 +6,58 @@ REF = ".device/ref/ref_gather.py"  # a copy of ../shared/bench/ref_gather.py (sh
 
 JOBS = [
     # ---- issue 17: the scorer's CUDA tests and timing, the torch baseline in the same call -----------------
-    {"name": "scorer_tests_cuda", "est_s": 60, "done": None,
+    {"name": "scorer_tests_cuda", "est_s": 60, "done": f"{M}/scorer-tests-cuda-h100-2026-12-21.log",
      "cmd": "python3 -m pytest -q -p no:cacheprovider tests/test_factored.py 2>&1 | tail -30"},
-    {"name": "ref_gather", "est_s": 40, "done": None,
+    {"name": "ref_gather", "est_s": 40, "done": f"{M}/ref-gather-h100-2026-12-21.txt",
      "cmd": f"python3 {REF} | tee $Q/ref_gather.jsonl"},
-    {"name": "scorer_bench", "est_s": 55, "done": None,  # 7 cases x 2 shapes
+    {"name": "scorer_bench", "est_s": 55, "done": f"{M}/scorer-h100-2026-12-21.jsonl",  # 7 cases x 2 shapes
      "cmd": "OUT=$Q python3 bench/scorer.py --iters 5 --shapes reference train_b64_p32"},
-    {"name": "policy_speed", "est_s": 90, "done": None,
+    {"name": "policy_speed", "est_s": 90, "done": f"{M}/policy-speed-h100-2026-12-21.jsonl",
      "cmd": "OUT=$Q python3 bench/policy_speed.py --policies bind act motion_tracks diffusion --batch 64 --steps 10 "
             "--backend torch torch+amp factored+amp factored+amp+keep | tee $Q/policy_speed.jsonl"},
-    {"name": "equivalence", "est_s": 100, "done": None,
+    {"name": "equivalence", "est_s": 100, "done": f"{M}/equivalence-h100-2026-12-21.jsonl",
      "cmd": "OUT=$Q python3 bench/equivalence.py --backends torch factored+amp factored+amp+keep --steps 500"},
-    {"name": "policy_speed_p56", "est_s": 60, "done": None,
+    {"name": "policy_speed_p56", "est_s": 60, "done": f"{M}/policy-speed-h100-2026-12-21.jsonl",
      "cmd": "python3 bench/policy_speed.py --policies bind --batch 64 --steps 10 --grid 56 "
             "--backend torch factored+amp factored+amp+keep | tee $Q/policy_speed_p56.jsonl"},
-    {"name": "policy_speed_profile", "est_s": 60, "done": None,
+    {"name": "policy_speed_profile", "est_s": 60, "done": f"{M}/policy-speed-profile-h100-2026-12-21.jsonl",
      "cmd": "OUT=$Q python3 bench/policy_speed.py --policies bind --batch 64 --steps 10 --profile 3 "
             "--backend factored+amp factored+amp+keep | tee $Q/policy_speed_profile.jsonl"},
     # ---- issue 16: the lever ablation (needs the staged packages: `. dev/device/inst.sh`) -----------------
-    {"name": "ablation", "est_s": 300, "done": None,
+    {"name": "ablation", "est_s": 300, "done": f"{M}/bind-ablation-h100-2026-12-21.json",
      "cmd": "python3 bench/ablation.py --root $Q/abl --jobs 6 --steps 2000 --levers baseline factored height_data "
             "tcp_query stride2 all --study-words 'eval_n=50 grid_n=98 ood=false' 2>&1 | tail -40"},
-    # ---- issue 16: the 3-seed headline with the levers together (resumable: carry $Q/head back to go on) -----
-    {"name": "headline", "est_s": 480, "done": None,
-     "cmd": "python3 bench/ablation.py --root $Q/head --jobs 6 --steps 4000 --levers all "
+    # ---- issue 17: is the keep path's 2026-12-21 miss (41 % after 500 steps, seed 0) a bug or the run-to-run
+    # spread? A second torch run (grid_sample's atomics make CUDA runs differ) gives the noise floor.
+    {"name": "equivalence_noise", "est_s": 130, "done": None,
+     "cmd": "OUT=$Q python3 bench/equivalence.py --backends torch torch factored+amp factored+amp+keep --seed 1 "
+            "--steps 500"},
+    # ---- issue 16: the 3-seed headline with the levers together, 6 cells at a time. Resumable on a warm
+    # machine (checkpoints stay in $Q); finished cells' records are carried in .device/head from call to call.
+    {"name": "headline", "est_s": 200, "done": None,
+     "cmd": "mkdir -p $Q/head && cp -rn .device/head/. $Q/head/ 2>/dev/null; "
+            "python3 bench/ablation.py --root $Q/head --jobs 6 --steps 4000 --levers all "
             "--study-words 'seeds=0,1,2' 2>&1 | tail -40"},
+    # ---- issue 23: the viewpoint curricula, then data scaling (resumable the same way: .device/vp, .device/ds)
+    {"name": "study_viewpoint", "est_s": 200, "done": None,
+     "cmd": "mkdir -p $Q/vp && cp -rn .device/vp/. $Q/vp/ 2>/dev/null; "
+            "python3 -m bindgen.cli study viewpoint out=$Q/vp policies=bind,act budget=200 steps=4000 batch=32 "
+            "jobs=8 seeds=0,1,2 device=cuda 2>&1 | tail -40"},
+    {"name": "study_data_scaling", "est_s": 200, "done": None,
+     "cmd": "mkdir -p $Q/ds && cp -rn .device/ds/. $Q/ds/ 2>/dev/null; "
+            "python3 -m bindgen.cli study data-scaling out=$Q/ds steps=4000 batch=32 jobs=6 device=cuda "
+            "2>&1 | tail -40"},
+    # ---- issue 20: the diffusion row on cube, and BIND / ACT / diffusion on stack (50 demos, one seed)
+    {"name": "diffusion_stack", "est_s": 200, "done": None,
+     "cmd": "mkdir -p $Q/diff $Q/stack && cp -rn .device/diff/. $Q/diff/ 2>/dev/null; "
+            "cp -rn .device/stack/. $Q/stack/ 2>/dev/null; "
+            "python3 -m bindgen.cli study data-scaling out=$Q/diff policies=diffusion demos=50 seeds=0 steps=4000 "
+            "batch=32 jobs=3 device=cuda 2>&1 | tail -20; "
+            "python3 -m bindgen.cli study data-scaling out=$Q/stack scene=stack policies=bind,act,diffusion demos=50 "
+            "seeds=0 ood=false view_eval=false steps=4000 batch=32 jobs=3 device=cuda 2>&1 | tail -20"},
+    # ---- issue 18: the >= 20,000-demo soak (about 10 min on an H100 at the measured rate)
+    {"name": "soak", "est_s": 500, "done": None,
+     "cmd": "python3 bench/soak.py --jsonl $Q/soak.jsonl -- n=20000 image_format=jpeg out=/tmp/soak 2>&1 | tail -20"},
     {"name": "policy_speed_compile", "est_s": 120, "done": None,
      "cmd": "python3 bench/policy_speed.py --policies bind act --batch 64 --steps 20 "
             "--backend factored+amp+keep+compile | tee $Q/policy_speed_compile.jsonl"},
