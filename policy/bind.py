@@ -16,13 +16,14 @@ Forward pass (paper, Sec. 3):
    argmax at inference) is flattened (T * phi_dim) and an MLP outputs T * (rotation bins) +
    T * (gripper bins) logits (+ T * 3 sub-candidate offsets when `offset` is on).
 
-Queries q_t (`BindConfig.query_cond`): a learned embedding per chunk step, plus (unless "none") an
-MLP of the conditioning inputs (gripper opening, normalized state and/or global token) whose last
-layer starts at zero. The default "gripper" gives the head the grasp phase while staying invariant
-to object position and camera viewpoint (which the paper's OOD studies rely on). "tcp_global" is the
-BIND reference's: no per-step embedding; an MLP maps [every view's feature map sampled at the current
-TCP's projection (`policy.bind_ops.gather_features`, as the candidates), the views' visibility flags of the
-TCP, the global token, the gripper opening] to the T queries, so the queries see what the hand is at.
+Queries q_t (`BindConfig.query_cond`). The default "tcp_global" is the BIND reference's: no per-step
+embedding; an MLP maps [every view's feature map sampled at the current TCP's projection
+(`policy.bind_ops.gather_features`, as the candidates), the views' visibility flags of the TCP, the global
+token, the gripper opening] to the T queries, so the queries see what the hand is at (the H100 ablation's
+pick, `docs/results.md`). The others: a learned embedding per chunk step, plus (unless "none") an MLP of the
+conditioning inputs (gripper opening, normalized state and/or global token) whose last layer starts at zero;
+"gripper" (the earlier default) gives the head the grasp phase while staying invariant to object position and
+camera viewpoint.
 
 Rotation bins: Euler angles of R R_ref^T (see `policy.processing.RotationBins`); by default only yaw
 about world z is binned (72 bins of 5 deg over the full turn), roll/pitch fixed at the top-down

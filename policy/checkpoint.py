@@ -171,9 +171,10 @@ def load_policy(path: str | Path, device: str | torch.device = "cpu"):
         the training demos, when known), "path" (the checkpoint file) and "run_dir" (its directory).
     """
     from policy import make_policy
+    from policy.config import stored_config
 
     ckpt = load_checkpoint(path, map_location="cpu")
-    pol = make_policy(ckpt["policy"], ckpt["policy_config"])
+    pol = make_policy(ckpt["policy"], stored_config(ckpt["policy"], ckpt["policy_config"]))
     pol.load_state_dict(ckpt["model"])
     pol.to(device).eval()
     meta = {k: ckpt.get(k) for k in ("policy", "policy_config", "step", "train_config", "extra")}

@@ -151,7 +151,8 @@ class PolicyConfig:
         chunk: Number T of future actions predicted per observation.
         chunk_stride: K [recorded frames] between the chunk's actions: action k is the commanded action of
             frame t + k K (1: the next T frames; the reference's 8 waypoints 0.15 s apart are K = 1.5 at our
-            10 Hz). Checkpoints written before this field load with 1.
+            10 Hz). Checkpoints written before this field load with 1 (`stored_config`), whatever the
+            policy's default is now.
         state_dim: Proprio state size (TCP pos 3, rot6d 6, gripper opening 1).
         gripper_values: (lo, hi) gripper commands [actuator units] (the scene's closed/open commands).
         normalization: How state/action are normalized from dataset stats: "mean_std" or "min_max".
@@ -203,6 +204,11 @@ class BindConfig(PolicyConfig):
     """BIND: classification over a candidate volume bound to image features by projection.
 
     Attributes:
+        chunk_stride: As `PolicyConfig.chunk_stride`; BIND's default is 2 (8 waypoints 0.2 s apart, near the
+            reference's 0.15 s): in the H100 lever ablation of 2026-12-21 (`docs/results.md`) stride 2 was the
+            one lever better on the viewpoint grid under both protocols (progress 41 / 44 against 37 / 31) and
+            better in distribution under the timed one (84 / 70 against 72 / 44; servo 81 / 74 against
+            85 / 76, within one seed's noise). The baselines keep 1 until measured.
         pixel_grid: P, the low-res P x P pixel grid of each view that is unprojected into candidate rays
             (formerly `grid`; old dicts are renamed by `config_from_dict`).
         n_heights: D, the candidate heights per ray, evenly spaced over `z_range`.
@@ -224,7 +230,10 @@ class BindConfig(PolicyConfig):
             are the output of an MLP (two hidden layers) of [every view's feature map sampled (bilinear,
             the candidates' projection) at the current TCP position state[:, :3], the views' visibility flags
             of that point, the global token, the normalized gripper opening]. The reference samples only its
-            primary view, at the nearest pixel; the default stays "gripper" until the GPU ablation picks.
+            primary view, at the nearest pixel. The default: the H100 lever ablation of 2026-12-21
+            (`docs/results.md`, "BIND lever ablation"; 50 demos, one seed) measured "tcp_global" at 87 / 76
+            (progress / success, timed, in distribution) against 72 / 44 for "gripper", 79 / 72 against
+            85 / 76 under the servo protocol (within one seed's noise), and no change on the viewpoint grid.
         query_hidden: Hidden width of the query-conditioning MLP.
         rot_bins: Bins of the rotation relative to `rot_reference` as Euler angles (roll, pitch, yaw)
             with R = Rz(yaw) Ry(pitch) Rx(roll) R_ref (world-frame axes). An axis with 1 bin is fixed
@@ -260,6 +269,7 @@ class BindConfig(PolicyConfig):
             deterministic already.
     """
 
+    chunk_stride: int = 2
     pixel_grid: int = 32
     n_heights: int = 32
     z_range: tuple[float, float] | None = None
@@ -267,7 +277,7 @@ class BindConfig(PolicyConfig):
     pe_dim: int = 16
     scorer_hidden: tuple[int, ...] = (64, 64)
     phi_dim: int = 32
-    query_cond: str = "gripper"
+    query_cond: str = "tcp_global"
     query_hidden: int = 128
     rot_bins: tuple[int, int, int] = (1, 1, 72)
     rot_range_deg: tuple[tuple[float, float], ...] = ((-15.0, 15.0), (-15.0, 15.0), (-180.0, 180.0))
@@ -492,6 +502,19 @@ def renamed_fields(name: str, data: dict[str, Any]) -> dict[str, Any]:
             raise ConfigError(f"policy {name!r} config gives both {old!r} and {new!r} ({old!r} is the old name of "
                               f"{new!r}); give only {new!r}")
     return {renames.get(k, k): v for k, v in data.items()} if renames else data
+
+
+STORED_BEFORE: dict[str, Any] = {"chunk_stride": 1}
+"""Fields added after checkpoints were first written, with the value a checkpoint that lacks them was trained
+with; their defaults have changed since (BindConfig.chunk_stride: 2), so today's default would be wrong."""
+
+
+def stored_config(name: str, data: dict[str, Any]) -> PolicyConfig:
+    """The config of a policy-config dict as a checkpoint stores it: a field the checkpoint predates takes the
+    value it was trained with (`STORED_BEFORE`), not today's default; otherwise as `config_from_dict`."""
+    if not isinstance(data, dict):
+        return config_from_dict(name, data)
+    return config_from_dict(name, {**STORED_BEFORE, **renamed_fields(name, data)})
 
 
 def config_from_dict(name: str, data: dict[str, Any] | PolicyConfig | None) -> PolicyConfig:

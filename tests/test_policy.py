@@ -24,6 +24,7 @@ from policy.config import (  # noqa: E402
     MotionTracksConfig,
     config_from_dict,
     config_to_dict,
+    stored_config,
     with_task,
 )
 from policy.motion_tracks import lift_uvz, project_points  # noqa: E402
@@ -514,6 +515,20 @@ def test_old_style_bind_config_dict_loads_unchanged(batch, stats):
     b.load_state_dict(a.state_dict())  # the same parameter names and shapes
     pa, pb = a.predict_action_chunk(obs_of(batch)), b.predict_action_chunk(obs_of(batch))
     torch.testing.assert_close(pb["probs"], pa["probs"])
+
+
+def test_stored_config_keeps_what_a_checkpoint_was_trained_with():
+    """BIND's defaults are chunk_stride 2 and query_cond "tcp_global" now; a stored config from before the
+    chunk_stride field (no key) was trained with 1 and loads with 1, one that names a field keeps it, and a new
+    config takes today's defaults."""
+    old = json.loads(json.dumps(config_to_dict(BindConfig(**tiny("bind", query_cond="gripper")))))
+    assert old["chunk_stride"] == 2
+    kept = stored_config("bind", old)
+    assert kept.chunk_stride == 2 and kept.query_cond == "gripper"
+    del old["chunk_stride"]  # as written before the field existed
+    assert stored_config("bind", old).chunk_stride == 1
+    assert config_from_dict("bind", {}).chunk_stride == 2 and config_from_dict("bind", {}).query_cond == "tcp_global"
+    assert stored_config("act", {}).chunk_stride == 1 and config_from_dict("act", {}).chunk_stride == 1
 
 
 def test_checkpoint_round_trip_same_predictions(batch, stats):

@@ -52,13 +52,14 @@ def metrics(run_dir: Path) -> list[dict]:
     return [json.loads(ln) for ln in (run_dir / "metrics.jsonl").read_text().splitlines()]
 
 
-def all_frames(buf, chunk: int) -> dict[str, torch.Tensor]:
-    """Every (episode, frame) of a buffer with its action chunk, padded as EpisodeBuffer.sample pads."""
+def all_frames(buf, chunk: int, stride: int = 1) -> dict[str, torch.Tensor]:
+    """Every (episode, frame) of a buffer with its action chunk (actions `stride` frames apart), padded as
+    EpisodeBuffer.sample pads."""
     E = buf.capacity
     L = buf.length
     e = torch.cat([torch.full((int(L[i]),), i) for i in range(E)])
     t = torch.cat([torch.arange(int(L[i])) for i in range(E)])
-    k = t[:, None] + torch.arange(chunk)[None]
+    k = t[:, None] + stride * torch.arange(chunk)[None]
     pad = k >= L[e][:, None]
     k = torch.minimum(k, (L[e] - 1)[:, None])
     views = torch.arange(buf.images.shape[1])
@@ -107,7 +108,7 @@ def test_bind_overfits_two_streamed_demos(tmp_path):
     # The same 2 demos again (a fixed pool is a pure function of the seed).
     src = make_source("stream", batch_size=1, chunk=pol.config.chunk, seed=0, pool=2,
                       gen=GenerateConfig(scene="cube", n=2, res=RES, nworld=4, ik_workers=0, device="cpu"))
-    batch = all_frames(src.buffer, pol.config.chunk)
+    batch = all_frames(src.buffer, pol.config.chunk, pol.config.chunk_stride)
     fresh = make_policy("bind", meta["policy_config"], stats=src.stats()).eval()
     with torch.no_grad():
         _, before = fresh(batch)

@@ -105,7 +105,8 @@ def train_options() -> dict:
         "refresh": (Option(positive_int("refresh"), 50, "endless stream: steps per simulated batch"), "refresh"),
         # policy overrides (path into the policy config)
         "chunk": (Option(positive_int("chunk"), None, "actions per chunk"), ("chunk",)),
-        "chunk_stride": (Option(positive_int("chunk_stride"), None, "frames between a chunk's actions (default 1)"),
+        "chunk_stride": (Option(positive_int("chunk_stride"), None,
+                                "frames between a chunk's actions (default 2 for bind, 1 otherwise)"),
                          ("chunk_stride",)),
         "views": (Option(_views, None, "dataset: cameras to use, comma-separated"), ("views",)),
         "normalization": (Option(one_of("normalization", NORMALIZATIONS), None, "mean_std, min_max"),

@@ -44,7 +44,7 @@ def train(cfg: TrainConfig, source=None) -> Path:
     """
     from bindgen.dataset import _mkdirs
     from policy import make_policy
-    from policy.config import config_from_dict, config_to_dict
+    from policy.config import config_from_dict, config_to_dict, stored_config
 
     dist = setup_distributed(cfg.device)
     run_dir = Path(cfg.out) if cfg.out else default_run_dir(cfg)
@@ -88,8 +88,8 @@ def train(cfg: TrainConfig, source=None) -> Path:
         pcfg = adapt_policy_config(cfg, source)
         stats = _broadcast(source.stats(), dist)  # every rank normalizes with rank 0's shard stats
         pcfg, height_info = resolve_height_range(cfg, pcfg, source, stats, ckpt)
-        # A checkpoint written before a config field existed has it at its default (config_from_dict fills it).
-        old_pcfg = (config_to_dict(config_from_dict(ckpt.get("policy", cfg.policy), ckpt["policy_config"]))
+        # A checkpoint written before a config field existed has it as it was trained (`stored_config`).
+        old_pcfg = (config_to_dict(stored_config(ckpt.get("policy", cfg.policy), ckpt["policy_config"]))
                     if ckpt is not None else None)
         if ckpt is not None and json_safe(old_pcfg) != json_safe(config_to_dict(pcfg)):
             raise ConfigError(f"cannot resume from {ckpt_path}: its policy config differs from this data's "
