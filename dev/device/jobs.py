@@ -4,6 +4,14 @@ means the job's record is already committed; `$Q` is the folder packed into $OUT
 M = "docs/measurements"
 REF = ".device/ref/ref_gather.py"  # a copy of ../shared/bench/ref_gather.py (shared/ does not travel)
 
+
+
+def resumable(folder: str, cmd: str) -> str:
+    """`cmd` after the finished cells' records carried in `.device/FOLDER` are copied into `$Q/FOLDER` (never over
+    what a warm machine already holds there), so a study goes on from where an earlier machine stopped."""
+    return f"mkdir -p $Q/{folder} && cp -rn .device/{folder}/. $Q/{folder}/ 2>/dev/null; {cmd}"
+
+
 JOBS = [
     # ---- issue 17: the scorer's CUDA tests and timing, the torch baseline in the same call -----------------
     {"name": "scorer_tests_cuda", "est_s": 60, "done": f"{M}/scorer-tests-cuda-h100-2026-12-21.log",
@@ -35,26 +43,22 @@ JOBS = [
     # ---- issue 16: the 3-seed headline with the levers together, 6 cells at a time. Resumable on a warm
     # machine (checkpoints stay in $Q); finished cells' records are carried in .device/head from call to call.
     {"name": "headline", "est_s": 200, "done": None,
-     "cmd": "mkdir -p $Q/head && cp -rn .device/head/. $Q/head/ 2>/dev/null; "
-            "python3 bench/ablation.py --root $Q/head --jobs 6 --steps 4000 --levers all "
-            "--study-words 'seeds=0,1,2' 2>&1 | tail -40"},
+     "cmd": resumable("head", "python3 bench/ablation.py --root $Q/head --jobs 6 --steps 4000 --levers all "
+                              "--study-words 'seeds=0,1,2' 2>&1 | tail -40")},
     # ---- issue 23: the viewpoint curricula, then data scaling (resumable the same way: .device/vp, .device/ds)
     {"name": "study_viewpoint", "est_s": 200, "done": None,
-     "cmd": "mkdir -p $Q/vp && cp -rn .device/vp/. $Q/vp/ 2>/dev/null; "
-            "python3 -m bindgen.cli study viewpoint out=$Q/vp policies=bind,act budget=200 steps=4000 batch=32 "
-            "jobs=8 seeds=0,1,2 device=cuda 2>&1 | tail -40"},
+     "cmd": resumable("vp", "python3 -m bindgen.cli study viewpoint out=$Q/vp policies=bind,act budget=200 "
+                            "steps=4000 batch=32 jobs=8 seeds=0,1,2 device=cuda 2>&1 | tail -40")},
     {"name": "study_data_scaling", "est_s": 200, "done": None,
-     "cmd": "mkdir -p $Q/ds && cp -rn .device/ds/. $Q/ds/ 2>/dev/null; "
-            "python3 -m bindgen.cli study data-scaling out=$Q/ds steps=4000 batch=32 jobs=6 device=cuda "
-            "2>&1 | tail -40"},
+     "cmd": resumable("ds", "python3 -m bindgen.cli study data-scaling out=$Q/ds steps=4000 batch=32 jobs=6 "
+                            "device=cuda 2>&1 | tail -40")},
     # ---- issue 20: the diffusion row on cube, and BIND / ACT / diffusion on stack (50 demos, one seed)
     {"name": "diffusion_stack", "est_s": 200, "done": None,
-     "cmd": "mkdir -p $Q/diff $Q/stack && cp -rn .device/diff/. $Q/diff/ 2>/dev/null; "
-            "cp -rn .device/stack/. $Q/stack/ 2>/dev/null; "
-            "python3 -m bindgen.cli study data-scaling out=$Q/diff policies=diffusion demos=50 seeds=0 steps=4000 "
-            "batch=32 jobs=3 device=cuda 2>&1 | tail -20; "
-            "python3 -m bindgen.cli study data-scaling out=$Q/stack scene=stack policies=bind,act,diffusion demos=50 "
-            "seeds=0 ood=false view_eval=false steps=4000 batch=32 jobs=3 device=cuda 2>&1 | tail -20"},
+     "cmd": resumable("diff", "python3 -m bindgen.cli study data-scaling out=$Q/diff policies=diffusion demos=50 "
+                              "seeds=0 steps=4000 batch=32 jobs=3 device=cuda 2>&1 | tail -20") + "; "
+            + resumable("stack", "python3 -m bindgen.cli study data-scaling out=$Q/stack scene=stack "
+                                 "policies=bind,act,diffusion demos=50 seeds=0 ood=false view_eval=false steps=4000 "
+                                 "batch=32 jobs=3 device=cuda 2>&1 | tail -20")},
     # ---- issue 18: the >= 20,000-demo soak (about 10 min on an H100 at the measured rate)
     {"name": "soak", "est_s": 500, "done": None,
      "cmd": "python3 bench/soak.py --jsonl $Q/soak.jsonl -- n=20000 image_format=jpeg out=/tmp/soak 2>&1 | tail -20"},
