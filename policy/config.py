@@ -512,9 +512,7 @@ with; their defaults have changed since (BindConfig.chunk_stride: 2), so today's
 def stored_config(name: str, data: dict[str, Any]) -> PolicyConfig:
     """The config of a policy-config dict as a checkpoint stores it: a field the checkpoint predates takes the
     value it was trained with (`STORED_BEFORE`), not today's default; otherwise as `config_from_dict`."""
-    if not isinstance(data, dict):
-        return config_from_dict(name, data)
-    return config_from_dict(name, {**STORED_BEFORE, **renamed_fields(name, data)})
+    return config_from_dict(name, {**STORED_BEFORE, **data} if isinstance(data, dict) else data)
 
 
 def config_from_dict(name: str, data: dict[str, Any] | PolicyConfig | None) -> PolicyConfig:

@@ -5,7 +5,6 @@ M = "docs/measurements"
 REF = ".device/ref/ref_gather.py"  # a copy of ../shared/bench/ref_gather.py (shared/ does not travel)
 
 
-
 def resumable(folder: str, cmd: str) -> str:
     """`cmd` after the finished cells' records carried in `.device/FOLDER` are copied into `$Q/FOLDER` (never over
     what a warm machine already holds there), so a study goes on from where an earlier machine stopped."""
