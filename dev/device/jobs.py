@@ -36,12 +36,12 @@ JOBS = [
             "tcp_query stride2 all --study-words 'eval_n=50 grid_n=98 ood=false' 2>&1 | tail -40"},
     # ---- issue 17: is the keep path's 2026-12-21 miss (41 % after 500 steps, seed 0) a bug or the run-to-run
     # spread? A second torch run (grid_sample's atomics make CUDA runs differ) gives the noise floor.
-    {"name": "equivalence_noise", "est_s": 130, "done": None,
+    {"name": "equivalence_noise", "est_s": 130, "done": f"{M}/equivalence-seed1-h100-2026-12-21.jsonl",
      "cmd": "OUT=$Q python3 bench/equivalence.py --backends torch torch factored+amp factored+amp+keep --seed 1 "
             "--steps 500"},
     # ---- issue 16: the 3-seed headline with the levers together, 6 cells at a time. Resumable on a warm
     # machine (checkpoints stay in $Q); finished cells' records are carried in .device/head from call to call.
-    {"name": "headline", "est_s": 200, "done": None,
+    {"name": "headline", "est_s": 200, "done": f"{M}/headline-h100-2026-12-21.json",
      "cmd": resumable("head", "python3 bench/ablation.py --root $Q/head --jobs 6 --steps 4000 --levers all "
                               "--study-words 'seeds=0,1,2' 2>&1 | tail -40")},
     # ---- issue 23: the viewpoint curricula, then data scaling (resumable the same way: .device/vp, .device/ds)
@@ -61,7 +61,7 @@ JOBS = [
     # ---- issue 18: the >= 20,000-demo soak (about 10 min on an H100 at the measured rate)
     {"name": "soak", "est_s": 500, "done": None,
      "cmd": "python3 bench/soak.py --jsonl $Q/soak.jsonl -- n=20000 image_format=jpeg out=/tmp/soak 2>&1 | tail -20"},
-    {"name": "policy_speed_compile", "est_s": 120, "done": None,
+    {"name": "policy_speed_compile", "est_s": 120, "done": f"{M}/policy-speed-compile-h100-2026-12-21.jsonl",
      "cmd": "python3 bench/policy_speed.py --policies bind act --batch 64 --steps 20 "
             "--backend factored+amp+keep+compile | tee $Q/policy_speed_compile.jsonl"},
 ]
