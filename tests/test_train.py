@@ -13,6 +13,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -173,8 +174,14 @@ def test_resume_continues_step_optimizer_and_schedule(tmp_path, dataset, name):
     straight = train(tiny_cfg(tmp_path / "straight", name, steps=6, **common))
     half = train(tiny_cfg(tmp_path / "split", name, steps=3, **common))
     assert load_checkpoint(half)["step"] == 3
+    first_s = load_checkpoint(half)["extra"]["train_seconds"]
+    t0 = time.perf_counter()
     resumed = train(tiny_cfg(tmp_path / "split", name, steps=6, resume=True, **common))
+    second_s = time.perf_counter() - t0
     a, b = load_checkpoint(straight), load_checkpoint(resumed)
+    # the run's wall time adds up over its calls: more than the second call took on its own
+    total_s = json.loads((resumed / "summary.json").read_text())["train_seconds"]
+    assert 0 < first_s < b["extra"]["train_seconds"] <= total_s and total_s > second_s
     assert a["step"] == b["step"] == 6
     for k, v in a["model"].items():
         torch.testing.assert_close(b["model"][k], v, rtol=1e-5, atol=1e-6, msg=k)

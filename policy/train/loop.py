@@ -46,6 +46,7 @@ def train(cfg: TrainConfig, source=None) -> Path:
     from policy import make_policy
     from policy.config import config_from_dict, config_to_dict, stored_config
 
+    t_call = time.perf_counter()
     dist = setup_distributed(cfg.device)
     run_dir = Path(cfg.out) if cfg.out else default_run_dir(cfg)
     if isinstance(cfg.resume, str) and not cfg.out:
@@ -119,6 +120,12 @@ def train(cfg: TrainConfig, source=None) -> Path:
                  "source": source.describe(), "height_range": height_info, "world_size": dist.world_size}),
                 indent=2) + "\n")
 
+        # Wall seconds of this run's training calls so far (setup, data, steps, checkpoints), summed over resumes.
+        seconds_before = float((ckpt.get("extra") or {}).get("train_seconds", 0.0)) if ckpt is not None else 0.0
+
+        def train_seconds() -> float:
+            return seconds_before + time.perf_counter() - t_call
+
         def curriculum_state():
             return json_safe(curriculum.state_dict()) if curriculum is not None else None
 
@@ -140,6 +147,7 @@ def train(cfg: TrainConfig, source=None) -> Path:
                                 train_config=train_dict,
                                 extra={"source": json_safe(source.describe()), "data": json_safe(data_info(cfg)),
                                        "world_size": dist.world_size, "curriculum": curriculum_state(),
+                                       "train_seconds": train_seconds(),
                                        "rng_states": [r for r, _ in states], "sampler_states": [g for _, g in states]})
 
         # ---- loop ---------------------------------------------------------------------------------
@@ -215,7 +223,7 @@ def train(cfg: TrainConfig, source=None) -> Path:
         ranks = _all_gather(_shard_info(source, dist, done, policy), dist)
         if dist.main:
             summary = {"run_dir": str(run_dir), "policy": cfg.policy, "steps": cfg.steps, "resumed_from": start,
-                       "world_size": dist.world_size, "final": last, "ranks": ranks}
+                       "world_size": dist.world_size, "train_seconds": train_seconds(), "final": last, "ranks": ranks}
             write_text_atomic(run_dir / "summary.json", json.dumps(json_safe(summary)) + "\n")
         return run_dir
     except BaseException:
