@@ -103,7 +103,7 @@ def _curricula():
 
 
 STUDY_CONTROLLED = ("policy", "source", "pool", "seed", "split", "cameras", "steps", "batch", "res", "scene",
-                    "device", "out", "resume", "overwrite", "progress", "curriculum", "budget")
+                    "device", "out", "resume", "overwrite", "progress", "curriculum", "budget", "refresh")
 """Training keys a study sets itself for every cell; `train=` may not override them."""
 
 
@@ -179,6 +179,14 @@ DATA_SCALING_OPTIONS = {
                         "also evaluate the ood_demos in-distribution cells on the 196-view grid (OOD viewpoint)"),
 }
 
+VIEW_SIM_BATCHES = 16
+"""A viewpoint cell's stream simulates a batch every steps / 16 training steps (the trainer's `refresh`), so
+its demo budget, spread over the first 80 % of training, arrives in about 13 batches. Training waits for each
+batch, and on a GPU a batch's time is set more by the episode's physics steps, run one after another, than by
+its width (expected, not yet measured at these sizes). At the trainer's default, a batch of 3 worlds every 50
+steps, eight cells on one H100 trained at 58 samples/s each in windows with a batch and 120 without
+(docs/measurements/study-viewpoint-partial-h100-2026-12-21.jsonl)."""
+
 VIEWPOINT_OPTIONS = {
     **COMMON,
     "policies": Option(lambda s: _name_list("policies", _policies())(s), ("bind", "act"), "comma-separated policies"),
@@ -187,6 +195,9 @@ VIEWPOINT_OPTIONS = {
     "budget": Option(positive_int("budget"), 200, "demos generated per training run"),
     "seeds": Option(_int_list("seeds"), (0,), "comma-separated seeds"),
     "heldout_n": Option(positive_int("heldout_n"), 100, "held-out random cameras per cell"),
+    "refresh": Option(positive_int("refresh"), None, "training steps between two simulated batches of a cell's "
+                      f"stream (default: steps / {VIEW_SIM_BATCHES}; the budget arrives over the first 80 % "
+                      "of training, so in about 13 batches)"),
 }
 
 EVAL_SEED = 10_000
@@ -269,9 +280,11 @@ def viewpoint_study_cells(v: dict) -> list[Cell]:
                     name=f"{pol}-{cur}-s{s}", meta={"policy": pol, "curriculum": cur, "seed": s,
                                                     "budget": v["budget"]},
                     train=[f"policy={pol}", "source=stream", f"curriculum={cur}", f"budget={v['budget']}",
+                           f"refresh={v['refresh'] or max(1, v['steps'] // VIEW_SIM_BATCHES)}",
                            f"seed={s}", "split=full", *_common_train(v)],
                     evals={**_evals(v, v["grid_n"], "grid", split="full", cameras="viewgrid"),
-                           **_evals(v, v["heldout_n"], "heldout", split="full", cameras="heldout")}))
+                           **_evals(v, v["heldout_n"], "heldout", split="full", cameras="heldout"),
+                           **_evals(v, v["eval_n"], "full", split="full", cameras="fixed")}))
     return cells
 
 
@@ -349,6 +362,8 @@ def run_cell(cell: Cell, root: Path, log, device: str = "") -> dict:
     train_summary = run / "summary.json"
     if train_summary.is_file():
         record["train"] = json.loads(train_summary.read_text())
+        # the training's own wall time, summed over the calls a resumed cell took (the timer above sees the last)
+        record["seconds"]["train"] = record["train"].get("train_seconds", record["seconds"]["train"])
     _atomic_json(done, record)
     log(f"done {cell.name} in {record['seconds']['total']:.0f} s")
     return record
@@ -458,14 +473,18 @@ def aggregate_data_scaling(records: list[dict], protocol: str = "timed") -> dict
 
 
 def aggregate_viewpoint(records: list[dict], protocol: str = "timed") -> dict:
+    """Per policy and curriculum, one entry per seed: grid, held-out and in-distribution (the fixed training
+    camera) progress and success; `full_*` is None for a cell recorded before the in-distribution evaluation."""
     x = _suffix(protocol)
     out: dict = {}
     for r in records:
         m = r["meta"]
-        g, h = r["results"]["grid" + x], r["results"]["heldout" + x]
+        g, h, f = r["results"]["grid" + x], r["results"]["heldout" + x], r["results"].get("full" + x)
         out.setdefault(m["policy"], {}).setdefault(m["curriculum"], []).append({
             "grid_progress": g["mean_progress"], "grid_success": 100 * g["success_rate"],
             "heldout_progress": h["mean_progress"], "heldout_success": 100 * h["success_rate"],
+            "full_progress": None if f is None else f["mean_progress"],
+            "full_success": None if f is None else 100 * f["success_rate"],
             "grid": g.get("grid"), "seed": m["seed"]})
     return out
 
@@ -504,9 +523,36 @@ def write_data_scaling(root: Path, aggs: dict[str, dict], records: list[dict], h
             lines += ["", f"## OOD viewpoint (trained on the fixed camera, evaluated on the 196-view grid){t}", "",
                       "| policy | grid |", "| --- | ---: |"]
             lines += [f"| {p} | {_fmt(c)} |" for p, c in agg["ood_viewpoint"].items()]
+        lines += _stages_md(records, protocol)
     lines += _commands_md(records)
     (root / "results.md").write_text("\n".join(lines) + "\n")
     _plot_data_scaling(root / "data_scaling.png", aggs)
+
+
+def _stages_md(records: list[dict], protocol: str) -> list[str]:
+    """Where the episodes end: per cell (seeds pooled) and evaluation of `protocol`, the share of episodes that
+    reached each stage of the scene's progress score and the share whose IK fell short of a predicted waypoint
+    (`ik_unreachable`), as markdown lines; [] when no evaluation recorded its stages."""
+    x = _suffix(protocol)
+    groups: dict[tuple[str, str], list[dict]] = {}
+    for r in records:
+        group = r["name"].replace(f"-s{r['meta'].get('seed')}", "", 1)
+        for ev, summ in r["results"].items():
+            if summ.get("stage_rates") and ev.endswith(x) and (x or not ev.endswith("-servo")):
+                groups.setdefault((group, ev.removesuffix(x) if x else ev), []).append(summ)
+    if not groups:
+        return []
+    stages = list(dict.fromkeys(k for ss in groups.values() for s in ss for k in s["stage_rates"]))
+    lines = ["", f"### Where the episodes end — {protocol}: share of episodes that reached each stage [%], "
+                 "seeds pooled; IK short: episodes whose IK fell short of a predicted waypoint", "",
+             "| cell | evaluation | seeds | " + " | ".join(stages) + " | IK short |",
+             "| --- | --- | ---: |" + " ---: |" * (len(stages) + 1)]
+    for (group, ev), ss in groups.items():
+        rates = [f"{100 * np.mean([s['stage_rates'][k] for s in ss if k in s['stage_rates']]):.0f}"
+                 if any(k in s["stage_rates"] for s in ss) else "-" for k in stages]
+        short = 100 * np.mean([s.get("ik_unreachable", 0) / max(1, s.get("n", 1)) for s in ss])
+        lines.append(f"| {group} | {ev} | {len(ss)} | " + " | ".join(rates) + f" | {short:.0f} |")
+    return lines
 
 
 def _commands_md(records: list[dict]) -> list[str]:
@@ -549,19 +595,28 @@ def write_viewpoint(root: Path, aggs: dict[str, dict], records: list[dict], head
     """results.md (the table once per protocol) and viewpoint_heatmaps.png (timed; viewpoint_heatmaps-servo.png)."""
     lines = [header]
     for protocol, agg in aggs.items():
-        lines += ["", f"## Mean progress / success: 196-view grid and held-out random cameras — "
-                      f"{PROTOCOL_TITLES.get(protocol, protocol)}", "",
-                  "| policy | curriculum | grid progress | grid success | held-out progress | held-out success |",
+        lines += ["", f"## Mean progress ± std over seeds / success: 196-view grid, held-out random cameras and "
+                      f"the training camera — {PROTOCOL_TITLES.get(protocol, protocol)}", "",
+                  "| policy | curriculum | seeds | grid mean | held-out mean | in-distribution |",
                   "| --- | --- | ---: | ---: | ---: | ---: |"]
         for pol, d in agg.items():
             for cur, runs in d.items():
-                gp, gs = _ms([r["grid_progress"] for r in runs]), _ms([r["grid_success"] for r in runs])
-                hp, hs = _ms([r["heldout_progress"] for r in runs]), _ms([r["heldout_success"] for r in runs])
-                lines.append(f"| {pol} | {cur} | {gp[0]:.1f} | {gs[0]:.0f}% | {hp[0]:.1f} | {hs[0]:.0f}% |")
+                cols = [_fmt_runs(runs, k) for k in ("grid", "heldout", "full")]
+                lines.append(f"| {pol} | {cur} | {len(runs)} | " + " | ".join(cols) + " |")
+        lines += _stages_md(records, protocol)
     lines += _commands_md(records)
     (root / "results.md").write_text("\n".join(lines) + "\n")
     for protocol, agg in aggs.items():
         _plot_heatmaps(root / f"viewpoint_heatmaps{_suffix(protocol)}.png", agg)
+
+
+def _fmt_runs(runs: list[dict], key: str) -> str:
+    """`key`_progress / `key`_success over the seeds of one viewpoint row ("not run" where a seed lacks it)."""
+    p, s = [r[f"{key}_progress"] for r in runs], [r[f"{key}_success"] for r in runs]
+    if any(x is None for x in p):
+        return "not run"
+    pm, sm = _ms(p), _ms(s)
+    return _fmt({"progress_mean": pm[0], "progress_std": pm[1], "success_mean": sm[0], "seeds": len(runs)})
 
 
 def _plot_heatmaps(path: Path, agg: dict) -> None:

@@ -31,6 +31,7 @@ def test_data_scaling_study_end_to_end_and_resume(tmp_path):
         for name, summary in c["results"].items():
             assert 0 <= summary["mean_progress"] <= 100 and summary["n"] == (3 if name == "grid" else 2)
         assert c["commands"]["train"].startswith("just train policy=act source=stream pool=")
+        assert c["seconds"]["train"] == c["train"]["train_seconds"] > 0  # the training's own, summed over resumes
     assert "split=right" in cells["act-left-d1-s0"]["commands"]["eval_right"]
     assert "cameras=viewgrid" in cells["act-d1-s0"]["commands"]["eval_grid"] and "eval_grid" not in cells["act-d2-s0"][
         "commands"]
@@ -97,12 +98,28 @@ def test_data_scaling_study_end_to_end_and_resume(tmp_path):
     assert res["results"]["ood_object"]["act"]["cube"]["right"]["seeds"] == 2
     md = (out / "results.md").read_text()
     assert md.count("## In distribution") == 2 and "servo protocol (the BIND reference's" in md
+    assert md.count("### Where the episodes end") == 2 and "| act-d1 | full | 2 |" in md
+
+
+def test_stage_table_pools_seeds_per_cell_and_keeps_protocols_apart():
+    from policy.study import _stages_md
+
+    def summ(rates, short):
+        return {"n": 10, "ik_unreachable": short, "stage_rates": dict(zip(("touched", "placed"), rates, strict=True))}
+
+    records = [{"name": f"bind-d5-s{s}", "meta": {"seed": s},
+                "results": {"full": summ((1.0, 0.5 + 0.2 * s), s), "full-servo": summ((1.0, 0.1), 5)}}
+               for s in (0, 1)]
+    timed, servo = _stages_md(records, "timed"), _stages_md(records, "servo")
+    assert timed[-1] == "| bind-d5 | full | 2 | 100 | 60 | 5 |"  # placed: (50 + 70) / 2; IK short: (0 + 10) / 2
+    assert servo[-1] == "| bind-d5 | full | 2 | 100 | 10 | 50 |"
+    assert _stages_md([{"name": "x-s0", "meta": {"seed": 0}, "results": {"full": {"n": 1}}}], "timed") == []
 
 
 @pytest.mark.slow
 def test_viewpoint_study_end_to_end(tmp_path):
     out = tmp_path / "vp"
-    words = ["viewpoint", "policies=act", "curricula=fixed,linear", "budget=2", "grid_n=3", "heldout_n=2",
+    words = ["viewpoint", "policies=act", "curricula=fixed,linear", "budget=2", "grid_n=3", "heldout_n=2", "eval_n=2",
              f"out={out}", "eval=max_s=1", *TINY]
     assert cmd_study(words) == 0
     doc = json.loads((out / "results.json").read_text())
@@ -116,6 +133,42 @@ def test_viewpoint_study_end_to_end(tmp_path):
     assert (out / "viewpoint_heatmaps-servo.png").stat().st_size > 1000
     cell = json.loads((out / "cells" / "act-linear-s0" / "cell.json").read_text())
     assert "curriculum=linear" in cell["commands"]["train"] and "budget=2" in cell["commands"]["train"]
+    assert "cameras=fixed" in cell["commands"]["eval_full"] and cell["results"]["full"]["n"] == 2  # eval_n
+    for runs in list(res.values()) + list(servo.values()):
+        assert 0 <= runs[0]["full_progress"] <= 100 and 0 <= runs[0]["full_success"] <= 100
+    md = (out / "results.md").read_text()
+    assert md.count("| in-distribution |") == 2 and "not run" not in md
+
+
+def test_viewpoint_cells_simulate_their_budget_in_few_batches(capsys):
+    assert cmd_study(["viewpoint", "policies=act", "curricula=fixed", "steps=4000", "dry_run=true"]) == 0
+    trains = [line for line in capsys.readouterr().out.splitlines() if "just train" in line]
+    assert len(trains) == 1 and " refresh=250 " in trains[0]  # steps / VIEW_SIM_BATCHES
+    assert cmd_study(["viewpoint", "policies=act", "curricula=fixed", "refresh=50", "dry_run=true"]) == 0
+    assert " refresh=50 " in capsys.readouterr().out
+    with pytest.raises(ConfigError, match="'refresh' is set by the study"):
+        cmd_study(["viewpoint", "train=refresh=50"])
+    from policy.train.run import budget_nworld
+
+    assert budget_nworld(200, 4000, 250) * (int(0.8 * 4000) // 250) >= 200  # 13 batches of 17 worlds
+
+
+def test_viewpoint_table_says_not_run_for_a_cell_recorded_before_its_in_distribution_evaluation(tmp_path):
+    from policy.study import aggregate_viewpoint, write_viewpoint
+
+    def summary(p):
+        return {"mean_progress": p, "success_rate": p / 100}
+
+    records = [{"name": f"bind-fixed-s{s}", "meta": {"policy": "bind", "curriculum": "fixed", "seed": s},
+                "commands": {"train": "just train"},
+                "results": {"grid": summary(40 + 2 * s), "heldout": summary(50),
+                            **({"full": summary(90)} if s else {})}}
+               for s in (0, 1)]
+    agg = aggregate_viewpoint(records)
+    assert [r["full_progress"] for r in agg["bind"]["fixed"]] == [None, 90]
+    write_viewpoint(tmp_path, {"timed": agg}, records, "# header")
+    row = next(line for line in (tmp_path / "results.md").read_text().splitlines() if line.startswith("| bind"))
+    assert row == "| bind | fixed | 2 | 41 ± 1 / 41% | 50 ± 0 / 50% | not run |"
 
 
 def test_scene_reaches_every_training_command(capsys):
@@ -142,7 +195,7 @@ def test_every_evaluation_runs_under_both_protocols_with_its_own_words(capsys):
         cmd_study(["viewpoint", "protocols=timed,fast"])
     assert cmd_study(["viewpoint", "policies=act", "curricula=fixed", "protocols=servo", "dry_run=true"]) == 0
     evals = [line for line in capsys.readouterr().out.splitlines() if "just eval" in line]
-    assert len(evals) == 2 and all(e.endswith("protocol=servo") for e in evals)
+    assert len(evals) == 3 and all(e.endswith("protocol=servo") for e in evals)  # grid, held-out, training camera
 
 
 def test_ood_object_cells_run_on_cube_relative_and_cube_beside_it_when_asked(capsys):
@@ -200,7 +253,7 @@ def test_eval_words_reach_every_evaluation_and_are_validated(capsys):
     assert cmd_study(["viewpoint", "policies=act", "curricula=fixed", "eval=episode_s=12", "protocols=timed",
                       "dry_run=true"]) == 0
     evals = [line for line in capsys.readouterr().out.splitlines() if "just eval" in line]
-    assert len(evals) == 2 and all(e.endswith("episode_s=12") for e in evals)  # grid and held-out
+    assert len(evals) == 3 and all(e.endswith("episode_s=12") for e in evals)  # grid, held-out, training camera
     with pytest.raises(ConfigError, match="'seed' is set by the study.*episode_s"):
         cmd_study(["viewpoint", "eval=seed=3"])
     with pytest.raises(ConfigError, match="episode_s must be a number > 0"):
