@@ -12,6 +12,13 @@ after 500 steps).
     PYTHONPATH=$PWD python bench/equivalence.py                       # CUDA: torch vs factored+amp, 500 steps
     PYTHONPATH=$PWD python bench/equivalence.py --backends torch fused factored+amp --steps 300
     PYTHONPATH=$PWD python bench/equivalence.py --small --steps 4     # CPU smoke test (tiny config, 32 x 32)
+    PYTHONPATH=$PWD python bench/equivalence.py --backends torch torch factored+amp   # with the noise floor
+    PYTHONPATH=$PWD python bench/equivalence.py --records docs/measurements/equivalence-seed1-h100-2026-12-21.jsonl
+
+The reference itself is not repeatable on CUDA (grid_sample's backward adds with atomics), so a single final
+window says little: two torch runs from the same weights and batches ended 8.8 % apart after 500 steps
+(H100, seed 1). Name the reference twice and the bench adds a verdict line: each backend's `curve_gap` (the
+mean |log ratio| of its curve to the reference's) against the second reference run's (`within_noise`).
 
 Writes the lines to $OUT/equivalence.jsonl as well when OUT is set.
 """
@@ -19,6 +26,8 @@ Writes the lines to $OUT/equivalence.jsonl as well when OUT is set.
 from __future__ import annotations
 
 import argparse
+import json
+import math
 import sys
 import time
 
@@ -60,12 +69,43 @@ def train_curve(backend: str, pool: list[dict], stats: dict, steps: int, log_eve
 
 
 def compare(curve: list[float], ref: list[float], tol: float) -> dict:
-    """A loss curve against the reference's (window means, same steps) -> the relative differences and the verdict."""
+    """A loss curve against the reference's (window means, same steps) -> the relative differences and the verdict.
+
+    `curve_gap`: the mean |log(loss / reference loss)| over the windows after the first, the whole curve's
+    distance (the final window alone is one noisy sample of it)."""
     if len(curve) != len(ref) or not ref:
         raise ValueError(f"curves of {len(curve)} and {len(ref)} windows")
     diffs = [abs(a - b) / max(abs(b), 1e-12) for a, b in zip(curve, ref, strict=True)]
-    return {"final_rel_diff": round(diffs[-1], 5), "max_rel_diff": round(max(diffs[1:] or diffs), 5), "tol": tol,
-            "within_tol": diffs[-1] <= tol}
+    logs = [abs(math.log(max(a, 1e-12) / max(b, 1e-12))) for a, b in zip(curve, ref, strict=True)]
+    later = logs[1:] or logs
+    return {"final_rel_diff": round(diffs[-1], 5), "max_rel_diff": round(max(diffs[1:] or diffs), 5),
+            "curve_gap": round(sum(later) / len(later), 5), "tol": tol, "within_tol": diffs[-1] <= tol}
+
+
+def noise_verdict(rows: list[dict]) -> dict | None:
+    """Against the reference's own run-to-run spread: when the reference backend ran a second time (rows[0] is
+    the reference; on CUDA grid_sample's atomic adds make two runs of one backend differ), every other backend's
+    `curve_gap` is judged against that second run's (`within_noise`). None without a second reference run."""
+    ref = rows[0]["backend"]
+    repeat = next((r for r in rows[1:] if r["backend"] == ref and "curve_gap" in r), None)
+    if repeat is None:
+        return None
+    return {"bench": "equivalence_verdict", "reference": ref, "card": rows[0].get("card"), "seed": rows[0].get("seed"),
+            "noise_curve_gap": repeat["curve_gap"], "noise_final_rel_diff": repeat["final_rel_diff"],
+            "backends": {r["backend"]: {"curve_gap": r["curve_gap"], "final_rel_diff": r["final_rel_diff"],
+                                        "within_noise": r["curve_gap"] <= repeat["curve_gap"]}
+                         for r in rows[1:] if r is not repeat and "curve_gap" in r}}
+
+
+def recompare(path: str, tol: float) -> list[dict]:
+    """The comparison lines of a recorded run (`--records`), recomputed from its curves, and its noise verdict."""
+    rows = [json.loads(line) for line in open(path) if line.strip()]
+    rows = [r for r in rows if r.get("bench") == "equivalence" and "curve" in r]
+    if not rows:
+        raise ValueError(f"{path} holds no equivalence lines with a curve")
+    out = [rows[0]] + [{**r, **compare(r["curve"], rows[0]["curve"], tol)} for r in rows[1:]]
+    verdict = noise_verdict(out)
+    return out + ([verdict] if verdict else [])
 
 
 def main() -> int:
@@ -83,7 +123,17 @@ def main() -> int:
     ap.add_argument("--device", default=None, help="cuda (default when present) or cpu")
     ap.add_argument("--autocast", choices=["auto", "on", "off"], default="auto",
                     help="bf16 autocast of the step (auto: on CUDA only, as the trainer; on: also on the CPU)")
+    ap.add_argument("--records", default=None, metavar="JSONL",
+                    help="train nothing: recompute the comparisons (and the noise verdict) of a recorded run")
     args = ap.parse_args()
+    if args.records is not None:
+        try:
+            lines = recompare(args.records, args.tol)
+        except (OSError, ValueError) as e:
+            ap.error(f"--records {args.records}: {e}")
+        for line in lines:
+            print(json.dumps(line))
+        return 0
     for name in ("steps", "batch", "pool", "log_every"):
         if getattr(args, name) < 1:
             ap.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
@@ -101,6 +151,7 @@ def main() -> int:
     autocast = args.autocast == "on" or (args.autocast == "auto" and device.type == "cuda")
     card = torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu"
     ref = ref_init = None
+    rows: list[dict] = []
     for backend in args.backends:
         try:
             curve, init, dt = train_curve(backend, pool, stats, args.steps, args.log_every, args.lr, args.seed,
@@ -119,6 +170,10 @@ def main() -> int:
             rec.update(reference=args.backends[0], same_init=same, **compare(curve, ref, args.tol))
             rec["within_tol"] = rec["within_tol"] and same
         emit(rec, out_path("equivalence.jsonl"))
+        rows.append(rec)
+    verdict = noise_verdict(rows) if rows and rows[0].get("reference") is True else None
+    if verdict is not None:
+        emit(verdict, out_path("equivalence.jsonl"))
     return 0
 
 
