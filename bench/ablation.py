@@ -59,6 +59,10 @@ LEVERS: dict[str, dict] = {
     "steps2x": {"study": ["steps=8000"], "train": _train(), "what": "twice the steps"},
     "all": {"study": [], "train": ["backend=factored", "scorer_amp=true", "query_cond=tcp_global", "chunk_stride=2"],
             "what": "the levers together (heights from the data, factored, TCP queries, stride 2)"},
+    "all_grid56": {"study": [], "train": ["backend=factored", "scorer_amp=true", "scorer_recompute=false",
+                                          "query_cond=tcp_global", "chunk_stride=2", "pixel_grid=56"],
+                   "what": "the levers together at P = 56 (factored scorer keeping its activations: 79 against "
+                           "176 ms a B64 step recomputing, docs/kernels.md)"},
     "defaults": {"study": [], "train": [],
                  "what": "today's defaults (heights from the data, TCP queries, stride 2, backend torch)"},
 }

@@ -44,13 +44,33 @@ JOBS = [
     {"name": "headline", "est_s": 200, "done": f"{M}/headline-h100-2026-12-21.json",
      "cmd": resumable("head", "python3 bench/ablation.py --root $Q/head --jobs 6 --steps 4000 --levers all "
                               "--study-words 'seeds=0,1,2' 2>&1 | tail -40")},
-    # ---- issue 23: the viewpoint curricula, then data scaling (resumable the same way: .device/vp, .device/ds)
+    # ---- issue 16: the ablation's other levers, as its first six rows (seed 0, 2,000 steps, 50 + 98 episodes),
+    # plus the levers together at the reference's P = 56 (the headline's bound: 7.2 mm error, 6.5 mm quantization).
+    # Resumable (.device/abl2); the first six rows stay in bind-ablation-h100-2026-12-21.json.
+    {"name": "ablation_rest", "est_s": 300, "done": None,
+     "cmd": resumable("abl2", "python3 bench/ablation.py --root $Q/abl2 --jobs 8 --steps 2000 --levers grid56 "
+                             "all_grid56 grid48 lr_ref steps2x --study-words 'eval_n=50 grid_n=98 ood=false' "
+                             "> $Q/abl2.out 2>&1; tail -40 $Q/abl2.out")},
+    # ---- issue 16: the headline's other rows, 3 seeds, both protocols: BIND from 5 demos (the headline's
+    # training words) and ACT / Motion Tracks from 5 and 50 (with their OOD-object and 196-grid cells), the two
+    # studies side by side on the card. Resumable the same way (.device/bind5, .device/base).
+    {"name": "headline_rows", "est_s": 200, "done": None,
+     "cmd": resumable("bind5", "python3 -m bindgen.cli study data-scaling out=$Q/bind5 policies=bind demos=5 "
+                               "seeds=0,1,2 ood=false steps=4000 batch=32 jobs=3 device=cuda "
+                               "'train=backend=factored scorer_amp=true query_cond=tcp_global chunk_stride=2' "
+                               "> $Q/bind5.out 2>&1 &")
+            + " " + resumable("base", "python3 -m bindgen.cli study data-scaling out=$Q/base "
+                                      "policies=act,motion_tracks demos=5,50 seeds=0,1,2 steps=4000 batch=32 jobs=6 "
+                                      "device=cuda > $Q/base.out 2>&1; wait; tail -30 $Q/bind5.out $Q/base.out")},
+    # ---- issue 23: the viewpoint curricula (each cell: its 200-demo budget in ~13 simulated batches, see
+    # policy/study.py VIEW_SIM_BATCHES), then data scaling (resumable the same way: .device/vp, .device/ds)
     {"name": "study_viewpoint", "est_s": 200, "done": None,
      "cmd": resumable("vp", "python3 -m bindgen.cli study viewpoint out=$Q/vp policies=bind,act budget=200 "
-                            "steps=4000 batch=32 jobs=8 seeds=0,1,2 device=cuda 2>&1 | tail -40")},
+                            "steps=4000 batch=32 jobs=8 seeds=0,1,2 device=cuda > $Q/vp.out 2>&1; "
+                            "tail -40 $Q/vp.out")},
     {"name": "study_data_scaling", "est_s": 200, "done": None,
      "cmd": resumable("ds", "python3 -m bindgen.cli study data-scaling out=$Q/ds steps=4000 batch=32 jobs=6 "
-                            "device=cuda 2>&1 | tail -40")},
+                            "device=cuda > $Q/ds.out 2>&1; tail -40 $Q/ds.out")},
     # ---- issue 20: the diffusion row on cube, and BIND / ACT / diffusion on stack (50 demos, one seed)
     {"name": "diffusion_stack", "est_s": 200, "done": None,
      "cmd": resumable("diff", "python3 -m bindgen.cli study data-scaling out=$Q/diff policies=diffusion demos=50 "
