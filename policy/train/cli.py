@@ -90,6 +90,7 @@ def train_options() -> dict:
         "log_every": (Option(positive_int("log_every"), 50, "steps between log lines"), "log_every"),
         "ckpt_every": (Option(nonneg_int("ckpt_every"), 2000, "steps between checkpoints (0: end)"), "ckpt_every"),
         "progress": (Option(boolean("progress"), True, "progress bar"), "progress"),
+        "compile": (Option(boolean("compile"), False, "torch.compile the model (first steps compile)"), "compile"),
         "scene": (Option(str, "cube", "stream: scene"), "scene"),
         "pool": (Option(positive_int("pool"), None, "stream: fixed pool of N demos (default endless)"), "pool"),
         "episodes": (Option(positive_int("episodes"), None, "dataset: first N episodes"), "episodes"),

@@ -19,7 +19,7 @@ DEFAULT_RES = (128, 128)
 
 # Train-config fields that may change between a checkpoint and its resumption (the rest must match).
 RESUMABLE_CHANGES = ("steps", "out", "resume", "overwrite", "device", "log_every", "ckpt_every", "progress",
-                     "amp", "ik_workers", "nworld", "refresh")
+                     "amp", "ik_workers", "nworld", "refresh", "compile")
 
 
 @dataclass
@@ -64,6 +64,9 @@ class TrainConfig:
         ik_workers: Stream: IK worker processes (0: in the trainer's process).
         refresh: Endless stream: training steps between two simulated batches.
         progress: Show a tqdm progress bar (rank 0).
+        compile: Wrap the model in `torch.compile` (the first steps pay the compilation). Measured on an H100
+            (bench/policy_speed.py, B64): ACT 10.2 against 12.0 ms a step in one call; BIND factored + bf16 keep
+            34 ms, against 52 ms eager on another machine of the same type. Checkpoints are the same either way.
         overrides: Policy-config fields, e.g. {"pixel_grid": 16, "n_heights": 16, "chunk": 8, "backend": "warp",
             "backbone": {"name": "vit"}}. views, image_size and gripper_values come from the data.
     """
@@ -97,6 +100,7 @@ class TrainConfig:
     ik_workers: int = 1
     refresh: int = 50
     progress: bool = True
+    compile: bool = False
     overrides: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self):
