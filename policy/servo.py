@@ -14,6 +14,10 @@ Per control tick and world (`WaypointServo`, host numpy):
      already reached costs no tick, as in the reference);
   2. the tick's IK target is the current waypoint; a world past its chunk's last waypoint keeps the last one.
 
+With `settle` > 0 (`servo_settle`), a waypoint that closes the gripper (its command nearer the scene's closed
+value, the command in effect nearer the open one) is held for `settle` ticks once reached, before the next:
+otherwise a grasp waypoint the TCP already sits at costs no tick, and the arm lifts while the fingers close.
+
 Observations exist at the recorded frames (10 Hz, every `record_every` ticks, as a camera's frames), so a
 world whose chunk ends between two frames is given its next chunk at the next frame: it keeps servoing its
 last waypoint for at most record_every - 1 ticks (80 ms at 50 Hz / 10 Hz) meanwhile. This is the one
@@ -48,6 +52,10 @@ SERVO_TICKS = 25
 SERVO_MAX_S = 30.0
 """Episode length [s] of the servo protocol (the reference's 30 s)."""
 
+SERVO_SETTLE = 0
+"""Control ticks a world holds still at a reached waypoint whose gripper command closes the gripper (the
+reference's `grasp_settle`, 0 in its LIBERO evaluation; its cube simulation secured grasps by a grip tighten)."""
+
 
 class WaypointServo:
     """Which waypoint each of B worlds tracks (see the module docstring). Host numpy, no simulator.
@@ -57,6 +65,9 @@ class WaypointServo:
         chunk: T waypoints per chunk.
         tol: Reach distance [m].
         max_ticks: Ticks a waypoint is tracked at most.
+        settle: Ticks a reached gripper-closing waypoint is held (0: none).
+        grip_open, grip_closed: The scene's gripper commands (needed with settle > 0); the command in
+            effect starts open.
 
     Attributes:
         pos: (B, T, 3) [m], quat (B, T, 4) wxyz, gripper (B, T): the current chunks.
@@ -66,9 +77,17 @@ class WaypointServo:
         chunks: (B,) int, chunks given so far.
     """
 
-    def __init__(self, n_worlds: int, chunk: int, tol: float = SERVO_TOL, max_ticks: int = SERVO_TICKS):
+    def __init__(self, n_worlds: int, chunk: int, tol: float = SERVO_TOL, max_ticks: int = SERVO_TICKS,
+                 settle: int = SERVO_SETTLE, grip_open: float | None = None, grip_closed: float | None = None):
         B, T = int(n_worlds), int(chunk)
         self.tol, self.max_ticks, self.T = float(tol), int(max_ticks), T
+        self.settle = int(settle)
+        if self.settle > 0 and (grip_open is None or grip_closed is None):
+            raise ValueError("WaypointServo: settle > 0 needs the scene's grip_open and grip_closed")
+        self.grip_open, self.grip_closed = grip_open, grip_closed
+        self.cmd = np.full(B, np.nan if grip_open is None else float(grip_open))  # the gripper command in effect
+        self.hold = np.zeros(B, np.int64)  # settle ticks left at the current waypoint
+        self.settled = np.zeros(B, bool)  # the current waypoint's settle has begun
         self.pos = np.zeros((B, T, 3))
         self.quat = np.tile(np.array([1.0, 0.0, 0.0, 0.0]), (B, T, 1))
         self.gripper = np.zeros((B, T))
@@ -87,6 +106,8 @@ class WaypointServo:
         self.pos[rows], self.quat[rows], self.gripper[rows] = pos, quat, gripper
         self.index[rows] = 0
         self.ticks[rows] = 0
+        self.hold[rows] = 0
+        self.settled[rows] = False
         self.has_chunk[rows] = True
         self.chunks[rows] += 1
 
@@ -98,11 +119,21 @@ class WaypointServo:
             if not len(live):
                 return
             d = np.linalg.norm(self.pos[live, self.index[live]] - tcp[live], axis=-1)
-            go = live[(d < self.tol) | (self.ticks[live] >= self.max_ticks)]
+            ready = (d < self.tol) | (self.ticks[live] >= self.max_ticks)
+            if self.settle > 0:
+                g = self.gripper[live, self.index[live]]
+                closing = self._closed(g) & ~self._closed(self.cmd[live])
+                begin = ready & closing & ~self.settled[live]
+                self.settled[live[begin]] = True
+                self.hold[live[begin]] = self.settle
+                ready &= self.hold[live] == 0
+            go = live[ready]
             if not len(go):
                 return
+            self.cmd[go] = self.gripper[go, self.index[go]]
             self.index[go] += 1
             self.ticks[go] = 0
+            self.settled[go] = False
         raise AssertionError(f"WaypointServo.advance did not settle for {B} worlds")  # pragma: no cover
 
     def target(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -111,9 +142,14 @@ class WaypointServo:
         k = np.minimum(self.index, self.T - 1)
         return self.pos[b, k], self.quat[b, k], self.gripper[b, k]
 
+    def _closed(self, g: np.ndarray) -> np.ndarray:
+        """(n,) bool: the gripper command is nearer the closed value than the open one."""
+        return np.abs(g - self.grip_closed) < np.abs(g - self.grip_open)
+
     def tick(self) -> None:
         """One control tick was run toward `target()`."""
         self.ticks[self.index < self.T] += 1
+        np.maximum(self.hold - 1, 0, out=self.hold)
 
 
 def prefix(rollout: Rollout, n_frames: int) -> Rollout:
@@ -153,7 +189,8 @@ def run_servo_batch(ev, policy, params, chunk: int, cams: list[int], log_rows: l
     B, R, F = len(params), task.record_every, task.n_frames
     dev = ev.torch_device
     views, K, index, q_cmd = ev.start_batch(policy, params, cams)
-    servo = WaypointServo(B, chunk, cfg.servo_tol, cfg.servo_ticks)
+    servo = WaypointServo(B, chunk, cfg.servo_tol, cfg.servo_ticks, cfg.servo_settle, task.gripper_open,
+                          task.gripper_closed)
     tol = ev.ik.settings
     unreachable = np.zeros(B, bool)
     last_err = np.zeros((B, 2))  # IK position / rotation error of each world's last tick
@@ -292,3 +329,6 @@ def check_servo_config(cfg) -> None:
     v = cfg.servo_ticks
     if not is_int(v, 1):
         raise ConfigError(f"EvalConfig.servo_ticks must be a positive integer, got {v!r}")
+    v = cfg.servo_settle
+    if not is_int(v, 0):
+        raise ConfigError(f"EvalConfig.servo_settle must be a non-negative integer, got {v!r}")

@@ -92,6 +92,33 @@ def test_worlds_advance_independently():
     np.testing.assert_array_equal(s.index, [1, 2, 0])
 
 
+def test_a_reached_gripper_closing_waypoint_is_held_for_settle_ticks():
+    """servo_settle = 3: the grasp waypoint (open -> closed) already under the TCP holds 3 ticks, then the lift;
+    the waypoints that keep the gripper closed (or open) pass at once, and settle = 0 holds nothing."""
+    w = np.array([[0.0, 0, 0], [0.0, 0, 0], [0.001, 0, 0], [0.3, 0, 0]])
+    grip = np.array([[0.08, 0.0, 0.0, 0.0]])  # open, close (the grasp), closed, closed (lift)
+    s = WaypointServo(1, 4, settle=3, grip_open=0.08, grip_closed=0.0)
+    s.set_chunk(np.arange(1), w[None], np.tile([1.0, 0, 0, 0], (1, 4, 1)), grip)
+    at = np.zeros((1, 3))
+    held = []
+    for _ in range(6):
+        s.advance(at)
+        held.append(int(s.index[0]))
+        s.tick()
+    assert held == [1, 1, 1, 3, 3, 3]  # 3 ticks on the grasp waypoint, then past the closed one to the lift
+    assert s.target()[2][0] == 0.0
+    s0 = WaypointServo(1, 4, grip_open=0.08, grip_closed=0.0)  # settle 0: today's rule
+    s0.set_chunk(np.arange(1), w[None], np.tile([1.0, 0, 0, 0], (1, 4, 1)), grip)
+    s0.advance(at)
+    assert s0.index[0] == 3
+    # A new chunk whose first waypoint keeps the gripper closed (the command in effect) is not held again.
+    s.set_chunk(np.arange(1), w[None], np.tile([1.0, 0, 0, 0], (1, 4, 1)), np.zeros((1, 4)))
+    s.advance(at)
+    assert s.index[0] == 3
+    with pytest.raises(ValueError, match="grip_open and grip_closed"):
+        WaypointServo(1, 4, settle=2)
+
+
 # --------------------------------------------------------------------------------------------
 # Through the simulator
 # --------------------------------------------------------------------------------------------
@@ -193,6 +220,18 @@ def test_25_tick_cap_in_the_simulator(ev):
         assert r.ik_unreachable.all() and r.summary["servo_ticks"] == ticks
 
 
+def test_settle_holds_the_expert_at_its_grasp_and_it_still_succeeds(ev, expert):
+    """servo_settle = 10 ticks: the expert's episodes still all succeed, each later by at least the hold (the
+    grasp waypoint is reached, then held), and the summary names the setting."""
+    cfg = dataclasses.replace(ev.cfg, servo_settle=10)
+    with Evaluator(cfg) as e:
+        r = e.run(ExpertPolicy(TASK, e.episodes()), keep_rollout=True)
+    assert r.outcome.success.all() and r.summary["servo_settle"] == 10 and expert.summary["servo_settle"] == 0
+    assert (r.end_frame >= expert.end_frame).all() and (r.end_frame > expert.end_frame).any()
+    with pytest.raises(Exception, match="servo_settle must be a non-negative integer"):
+        EvalConfig(n=1, device="cpu", res=RES, protocol="servo", servo_settle=-1)
+
+
 def test_max_s_ends_the_episode():
     """max_s = 1 s: 10 recorded frames, the expert (which needs ~6 s) is cut off; a never-succeeding policy
     runs to max_s in the 12 s evaluator too (`test_a_fixed_waypoint_list_is_reached_in_order`)."""
@@ -222,11 +261,13 @@ def test_cmd_eval_servo(tmp_path, capsys, monkeypatch):
         return pol, {"data": {"seed": 0, "split": "full", "cameras": "fixed"}}
 
     monkeypatch.setitem(sys.modules, "policy.checkpoint", types.SimpleNamespace(load_policy=load_policy))
-    assert main(["eval", f"ckpt={ckpt}", "n=1", "device=cpu", "protocol=servo", "max_s=1", "servo_ticks=10"]) == 0
+    assert main(["eval", f"ckpt={ckpt}", "n=1", "device=cpu", "protocol=servo", "max_s=1", "servo_ticks=10",
+                 "servo_settle=4"]) == 0
     line = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     s = line["summary"]
     assert line["out"] == str(ckpt.parent / "eval-full-fixed-servo")
     assert (s["protocol"], s["max_s"], s["servo_ticks"], s["servo_tol"]) == ("servo", 1.0, 10, SERVO_TOL)
+    assert s["servo_settle"] == 4
     doc = json.loads((ckpt.parent / "eval-full-fixed-servo" / "summary.json").read_text())
     assert doc["config"]["protocol"] == "servo" and doc["config"]["max_s"] == 1.0
     row = json.loads((ckpt.parent / "eval-full-fixed-servo" / "episodes.jsonl").read_text())

@@ -182,13 +182,13 @@ def test_scene_reaches_every_training_command(capsys):
 
 def test_every_evaluation_runs_under_both_protocols_with_its_own_words(capsys):
     assert cmd_study(["data-scaling", "policies=bind", "demos=5", "seeds=0", "ood_demos=5",
-                      "eval=episode_s=12 max_s=20 ik=warp", "dry_run=true"]) == 0
+                      "eval=episode_s=12 max_s=20 servo_settle=5 ik=warp", "dry_run=true"]) == 0
     evals = [line.strip() for line in capsys.readouterr().out.splitlines() if "just eval" in line]
     timed = [e for e in evals if "protocol=" not in e]
     servo = [e for e in evals if e.endswith("protocol=servo")]
     assert len(timed) == len(servo) == 4 and len(evals) == 8  # full, grid, left, right
     assert all(e.endswith("episode_s=12 ik=warp") for e in timed)
-    assert all(e.endswith("max_s=20 ik=warp protocol=servo") for e in servo)
+    assert all(e.endswith("max_s=20 servo_settle=5 ik=warp protocol=servo") for e in servo)
     with pytest.raises(ConfigError, match="'protocol' is set by the study"):
         cmd_study(["viewpoint", "eval=protocol=servo"])
     with pytest.raises(ConfigError, match="unknown protocols 'fast'; valid choices: servo, timed"):

@@ -56,6 +56,15 @@ JOBS = [
      "cmd": resumable("abl2", "python3 bench/ablation.py --root $Q/abl2 --jobs 8 --steps 2000 --levers grid56 "
                              "all_grid56 grid48 lr_ref steps2x --study-words 'eval_n=50 grid_n=98 ood=false' "
                              "> $Q/abl2.out 2>&1; tail -40 $Q/abl2.out")},
+    # ---- issue 16: why servo loses in the carry (headline: lifted 91 vs 97 %, over the plate 77 vs 92 % timed):
+    # a grasp waypoint the TCP already sits at costs no tick, so the arm lifts while the fingers close. The same
+    # checkpoints (abl2's, still on the warm machine) under servo with the grasp held 25 ticks (the expert's
+    # 0.5 s close), beside their servo_settle=0 evaluations.
+    {"name": "servo_settle", "est_s": 120, "done": None,
+     "cmd": "for c in $Q/abl2/*/cells/*/; do [ -f $c/run/last.pt ] && [ ! -f $c/eval-full-servo-settle25/summary.json ]"
+            " && python3 -m bindgen.cli eval ckpt=$c/run/last.pt out=$c/eval-full-servo-settle25 n=50 seed=10000 "
+            "split=full cameras=fixed device=cuda protocol=servo servo_settle=25 > $c/eval-settle25.log 2>&1 & done; "
+            "wait; grep -h mean_progress $Q/abl2/*/cells/*/eval-full-servo-settle25/summary.json | cut -c1-300"},
     # ---- issue 16: the headline's other rows, 3 seeds, both protocols: BIND from 5 demos (the headline's
     # training words) and ACT / Motion Tracks from 5 and 50 (with their OOD-object and 196-grid cells), the two
     # studies side by side on the card. Resumable the same way (.device/bind5, .device/base).

@@ -14,7 +14,7 @@ from policy.evaluate.config import DEFAULT_N, DEFAULT_SEED, IK_CHOICES, PROTOCOL
 from policy.evaluate.execution import LAST_ACTION
 from policy.evaluate.report import write_summary
 from policy.evaluate.runner import evaluate
-from policy.servo import SERVO_MAX_S, SERVO_TICKS, SERVO_TOL
+from policy.servo import SERVO_MAX_S, SERVO_SETTLE, SERVO_TICKS, SERVO_TOL
 
 log = logging.getLogger(__name__)
 
@@ -25,6 +25,7 @@ def eval_options():
         device_name,
         int_in,
         nonneg_float,
+        nonneg_int,
         one_of,
         positive_float,
         positive_int,
@@ -59,6 +60,8 @@ def eval_options():
         "max_s": Option(positive_float("max_s"), SERVO_MAX_S, "servo: longest episode [s] (stops once succeeded)"),
         "servo_tol": Option(positive_float("servo_tol"), SERVO_TOL, "servo: waypoint reach distance [m]"),
         "servo_ticks": Option(positive_int("servo_ticks"), SERVO_TICKS, "servo: most control ticks per waypoint"),
+        "servo_settle": Option(nonneg_int("servo_settle"), SERVO_SETTLE, "servo: ticks held at a reached waypoint "
+                               "that closes the gripper (the reference's grasp_settle; 0: none)"),
     }
 
 
@@ -129,7 +132,8 @@ def cmd_eval(words: list[str]) -> int:
                      device=device, ik=v["ik"], ik_workers=v["ik_workers"], n_action_steps=v["n_action_steps"],
                      last_action=v["last_action"], rerun=v["rerun"], max_rerun_episodes=v["rerun_episodes"],
                      episode_s=v["episode_s"], temporal_ensemble=v["temporal_ensemble"], protocol=v["protocol"],
-                     max_s=v["max_s"], servo_tol=v["servo_tol"], servo_ticks=v["servo_ticks"])
+                     max_s=v["max_s"], servo_tol=v["servo_tol"], servo_ticks=v["servo_ticks"],
+                     servo_settle=v["servo_settle"])
     run_dir = meta.get("run_dir")
     base = Path(run_dir) if isinstance(run_dir, str) and Path(run_dir).is_dir() else \
         (ckpt if ckpt.is_dir() else ckpt.parent)

@@ -25,7 +25,7 @@ from bindgen.randomize import (
 )
 from bindgen.types import EpisodeParams, Outcome, Rollout, SceneTask
 from policy.evaluate.execution import LAST_ACTION, TemporalEnsemble
-from policy.servo import SERVO_MAX_S, SERVO_TICKS, SERVO_TOL, check_servo_config
+from policy.servo import SERVO_MAX_S, SERVO_SETTLE, SERVO_TICKS, SERVO_TOL, check_servo_config
 
 DEFAULT_SEED = 10_000
 """Evaluation seed: held out from the training seeds (which start at 0)."""
@@ -82,6 +82,7 @@ class EvalConfig:
             has succeeded).
         servo_tol: Servo: a waypoint is reached when the TCP is within this distance of it [m].
         servo_ticks: Servo: control ticks a waypoint is tracked at most before the next.
+        servo_settle: Servo: control ticks a reached gripper-closing waypoint is held before the next (0: none).
     """
 
     scene: str = "cube"
@@ -105,6 +106,7 @@ class EvalConfig:
     max_s: float = SERVO_MAX_S
     servo_tol: float = SERVO_TOL
     servo_ticks: int = SERVO_TICKS
+    servo_settle: int = SERVO_SETTLE
 
     def __post_init__(self):
         from scenes import get_scene

@@ -395,7 +395,8 @@ def _summary(ev: Evaluator, policy, params, outcome, diverged, overflow, unreach
     }
     if servo:
         s.update(max_s=round(task.episode_ticks * task.control_dt, 6), servo_tol=cfg.servo_tol,
-                 servo_ticks=cfg.servo_ticks, end_median_s=round(float(np.median(end_frame)) * task.frame_dt, 3),
+                 servo_ticks=cfg.servo_ticks, servo_settle=cfg.servo_settle,
+                 end_median_s=round(float(np.median(end_frame)) * task.frame_dt, 3),
                  chunks_mean=round(float(np.mean(chunks)), 3), score_seconds=round(timing.get("score", 0.0), 3))
     return s
 
