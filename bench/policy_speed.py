@@ -82,7 +82,8 @@ def profile_steps(step, n: int, cuda: bool, top: int = 12) -> tuple[list[dict], 
 
 
 def policy_overrides(name: str, backend: str, grid: int | None = None) -> dict:
-    """The config overrides a backend word names: BACKEND[+amp][+keep][+compile] (BIND's scorer; others: {})."""
+    """The config overrides a backend word names: BACKEND[+amp][+keep][+compile|+cgraph] (BIND's scorer; others:
+    {})."""
     be, *flags = backend.split("+")
     cfg = {"backend": be, "scorer_amp": "amp" in flags} if name == "bind" else {}
     if name == "bind" and "keep" in flags:
@@ -99,7 +100,9 @@ def bench(name: str, B: int, backend: str, device: torch.device, steps: int, war
     batch = synthetic_batch(B, config_from_dict(name, cfg), device)
     # the stats also give BIND its (data-driven) height range
     pol = make_policy(name, cfg, stats=compute_stats(batch["state"], batch["action"])).to(device)
-    model = torch.compile(pol) if "compile" in flags else pol
+    # +compile: torch.compile's default mode; +cgraph: mode "reduce-overhead" (CUDA graphs), the trainer's compile=
+    model = (torch.compile(pol, mode="reduce-overhead") if "cgraph" in flags else
+             torch.compile(pol) if "compile" in flags else pol)
     opt = torch.optim.AdamW(pol.parameters(), lr=1e-4)
     cuda = device.type == "cuda"
 
@@ -161,7 +164,8 @@ def main():
     ap.add_argument("--backend", nargs="+", default=["torch"],
                     help="BIND scorer backends to time; BACKEND+amp runs its candidate MLP in bf16 (scorer_amp), "
                          "+keep keeps the factored scorer's activations (scorer_recompute=False), +compile "
-                         "wraps the policy in torch.compile (any policy)")
+                         "wraps the policy in torch.compile, +cgraph in torch.compile(mode='reduce-overhead') with "
+                         "its CUDA graphs (any policy)")
     ap.add_argument("--grid", type=int, default=None, help="BIND's pixel grid P (default: the config's)")
     ap.add_argument("--steps", type=int, default=20)
     ap.add_argument("--warmup", type=int, default=3)
@@ -170,7 +174,7 @@ def main():
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     for name in args.policies:
         for backend in args.backend if name == "bind" else sorted({"torch"} | {
-                "torch+compile" for b in args.backend if "compile" in b.split("+")}):
+                f"torch+{f}" for b in args.backend for f in ("compile", "cgraph") if f in b.split("+")}):
             for B in args.batch:
                 try:
                     rec = bench(name, B, backend, device, args.steps, args.warmup, args.profile, args.grid)

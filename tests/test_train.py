@@ -641,21 +641,24 @@ def test_budget_arrives_spread_over_training_and_before_its_end():
 
 
 def test_compile_wraps_the_step_model_and_leaves_the_checkpoint_as_eager(tmp_path, dataset, monkeypatch):
-    """compile=true runs the steps through torch.compile (here dynamo with the eager backend: the tracing is
+    """compile=MODE runs the steps through torch.compile (here dynamo with the eager backend: the tracing is
     real, the CPU build skips inductor's C++ compile); the checkpoint holds the plain policy's weights."""
     seen, real = [], torch.compile
 
     def spy(model, **kw):
-        seen.append(model)
+        seen.append((model, kw))
         return real(model, backend="eager")
 
     monkeypatch.setattr(torch, "compile", spy)
-    run = train(tiny_cfg(tmp_path / "c", "act", steps=2, source=str(dataset), compile=True))
-    assert len(seen) == 1 and isinstance(seen[0], torch.nn.Module)
+    run = train(tiny_cfg(tmp_path / "c", "act", steps=2, source=str(dataset), compile="reduce-overhead"))
+    assert len(seen) == 1 and isinstance(seen[0][0], torch.nn.Module) and seen[0][1] == {"mode": "reduce-overhead"}
     ckpt = load_checkpoint(run / LAST)
     assert ckpt["step"] == 2 and not any(k.startswith("_orig_mod") for k in ckpt["model"])
-    assert ckpt["train_config"]["compile"] is True
+    assert ckpt["train_config"]["compile"] == "reduce-overhead"
     assert len(metrics(run)) == 1 and math.isfinite(metrics(run)[0]["loss"])
-    assert config_from_words(["policy=act", "compile=true"]).compile is True
+    assert config_from_words(["policy=act", "compile=default"]).compile == "default"
+    assert config_from_words(["policy=act"]).compile == "off"
+    with pytest.raises(ConfigError, match="compile 'true'; valid choices: default, max-autotune, off, reduce-"):
+        config_from_words(["policy=act", "compile=true"])
     with pytest.raises(ConfigError, match="compile"):
-        config_from_words(["policy=act", "compile=maybe"])
+        TrainConfig(policy="act", compile="fast")

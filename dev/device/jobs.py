@@ -45,10 +45,12 @@ JOBS = [
      "cmd": resumable("head", "python3 bench/ablation.py --root $Q/head --jobs 6 --steps 4000 --levers all "
                               "--study-words 'seeds=0,1,2' 2>&1 | tail -40")},
     # ---- issue 17: the compiled step against the eager one in the same call (2026-12-21's compiled figure had
-    # its eager baseline on another machine); the trainer's `compile=true` is what a study would use.
+    # its eager baseline on another machine), and with CUDA graphs (+cgraph: the step is launch-bound); the
+    # trainer's `compile=default|reduce-overhead` is what a study would use.
     {"name": "policy_speed_compile_same_call", "est_s": 150, "done": None,
      "cmd": "OUT=$Q python3 bench/policy_speed.py --policies bind --batch 64 --steps 20 --backend torch+amp "
-            "torch+amp+compile factored+amp+keep factored+amp+keep+compile | tee $Q/policy_speed_compile2.jsonl"},
+            "torch+amp+compile torch+amp+cgraph factored+amp+keep factored+amp+keep+compile factored+amp+keep+cgraph "
+            "| tee $Q/policy_speed_compile2.jsonl"},
     # ---- issue 16: the ablation's other levers, as its first six rows (seed 0, 2,000 steps, 50 + 98 episodes),
     # plus the levers together at the reference's P = 56 (the headline's bound: 7.2 mm error, 6.5 mm quantization).
     # Resumable (.device/abl2); the first six rows stay in bind-ablation-h100-2026-12-21.json.

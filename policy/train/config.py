@@ -14,6 +14,8 @@ from bindgen.randomize import OBJECT_SPLITS, CameraSpec, camera_label, camera_re
 from policy.checkpoint import LAST
 
 AMP_MODES = ("auto", "bf16", "off")
+COMPILE_MODES = ("off", "default", "reduce-overhead", "max-autotune")
+"""`compile=`: off, or a `torch.compile` mode (reduce-overhead adds CUDA graphs: no launch cost per op)."""
 RUN_FILES = ("config.json", "metrics.jsonl", "summary.json", LAST)
 DEFAULT_RES = (128, 128)
 
@@ -64,9 +66,11 @@ class TrainConfig:
         ik_workers: Stream: IK worker processes (0: in the trainer's process).
         refresh: Endless stream: training steps between two simulated batches.
         progress: Show a tqdm progress bar (rank 0).
-        compile: Wrap the model in `torch.compile` (the first steps pay the compilation). Measured on an H100
-            (bench/policy_speed.py, B64): ACT 10.2 against 12.0 ms a step in one call; BIND factored + bf16 keep
-            34 ms, against 52 ms eager on another machine of the same type. Checkpoints are the same either way.
+        compile: "off", or wrap the model in `torch.compile` with this mode (COMPILE_MODES; the first steps pay
+            the compilation; "reduce-overhead" replays CUDA graphs, for a step bound by its launches). Measured
+            on an H100 with the default mode (bench/policy_speed.py, B64): ACT 10.2 against 12.0 ms a step in
+            one call; BIND factored + bf16 keep 34 ms, against 52 ms eager on another machine of the same type.
+            Checkpoints are the same either way.
         overrides: Policy-config fields, e.g. {"pixel_grid": 16, "n_heights": 16, "chunk": 8, "backend": "warp",
             "backbone": {"name": "vit"}}. views, image_size and gripper_values come from the data.
     """
@@ -100,7 +104,7 @@ class TrainConfig:
     ik_workers: int = 1
     refresh: int = 50
     progress: bool = True
-    compile: bool = False
+    compile: str = "off"
     overrides: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self):
@@ -139,6 +143,7 @@ class TrainConfig:
                 isinstance(self.device, str) and self.device.startswith("cuda:") and self.device[5:].isdigit())):
             raise bad("device", "expected cpu, cuda, cuda:N or None (auto)")
         choice("amp", self.amp, AMP_MODES)
+        choice("compile", self.compile, COMPILE_MODES)
         stream = self.source == "stream"
         for name in ("pool", "nworld", "budget"):
             v = getattr(self, name)

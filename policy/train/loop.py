@@ -100,8 +100,8 @@ def train(cfg: TrainConfig, source=None) -> Path:
             policy.load_state_dict(ckpt["model"])
         torch.manual_seed(cfg.seed + 1000 * dist.rank + start)  # per-rank dropout streams
         model = wrap_ddp(policy, dist) if dist.enabled else policy
-        if cfg.compile:  # the step's model only: checkpoints, evaluations and the curriculum use `policy`
-            model = torch.compile(model)
+        if cfg.compile != "off":  # the step's model only: checkpoints, evaluations and the curriculum use `policy`
+            model = torch.compile(model, mode=cfg.compile)
         optimizer = make_optimizer(policy, cfg)
         scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(s, cfg))
         if ckpt is not None:
