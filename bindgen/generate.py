@@ -289,6 +289,12 @@ class Generator:
         self.sim.simulate(self.on_frame)
         self._inflight = (params, plan, ik)
 
+    def launch_async(self) -> Future:
+        """`launch` from the launcher thread: enqueueing a batch's graphs blocks for most of its simulation once
+        the device's launch queue is full, and the caller (a trainer) goes on meanwhile. Wait for the future
+        before `harvest`; the batch is the same as `launch`'s."""
+        return self._launcher.submit(self._launch_on_device)
+
     def harvest(self, host_images: bool = True) -> Batch:
         """Waits for the launched batch; its records (and images, if `host_images`) come to the host.
 

@@ -12,7 +12,8 @@ Sources (both yield batches from an EpisodeBuffer, so every policy trains on the
 * `StreamSource(GenerateConfig)`: the batched simulator on the same device, no disk and no host copy of
   images. `pool=N` generates exactly the first N successful episodes of the seed once (the same N demos
   every run: data-scaling studies); `pool=None` is an endless stream that keeps a ring of the most recent
-  episodes and simulates the next batch while the trainer trains on the current ring.
+  episodes and simulates the next batch while the trainer trains on the current ring (on CUDA the batch is
+  launched from a thread, `prefetch`, since enqueueing it blocks for most of its simulation).
 """
 
 from __future__ import annotations
@@ -227,6 +228,9 @@ class StreamSource(Source):
             refresh with the number of batches drawn so far.
         budget: Endless stream only: stop simulating once this many demos were accepted (then keep
             training on the ring), so runs with different curricula see the same number of demos.
+        prefetch: Endless stream: launch each batch from the generator's launcher thread, so the trainer's
+            steps go on while it is enqueued and simulated (default: on CUDA, as `Generator`'s). The batches,
+            and the steps at which they join the ring, are the same either way.
 
     Attributes:
         demos: The `bindgen.generate.Generator` simulating the demos (None once closed, or once a fixed pool
@@ -237,7 +241,7 @@ class StreamSource(Source):
 
     def __init__(self, gen, *, batch_size: int, chunk: int, seed: int = 0, pool: int | None = None,
                  capacity: int | None = None, refresh: int = 50, rank: int = 0, world_size: int = 1,
-                 camera_schedule=None, budget: int | None = None, stride: int = 1):
+                 camera_schedule=None, budget: int | None = None, stride: int = 1, prefetch: bool | None = None):
         import dataclasses
 
         from bindgen.generate import Generator
@@ -254,7 +258,8 @@ class StreamSource(Source):
         nworld = gen.nworld or (min(64, (pool or 64) + 8) if dev.type == "cpu" else
                                 min(1024, 2 * (pool or 512)))
         self.gen_cfg = dataclasses.replace(gen, device=warp_device, first_index=first, nworld=nworld)
-        self.demos = Generator(self.gen_cfg, store_images=True)
+        self.demos = Generator(self.gen_cfg, store_images=True, prefetch=prefetch)
+        self._launched = None  # the launcher thread's future of the batch in flight (prefetch)
         self._intrinsics = camera_intrinsics
         self.task = self.demos.task
         if budget is not None and budget < 1:
@@ -288,11 +293,17 @@ class StreamSource(Source):
     def _launch(self):
         if self.camera_schedule is not None:
             self.demos.set_cameras(self.camera_schedule(self._drawn))
-        self.demos.launch()
+        if self.demos.prefetch:
+            self._launched = self.demos.launch_async()
+        else:
+            self.demos.launch()
 
     def _harvest(self) -> None:
         """Waits for the launched batch and copies its accepted episodes into the buffer (device to device)."""
         g = self.demos
+        if self._launched is not None:
+            self._launched.result()
+            self._launched = None
         batch = g.harvest(host_images=False)
         acc = np.flatnonzero(batch.accepted)
         limit = self.pool if self.pool is not None else self.budget
@@ -341,6 +352,9 @@ class StreamSource(Source):
                 "rank": self.rank, "first_index": self.gen_cfg.first_index, "nworld": self.gen_cfg.nworld}
 
     def close(self) -> None:
+        if self._launched is not None:  # a batch still being enqueued finishes first
+            self._launched.exception()
+            self._launched = None
         if self.demos is not None:
             self.demos.close()
             self.demos = None

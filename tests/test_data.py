@@ -122,6 +122,23 @@ def test_endless_stream_shards_refresh_and_budget():
     assert b.accepted == 4 and b.demos is None and b.buffer.n_episodes == 4
 
 
+def test_a_prefetched_stream_gives_the_same_batches_at_the_same_steps():
+    """prefetch (each simulated batch launched from the generator's thread, the default on CUDA) only moves
+    the waiting: the same episodes join the ring at the same steps, so every drawn batch is identical."""
+    runs = []
+    for prefetch in (False, True):
+        s = StreamSource(GEN, batch_size=4, chunk=4, refresh=2, prefetch=prefetch)
+        assert s.demos.prefetch is prefetch
+        batches = [next(s) for _ in range(5)]  # harvests at draws 2 and 4, a launch after each
+        runs.append((batches, list(s.episode_ids), s.accepted))
+        s.close()
+        assert s.demos is None and s._launched is None
+    (a, ids_a, n_a), (b, ids_b, n_b) = runs
+    assert ids_a == ids_b and n_a == n_b >= 6
+    for x, y in zip(a, b, strict=True):
+        assert x.keys() == y.keys() and all(torch.equal(x[k], y[k]) for k in x)
+
+
 def test_curricula():
     lin = LinearCurriculum(TASK, steps=100, ramp=0.5)
     assert lin.cameras(0).azimuth_deg == (0.0, 0.0)
