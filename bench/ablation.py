@@ -56,7 +56,7 @@ LEVERS: dict[str, dict] = {
     "grid56": {"study": [], "train": _train("pixel_grid=56"), "what": "P = 56 (the reference's)"},
     "lr_ref": {"study": [], "train": _train("lr=5e-5", "warmup=0", "min_lr_ratio=1", "weight_decay=0.0001"),
                "what": "the reference's AdamW 5e-5 constant, weight decay 1e-4"},
-    "steps2x": {"study": ["steps=8000"], "train": _train(), "what": "twice the steps"},
+    "steps2x": {"study": [], "steps_factor": 2, "train": _train(), "what": "twice the steps"},
     "all": {"study": [], "train": ["backend=factored", "scorer_amp=true", "query_cond=tcp_global", "chunk_stride=2"],
             "what": "the levers together (heights from the data, factored, TCP queries, stride 2)"},
     "all_grid56": {"study": [], "train": ["backend=factored", "scorer_amp=true", "scorer_recompute=false",
@@ -73,6 +73,7 @@ def study_words(lever: str, root: Path, extra: list[str], steps: int, device: st
     same key (COMMON < extra < lever)."""
     spec = LEVERS[lever]
     merged: dict[str, str] = {}
+    steps *= spec.get("steps_factor", 1)  # steps2x: twice this run's --steps (its other rows' length)
     for w in [*COMMON, f"steps={steps}", f"device={device}", f"jobs={cell_jobs}", *extra, *spec["study"]]:
         merged[w.split("=", 1)[0]] = w
     words = ["study", "data-scaling", f"out={root / lever}", *merged.values()]
