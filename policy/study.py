@@ -529,17 +529,26 @@ def write_data_scaling(root: Path, aggs: dict[str, dict], records: list[dict], h
     _plot_data_scaling(root / "data_scaling.png", aggs)
 
 
+def _split_eval(name: str) -> tuple[str, str]:
+    """An evaluation's record name -> (its name under the timed protocol, its protocol): "grid-servo" ->
+    ("grid", "servo"); the timed protocol's names carry no suffix (`_evals`)."""
+    for p in _protocols():
+        if _suffix(p) and name.endswith(_suffix(p)):
+            return name.removesuffix(_suffix(p)), p
+    return name, "timed"
+
+
 def _stages_md(records: list[dict], protocol: str) -> list[str]:
     """Where the episodes end: per cell (seeds pooled) and evaluation of `protocol`, the share of episodes that
     reached each stage of the scene's progress score and the share whose IK fell short of a predicted waypoint
     (`ik_unreachable`), as markdown lines; [] when no evaluation recorded its stages."""
-    x = _suffix(protocol)
     groups: dict[tuple[str, str], list[dict]] = {}
     for r in records:
         group = r["name"].replace(f"-s{r['meta'].get('seed')}", "", 1)
         for ev, summ in r["results"].items():
-            if summ.get("stage_rates") and ev.endswith(x) and (x or not ev.endswith("-servo")):
-                groups.setdefault((group, ev.removesuffix(x) if x else ev), []).append(summ)
+            base, ev_protocol = _split_eval(ev)
+            if summ.get("stage_rates") and ev_protocol == protocol:
+                groups.setdefault((group, base), []).append(summ)
     if not groups:
         return []
     stages = list(dict.fromkeys(k for ss in groups.values() for s in ss for k in s["stage_rates"]))
