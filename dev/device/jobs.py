@@ -52,11 +52,13 @@ JOBS = [
             "torch+amp+compile torch+amp+cgraph factored+amp+keep factored+amp+keep+compile factored+amp+keep+cgraph "
             "| tee $Q/policy_speed_compile2.jsonl"},
     # ---- issue 16: the ablation's other levers, as its first six rows (seed 0, 2,000 steps, 50 + 98 episodes),
-    # plus the levers together at the reference's P = 56 (the headline's bound: 7.2 mm error, 6.5 mm quantization).
-    # Resumable (.device/abl2); the first six rows stay in bind-ablation-h100-2026-12-21.json.
+    # plus the levers together at the reference's P = 56 (the headline's bound: 7.2 mm error, 6.5 mm quantization),
+    # first in the list so it starts first. Resumable (.device/abl2); the first six rows stay in
+    # bind-ablation-h100-2026-12-21.json. steps2x is not queued: the `all` cell of seed 0 at 4,000 steps (headline,
+    # 83 / 64) scored no higher than at 2,000 (ablation, 86 / 68), so the step count is not what bounds it.
     {"name": "ablation_rest", "est_s": 300, "done": None,
-     "cmd": resumable("abl2", "python3 bench/ablation.py --root $Q/abl2 --jobs 8 --steps 2000 --levers grid56 "
-                             "all_grid56 grid48 lr_ref steps2x --study-words 'eval_n=50 grid_n=98 ood=false' "
+     "cmd": resumable("abl2", "python3 bench/ablation.py --root $Q/abl2 --jobs 8 --steps 2000 --levers all_grid56 "
+                             "grid56 lr_ref grid48 --study-words 'eval_n=50 grid_n=98 ood=false' "
                              "> $Q/abl2.out 2>&1; tail -40 $Q/abl2.out")},
     # ---- issue 16: why servo loses in the carry (headline: lifted 91 vs 97 %, over the plate 77 vs 92 % timed):
     # a grasp waypoint the TCP already sits at costs no tick, so the arm lifts while the fingers close. The same
