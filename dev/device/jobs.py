@@ -71,15 +71,16 @@ JOBS = [
             "wait; grep -h mean_progress $Q/abl2/*/cells/*/eval-full-servo-settle25/summary.json | cut -c1-300"},
     # ---- issue 16: the headline's other rows, 3 seeds, both protocols: BIND from 5 demos (the headline's
     # training words) and ACT / Motion Tracks from 5 and 50 (with their OOD-object and 196-grid cells), the two
-    # studies side by side on the card. Resumable the same way (.device/bind5, .device/base).
+    # studies side by side on the card. Resumable the same way (.device/bind5, .device/ds). The baselines' cells
+    # are the data-scaling study's own (same folder, same words), so study_data_scaling finds them done.
     {"name": "headline_rows", "est_s": 200, "done": None,
      "cmd": resumable("bind5", "python3 -m bindgen.cli study data-scaling out=$Q/bind5 policies=bind demos=5 "
                                "seeds=0,1,2 ood=false steps=4000 batch=32 jobs=3 device=cuda "
                                "'train=backend=factored scorer_amp=true query_cond=tcp_global chunk_stride=2' "
                                "> $Q/bind5.out 2>&1 &")
-            + " " + resumable("base", "python3 -m bindgen.cli study data-scaling out=$Q/base "
-                                      "policies=act,motion_tracks demos=5,50 seeds=0,1,2 steps=4000 batch=32 jobs=6 "
-                                      "device=cuda > $Q/base.out 2>&1; wait; tail -30 $Q/bind5.out $Q/base.out")},
+            + " " + resumable("ds", "python3 -m bindgen.cli study data-scaling out=$Q/ds "
+                                    "policies=act,motion_tracks demos=5,50 seeds=0,1,2 steps=4000 batch=32 jobs=6 "
+                                    "device=cuda > $Q/base.out 2>&1; wait; tail -30 $Q/bind5.out $Q/base.out")},
     # ---- issue 23: the viewpoint curricula (each cell: its 200-demo budget in ~13 simulated batches, see
     # policy/study.py VIEW_SIM_BATCHES), then data scaling (resumable the same way: .device/vp, .device/ds)
     {"name": "study_viewpoint", "est_s": 200, "done": None,
