@@ -31,10 +31,11 @@ from pathlib import Path
 COMMON = ["policies=bind", "demos=50", "seeds=0", "batch=32"]
 """Study words shared by every lever (the previous H100/H200 runs' setting)."""
 
-OLD = ["z_range=0,0.45", "cam_margin=0.05", "query_cond=gripper", "chunk_stride=1"]
+OLD = ["z_range=0,0.45", "cam_margin=0.05", "query_cond=gripper", "chunk_stride=1", "backend=torch"]
 """The earlier defaults (before 2026-12-21's ablation picked today's): fixed heights 0-0.45 m, 5 cm below each
-camera, queries from the gripper opening, consecutive frames. Every lever but `defaults` and `all` starts from
-them, so each row changes one thing against the baseline whatever today's defaults are."""
+camera, queries from the gripper opening, consecutive frames, the torch scorer in float32. Every lever but
+`defaults` and `all` starts from them, so each row changes one thing against the baseline whatever today's
+defaults are."""
 
 
 def _train(*words: str) -> list[str]:
@@ -48,7 +49,7 @@ LEVERS: dict[str, dict] = {
     "baseline": {"study": [], "train": _train(), "what": "the earlier defaults (backend torch, fixed heights)"},
     "factored": {"study": [], "train": _train("backend=factored", "scorer_amp=true"),
                  "what": "the factored scorer in bf16 (speed lever; its loss must track the baseline's)"},
-    "height_data": {"study": [], "train": ["query_cond=gripper", "chunk_stride=1"],
+    "height_data": {"study": [], "train": ["query_cond=gripper", "chunk_stride=1", "backend=torch"],
                     "what": "heights from the data (TCP z +-5 %, 1 cm below cameras)"},
     "tcp_query": {"study": [], "train": _train("query_cond=tcp_global"), "what": "queries from the TCP's features"},
     "stride2": {"study": [], "train": _train("chunk_stride=2"), "what": "chunk of 8 waypoints 0.2 s apart"},
@@ -64,7 +65,8 @@ LEVERS: dict[str, dict] = {
                    "what": "the levers together at P = 56 (factored scorer keeping its activations: 79 against "
                            "176 ms a B64 step recomputing, docs/kernels.md)"},
     "defaults": {"study": [], "train": [],
-                 "what": "today's defaults (heights from the data, TCP queries, stride 2, backend torch)"},
+                 "what": "today's defaults (heights from the data, TCP queries, stride 2, backend auto: factored "
+                         "in bf16 on CUDA)"},
 }
 
 

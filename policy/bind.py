@@ -71,7 +71,7 @@ class BindPolicy(Policy):
         self.scorer = ops.CandidateScorer(
             n_views=config.n_views, feat_dim=self.backbone.feature_dim, hidden=config.scorer_hidden, out_dim=phi,
             pe_dim=config.pe_dim, z_lo=config.z_range[0], z_hi=config.z_range[1],
-            backend="torch" if config.backend == "factored" else config.backend)
+            backend="torch" if config.backend in ("factored", "auto") else config.backend)
         N, C, D = config.n_views, self.backbone.feature_dim, self.backbone.token_dim
         if config.query_cond == "tcp_global":
             # The reference's queries: an MLP's output, no per-step embedding (and no zero-initialized last
@@ -86,9 +86,6 @@ class BindPolicy(Policy):
         self.rot_bins = RotationBins(config.rot_bins, config.rot_range_deg, config.rot_reference)
         self.grip_bins = GripperBins(config.gripper_bins, config.gripper_values)
         self._n_rot, self._n_grip = self.rot_bins.n_logits, config.gripper_bins
-        # Volume / nearest-candidate ops follow the scorer's backend ("warp" and "fused" use the Warp kernels,
-        # "factored" uses them where policy.bind_ops.kernels imports, else torch).
-        self._ops_backend = {"torch": "torch", "factored": "auto"}.get(config.backend, "warp")
         n_out = T * (self._n_rot + self._n_grip + (3 if config.offset else 0))
         self.head = mlp(T * phi, config.head_hidden, n_out)
 
@@ -101,7 +98,7 @@ class BindPolicy(Policy):
         """Candidate volume of the batch's cameras: points (B, V, 3) [m], z (B, V) [m], valid (B, V)."""
         c = self.config
         return ops.candidate_volume(K, T_w2c, c.image_size, c.pixel_grid, c.n_heights, c.z_range[0], c.z_range[1],
-                                    cam_margin=c.cam_margin, backend=self._ops_backend)
+                                    cam_margin=c.cam_margin, backend=self._ops(K))
 
     def tcp_features(self, state: torch.Tensor, feats: torch.Tensor, K: torch.Tensor,
                      T_w2c: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -117,7 +114,7 @@ class BindPolicy(Policy):
             valid (B, N) bool (the TCP projects inside the view, in front of the camera).
         """
         samples, valid = fp32(ops.gather_features)(state[:, None, :3].float(), feats, K, T_w2c,
-                                                   self.config.image_size, backend=self._ops_backend)
+                                                   self.config.image_size, backend=self._ops(feats))
         return samples[:, 0], valid[:, 0]
 
     def queries(self, token: torch.Tensor | None, state: torch.Tensor, feats: torch.Tensor | None = None,
@@ -168,7 +165,7 @@ class BindPolicy(Policy):
         # Invalid candidates get ops.INVALID_LOGIT (finite), so they are never chosen nor take mass.
         c = self.config
         with self._scorer_precision(points):
-            if c.backend == "factored":
+            if self._backend(points) == "factored":
                 logits = factored.score_volume(self.scorer, points, z, valid, feats, K, T_w2c, c.image_size, q,
                                                c.pixel_grid, c.n_heights, recompute=c.scorer_recompute,
                                                deterministic=c.scorer_deterministic)
@@ -190,10 +187,24 @@ class BindPolicy(Policy):
         rot_logits, grip_logits, off = self._heads(phi)
         return (pos if off is None else pos + off), rot_logits, grip_logits
 
+    def _backend(self, x: torch.Tensor) -> str:
+        """The scorer backend for tensors on x's device: `config.backend`, with "auto" resolved ("factored" on
+        CUDA, "torch" elsewhere; see BindConfig.backend)."""
+        b = self.config.backend
+        return ("factored" if x.device.type == "cuda" else "torch") if b == "auto" else b
+
+    def _ops(self, x: torch.Tensor) -> str:
+        """The volume / gather / nearest-candidate ops' backend that goes with the scorer's: the Warp kernels
+        for "warp" and "fused", the Warp kernels where they import for "factored" (else torch), torch for
+        "torch"."""
+        return {"torch": "torch", "factored": "auto"}.get(self._backend(x), "warp")
+
     def _scorer_precision(self, points: torch.Tensor):
-        """Autocast context of the scorer: the trainer's (for its MLP) with `scorer_amp`, else float32
-        throughout. The scorer itself keeps projection, sampling and the query dot product in float32."""
-        if self.config.scorer_amp:
+        """Autocast context of the scorer: the trainer's (for its MLP) with `scorer_amp` (None: where the
+        scorer runs "factored"), else float32 throughout. The scorer itself keeps projection, sampling and the
+        query dot product in float32."""
+        amp = self.config.scorer_amp
+        if amp or (amp is None and self._backend(points) == "factored"):
             return contextlib.nullcontext()
         return torch.autocast(points.device.type, enabled=False)
 
@@ -210,7 +221,7 @@ class BindPolicy(Policy):
         B, T, V = logits.shape
 
         # (B, T) nearest valid candidate; -1 where a sample has no valid candidate (those steps are masked).
-        target = fp32(ops.nearest_candidate)(points, action[..., :3], valid, backend=self._ops_backend)
+        target = fp32(ops.nearest_candidate)(points, action[..., :3], valid, backend=self._ops(points))
         mask = mask & (target >= 0)
         target = target.clamp_min(0)
         ce = F.cross_entropy(logits.reshape(B * T, V), target.reshape(-1), reduction="none").view(B, T)

@@ -21,7 +21,7 @@ from bindgen.options import is_int, is_number
 
 BACKBONES = ("cnn", "vit")
 NORMALIZATIONS = ("mean_std", "min_max")
-BIND_BACKENDS = ("torch", "warp", "fused", "factored")
+BIND_BACKENDS = ("auto", "torch", "warp", "fused", "factored")
 QUERY_CONDITIONS = ("none", "gripper", "state", "global", "global_state", "tcp_global")
 Z_PAD = 0.05
 """Padding of the data-driven height range on each side, as a fraction of the TCP z span (the BIND reference's
@@ -253,13 +253,22 @@ class BindConfig(PolicyConfig):
         gripper_weight: Weight of the gripper cross-entropy in the loss.
         offset_weight: Weight of the offset L1 loss.
         backend: How the candidates are scored: "torch", "warp" or "fused" (`policy.bind_ops.CandidateScorer`'s
-            backends), or "factored" (`policy.bind_ops.factored`: the first layer split into per-ray, per-height and
-            other-view terms, the last folded into the queries; same weights and results).
+            backends), "factored" (`policy.bind_ops.factored`: the first layer split into per-ray, per-height and
+            other-view terms, the last folded into the queries; same weights and results), or "auto" (default):
+            "factored" on CUDA, "torch" elsewhere, chosen per call from the tensors' device. All backends share
+            one set of weights, so a checkpoint trained with one is evaluated with any. Why "factored" (with
+            scorer_amp) on CUDA, H100 2026-12-21: with six cells sharing the card, as studies run, its cells
+            trained at 241 samples/s against torch's 197 (bench/ablation.py), in 1.71 against 7.98 GiB at B64;
+            its loss curve stays within the torch path's own run-to-run spread (bench/equivalence.py: 6.3 %
+            against 7.8 % torch vs torch); the 3-seed headline was trained with it. A lone eager run at B64
+            is host-bound and faster with "torch" and scorer_amp (46 against 89 ms a step, docs/kernels.md).
         scorer_amp: Run the per-candidate MLP under the trainer's autocast (bf16 on CUDA) instead of
             float32 (with "factored": its hidden activations and GEMMs, on tensor cores). Projection,
             sampling, the height encoding and the final query dot product stay
             float32 either way (bf16 pixel coordinates would be off by up to ~0.5 px at 128 px).
-            Not available with backend "fused" (float32 kernels).
+            Not available with backend "fused" (float32 kernels). None (default): on where the scorer runs
+            "factored" (so "auto" on CUDA), off otherwise. It has no effect without an enclosing autocast
+            (the trainer's amp is off on the CPU).
         scorer_recompute: Backend "factored": recompute the candidates' hidden activations in the backward,
             a chunk of heights at a time, instead of keeping (B, V, hidden) tensors (less memory, ~1/3 more
             scorer compute).
@@ -289,8 +298,8 @@ class BindConfig(PolicyConfig):
     rot_weight: float = 1.0
     gripper_weight: float = 1.0
     offset_weight: float = 1.0
-    backend: str = "torch"
-    scorer_amp: bool = False
+    backend: str = "auto"
+    scorer_amp: bool | None = None
     scorer_recompute: bool = True
     scorer_deterministic: bool = False
 
@@ -341,8 +350,8 @@ class BindConfig(PolicyConfig):
             raise _fail(c, "scorer_recompute", self.scorer_recompute, "expected True or False")
         if not isinstance(self.scorer_deterministic, bool):
             raise _fail(c, "scorer_deterministic", self.scorer_deterministic, "expected True or False")
-        if not isinstance(self.scorer_amp, bool):
-            raise _fail(c, "scorer_amp", self.scorer_amp, "expected True or False")
+        if self.scorer_amp is not None and not isinstance(self.scorer_amp, bool):
+            raise _fail(c, "scorer_amp", self.scorer_amp, "expected True, False or None (on where 'factored' runs)")
         if self.scorer_amp and self.backend == "fused":
             raise _fail(c, "scorer_amp", self.scorer_amp,
                         "backend 'fused' runs in float32 only; use backend 'torch' or 'warp' with scorer_amp")

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -837,6 +839,33 @@ def test_scorer_amp_runs_only_the_candidate_mlp_in_bf16(batch, stats, backend):
     assert torch.equal(ok, lg > ops.INVALID_LOGIT / 2)
     err = (lg[ok] - ref[ok]).abs().max() / ref[ok].abs().max()
     assert 0 < err < 0.05, err  # bf16 rounding, not float32's exactness and not a different computation
+
+
+def test_auto_backend_resolves_per_device(batch, stats):
+    """backend "auto" (the default): factored with its MLP under the trainer's autocast on CUDA, the torch
+    scorer in float32 elsewhere; an explicit backend or scorer_amp is kept on every device. On the CPU the
+    default model computes exactly what backend "torch" does (same weights)."""
+    cuda, cpu = SimpleNamespace(device=torch.device("cuda")), SimpleNamespace(device=torch.device("cpu"))
+    pol = make_policy("bind", tiny("bind"), stats=stats)
+    assert pol.config.backend == "auto" and pol.config.scorer_amp is None
+    assert (pol._backend(cuda), pol._ops(cuda)) == ("factored", "auto")
+    assert (pol._backend(cpu), pol._ops(cpu)) == ("torch", "torch")
+    assert isinstance(pol._scorer_precision(cuda), contextlib.nullcontext)  # follows the trainer's autocast
+    assert isinstance(pol._scorer_precision(cpu), torch.autocast)  # float32
+    for kw, on_cuda in ((dict(backend="torch"), ("torch", False)), (dict(backend="torch", scorer_amp=True),
+                                                                    ("torch", True)),
+                        (dict(scorer_amp=False), ("factored", False)), (dict(backend="warp"), ("warp", False))):
+        p = make_policy("bind", tiny("bind", **kw), stats=stats)
+        amp = isinstance(p._scorer_precision(cuda), contextlib.nullcontext)
+        assert (p._backend(cuda), amp) == on_cuda, kw
+        assert p._backend(cpu) == kw.get("backend", "torch"), kw
+    out = {}
+    for be in ("auto", "torch"):
+        torch.manual_seed(0)
+        p = make_policy("bind", tiny("bind", backend=be), stats=stats)
+        with torch.autocast("cpu", dtype=torch.bfloat16):  # amp reaches neither scorer on the CPU
+            out[be] = p._score(obs_of(batch))[-1]
+    assert torch.equal(out["auto"], out["torch"])
 
 
 def _warp_ok() -> bool:

@@ -190,7 +190,9 @@ def score_volume(
         # Own view: each ray's pixel, sampled once -> (B, N, P*P, H1).
         g = _grid_coords(P, points.dtype, dev).reshape(1, P * P, 2).expand(B, -1, -1)
         own = torch.stack([_sample(f32[:, n], g[..., 0], g[..., 1], deterministic) for n in range(N)], 1)  # (B,N,PP,C)
-        a_own = torch.einsum("bnlc,onc->bnlo", own, W1_views)
+        # In the compute dtype: a_own only ever enters a1 in it, and its weight gradient is a long-K reduction
+        # (K = B * P * P) that float32 runs on the FFMA path (2.2 ms of a 31 ms B64 step, H100 profile).
+        a_own = torch.einsum("bnlc,onc->bnlo", own.to(cdt), W1_views.to(cdt))
         # Height: one encoding per (sample, view, height) -> (B, N, D, H1).
         z_nd = z.view(B, N, D, P * P)[..., 0]
         pe = ops.height_encoding(z_nd, scorer.z_lo, scorer.z_hi, scorer.pe_dim)
