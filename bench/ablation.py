@@ -64,6 +64,9 @@ LEVERS: dict[str, dict] = {
                                           "query_cond=tcp_global", "chunk_stride=2", "pixel_grid=56"],
                    "what": "the levers together at P = 56 (factored scorer keeping its activations: 79 against "
                            "176 ms a B64 step recomputing, docs/kernels.md)"},
+    "defaults_cgraph": {"study": [], "train": ["scorer_recompute=false", "compile=reduce-overhead"],
+                        "what": "today's defaults, activations kept and the step in CUDA graphs (torch.compile "
+                                "reduce-overhead: 15.97 against 38.05 ms a B64 step eager, H200 2026-12-21)"},
     "defaults": {"study": [], "train": [],
                  "what": "today's defaults (heights from the data, TCP queries, stride 2, backend auto: factored "
                          "in bf16 on CUDA)"},

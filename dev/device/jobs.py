@@ -51,6 +51,14 @@ JOBS = [
      "cmd": "OUT=$Q python3 bench/policy_speed.py --policies bind --batch 64 --steps 20 --backend torch+amp "
             "torch+amp+compile torch+amp+cgraph factored+amp+keep factored+amp+keep+compile factored+amp+keep+cgraph "
             "| tee $Q/policy_speed_compile2.jsonl"},
+    # ---- issues 17 / 23: does the CUDA-graph step (factored keep + torch.compile reduce-overhead: 15.97 against
+    # 38.05 ms eager at B64, H200 2026-12-21) hold up in a study cell (stream, checkpoints, resume, evaluations of
+    # its checkpoint) and score as the eager cell does? Today's defaults eager and compiled, side by side in one
+    # call: the samples/s ratio and both cells' progress. If it does, studies take the compiled step.
+    {"name": "cgraph_study_check", "est_s": 420, "done": None,
+     "cmd": resumable("cg", "python3 bench/ablation.py --root $Q/cg --jobs 4 --steps 2000 --levers defaults_cgraph "
+                           "defaults --study-words 'eval_n=50 grid_n=98 ood=false' > $Q/cg.out 2>&1; "
+                           "tail -30 $Q/cg.out")},
     # ---- issue 16: the ablation's other levers, as its first six rows (seed 0, 2,000 steps, 50 + 98 episodes),
     # plus the levers together at the reference's P = 56 (the headline's bound: 7.2 mm error, 6.5 mm quantization),
     # first in the list so it starts first. Resumable (.device/abl2); the first six rows stay in
