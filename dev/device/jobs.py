@@ -51,6 +51,14 @@ JOBS = [
      "cmd": "OUT=$Q python3 bench/policy_speed.py --policies bind --batch 64 --steps 20 --backend torch+amp "
             "torch+amp+compile torch+amp+cgraph factored+amp+keep factored+amp+keep+compile factored+amp+keep+cgraph "
             "| tee $Q/policy_speed_compile2.jsonl"},
+    # ---- issue 17 (torch only: a first call can run it): every policy eager and in CUDA graphs in one call, BIND at
+    # P32 and at the reference's P56 (targets: <= 20 ms at P32, <= 35 ms at P56, B64), so BIND, ACT, Motion Tracks
+    # and diffusion have samples/s from the same run and card.
+    {"name": "policy_speed_cgraph_all", "est_s": 200, "done": None,
+     "cmd": "python3 bench/policy_speed.py --policies bind act motion_tracks diffusion --batch 64 --steps 20 "
+            "--backend torch+amp factored+amp+keep factored+amp+keep+cgraph | tee $Q/policy_speed_cgraph.jsonl; "
+            "python3 bench/policy_speed.py --policies bind --batch 64 --steps 20 --grid 56 "
+            "--backend factored+amp+keep factored+amp+keep+cgraph | tee -a $Q/policy_speed_cgraph.jsonl"},
     # ---- issues 17 / 23: does the CUDA-graph step (factored keep + torch.compile reduce-overhead: 15.97 against
     # 38.05 ms eager at B64, H200 2026-12-21) hold up in a study cell (stream, checkpoints, resume, evaluations of
     # its checkpoint) and score as the eager cell does? Today's defaults eager and compiled, side by side in one
