@@ -81,10 +81,11 @@ JOBS = [
     # checkpoints (abl2's, still on the warm machine) under servo with the grasp held 25 ticks (the expert's
     # 0.5 s close), beside their servo_settle=0 evaluations.
     {"name": "servo_settle", "est_s": 120, "done": None,
-     "cmd": "for c in $Q/abl2/*/cells/*/; do [ -f $c/run/last.pt ] && [ ! -f $c/eval-full-servo-settle25/summary.json ]"
+     "cmd": "for c in $Q/abl2/*/cells/*/ $Q/cg/*/cells/*/; do [ -f $c/run/last.pt ] && "
+            "[ ! -f $c/eval-full-servo-settle25/summary.json ]"
             " && python3 -m bindgen.cli eval ckpt=$c/run/last.pt out=$c/eval-full-servo-settle25 n=50 seed=10000 "
             "split=full cameras=fixed device=cuda protocol=servo servo_settle=25 > $c/eval-settle25.log 2>&1 & done; "
-            "wait; grep -h mean_progress $Q/abl2/*/cells/*/eval-full-servo-settle25/summary.json | cut -c1-300"},
+            "wait; grep -h mean_progress $Q/*/*/cells/*/eval-full-servo-settle25/summary.json | cut -c1-300"},
     # ---- issue 16: the headline's other rows, 3 seeds, both protocols: BIND from 5 demos (the headline's
     # training words) and ACT / Motion Tracks from 5 and 50 (with their OOD-object and 196-grid cells), the two
     # studies side by side on the card. Resumable the same way (.device/bind5, .device/ds). The baselines' cells
