@@ -47,7 +47,7 @@ JOBS = [
     # ---- issue 17: the compiled step against the eager one in the same call (2026-12-21's compiled figure had
     # its eager baseline on another machine), and with CUDA graphs (+cgraph: the step is launch-bound); the
     # trainer's `compile=default|reduce-overhead` is what a study would use.
-    {"name": "policy_speed_compile_same_call", "est_s": 150, "done": None,
+    {"name": "policy_speed_compile_same_call", "est_s": 150, "done": f"{M}/policy-speed-compile-h200-2026-12-21.jsonl",
      "cmd": "OUT=$Q python3 bench/policy_speed.py --policies bind --batch 64 --steps 20 --backend torch+amp "
             "torch+amp+compile torch+amp+cgraph factored+amp+keep factored+amp+keep+compile factored+amp+keep+cgraph "
             "| tee $Q/policy_speed_compile2.jsonl"},
@@ -72,7 +72,7 @@ JOBS = [
     # first in the list so it starts first. Resumable (.device/abl2); the first six rows stay in
     # bind-ablation-h100-2026-12-21.json. steps2x is not queued: the `all` cell of seed 0 at 4,000 steps (headline,
     # 83 / 64) scored no higher than at 2,000 (ablation, 86 / 68), so the step count is not what bounds it.
-    {"name": "ablation_rest", "est_s": 300, "done": None,
+    {"name": "ablation_rest", "est_s": 300, "done": f"{M}/bind-ablation-rest-h200-2026-12-21.json",
      "cmd": resumable("abl2", "python3 bench/ablation.py --root $Q/abl2 --jobs 8 --steps 2000 --levers all_grid56 "
                              "grid56 lr_ref grid48 --study-words 'eval_n=50 grid_n=98 ood=false' "
                              "> $Q/abl2.out 2>&1; tail -40 $Q/abl2.out")},
