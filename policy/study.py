@@ -362,8 +362,13 @@ def run_cell(cell: Cell, root: Path, log, device: str = "") -> dict:
     train_summary = run / "summary.json"
     if train_summary.is_file():
         record["train"] = json.loads(train_summary.read_text())
-        # the training's own wall time, summed over the calls a resumed cell took (the timer above sees the last)
-        record["seconds"]["train"] = record["train"].get("train_seconds", record["seconds"]["train"])
+        # the training's own wall time, summed over the calls a resumed cell took (the timer above sees the last);
+        # the total then counts that training whole, plus the evaluations (this call's and any kept)
+        summed = record["train"].get("train_seconds")
+        if summed is not None:
+            if old is None:
+                record["seconds"]["total"] += max(0.0, summed - t_train)
+            record["seconds"]["train"] = summed
     _atomic_json(done, record)
     log(f"done {cell.name} in {record['seconds']['total']:.0f} s")
     return record

@@ -50,6 +50,8 @@ def test_data_scaling_study_end_to_end_and_resume(tmp_path):
     (out / "cells" / "act-d2-s1" / "cell.json").unlink()
     assert cmd_study(words) == 0
     assert (out / "cells" / "act-d2-s1" / "cell.json").is_file()
+    again = json.loads((out / "cells" / "act-d2-s1" / "cell.json").read_text())["seconds"]
+    assert again["total"] > again["train"] > 0  # the whole training counts, not only the resumed call's
     assert {p: m for p, m in logs.items() if "act-d2-s1" not in str(p)} == \
         {p: p.stat().st_mtime_ns for p in out.glob("cells/*/train.log") if "act-d2-s1" not in str(p)}
     # Other evaluation options on finished cells: the trainings are kept, only the evaluations run again.
