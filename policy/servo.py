@@ -183,7 +183,7 @@ def run_servo_batch(ev, policy, params, chunk: int, cams: list[int], log_rows: l
 
     from bindgen.mjsim import plan_to_ctrl
     from bindgen.rotation import mat_to_quat, rot6d_to_mat
-    from policy.evaluate.execution import check_chunk
+    from policy.evaluate.execution import IKShortfall, check_chunk
 
     cfg, task, sim = ev.cfg, ev.task, ev.sim
     B, R, F = len(params), task.record_every, task.n_frames
@@ -192,8 +192,10 @@ def run_servo_batch(ev, policy, params, chunk: int, cams: list[int], log_rows: l
     servo = WaypointServo(B, chunk, cfg.servo_tol, cfg.servo_ticks, cfg.servo_settle, task.gripper_open,
                           task.gripper_closed)
     tol = ev.ik.settings
-    unreachable = np.zeros(B, bool)
+    shortfall = IKShortfall(B)
     last_err = np.zeros((B, 2))  # IK position / rotation error of each world's last tick
+    last_target = np.zeros((B, 3))  # and the TCP position it was commanded to [m]
+    chunk_frame = np.zeros(B, np.int64)  # the frame each world's current chunk started at
     stopped = np.zeros(B, bool)
     end_frame = np.full(B, F - 1, np.int64)
     stop_outcome: Outcome | None = None  # per row, valid where stopped
@@ -244,7 +246,10 @@ def run_servo_batch(ev, policy, params, chunk: int, cams: list[int], log_rows: l
                 if logged:
                     _log_prediction(preds, f, out, pos, need, logged, log_rows)
                 again = need[servo.has_chunk[need]]  # a chunk ends: was the arm still off its IK target?
-                unreachable[again] |= (last_err[again, 0] > tol.pos_tol) | (last_err[again, 1] > tol.rot_tol)
+                for fr in np.unique(chunk_frame[again]):
+                    w = again[chunk_frame[again] == fr]
+                    shortfall.note(w, int(fr), last_target[w], last_err[w, 0], last_err[w, 1], tol)
+                chunk_frame[need] = f
                 servo.set_chunk(need, pos, quat, grip)
                 servo.advance(tcp)
                 timing["policy"] += time.perf_counter() - t0
@@ -254,6 +259,7 @@ def run_servo_batch(ev, policy, params, chunk: int, cams: list[int], log_rows: l
         ik = ev.ik.solve(plan, q_cmd)  # one tick (solve, not solve_tick: mink's ik_workers apply)
         q_cmd = ik.qpos[:, -1]
         last_err[:, 0], last_err[:, 1] = ik.pos_err[:, -1], ik.rot_err[:, -1]
+        last_target[:] = p
         ctrl = plan_to_ctrl(task, plan, ik, sim.mjm)
         timing["ik"] += time.perf_counter() - t0
         t0 = time.perf_counter()
@@ -277,7 +283,7 @@ def run_servo_batch(ev, policy, params, chunk: int, cams: list[int], log_rows: l
         logged.images = {name: views["images"][c, rows, :f + 1].cpu().numpy()
                          for c, name in enumerate(task.cameras.names)}
         rec = (logged, params.take(log_rows), outcome.take(log_rows), preds)
-    return outcome, (diverged, overflow, unreachable), rec, rollout, end_frame, servo.chunks.copy()
+    return outcome, (diverged, overflow, shortfall.rows), rec, rollout, end_frame, servo.chunks.copy()
 
 
 def _empty_outcome(like: Outcome, B: int) -> Outcome:

@@ -270,8 +270,20 @@ def test_ik_unreachable_means_off_target_at_the_end_of_a_chunk(ev):
     reached within the chunk: not unreachable. A point 1.5 m away is never reached: unreachable."""
     near = ev.run(JumpingPolicy(TASK, (0.0, 0.10, 0.0)))
     assert near.summary["ik_unreachable"] == 0 and not near.ik_unreachable.any()
+    assert (near.ik_shortfall[:, 0] == -1).all() and all(e["ik_short"] is None for e in near.episodes())
     far = ev.run(JumpingPolicy(TASK, (1.5, 0.0, 0.0)))
     assert far.ik_unreachable.all() and far.summary["ik_unreachable"] == N
+    # Each episode's first shortfall: the first chunk at home is reached, the second (frame n_act) points 1.5 m
+    # out along x, far past the arm's reach, and is short in position by more than the tolerance's hundredfold.
+    home = home_tcp(TASK)[0]
+    n_act = far.summary["n_action_steps"]
+    rows = far.ik_shortfall
+    assert (rows[:, 0] == n_act).all(), rows[:, 0]
+    np.testing.assert_allclose(rows[:, 1:4], np.tile(home + [1.5, 0.0, 0.0], (N, 1)), atol=1e-5)
+    assert (rows[:, 4] > 0.3).all(), rows[:, 4]
+    assert far.summary["ik_short_cause"]["position"] + far.summary["ik_short_cause"]["both"] == N
+    rec = far.episodes()[0]["ik_short"]
+    assert rec["s"] == pytest.approx(n_act * TASK.frame_dt) and rec["pos_err_mm"] > 300, rec
 
 
 class Recorder:

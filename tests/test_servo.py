@@ -218,6 +218,9 @@ def test_25_tick_cap_in_the_simulator(ev):
         step = 2 * ticks // R
         assert frames == list(range(0, F - 1, step)), (ticks, frames)
         assert r.ik_unreachable.all() and r.summary["servo_ticks"] == ticks
+        # the first chunk's end is the first shortfall: at frame 0, the waypoint 1.5 m out, most of it missed
+        row = r.ik_shortfall[0]
+        assert row[0] == 0 and np.allclose(row[1:4], far, atol=1e-6) and row[4] > 0.3, row
 
 
 def test_settle_holds_the_expert_at_its_grasp_and_it_still_succeeds(ev, expert):

@@ -208,6 +208,9 @@ class EvalResult:
         ik_unreachable: (n,) bool, the IK was still beyond its tolerances at the end of some executed
             chunk (the arm could not reach where the policy pointed; transient lag after a jump at a chunk
             boundary does not count).
+        ik_shortfall: (n, 6) the first such shortfall of each episode (`policy.evaluate.execution.IKShortfall`:
+            chunk frame or -1, commanded TCP xyz [m], position error [m], rotation error [rad]); None when not
+            recorded.
         summary: JSON-safe aggregate: mean_progress, success_rate, stage_rates, n, timings, ...
         grid: (14, 14) mean progress per viewpoint cell [elevation row, azimuth column] (NaN: cell not
             evaluated), for cameras="viewgrid"; else None.
@@ -226,6 +229,7 @@ class EvalResult:
     overflow: np.ndarray
     ik_unreachable: np.ndarray
     summary: dict
+    ik_shortfall: np.ndarray | None = None
     grid: np.ndarray | None = None
     grid_count: np.ndarray | None = None
     timing: dict = field(default_factory=dict)
@@ -248,6 +252,8 @@ class EvalResult:
                                 for s, f in o.first_frame.items()}} if o.first_frame else {}),
                 "diverged": bool(self.diverged[i]), "overflow": bool(self.overflow[i]),
                 "ik_unreachable": bool(self.ik_unreachable[i]),
+                **({"ik_short": _shortfall_record(self.ik_shortfall[i], frame_s)} if self.ik_shortfall is not None
+                   else {}),
                 "object_pos": p.object_pos[i].round(5).tolist(), "object_yaw": round(float(p.object_yaw[i]), 5),
                 "target_pos": p.target_pos[i].round(5).tolist(), "cam_pos": p.cam_pos[i].round(5).tolist(),
                 "cam_fovy": round(float(p.cam_fovy[i]), 4),
@@ -262,3 +268,12 @@ class EvalResult:
                          azimuth_offset_deg=float(az[cell]), elevation_deg=float(el[cell]))
             rows.append(r)
         return rows
+
+
+def _shortfall_record(row: np.ndarray, frame_s: float) -> dict | None:
+    """An episode's first IK shortfall (an IKShortfall row) for episodes.jsonl: None if there was none."""
+    if row[0] < 0:
+        return None
+    return {"s": round(float(row[0]) * frame_s, 3), "target": [round(float(x), 5) for x in row[1:4]],
+            "pos_err_mm": round(float(row[4]) * 1e3, 2), "rot_err_deg": round(math.degrees(float(row[5])), 2)}
+

@@ -131,6 +131,43 @@ class TemporalEnsemble:
         return pos, quat, grip
 
 
+class IKShortfall:
+    """Each world's first IK shortfall: the arm still off a commanded waypoint by more than the IK's tolerance
+    at the end of an executed chunk (where the policy pointed outside what the arm reached).
+
+    `rows` (B, 6) float64: [frame the chunk started at (-1: none), commanded TCP x, y, z [m] world frame,
+    position error [m], rotation error [rad]] (NaN where none).
+    """
+
+    def __init__(self, B: int):
+        self.rows = np.full((B, 6), np.nan)
+        self.rows[:, 0] = -1.0
+
+    def note(self, worlds: np.ndarray, frame: int, target: np.ndarray, pos_err: np.ndarray, rot_err: np.ndarray,
+             tol) -> None:
+        """Worlds `worlds` (m,) ended a chunk started at `frame` off `target` (m, 3) [m] by `pos_err` (m,) [m] and
+        `rot_err` (m,) [rad]; `tol`: the IK's settings (pos_tol [m], rot_tol [rad]). Keeps each world's first."""
+        worlds = np.asarray(worlds)
+        short = (pos_err > tol.pos_tol) | (rot_err > tol.rot_tol)
+        new = short & (self.rows[worlds, 0] < 0)
+        w = worlds[new]
+        self.rows[w, 0] = frame
+        self.rows[w, 1:4] = target[new]
+        self.rows[w, 4], self.rows[w, 5] = pos_err[new], rot_err[new]
+
+    @property
+    def flags(self) -> np.ndarray:
+        """(B,) bool: the world fell short at least once."""
+        return self.rows[:, 0] >= 0
+
+
+def shortfall_causes(rows: np.ndarray, tol) -> dict[str, int]:
+    """How many first shortfalls (IKShortfall.rows) were in position alone, rotation alone, or both."""
+    hit = rows[:, 0] >= 0
+    pos, rot = hit & (rows[:, 4] > tol.pos_tol), hit & (rows[:, 5] > tol.rot_tol)
+    return {"position": int((pos & ~rot).sum()), "rotation": int((rot & ~pos).sum()), "both": int((pos & rot).sum())}
+
+
 def check_chunk(out: dict, B: int, T: int) -> None:
     want = {"pos": (B, T, 3), "rot6d": (B, T, 6), "gripper": (B, T)}
     for k, shape in want.items():

@@ -17,7 +17,14 @@ from bindgen.randomize import (
 from bindgen.rotation import mat_to_quat, rot6d_to_mat
 from bindgen.types import EEFPlan, EpisodeParams, Outcome, Rollout
 from policy.evaluate.config import MAX_NWORLD, EvalConfig, EvalResult
-from policy.evaluate.execution import TemporalEnsemble, check_chunk, chunk_to_ticks, prediction_record
+from policy.evaluate.execution import (
+    IKShortfall,
+    TemporalEnsemble,
+    check_chunk,
+    chunk_to_ticks,
+    prediction_record,
+    shortfall_causes,
+)
 from policy.evaluate.report import write_rerun
 from policy.servo import run_servo_batch
 
@@ -180,17 +187,19 @@ class Evaluator:
                           success=np.concatenate([o.success for o in outcomes]),
                           first_frame={s: np.concatenate([o.first_frame[s] for o in outcomes])
                                        for s in outcomes[0].first_frame})
-        diverged, overflow, unreachable = (np.concatenate([f[k] for f in flags]) for k in range(3))
+        diverged, overflow, shortfall = (np.concatenate([f[k] for f in flags]) for k in range(3))
+        unreachable = shortfall[:, 0] >= 0
         timing["seconds"] = time.perf_counter() - t_start
         grid = count = None
         if self.cfg.is_grid:
             grid, count = grid_progress(params.index, outcome.progress)
         end_frame = np.concatenate([e[0] for e in ends]) if servo else None
         nchunks = np.concatenate([e[1] for e in ends]) if servo else None
-        summary = _summary(self, policy, params, outcome, diverged, overflow, unreachable, chunk, n_act, timing,
+        summary = _summary(self, policy, params, outcome, diverged, overflow, shortfall, chunk, n_act, timing,
                            end_frame, nchunks)
         result = EvalResult(config=self.cfg, params=params, outcome=outcome, diverged=diverged, overflow=overflow,
-                            ik_unreachable=unreachable, summary=summary, grid=grid, grid_count=count, timing=timing,
+                            ik_unreachable=unreachable, ik_shortfall=shortfall, summary=summary, grid=grid,
+                            grid_count=count, timing=timing,
                             rollout=concat_rollouts(rollouts) if keep_rollout else None, end_frame=end_frame,
                             chunks=nchunks)
         if logged:
@@ -255,7 +264,7 @@ class Evaluator:
         dev = self.torch_device
         views, K, index, q_cmd = self.start_batch(policy, params, cams)
         grip_range = tuple(sorted((task.gripper_closed, task.gripper_open)))
-        unreachable = np.zeros(B, bool)
+        shortfall = IKShortfall(B)
         preds = []  # (frame, pos (L, T, 3), candidates (L, v, 3) or None, probs (L, v) or None) of logged rows
         ctrl = None
         chunk_frame = 0
@@ -295,8 +304,7 @@ class Evaluator:
                 # Unreachable = still off target at the end of the executed actions. Per-tick errors are
                 # not used: the first ticks after a chunk boundary lag a jump in the commanded position
                 # (the candidate grid is discrete) and catch up; that is tracking, not saturation.
-                tol = self.ik.settings
-                unreachable |= (ik.pos_err[:, -1] > tol.pos_tol) | (ik.rot_err[:, -1] > tol.rot_tol)
+                shortfall.note(np.arange(B), f, tp[:, -1], ik.pos_err[:, -1], ik.rot_err[:, -1], self.ik.settings)
                 ctrl = plan_to_ctrl(task, EEFPlan(pos=tp, quat=tq, gripper=tg, phase=None), ik, sim.mjm)
                 chunk_frame = f
                 t2 = time.perf_counter()
@@ -317,7 +325,7 @@ class Evaluator:
             rows = torch.as_tensor(log_rows, device=dev)
             logged.images = {name: views["images"][c, rows].cpu().numpy() for c, name in enumerate(task.cameras.names)}
             rec = (logged, params.take(log_rows), outcome.take(log_rows), preds)
-        return outcome, (rollout.diverged.copy(), rollout.overflow.copy(), unreachable), rec, rollout
+        return outcome, (rollout.diverged.copy(), rollout.overflow.copy(), shortfall.rows), rec, rollout
 
 
 _PER_EPISODE = ("target_pos", "target_yaw", "diverged", "overflow")
@@ -368,7 +376,7 @@ def _rate(x: np.ndarray) -> float:
     return round(float(np.mean(x)), 4) if len(x) else float("nan")
 
 
-def _summary(ev: Evaluator, policy, params, outcome, diverged, overflow, unreachable, chunk, n_act, timing,
+def _summary(ev: Evaluator, policy, params, outcome, diverged, overflow, shortfall, chunk, n_act, timing,
              end_frame=None, chunks=None) -> dict:
     cfg, task = ev.cfg, ev.task
     n = len(params)
@@ -383,7 +391,9 @@ def _summary(ev: Evaluator, policy, params, outcome, diverged, overflow, unreach
         "stage_rates": {st: _rate(outcome.stages[st]) for st in task.stages},
         "stage_median_s": {st: (round(float(np.median(f[f >= 0])) * task.frame_dt, 3)
                                 if (f >= 0).any() else None) for st, f in outcome.first_frame.items()},
-        "diverged": int(diverged.sum()), "overflow": int(overflow.sum()), "ik_unreachable": int(unreachable.sum()),
+        "diverged": int(diverged.sum()), "overflow": int(overflow.sum()),
+        "ik_unreachable": int((shortfall[:, 0] >= 0).sum()),
+        "ik_short_cause": shortfall_causes(shortfall, ev.ik.settings),
         "chunk": chunk, "chunk_stride": _stride(policy), "n_action_steps": None if servo else n_act,
         "last_action": None if servo else cfg.last_action, "temporal_ensemble": cfg.temporal_ensemble,
         "episode_s": round(task.episode_ticks * task.control_dt, 6),
