@@ -104,7 +104,7 @@ def test_data_scaling_study_end_to_end_and_resume(tmp_path):
 
 
 def test_stage_table_pools_seeds_per_cell_and_keeps_protocols_apart():
-    from policy.study import _stages_md
+    from policy.study_report import _stages_md
 
     def summ(rates, short):
         return {"n": 10, "ik_unreachable": short, "stage_rates": dict(zip(("touched", "placed"), rates, strict=True))}
@@ -156,7 +156,7 @@ def test_viewpoint_cells_simulate_their_budget_in_few_batches(capsys):
 
 
 def test_viewpoint_table_says_not_run_for_a_cell_recorded_before_its_in_distribution_evaluation(tmp_path):
-    from policy.study import aggregate_viewpoint, write_viewpoint
+    from policy.study_report import aggregate_viewpoint, write_viewpoint
 
     def summary(p):
         return {"mean_progress": p, "success_rate": p / 100}
