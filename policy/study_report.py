@@ -138,14 +138,20 @@ def _stages_md(records: list[dict], protocol: str) -> list[str]:
         return []
     stages = list(dict.fromkeys(k for ss in groups.values() for s in ss for k in s["stage_rates"]))
     lines = ["", f"### Where the episodes end — {protocol}: share of episodes that reached each stage [%], "
-                 "seeds pooled; IK short: episodes whose IK fell short of a predicted waypoint", "",
+                 "seeds pooled; IK short: episodes whose IK fell short of a predicted waypoint (where recorded, "
+                 "their first shortfall in position / rotation / both)", "",
              "| cell | evaluation | seeds | " + " | ".join(stages) + " | IK short |",
              "| --- | --- | ---: |" + " ---: |" * (len(stages) + 1)]
     for (group, ev), ss in groups.items():
         rates = [f"{100 * np.mean([s['stage_rates'][k] for s in ss if k in s['stage_rates']]):.0f}"
                  if any(k in s["stage_rates"] for s in ss) else "-" for k in stages]
-        short = 100 * np.mean([s.get("ik_unreachable", 0) / max(1, s.get("n", 1)) for s in ss])
-        lines.append(f"| {group} | {ev} | {len(ss)} | " + " | ".join(rates) + f" | {short:.0f} |")
+        short = f"{100 * np.mean([s.get('ik_unreachable', 0) / max(1, s.get('n', 1)) for s in ss]):.0f}"
+        causes = [s["ik_short_cause"] for s in ss if "ik_short_cause" in s]
+        if causes and len(causes) == len(ss):  # recorded since 2026-12-21: position / rotation / both [%]
+            n = sum(s.get("n", 1) for s in ss)
+            short += " (" + " / ".join(f"{100 * sum(c[k] for c in causes) / max(1, n):.0f}"
+                                       for k in ("position", "rotation", "both")) + ")"
+        lines.append(f"| {group} | {ev} | {len(ss)} | " + " | ".join(rates) + f" | {short} |")
     return lines
 
 

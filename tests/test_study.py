@@ -116,6 +116,10 @@ def test_stage_table_pools_seeds_per_cell_and_keeps_protocols_apart():
     assert timed[-1] == "| bind-d5 | full | 2 | 100 | 60 | 5 |"  # placed: (50 + 70) / 2; IK short: (0 + 10) / 2
     assert servo[-1] == "| bind-d5 | full | 2 | 100 | 10 | 50 |"
     assert _stages_md([{"name": "x-s0", "meta": {"seed": 0}, "results": {"full": {"n": 1}}}], "timed") == []
+    # With the shortfalls' causes recorded: their shares, pooled over the seeds' episodes
+    for s, r in enumerate(records):
+        r["results"]["full"]["ik_short_cause"] = {"position": s, "rotation": 0, "both": 0}
+    assert _stages_md(records, "timed")[-1] == "| bind-d5 | full | 2 | 100 | 60 | 5 (5 / 0 / 0) |"
 
 
 @pytest.mark.slow
