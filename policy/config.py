@@ -513,6 +513,19 @@ def renamed_fields(name: str, data: dict[str, Any]) -> dict[str, Any]:
     return {renames.get(k, k): v for k, v in data.items()} if renames else data
 
 
+COMPUTE_FIELDS: dict[str, tuple[str, ...]] = {
+    "bind": ("backend", "scorer_amp", "scorer_recompute", "scorer_deterministic")}
+"""Per policy, the config fields that say how it computes, not what: the same weights give the same results under
+any of their values (up to float rounding), so a run resumes under other values (e.g. an older run trained with
+backend "torch" under today's "auto")."""
+
+
+def model_fields(name: str, data: dict[str, Any]) -> dict[str, Any]:
+    """`data` (a policy-config dict or overrides) without policy `name`'s COMPUTE_FIELDS."""
+    drop = COMPUTE_FIELDS.get(name, ())
+    return {k: v for k, v in data.items() if k not in drop}
+
+
 STORED_BEFORE: dict[str, Any] = {"chunk_stride": 1}
 """Fields added after checkpoints were first written, with the value a checkpoint that lacks them was trained
 with; their defaults have changed since (BindConfig.chunk_stride: 2), so today's default would be wrong."""

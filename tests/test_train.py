@@ -265,6 +265,22 @@ def test_resume_refuses_other_configs_and_fresh_runs_refuse_to_clobber(tmp_path,
     assert [m["step"] for m in metrics(again)] == [1, 2]
 
 
+def test_resume_under_another_scorer_backend(tmp_path, dataset):
+    """How BIND computes (backend, scorer_amp, ...: policy.config.COMPUTE_FIELDS) is not what it learned: a run
+    trained with backend "torch" (the default before "auto") resumes under today's default and under another
+    backend, and the model fields are still checked."""
+    common = dict(source=str(dataset), log_every=1)
+    old = {**TINY["bind"], "backend": "torch", "scorer_amp": False}
+    run = train(tiny_cfg(tmp_path / "r", **common, steps=2, overrides=old))
+    train(tiny_cfg(tmp_path / "r", **common, steps=3, resume=True))  # today's default: backend auto
+    assert load_checkpoint(run)["step"] == 3 and load_checkpoint(run)["policy_config"]["backend"] == "auto"
+    train(tiny_cfg(tmp_path / "r", **common, steps=4, resume=True, overrides={**TINY["bind"], "backend": "factored"}))
+    assert load_checkpoint(run)["step"] == 4
+    with pytest.raises(ConfigError, match="overrides"):
+        train(tiny_cfg(tmp_path / "r", **common, steps=5, resume=True,
+                       overrides={**TINY["bind"], "backend": "factored", "phi_dim": 8}))
+
+
 # ------------------------------------------------------------------------------------------------
 # (c) command line
 # ------------------------------------------------------------------------------------------------

@@ -221,12 +221,16 @@ def check_resumable(saved: dict[str, Any] | None, cfg: TrainConfig, ckpt_path: P
         raise ConfigError(f"checkpoint {ckpt_path} was not written by the trainer (no train config); "
                           f"load it with policy.checkpoint.load_policy instead")
     from bindgen.randomize import OLD_CAMERA_NAMES
-    from policy.config import renamed_fields
+    from policy.config import model_fields, renamed_fields
 
     now = cfg.to_dict()
-    # A run from before a rename: its policy-config keys and camera name under their current names.
+    # A run from before a rename: its policy-config keys and camera name under their current names; how the
+    # policy computes (its COMPUTE_FIELDS, e.g. the scorer backend) may change on resume.
     if isinstance(saved.get("overrides"), dict):
-        saved = {**saved, "overrides": renamed_fields(saved.get("policy", cfg.policy), saved["overrides"])}
+        name = saved.get("policy", cfg.policy)
+        saved = {**saved, "overrides": model_fields(name, renamed_fields(name, saved["overrides"]))}
+    if isinstance(now.get("overrides"), dict):
+        now = {**now, "overrides": model_fields(cfg.policy, now["overrides"])}
     if saved.get("cameras") in OLD_CAMERA_NAMES:
         saved = {**saved, "cameras": OLD_CAMERA_NAMES[saved["cameras"]]}
     diff = [f"{k}: checkpoint {saved.get(k)!r} vs now {now[k]!r}" for k in now

@@ -44,7 +44,7 @@ def train(cfg: TrainConfig, source=None) -> Path:
     """
     from bindgen.dataset import _mkdirs
     from policy import make_policy
-    from policy.config import config_from_dict, config_to_dict, stored_config
+    from policy.config import config_from_dict, config_to_dict, model_fields, stored_config
 
     t_call = time.perf_counter()
     dist = setup_distributed(cfg.device)
@@ -92,7 +92,9 @@ def train(cfg: TrainConfig, source=None) -> Path:
         # A checkpoint written before a config field existed has it as it was trained (`stored_config`).
         old_pcfg = (config_to_dict(stored_config(ckpt.get("policy", cfg.policy), ckpt["policy_config"]))
                     if ckpt is not None else None)
-        if ckpt is not None and json_safe(old_pcfg) != json_safe(config_to_dict(pcfg)):
+        name = ckpt.get("policy", cfg.policy) if ckpt is not None else cfg.policy
+        if ckpt is not None and (json_safe(model_fields(name, old_pcfg))
+                                 != json_safe(model_fields(name, config_to_dict(pcfg)))):
             raise ConfigError(f"cannot resume from {ckpt_path}: its policy config differs from this data's "
                               f"({ckpt['policy_config']} vs {config_to_dict(pcfg)})")
         policy = make_policy(cfg.policy, pcfg, stats=stats).to(dist.device)
