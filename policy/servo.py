@@ -246,9 +246,8 @@ def run_servo_batch(ev, policy, params, chunk: int, cams: list[int], log_rows: l
                 if logged:
                     _log_prediction(preds, f, out, pos, need, logged, log_rows)
                 again = need[servo.has_chunk[need]]  # a chunk ends: was the arm still off its IK target?
-                for fr in np.unique(chunk_frame[again]):
-                    w = again[chunk_frame[again] == fr]
-                    shortfall.note(w, int(fr), last_target[w], last_err[w, 0], last_err[w, 1], tol)
+                shortfall.note(again, chunk_frame[again], last_target[again], last_err[again, 0], last_err[again, 1],
+                               tol)
                 chunk_frame[need] = f
                 servo.set_chunk(need, pos, quat, grip)
                 servo.advance(tcp)

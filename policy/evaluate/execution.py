@@ -143,22 +143,18 @@ class IKShortfall:
         self.rows = np.full((B, 6), np.nan)
         self.rows[:, 0] = -1.0
 
-    def note(self, worlds: np.ndarray, frame: int, target: np.ndarray, pos_err: np.ndarray, rot_err: np.ndarray,
+    def note(self, worlds: np.ndarray, frame, target: np.ndarray, pos_err: np.ndarray, rot_err: np.ndarray,
              tol) -> None:
-        """Worlds `worlds` (m,) ended a chunk started at `frame` off `target` (m, 3) [m] by `pos_err` (m,) [m] and
-        `rot_err` (m,) [rad]; `tol`: the IK's settings (pos_tol [m], rot_tol [rad]). Keeps each world's first."""
+        """Worlds `worlds` (m,) ended chunks started at `frame` (an int, or (m,) per world) off `target` (m, 3) [m]
+        by `pos_err` (m,) [m] and `rot_err` (m,) [rad]; `tol`: the IK's settings (pos_tol [m], rot_tol [rad]).
+        Keeps each world's first."""
         worlds = np.asarray(worlds)
         short = (pos_err > tol.pos_tol) | (rot_err > tol.rot_tol)
         new = short & (self.rows[worlds, 0] < 0)
         w = worlds[new]
-        self.rows[w, 0] = frame
+        self.rows[w, 0] = np.broadcast_to(frame, worlds.shape)[new]
         self.rows[w, 1:4] = target[new]
         self.rows[w, 4], self.rows[w, 5] = pos_err[new], rot_err[new]
-
-    @property
-    def flags(self) -> np.ndarray:
-        """(B,) bool: the world fell short at least once."""
-        return self.rows[:, 0] >= 0
 
 
 def shortfall_causes(rows: np.ndarray, tol) -> dict[str, int]:

@@ -381,6 +381,7 @@ def _summary(ev: Evaluator, policy, params, outcome, diverged, overflow, shortfa
     cfg, task = ev.cfg, ev.task
     n = len(params)
     servo = cfg.protocol == "servo"
+    causes = shortfall_causes(shortfall, ev.ik.settings)  # every episode that fell short counts once
     s = {
         "protocol": cfg.protocol,
         "scene": task.name, "policy": getattr(policy, "name", type(policy).__name__), "split": cfg.split,
@@ -392,8 +393,7 @@ def _summary(ev: Evaluator, policy, params, outcome, diverged, overflow, shortfa
         "stage_median_s": {st: (round(float(np.median(f[f >= 0])) * task.frame_dt, 3)
                                 if (f >= 0).any() else None) for st, f in outcome.first_frame.items()},
         "diverged": int(diverged.sum()), "overflow": int(overflow.sum()),
-        "ik_unreachable": int((shortfall[:, 0] >= 0).sum()),
-        "ik_short_cause": shortfall_causes(shortfall, ev.ik.settings),
+        "ik_unreachable": sum(causes.values()), "ik_short_cause": causes,
         "chunk": chunk, "chunk_stride": _stride(policy), "n_action_steps": None if servo else n_act,
         "last_action": None if servo else cfg.last_action, "temporal_ensemble": cfg.temporal_ensemble,
         "episode_s": round(task.episode_ticks * task.control_dt, 6),

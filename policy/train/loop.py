@@ -89,14 +89,14 @@ def train(cfg: TrainConfig, source=None) -> Path:
         pcfg = adapt_policy_config(cfg, source)
         stats = _broadcast(source.stats(), dist)  # every rank normalizes with rank 0's shard stats
         pcfg, height_info = resolve_height_range(cfg, pcfg, source, stats, ckpt)
-        # A checkpoint written before a config field existed has it as it was trained (`stored_config`).
-        old_pcfg = (config_to_dict(stored_config(ckpt.get("policy", cfg.policy), ckpt["policy_config"]))
-                    if ckpt is not None else None)
-        name = ckpt.get("policy", cfg.policy) if ckpt is not None else cfg.policy
-        if ckpt is not None and (json_safe(model_fields(name, old_pcfg))
-                                 != json_safe(model_fields(name, config_to_dict(pcfg)))):
-            raise ConfigError(f"cannot resume from {ckpt_path}: its policy config differs from this data's "
-                              f"({ckpt['policy_config']} vs {config_to_dict(pcfg)})")
+        if ckpt is not None:
+            # A checkpoint written before a config field existed has it as it was trained (`stored_config`); how
+            # the policy computes (`policy.config.COMPUTE_FIELDS`, e.g. the scorer backend) may change.
+            name = ckpt.get("policy", cfg.policy)
+            old_pcfg = config_to_dict(stored_config(name, ckpt["policy_config"]))
+            if json_safe(model_fields(name, old_pcfg)) != json_safe(model_fields(name, config_to_dict(pcfg))):
+                raise ConfigError(f"cannot resume from {ckpt_path}: its policy config differs from this data's "
+                                  f"({ckpt['policy_config']} vs {config_to_dict(pcfg)})")
         policy = make_policy(cfg.policy, pcfg, stats=stats).to(dist.device)
         if ckpt is not None:
             policy.load_state_dict(ckpt["model"])
