@@ -59,6 +59,10 @@ JOBS = [
             "--backend torch+amp factored+amp+keep factored+amp+keep+cgraph | tee $Q/policy_speed_cgraph.jsonl; "
             "python3 bench/policy_speed.py --policies bind --batch 64 --steps 20 --grid 56 "
             "--backend factored+amp+keep factored+amp+keep+cgraph | tee -a $Q/policy_speed_cgraph.jsonl"},
+    # ---- issue 17: the factored tests on CUDA again after the own-view GEMM moved to the compute dtype (fec060f);
+    # torch only, so it rides in a first call with policy_speed_cgraph_all
+    {"name": "scorer_tests_cuda_b", "est_s": 60, "done": None,
+     "cmd": "python3 -m pytest -q -p no:cacheprovider tests/test_factored.py 2>&1 | tail -30"},
     # ---- issues 17 / 23: does the CUDA-graph step (factored keep + torch.compile reduce-overhead: 15.97 against
     # 38.05 ms eager at B64, H200 2026-12-21) hold up in a study cell (stream, checkpoints, resume, evaluations of
     # its checkpoint) and score as the eager cell does? Today's defaults eager and compiled, side by side in one
@@ -86,6 +90,21 @@ JOBS = [
             " && python3 -m bindgen.cli eval ckpt=$c/run/last.pt out=$c/eval-full-servo-settle25 n=50 seed=10000 "
             "split=full cameras=fixed device=cuda protocol=servo servo_settle=25 > $c/eval-settle25.log 2>&1 & done; "
             "wait; grep -h mean_progress $Q/*/*/cells/*/eval-full-servo-settle25/summary.json | cut -c1-300"},
+    # ---- issue 16: evaluation-time levers on the check's checkpoints (no training: ~30 s an evaluation, all at
+    # once): shorter open-loop execution of the stride-2 chunk (n_action_steps counts frames: 8 and 4 of its 16,
+    # a new chunk after 0.8 / 0.4 s instead of 1.6 s) and the servo grasp hold, each beside the cell's own timed /
+    # servo evaluations of the same 50 episodes. The placing and centering stages lose the headline's points
+    # (71 / 52 % centered, timed / servo): a re-plan closer to the plate may buy them. (ACT's temporal ensemble
+    # needs stride 1.)
+    {"name": "eval_levers", "est_s": 150, "done": None,
+     "cmd": "for c in $Q/cg/*/cells/*/; do [ -f $c/run/last.pt ] || continue; "
+            "for v in 'nas8:n_action_steps=8' 'nas4:n_action_steps=4' 'settle25:protocol=servo servo_settle=25'; do "
+            "k=${v%%:*}; w=${v#*:}; [ -f $c/eval-lever-$k/summary.json ] || python3 -m bindgen.cli eval "
+            "ckpt=$c/run/last.pt out=$c/eval-lever-$k n=50 seed=10000 split=full cameras=fixed device=cuda $w "
+            "> $c/eval-lever-$k.log 2>&1 & done; done; wait; "
+            "python3 -c \"import glob, json; [print(f, json.load(open(f))['summary']['mean_progress'], "
+            "json.load(open(f))['summary']['success_rate']) for f in sorted(glob.glob('$Q/cg/*/cells/*/eval-*/"
+            "summary.json'))]\""},
     # ---- issue 16: the headline's other rows, 3 seeds, both protocols: BIND from 5 demos (the headline's
     # training words) and ACT / Motion Tracks from 5 and 50 (with their OOD-object and 196-grid cells), the two
     # studies side by side on the card. Resumable the same way (.device/bind5, .device/ds). The baselines' cells
@@ -121,3 +140,12 @@ JOBS = [
      "cmd": "python3 bench/policy_speed.py --policies bind act --batch 64 --steps 20 "
             "--backend factored+amp+keep+compile | tee $Q/policy_speed_compile.jsonl"},
 ]
+
+# issues 16 / 17: cgraph_study_check and headline_rows side by side in one call (the check's two cells alone leave
+# the card idle). Both are resumable, so the same command on the same warm machine goes on; headline_rows' final
+# `wait` also waits for the check.
+_BY_NAME = {j["name"]: j for j in JOBS}
+JOBS.insert(JOBS.index(_BY_NAME["headline_rows"]) + 1,
+            {"name": "cg_and_headline_rows", "est_s": 200, "done": None,
+             "cmd": f"({_BY_NAME['cgraph_study_check']['cmd']}) > $Q/cg_job.log 2>&1 & "
+                    f"{_BY_NAME['headline_rows']['cmd']}"})
