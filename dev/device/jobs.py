@@ -141,11 +141,12 @@ JOBS = [
             "--backend factored+amp+keep+compile | tee $Q/policy_speed_compile.jsonl"},
 ]
 
-# issues 16 / 17: cgraph_study_check and headline_rows side by side in one call (the check's two cells alone leave
-# the card idle). Both are resumable, so the same command on the same warm machine goes on; headline_rows' final
-# `wait` also waits for the check.
+# issues 16 / 17: cgraph_study_check (then eval_levers on its checkpoints) and headline_rows side by side in one
+# call (the check's two cells alone leave the card idle). All are resumable, so the same command on the same warm
+# machine goes on; headline_rows' final `wait` also waits for the check.
 _BY_NAME = {j["name"]: j for j in JOBS}
 JOBS.insert(JOBS.index(_BY_NAME["headline_rows"]) + 1,
             {"name": "cg_and_headline_rows", "est_s": 200, "done": None,
-             "cmd": f"({_BY_NAME['cgraph_study_check']['cmd']}) > $Q/cg_job.log 2>&1 & "
+             "cmd": f"({_BY_NAME['cgraph_study_check']['cmd']}; {_BY_NAME['eval_levers']['cmd']}) "
+                    "> $Q/cg_job.log 2>&1 & "
                     f"{_BY_NAME['headline_rows']['cmd']}"})
