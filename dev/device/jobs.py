@@ -116,7 +116,7 @@ JOBS = [
                                "> $Q/bind5.out 2>&1 &")
             + " " + resumable("ds", "python3 -m bindgen.cli study data-scaling out=$Q/ds "
                                     "policies=act,motion_tracks demos=5,50 seeds=0,1,2 steps=4000 batch=32 jobs=6 "
-                                    "device=cuda > $Q/base.out 2>&1; wait; tail -30 $Q/bind5.out $Q/base.out")},
+                                    "device=cuda > $Q/base.out 2>&1; wait; tail -n 30 $Q/bind5.out $Q/base.out")},
     # ---- issue 23: the viewpoint curricula (each cell: its 200-demo budget in ~13 simulated batches, see
     # policy/study.py VIEW_SIM_BATCHES), then data scaling (resumable the same way: .device/vp, .device/ds)
     {"name": "study_viewpoint", "est_s": 200, "done": None,
