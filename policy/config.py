@@ -271,7 +271,9 @@ class BindConfig(PolicyConfig):
             (the trainer's amp is off on the CPU).
         scorer_recompute: Backend "factored": recompute the candidates' hidden activations in the backward,
             a chunk of heights at a time, instead of keeping (B, V, hidden) tensors (less memory, ~1/3 more
-            scorer compute).
+            scorer compute). Off by default since 2026-12-23: keeping them is the faster step in every
+            measured case (B64 P32, H100: 52 against 89 ms eager, docs/kernels.md) and, graphed, the default
+            (19.4 ms in 1.53 GiB); the memory it saves is not what bounds a study cell.
         scorer_deterministic: Backend "factored": sample the feature maps by explicit gathers whose backward
             adds in a fixed order, so gradients are bit-reproducible run to run on CUDA too (grid_sample's
             backward adds with atomics); slower (`bench/scorer.py`'s `*_det` cases). The Warp backends are
@@ -300,7 +302,7 @@ class BindConfig(PolicyConfig):
     offset_weight: float = 1.0
     backend: str = "auto"
     scorer_amp: bool | None = None
-    scorer_recompute: bool = True
+    scorer_recompute: bool = False
     scorer_deterministic: bool = False
 
     def __post_init__(self):

@@ -33,5 +33,7 @@ def test_levers_change_one_thing_against_the_earlier_defaults():
     for lever in ("factored", "tcp_query", "stride2", "grid48", "grid56", "lr_ref"):
         keys = [w.split("=", 1)[0] for w in ablation.LEVERS[lever]["train"]]
         assert len(keys) == len(set(keys)) and set(ablation.OLD) & set(ablation.LEVERS[lever]["train"]), lever
-    together = set(ablation.LEVERS["all"]["train"])
+    together = set(ablation.LEVERS["all"]["train"]) - {"scorer_recompute=true"}
     assert together | {"scorer_recompute=false", "pixel_grid=56"} == set(ablation.LEVERS["all_grid56"]["train"])
+    for lever, spec in ablation.LEVERS.items():  # every row trains as its record did (eager) but the graphed one
+        assert ("compile=off" in spec["train"]) == (lever != "defaults_cgraph"), lever

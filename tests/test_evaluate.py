@@ -100,11 +100,13 @@ def test_timed_protocol_is_unchanged(expert_result):
 
 def test_timed_protocol_executes_a_strided_chunk_at_its_frames(ev):
     """chunk_stride = 2: action k of the chunk predicted at frame f is frame f + 2k; the executor spreads each
-    action over 2 frames' ticks (linearly), so 4 actions cover the same 8 frames as the unstrided chunk of 8 (a new
-    chunk every 8 frames), and the expert sampled every other frame still succeeds."""
+    action over 2 frames' ticks (linearly), so 4 actions executed whole (n_action_steps=8) cover the same 8 frames
+    as the unstrided chunk of 8 (a new chunk every 8 frames), and the expert sampled every other frame still
+    succeeds."""
     pol = ExpertPolicy(TASK, ev.episodes(), chunk=4, stride=2)
     rec = Recorder(pol)
     targets = []
+    ev.cfg, cfg = dataclasses.replace(ev.cfg, n_action_steps=8), ev.cfg
 
     class Spy:
         settings = ev.ik.settings
@@ -117,7 +119,7 @@ def test_timed_protocol_executes_a_strided_chunk_at_its_frames(ev):
     try:
         r = ev.run(rec)
     finally:
-        ev.ik = inner
+        ev.ik, ev.cfg = inner, cfg
     frames = [int(c["frame"][0]) for c in rec.calls]
     assert frames == list(range(0, TASK.n_frames - 1, 8))
     assert r.summary["chunk_stride"] == 2 and r.summary["n_action_steps"] == 8
@@ -139,6 +141,17 @@ def test_timed_protocol_executes_a_strided_chunk_at_its_frames(ev):
             ev.run(ExpertPolicy(TASK, ev.episodes(), chunk=4, stride=2), ev.episodes().take([0]))
     finally:
         ev.cfg = old
+
+
+def test_timed_default_replans_every_chunk_frames_whatever_the_stride(ev):
+    """n_action_steps=None re-plans every `chunk` frames: a stride-2 chunk of 4 actions (8 frames) runs its first 4
+    frames (its first 2 actions), and the expert still succeeds."""
+    rec = Recorder(ExpertPolicy(TASK, ev.episodes(), chunk=4, stride=2))
+    assert ev.cfg.n_action_steps is None
+    r = ev.run(rec)
+    assert [int(c["frame"][0]) for c in rec.calls] == list(range(0, TASK.n_frames - 1, 4))
+    assert r.summary["chunk_stride"] == 2 and r.summary["n_action_steps"] == 4
+    assert r.summary["mean_progress"] >= 95.0
 
 
 def test_stage_times_follow_the_expert(expert_result, tmp_path):

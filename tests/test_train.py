@@ -27,6 +27,7 @@ from policy import make_policy
 from policy.checkpoint import LAST, load_checkpoint, load_policy, save_checkpoint
 from policy.data import make_source
 from policy.train import StopSignal, TrainConfig, config_from_words, lr_factor, train
+from policy.train.config import resolve_compile
 
 REPO = Path(__file__).resolve().parents[1]
 RES = (32, 32)
@@ -673,8 +674,10 @@ def test_compile_wraps_the_step_model_and_leaves_the_checkpoint_as_eager(tmp_pat
     assert ckpt["train_config"]["compile"] == "reduce-overhead"
     assert len(metrics(run)) == 1 and math.isfinite(metrics(run)[0]["loss"])
     assert config_from_words(["policy=act", "compile=default"]).compile == "default"
-    assert config_from_words(["policy=act"]).compile == "off"
-    with pytest.raises(ConfigError, match="compile 'true'; valid choices: default, max-autotune, off, reduce-"):
+    assert config_from_words(["policy=act"]).compile == "auto"
+    assert resolve_compile("auto", "cpu") == "off" and resolve_compile("default", "cpu") == "default"
+    assert json.loads((run / "summary.json").read_text())["compile"] == "reduce-overhead"
+    with pytest.raises(ConfigError, match="compile 'true'; valid choices: auto, default, max-autotune, off, reduce-"):
         config_from_words(["policy=act", "compile=true"])
     with pytest.raises(ConfigError, match="compile"):
         TrainConfig(policy="act", compile="fast")

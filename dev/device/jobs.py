@@ -67,9 +67,9 @@ JOBS = [
     # 38.05 ms eager at B64, H200 2026-12-21) hold up in a study cell (stream, checkpoints, resume, evaluations of
     # its checkpoint) and score as the eager cell does? Today's defaults eager and compiled, side by side in one
     # call: the samples/s ratio and both cells' progress. If it does, studies take the compiled step.
-    {"name": "cgraph_study_check", "est_s": 420, "done": None,
+    {"name": "cgraph_study_check", "est_s": 420, "done": f"{M}/bind-cgraph-check-h100-2026-12-23.json",
      "cmd": resumable("cg", "python3 bench/ablation.py --root $Q/cg --jobs 4 --steps 2000 --levers defaults_cgraph "
-                           "defaults --study-words 'eval_n=50 grid_n=98 ood=false' > $Q/cg.out 2>&1; "
+                           "defaults_eager --study-words 'eval_n=50 grid_n=98 ood=false' > $Q/cg.out 2>&1; "
                            "tail -30 $Q/cg.out")},
     # ---- issue 16: the ablation's other levers, as its first six rows (seed 0, 2,000 steps, 50 + 98 episodes),
     # plus the levers together at the reference's P = 56 (the headline's bound: 7.2 mm error, 6.5 mm quantization),
@@ -96,7 +96,7 @@ JOBS = [
     # servo evaluations of the same 50 episodes. The placing and centering stages lose the headline's points
     # (71 / 52 % centered, timed / servo): a re-plan closer to the plate may buy them. (ACT's temporal ensemble
     # needs stride 1.)
-    {"name": "eval_levers", "est_s": 150, "done": None,
+    {"name": "eval_levers", "est_s": 150, "done": f"{M}/study-cgraph-check-cells-h100-2026-12-23.json",
      "cmd": "for c in $Q/cg/*/cells/*/; do [ -f $c/run/last.pt ] || continue; "
             "for v in 'nas8:n_action_steps=8' 'nas4:n_action_steps=4' 'settle25:protocol=servo servo_settle=25'; do "
             "k=${v%%:*}; w=${v#*:}; [ -f $c/eval-lever-$k/summary.json ] || python3 -m bindgen.cli eval "
@@ -146,7 +146,7 @@ JOBS = [
 # machine goes on; headline_rows' final `wait` also waits for the check.
 _BY_NAME = {j["name"]: j for j in JOBS}
 JOBS.insert(JOBS.index(_BY_NAME["headline_rows"]) + 1,
-            {"name": "cg_and_headline_rows", "est_s": 200, "done": None,
+            {"name": "cg_and_headline_rows", "est_s": 200, "done": _BY_NAME["cgraph_study_check"]["done"],
              "cmd": f"({_BY_NAME['cgraph_study_check']['cmd']}; {_BY_NAME['eval_levers']['cmd']}) "
                     "> $Q/cg_job.log 2>&1 & "
                     f"{_BY_NAME['headline_rows']['cmd']}"})

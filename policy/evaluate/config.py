@@ -66,7 +66,9 @@ class EvalConfig:
         res: Rendered (width, height) [px]; None = the policy's image size.
         ik: "mink", "warp" or an `bindgen.ik.IKSolver` instance (used as is).
         ik_workers: Processes of the mink IK (1 = in this process).
-        n_action_steps: Frames executed per predicted chunk; None = the policy's chunk.
+        n_action_steps: Frames executed per predicted chunk; None = as many frames as the chunk has actions (a
+            new chunk every `chunk` frames: all of an unstrided chunk, the first half of a stride-2 one, which
+            scored 94.6 / 94.8 against 84.1 / 88.3 running the whole 16 frames; docs/results.md).
         last_action: "hold" or "extrapolate" the chunk's last action over its ticks (`policy.evaluate`).
         rerun: Write a rerun log (.rrd) of the first episodes here.
         max_rerun_episodes: Episodes logged to `rerun`.

@@ -123,7 +123,10 @@ class Evaluator:
         if self.cfg.temporal_ensemble is not None and stride > 1:
             raise ConfigError(f"temporal_ensemble averages chunks frame by frame; the policy's chunk_stride is "
                               f"{stride} (its actions are {stride} frames apart): evaluate it without it")
-        n_act = 1 if self.cfg.temporal_ensemble is not None else (self.cfg.n_action_steps or chunk * stride)
+        # The default re-plans every `chunk` frames whatever the stride: a stride-2 chunk of 8 actions (16 frames) runs
+        # its first 8 frames. Measured (docs/results.md, H100 2026-12-23, two checkpoints, 50 episodes): 94.6 / 94.8
+        # progress against 84.1 / 88.3 running all 16 frames and 77.9 / 74.2 running 4.
+        n_act = 1 if self.cfg.temporal_ensemble is not None else (self.cfg.n_action_steps or chunk)
         if n_act > chunk * stride:
             raise ConfigError(f"n_action_steps={n_act} exceeds the policy's chunk of {chunk} actions"
                               + (f" {stride} frames apart ({chunk * stride} frames)" if stride > 1 else ""))

@@ -90,8 +90,9 @@ def train_options() -> dict:
         "log_every": (Option(positive_int("log_every"), 50, "steps between log lines"), "log_every"),
         "ckpt_every": (Option(nonneg_int("ckpt_every"), 2000, "steps between checkpoints (0: end)"), "ckpt_every"),
         "progress": (Option(boolean("progress"), True, "progress bar"), "progress"),
-        "compile": (Option(one_of("compile", COMPILE_MODES), "off", "off or a torch.compile mode: default, "
-                           "reduce-overhead (+ CUDA graphs), max-autotune (the first steps compile)"), "compile"),
+        "compile": (Option(one_of("compile", COMPILE_MODES), "auto", "auto (CUDA graphs on CUDA, off on the CPU), "
+                           "off or a torch.compile mode: default, reduce-overhead (+ CUDA graphs), max-autotune "
+                           "(the first steps compile)"), "compile"),
         "scene": (Option(str, "cube", "stream: scene"), "scene"),
         "pool": (Option(positive_int("pool"), None, "stream: fixed pool of N demos (default endless)"), "pool"),
         "episodes": (Option(positive_int("episodes"), None, "dataset: first N episodes"), "episodes"),

@@ -14,8 +14,25 @@ from bindgen.randomize import OBJECT_SPLITS, CameraSpec, camera_label, camera_re
 from policy.checkpoint import LAST
 
 AMP_MODES = ("auto", "bf16", "off")
-COMPILE_MODES = ("off", "default", "reduce-overhead", "max-autotune")
-"""`compile=`: off, or a `torch.compile` mode (reduce-overhead adds CUDA graphs: no launch cost per op)."""
+COMPILE_MODES = ("auto", "off", "default", "reduce-overhead", "max-autotune")
+"""`compile=`: auto (`resolve_compile`), off, or a `torch.compile` mode (reduce-overhead adds CUDA graphs: no
+launch cost per op)."""
+
+
+def resolve_compile(mode: str, device) -> str:
+    """The `torch.compile` mode a run uses: `mode` itself, or for "auto" "reduce-overhead" (CUDA graphs) on a CUDA
+    device whose torch has its inductor's GPU compiler (triton), else "off" (the CPU: the eager step is not
+    launch-bound there, and the CPU build compiles C++ on first use)."""
+    if mode != "auto":
+        return mode
+    import importlib.util
+
+    import torch
+
+    cuda = torch.device(device).type == "cuda"
+    return "reduce-overhead" if cuda and importlib.util.find_spec("triton") is not None else "off"
+
+
 RUN_FILES = ("config.json", "metrics.jsonl", "summary.json", LAST)
 DEFAULT_RES = (128, 128)
 
@@ -66,11 +83,14 @@ class TrainConfig:
         ik_workers: Stream: IK worker processes (0: in the trainer's process).
         refresh: Endless stream: training steps between two simulated batches.
         progress: Show a tqdm progress bar (rank 0).
-        compile: "off", or wrap the model in `torch.compile` with this mode (COMPILE_MODES; the first steps pay
-            the compilation; "reduce-overhead" replays CUDA graphs, for a step bound by its launches). Measured
-            on an H100 with the default mode (bench/policy_speed.py, B64): ACT 10.2 against 12.0 ms a step in
-            one call; BIND factored + bf16 keep 34 ms, against 52 ms eager on another machine of the same type.
-            Checkpoints are the same either way.
+        compile: "auto" (default: "reduce-overhead" on CUDA where torch's inductor can run, "off" on the CPU;
+            `resolve_compile`), "off", or wrap the model in `torch.compile` with this mode (COMPILE_MODES; the
+            first steps pay the compilation; "reduce-overhead" replays CUDA graphs, for a step bound by its
+            launches). Measured on an H100 in one call (bench/policy_speed.py, B64, 2026-12-23): BIND factored +
+            bf16 keep 19.4 against 46.4 ms a step eager, ACT 4.2 against 11.6, Motion Tracks 4.3 against 12.6,
+            diffusion 8.6 against 35.2; a study cell trained that way beside an eager one scored level (88 / 66
+            against 84 / 70, loss 3.894 against 3.887) at 1.74x its samples/s (docs/results.md). The evaluations
+            run eager; checkpoints are the same either way.
         overrides: Policy-config fields, e.g. {"pixel_grid": 16, "n_heights": 16, "chunk": 8, "backend": "warp",
             "backbone": {"name": "vit"}}. views, image_size and gripper_values come from the data.
     """
@@ -104,7 +124,7 @@ class TrainConfig:
     ik_workers: int = 1
     refresh: int = 50
     progress: bool = True
-    compile: str = "off"
+    compile: str = "auto"
     overrides: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self):

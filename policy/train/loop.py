@@ -14,7 +14,7 @@ import torch
 from bindgen.errors import ConfigError, Interrupted
 from bindgen.outdir import json_safe, write_text_atomic
 from policy.checkpoint import LAST, load_checkpoint, rng_state, save_checkpoint, set_rng_state
-from policy.train.config import TrainConfig, check_resumable, default_run_dir, find_resume
+from policy.train.config import TrainConfig, check_resumable, default_run_dir, find_resume, resolve_compile
 from policy.train.run import (
     StopSignal,
     _all_gather,
@@ -102,8 +102,9 @@ def train(cfg: TrainConfig, source=None) -> Path:
             policy.load_state_dict(ckpt["model"])
         torch.manual_seed(cfg.seed + 1000 * dist.rank + start)  # per-rank dropout streams
         model = wrap_ddp(policy, dist) if dist.enabled else policy
-        if cfg.compile != "off":  # the step's model only: checkpoints, evaluations and the curriculum use `policy`
-            model = torch.compile(model, mode=cfg.compile)
+        compile_mode = resolve_compile(cfg.compile, dist.device)
+        if compile_mode != "off":  # the step's model only: checkpoints, evaluations and the curriculum use `policy`
+            model = torch.compile(model, mode=compile_mode)
         optimizer = make_optimizer(policy, cfg)
         scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(s, cfg))
         if ckpt is not None:
@@ -227,7 +228,8 @@ def train(cfg: TrainConfig, source=None) -> Path:
         ranks = _all_gather(_shard_info(source, dist, done, policy), dist)
         if dist.main:
             summary = {"run_dir": str(run_dir), "policy": cfg.policy, "steps": cfg.steps, "resumed_from": start,
-                       "world_size": dist.world_size, "train_seconds": train_seconds(), "final": last, "ranks": ranks}
+                       "world_size": dist.world_size, "compile": compile_mode, "train_seconds": train_seconds(),
+                       "final": last, "ranks": ranks}
             write_text_atomic(run_dir / "summary.json", json.dumps(json_safe(summary)) + "\n")
         return run_dir
     except BaseException:
