@@ -73,6 +73,9 @@ LEVERS: dict[str, dict] = {
                         "what": "today's defaults (since 2026-12-23): activations kept and the step in CUDA graphs "
                                 "(torch.compile reduce-overhead: 15.97 against 38.05 ms a B64 step eager, H200 "
                                 "2026-12-21)"},
+    "augment": {"study": [], "train": ["augment=shift,color"],
+                "what": "today's defaults with random image shifts (intrinsics moved to match, up to 6 px) and color "
+                        "jitter (20 %): the lever for BIND from 5 demos (50 against 80, memorized) and new views"},
     "defaults_eager": {"study": [], "train": [*EAGER],
                        "what": "2026-12-21's defaults (heights from the data, TCP queries, stride 2, backend auto: "
                                "factored in bf16 on CUDA, recomputing; the eager step); the row `defaults` of "

@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from bindgen.errors import ConfigError
+from policy.train.augment import parse_augment
 from policy.train.config import AMP_MODES, COMPILE_MODES, TrainConfig
 from policy.train.loop import train
 
@@ -27,6 +28,11 @@ def _resume(s: str) -> bool | str:
 def _source(s: str) -> str:
     if s != "stream" and not Path(s).is_dir():
         raise ConfigError(f"source must be 'stream' or an existing dataset directory, got {s!r}")
+    return s
+
+
+def _augment(s: str) -> str:
+    parse_augment(s)  # ConfigError naming the bad entry and the valid ones
     return s
 
 
@@ -93,6 +99,11 @@ def train_options() -> dict:
         "compile": (Option(one_of("compile", COMPILE_MODES), "auto", "auto (CUDA graphs on CUDA, off on the CPU), "
                            "off or a torch.compile mode: default, reduce-overhead (+ CUDA graphs), max-autotune "
                            "(the first steps compile)"), "compile"),
+        "augment": (Option(_augment, "off", "off, or a comma list of shift (intrinsics moved to match) and color"),
+                    "augment"),
+        "aug_shift_px": (Option(positive_int("aug_shift_px"), 6, "augment=shift: largest shift [px]"), "aug_shift_px"),
+        "aug_color": (Option(nonneg_float("aug_color"), 0.2, "augment=color: largest relative change, in (0, 1)"),
+                      "aug_color"),
         "scene": (Option(str, "cube", "stream: scene"), "scene"),
         "pool": (Option(positive_int("pool"), None, "stream: fixed pool of N demos (default endless)"), "pool"),
         "episodes": (Option(positive_int("episodes"), None, "dataset: first N episodes"), "episodes"),

@@ -12,6 +12,7 @@ from bindgen.options import is_int, is_number
 from bindgen.outdir import json_safe
 from bindgen.randomize import OBJECT_SPLITS, CameraSpec, camera_label, camera_record, camera_spec
 from policy.checkpoint import LAST
+from policy.train.augment import parse_augment
 
 AMP_MODES = ("auto", "bf16", "off")
 COMPILE_MODES = ("auto", "off", "default", "reduce-overhead", "max-autotune")
@@ -91,6 +92,11 @@ class TrainConfig:
             diffusion 8.6 against 35.2; a study cell trained that way beside an eager one scored level (88 / 66
             against 84 / 70, loss 3.894 against 3.887) at 1.74x its samples/s (docs/results.md). The evaluations
             run eager; checkpoints are the same either way.
+        augment: Training-time image augmentation (`policy.train.augment`): "off" (default), or a comma list
+            of "shift" (random translations up to `aug_shift_px` with the intrinsics moved to match) and "color"
+            (brightness, contrast and saturation jitter of up to `aug_color`).
+        aug_shift_px: Largest shift [px of the training images] (6 at 128 px is DrQ's 4 at 84 px).
+        aug_color: Largest relative brightness / contrast / saturation change, in (0, 1).
         overrides: Policy-config fields, e.g. {"pixel_grid": 16, "n_heights": 16, "chunk": 8, "backend": "warp",
             "backbone": {"name": "vit"}}. views, image_size and gripper_values come from the data.
     """
@@ -125,6 +131,9 @@ class TrainConfig:
     refresh: int = 50
     progress: bool = True
     compile: str = "auto"
+    augment: str = "off"
+    aug_shift_px: int = 6
+    aug_color: float = 0.2
     overrides: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self):
@@ -164,6 +173,11 @@ class TrainConfig:
             raise bad("device", "expected cpu, cuda, cuda:N or None (auto)")
         choice("amp", self.amp, AMP_MODES)
         choice("compile", self.compile, COMPILE_MODES)
+        parse_augment(self.augment)
+        if not is_int(self.aug_shift_px, numpy=False) or not 1 <= self.aug_shift_px <= 64:
+            raise bad("aug_shift_px", "expected an integer number of pixels in [1, 64]")
+        if not is_number(self.aug_color, numpy=False) or not 0 < self.aug_color < 1:
+            raise bad("aug_color", "expected a number in (0, 1)")
         stream = self.source == "stream"
         for name in ("pool", "nworld", "budget"):
             v = getattr(self, name)
@@ -244,6 +258,10 @@ def check_resumable(saved: dict[str, Any] | None, cfg: TrainConfig, ckpt_path: P
     from policy.config import model_fields, renamed_fields
 
     now = cfg.to_dict()
+    # A field the checkpoint's config lacks did not exist when it trained: it trained as that field's default
+    # (each new field defaults to the earlier behavior, e.g. augment=off).
+    saved = {**{f.name: f.default for f in dataclasses.fields(TrainConfig) if f.default is not dataclasses.MISSING},
+             **saved}
     # A run from before a rename: its policy-config keys and camera name under their current names; how the
     # policy computes (its COMPUTE_FIELDS, e.g. the scorer backend) may change on resume.
     if isinstance(saved.get("overrides"), dict):

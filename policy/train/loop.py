@@ -14,6 +14,7 @@ import torch
 from bindgen.errors import ConfigError, Interrupted
 from bindgen.outdir import json_safe, write_text_atomic
 from policy.checkpoint import LAST, load_checkpoint, rng_state, save_checkpoint, set_rng_state
+from policy.train.augment import Augment, parse_augment
 from policy.train.config import TrainConfig, check_resumable, default_run_dir, find_resume, resolve_compile
 from policy.train.run import (
     StopSignal,
@@ -168,8 +169,12 @@ def train(cfg: TrainConfig, source=None) -> Path:
         window = None  # device-side sums of [loss, *logs, grad_norm] since the last log line
         n_window, t_window, last, done = 0, time.perf_counter(), {}, start
         model.train()
+        kinds = parse_augment(cfg.augment)
+        augment = Augment(kinds, cfg.aug_shift_px, cfg.aug_color, cfg.seed * 1009 + dist.rank) if kinds else None
         for step in range(start, cfg.steps):
             batch = next(source)
+            if augment is not None:
+                batch = augment(batch, step)
             with autocast():
                 loss, logs = model(batch)
             optimizer.zero_grad(set_to_none=True)
