@@ -54,14 +54,14 @@ JOBS = [
     # ---- issue 17 (torch only: a first call can run it): every policy eager and in CUDA graphs in one call, BIND at
     # P32 and at the reference's P56 (targets: <= 20 ms at P32, <= 35 ms at P56, B64), so BIND, ACT, Motion Tracks
     # and diffusion have samples/s from the same run and card.
-    {"name": "policy_speed_cgraph_all", "est_s": 200, "done": None,
+    {"name": "policy_speed_cgraph_all", "est_s": 200, "done": f"{M}/policy-speed-cgraph-h100-2026-12-23.jsonl",
      "cmd": "python3 bench/policy_speed.py --policies bind act motion_tracks diffusion --batch 64 --steps 20 "
             "--backend torch+amp factored+amp+keep factored+amp+keep+cgraph | tee $Q/policy_speed_cgraph.jsonl; "
             "python3 bench/policy_speed.py --policies bind --batch 64 --steps 20 --grid 56 "
             "--backend factored+amp+keep factored+amp+keep+cgraph | tee -a $Q/policy_speed_cgraph.jsonl"},
     # ---- issue 17: the factored tests on CUDA again after the own-view GEMM moved to the compute dtype (fec060f);
     # torch only, so it rides in a first call with policy_speed_cgraph_all
-    {"name": "scorer_tests_cuda_b", "est_s": 60, "done": None,
+    {"name": "scorer_tests_cuda_b", "est_s": 60, "done": f"{M}/scorer-tests-cuda-h100-2026-12-23.log",
      "cmd": "python3 -m pytest -q -p no:cacheprovider tests/test_factored.py 2>&1 | tail -30"},
     # ---- issues 17 / 23: does the CUDA-graph step (factored keep + torch.compile reduce-overhead: 15.97 against
     # 38.05 ms eager at B64, H200 2026-12-21) hold up in a study cell (stream, checkpoints, resume, evaluations of

@@ -1,6 +1,7 @@
 """Put a committed study record's finished cells back where the device queue carries them from (developer tooling).
 
-    python3 dev/device/uncarry.py docs/measurements/study-data-scaling-cells-h200-2026-12-21.json ds
+    R=docs/measurements/study-headline-rows-cells-h100-2026-12-23.json
+    python3 dev/device/uncarry.py $R ds --match '[am]*'; python3 dev/device/uncarry.py $R bind5 --match 'bind-*'
 
 `.device/` is git-ignored and does not outlive a checkout, but the cells' records are committed (a JSON whose
 "cells" maps a cell's name to its cell.json). This writes each as `.device/FOLDER/cells/NAME/cell.json`, the
@@ -10,6 +11,7 @@ cells an earlier one finished. A cell.json already there is left alone."""
 from __future__ import annotations
 
 import argparse
+import fnmatch
 import json
 import sys
 from pathlib import Path
@@ -19,6 +21,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("record", type=Path, help="a committed JSON with a 'cells' mapping (name -> cell.json)")
     ap.add_argument("folder", help="the queue job's folder under .device/ (ds, vp, bind5, cg, head, ...)")
+    ap.add_argument("--match", default="*", help="only cells whose name matches this glob (e.g. 'bind-*')")
     a = ap.parse_args(argv)
     try:
         cells = json.loads(a.record.read_text())["cells"]
@@ -27,6 +30,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     root = Path(__file__).resolve().parents[2] / ".device" / a.folder / "cells"
     for name, cell in cells.items():
+        if not fnmatch.fnmatchcase(name, a.match):
+            continue
         path = root / name / "cell.json"
         if path.exists():
             continue
