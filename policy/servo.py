@@ -3,8 +3,9 @@
 The reference (cameronosmith/BIND, eval.py) executes a predicted chunk waypoint by waypoint: the arm is
 servoed to waypoint i (here: the IK target is set to its pose and gripper command) until the TCP is within
 `tol` (5 mm) of it or `max_ticks` (25) control ticks have passed, then to waypoint i + 1; after the chunk's
-last waypoint a new chunk is predicted from a fresh observation; the episode ends at `max_s` (30 s) or as
-soon as the task has succeeded (its success check after every waypoint). The chunk's timing is not used:
+last waypoint a new chunk is predicted from a fresh observation (`servo_waypoints=K`: after its K-th, ours
+alone); the episode ends at `max_s` (30 s) or as soon as the task has succeeded (its success check after
+every waypoint). The chunk's timing is not used:
 a chunk stride only spaces the waypoints further apart.
 
 Per control tick and world (`WaypointServo`, host numpy):
@@ -189,7 +190,8 @@ def run_servo_batch(ev, policy, params, chunk: int, cams: list[int], log_rows: l
     B, R, F = len(params), task.record_every, task.n_frames
     dev = ev.torch_device
     views, K, index, q_cmd = ev.start_batch(policy, params, cams)
-    servo = WaypointServo(B, chunk, cfg.servo_tol, cfg.servo_ticks, cfg.servo_settle, task.gripper_open,
+    track = cfg.servo_waypoints or chunk  # waypoints tracked per chunk (checked against the chunk by the runner)
+    servo = WaypointServo(B, track, cfg.servo_tol, cfg.servo_ticks, cfg.servo_settle, task.gripper_open,
                           task.gripper_closed)
     tol = ev.ik.settings
     shortfall = IKShortfall(B)
@@ -249,7 +251,7 @@ def run_servo_batch(ev, policy, params, chunk: int, cams: list[int], log_rows: l
                 shortfall.note(again, chunk_frame[again], last_target[again], last_err[again, 0], last_err[again, 1],
                                tol)
                 chunk_frame[need] = f
-                servo.set_chunk(need, pos, quat, grip)
+                servo.set_chunk(need, pos[:, :track], quat[:, :track], grip[:, :track])
                 servo.advance(tcp)
                 timing["policy"] += time.perf_counter() - t0
         t0 = time.perf_counter()
@@ -337,3 +339,6 @@ def check_servo_config(cfg) -> None:
     v = cfg.servo_settle
     if not is_int(v, 0):
         raise ConfigError(f"EvalConfig.servo_settle must be a non-negative integer, got {v!r}")
+    v = cfg.servo_waypoints
+    if v is not None and not is_int(v, 1):
+        raise ConfigError(f"EvalConfig.servo_waypoints must be a positive integer or None, got {v!r}")

@@ -19,9 +19,9 @@ plate moves with the cube; `cube`, whose plate stays on the mirror line, is the 
 Every evaluation runs under each of `protocols` (default both): "timed" (`eval-NAME`, the words as before)
 and "servo" (`eval-NAME-servo`, the BIND reference's protocol, `policy.servo`); every table is written
 for each. Extra `eval=` words that belong to one protocol only (episode_s, n_action_steps, last_action,
-temporal_ensemble: timed; max_s, servo_tol, servo_ticks, servo_settle: servo) go to that protocol's evaluations. A
-finished cell whose record lacks an evaluation (e.g. one made before the servo protocol existed) gets that
-evaluation alone.
+temporal_ensemble: timed; max_s, servo_tol, servo_ticks, servo_settle, servo_waypoints: servo) go to that
+protocol's evaluations. A finished cell whose record lacks an evaluation (e.g. one made before the servo
+protocol existed) gets that evaluation alone.
 
 Viewpoint: for each policy x curriculum (fixed, wide, linear, adaptive), train from the endless stream
 with the same demo budget and steps, evaluate on the 196-view grid (heatmap) and on random held-out
@@ -115,7 +115,7 @@ EVAL_CONTROLLED = ("ckpt", "out", "n", "seed", "split", "cameras", "device", "pr
 """Evaluation keys a study sets itself for every cell; `eval=` may not override them."""
 
 PROTOCOL_KEYS = {"timed": ("episode_s", "n_action_steps", "last_action", "temporal_ensemble"),
-                 "servo": ("max_s", "servo_tol", "servo_ticks", "servo_settle")}
+                 "servo": ("max_s", "servo_tol", "servo_ticks", "servo_settle", "servo_waypoints")}
 """`bindgen eval` keys that apply to one protocol only: an `eval=` word with one goes to that protocol's runs."""
 
 

@@ -9,6 +9,7 @@ import dataclasses
 import numpy as np
 import pytest
 
+from bindgen.errors import ConfigError
 from bindgen.expert import home_tcp
 from policy.evaluate import EvalConfig, Evaluator, ExpertPolicy, FrozenPolicy
 from policy.servo import SERVO_TICKS, SERVO_TOL, WaypointServo, prefix
@@ -233,6 +234,23 @@ def test_settle_holds_the_expert_at_its_grasp_and_it_still_succeeds(ev, expert):
     assert (r.end_frame >= expert.end_frame).all() and (r.end_frame > expert.end_frame).any()
     with pytest.raises(Exception, match="servo_settle must be a non-negative integer"):
         EvalConfig(n=1, device="cpu", res=RES, protocol="servo", servo_settle=-1)
+
+
+def test_servo_waypoints_replans_after_the_first_k_and_the_expert_still_succeeds(ev, expert):
+    """servo_waypoints = 4 of the expert's chunks of 8: a new chunk after every 4th waypoint, so more chunks per
+    episode, every episode still succeeds, and the summary names the setting; out-of-range values are refused."""
+    cfg = dataclasses.replace(ev.cfg, servo_waypoints=4)
+    with Evaluator(cfg) as e:
+        r = e.run(ExpertPolicy(TASK, e.episodes()), keep_rollout=True)
+        with pytest.raises(ConfigError, match="servo_waypoints=9 exceeds the policy's chunk of 8 waypoints"):
+            e.cfg = dataclasses.replace(cfg, servo_waypoints=9)
+            e.run(ExpertPolicy(TASK, e.episodes()), e.episodes().take([0]))
+    assert r.outcome.success.all() and r.summary["servo_waypoints"] == 4 and expert.summary["servo_waypoints"] == 8
+    assert (r.chunks > expert.chunks).all(), (r.chunks, expert.chunks)
+    with pytest.raises(ConfigError, match="servo_waypoints must be a positive integer"):
+        EvalConfig(n=1, device="cpu", res=RES, protocol="servo", servo_waypoints=0)
+    with pytest.raises(ConfigError, match="servo_waypoints is an option of protocol=servo"):
+        EvalConfig(n=1, device="cpu", res=RES, servo_waypoints=4)
 
 
 def test_max_s_ends_the_episode():

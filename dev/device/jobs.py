@@ -11,6 +11,22 @@ def resumable(folder: str, cmd: str) -> str:
     return f"mkdir -p $Q/{folder} && cp -rn .device/{folder}/. $Q/{folder}/ 2>/dev/null; {cmd}"
 
 
+def eval_levers(folder: str, variants: tuple[str, ...]) -> str:
+    """Evaluation-only levers on every finished checkpoint under $Q/FOLDER/*/cells/ (no training: all at once, ~30 s
+    each): each variant "NAME:WORDS" gives `eval-lever-NAME` beside the cell's own evaluations, on the same 50
+    in-distribution episodes (cells trained on one half, `*-left-*`, are skipped); then every evaluation's mean
+    progress and success rate are printed."""
+    loop = " ".join(f"'{v}'" for v in variants)
+    return (f"for c in $Q/{folder}/*/cells/*/; do [ -f $c/run/last.pt ] || continue; "
+            f"case $c in *-left-*) continue;; esac; for v in {loop}; do "
+            "k=${v%%:*}; w=${v#*:}; [ -f $c/eval-lever-$k/summary.json ] || python3 -m bindgen.cli eval "
+            "ckpt=$c/run/last.pt out=$c/eval-lever-$k n=50 seed=10000 split=full cameras=fixed device=cuda $w "
+            "> $c/eval-lever-$k.log 2>&1 & done; done; wait; "
+            "python3 -c \"import glob, json; [print(f, json.load(open(f))['summary']['mean_progress'], "
+            "json.load(open(f))['summary']['success_rate']) for f in sorted(glob.glob("
+            f"'$Q/{folder}/*/cells/*/eval-*/summary.json'))]\"")
+
+
 JOBS = [
     # ---- issue 17: the scorer's CUDA tests and timing, the torch baseline in the same call -----------------
     {"name": "scorer_tests_cuda", "est_s": 60, "done": f"{M}/scorer-tests-cuda-h100-2026-12-21.log",
@@ -97,14 +113,8 @@ JOBS = [
     # (71 / 52 % centered, timed / servo): a re-plan closer to the plate may buy them. (ACT's temporal ensemble
     # needs stride 1.)
     {"name": "eval_levers", "est_s": 150, "done": f"{M}/study-cgraph-check-cells-h100-2026-12-23.json",
-     "cmd": "for c in $Q/cg/*/cells/*/; do [ -f $c/run/last.pt ] || continue; "
-            "for v in 'nas8:n_action_steps=8' 'nas4:n_action_steps=4' 'settle25:protocol=servo servo_settle=25'; do "
-            "k=${v%%:*}; w=${v#*:}; [ -f $c/eval-lever-$k/summary.json ] || python3 -m bindgen.cli eval "
-            "ckpt=$c/run/last.pt out=$c/eval-lever-$k n=50 seed=10000 split=full cameras=fixed device=cuda $w "
-            "> $c/eval-lever-$k.log 2>&1 & done; done; wait; "
-            "python3 -c \"import glob, json; [print(f, json.load(open(f))['summary']['mean_progress'], "
-            "json.load(open(f))['summary']['success_rate']) for f in sorted(glob.glob('$Q/cg/*/cells/*/eval-*/"
-            "summary.json'))]\""},
+     "cmd": eval_levers("cg", ("nas8:n_action_steps=8", "nas4:n_action_steps=4",
+                               "settle25:protocol=servo servo_settle=25"))},
     # ---- issue 16: the headline's other rows, 3 seeds, both protocols: BIND from 5 demos (the headline's
     # training words) and ACT / Motion Tracks from 5 and 50 (with their OOD-object and 196-grid cells), the two
     # studies side by side on the card. Resumable the same way (.device/bind5, .device/ds). The baselines' cells
@@ -123,10 +133,16 @@ JOBS = [
     #     in distribution, OOD object (cube_relative) and the 196 grid;
     # (2) BIND from 5 demos with image augmentation (without: 50 +- 6, memorized), 3 seeds;
     # (3) the augment lever at 50 demos, seed 0, every split (does it lift the grid?);
-    # (4) the headline rows' unfinished cells (Motion Tracks' OOD object), resumed from the carried .device/ds.
+    # (4) the headline rows' unfinished cells (Motion Tracks' OOD object), resumed from the carried .device/ds;
+    # then, on the new headline's checkpoints, the servo protocol's re-plan horizon (servo_waypoints=4 of 8, with
+    # and without the grasp hold) beside the reference's whole-chunk servo, and the timed whole chunk for scale.
     {"name": "science_next", "est_s": 200, "done": None,
-     "cmd": resumable("head2", "python3 bench/ablation.py --root $Q/head2 --jobs 6 --steps 4000 --levers "
-                               "defaults_cgraph --study-words 'seeds=0,1,2' > $Q/head2.out 2>&1 &") + " "
+     "cmd": "(" + resumable("head2", "python3 bench/ablation.py --root $Q/head2 --jobs 6 --steps 4000 --levers "
+                                     "defaults_cgraph --study-words 'seeds=0,1,2' > $Q/head2.out 2>&1; ")
+            + eval_levers("head2", ("wp4:protocol=servo servo_waypoints=4",
+                                    "wp4settle:protocol=servo servo_waypoints=4 servo_settle=25",
+                                    "settle25:protocol=servo servo_settle=25", "whole:n_action_steps=16"))
+            + ") > $Q/head2_levers.log 2>&1 & "
             + resumable("bind5a", "python3 -m bindgen.cli study data-scaling out=$Q/bind5a policies=bind demos=5 "
                                   "seeds=0,1,2 ood=false steps=4000 batch=32 jobs=3 device=cuda "
                                   "train=augment=shift,color > $Q/bind5a.out 2>&1 &") + " "

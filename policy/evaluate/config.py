@@ -85,6 +85,8 @@ class EvalConfig:
         servo_tol: Servo: a waypoint is reached when the TCP is within this distance of it [m].
         servo_ticks: Servo: control ticks a waypoint is tracked at most before the next.
         servo_settle: Servo: control ticks a reached gripper-closing waypoint is held before the next (0: none).
+        servo_waypoints: Servo: waypoints of each chunk tracked before the next chunk is predicted; None = all
+            (the reference's). The servo counterpart of the timed protocol's re-plan horizon.
     """
 
     scene: str = "cube"
@@ -109,6 +111,7 @@ class EvalConfig:
     servo_tol: float = SERVO_TOL
     servo_ticks: int = SERVO_TICKS
     servo_settle: int = SERVO_SETTLE
+    servo_waypoints: int | None = None
 
     def __post_init__(self):
         from scenes import get_scene
@@ -142,6 +145,9 @@ class EvalConfig:
         choice("protocol", self.protocol, PROTOCOLS)
         if self.protocol == "servo":
             check_servo_config(self)
+        elif self.servo_waypoints is not None:
+            raise ConfigError(f"servo_waypoints is an option of protocol=servo (got protocol={self.protocol}); the "
+                              f"timed protocol's re-plan horizon is n_action_steps")
             if self.max_s < 2 * task.frame_dt:
                 raise ConfigError(f"EvalConfig.max_s must be >= {2 * task.frame_dt:g} s (two recorded frames of "
                                   f"{self.scene!r}), got {self.max_s!r}")

@@ -127,6 +127,9 @@ class Evaluator:
         # its first 8 frames. Measured (docs/results.md, H100 2026-12-23, two checkpoints, 50 episodes): 94.6 / 94.8
         # progress against 84.1 / 88.3 running all 16 frames and 77.9 / 74.2 running 4.
         n_act = 1 if self.cfg.temporal_ensemble is not None else (self.cfg.n_action_steps or chunk)
+        if self.cfg.protocol == "servo" and (self.cfg.servo_waypoints or 0) > chunk:
+            raise ConfigError(f"servo_waypoints={self.cfg.servo_waypoints} exceeds the policy's chunk of {chunk} "
+                              f"waypoints")
         if n_act > chunk * stride:
             raise ConfigError(f"n_action_steps={n_act} exceeds the policy's chunk of {chunk} actions"
                               + (f" {stride} frames apart ({chunk * stride} frames)" if stride > 1 else ""))
@@ -409,6 +412,7 @@ def _summary(ev: Evaluator, policy, params, outcome, diverged, overflow, shortfa
     if servo:
         s.update(max_s=round(task.episode_ticks * task.control_dt, 6), servo_tol=cfg.servo_tol,
                  servo_ticks=cfg.servo_ticks, servo_settle=cfg.servo_settle,
+                 servo_waypoints=cfg.servo_waypoints or chunk,
                  end_median_s=round(float(np.median(end_frame)) * task.frame_dt, 3),
                  chunks_mean=round(float(np.mean(chunks)), 3), score_seconds=round(timing.get("score", 0.0), 3))
     return s
