@@ -676,6 +676,7 @@ def test_compile_wraps_the_step_model_and_leaves_the_checkpoint_as_eager(tmp_pat
     assert config_from_words(["policy=act", "compile=default"]).compile == "default"
     assert config_from_words(["policy=act"]).compile == "auto"
     assert resolve_compile("auto", "cpu") == "off" and resolve_compile("default", "cpu") == "default"
+    assert resolve_compile("auto", "cuda", distributed=True) == "off"
     assert json.loads((run / "summary.json").read_text())["compile"] == "reduce-overhead"
     with pytest.raises(ConfigError, match="compile 'true'; valid choices: auto, default, max-autotune, off, reduce-"):
         config_from_words(["policy=act", "compile=true"])

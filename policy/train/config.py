@@ -20,12 +20,15 @@ COMPILE_MODES = ("auto", "off", "default", "reduce-overhead", "max-autotune")
 launch cost per op)."""
 
 
-def resolve_compile(mode: str, device) -> str:
+def resolve_compile(mode: str, device, distributed: bool = False) -> str:
     """The `torch.compile` mode a run uses: `mode` itself, or for "auto" "reduce-overhead" (CUDA graphs) on a CUDA
     device whose torch has its inductor's GPU compiler (triton), else "off" (the CPU: the eager step is not
-    launch-bound there, and the CPU build compiles C++ on first use)."""
+    launch-bound there, and the CPU build compiles C++ on first use; DDP: graphs around its gradient all-reduce
+    are not measured here, so a multi-GPU run names its mode)."""
     if mode != "auto":
         return mode
+    if distributed:
+        return "off"
     import importlib.util
 
     import torch

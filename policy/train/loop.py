@@ -103,7 +103,7 @@ def train(cfg: TrainConfig, source=None) -> Path:
             policy.load_state_dict(ckpt["model"])
         torch.manual_seed(cfg.seed + 1000 * dist.rank + start)  # per-rank dropout streams
         model = wrap_ddp(policy, dist) if dist.enabled else policy
-        compile_mode = resolve_compile(cfg.compile, dist.device)
+        compile_mode = resolve_compile(cfg.compile, dist.device, dist.enabled)
         if compile_mode != "off":  # the step's model only: checkpoints, evaluations and the curriculum use `policy`
             model = torch.compile(model, mode=compile_mode)
         optimizer = make_optimizer(policy, cfg)
