@@ -87,14 +87,14 @@ class TrainConfig:
         ik_workers: Stream: IK worker processes (0: in the trainer's process).
         refresh: Endless stream: training steps between two simulated batches.
         progress: Show a tqdm progress bar (rank 0).
-        compile: "auto" (default: "reduce-overhead" on CUDA where torch's inductor can run, "off" on the CPU;
-            `resolve_compile`), "off", or wrap the model in `torch.compile` with this mode (COMPILE_MODES; the
-            first steps pay the compilation; "reduce-overhead" replays CUDA graphs, for a step bound by its
-            launches). Measured on an H100 in one call (bench/policy_speed.py, B64, 2026-12-23): BIND factored +
-            bf16 keep 19.4 against 46.4 ms a step eager, ACT 4.2 against 11.6, Motion Tracks 4.3 against 12.6,
-            diffusion 8.6 against 35.2; a study cell trained that way beside an eager one scored level (88 / 66
-            against 84 / 70, loss 3.894 against 3.887) at 1.74x its samples/s (docs/results.md). The evaluations
-            run eager; checkpoints are the same either way.
+        compile: "auto" (default: "reduce-overhead" on CUDA where torch's inductor can run, "off" on the CPU and under
+            DDP; `resolve_compile`), "off", or wrap the model in `torch.compile` with this mode (COMPILE_MODES; the
+            first steps pay the compilation; "reduce-overhead" replays CUDA graphs, for a step bound by its launches).
+            Measured on an H100 in one call (bench/policy_speed.py, B64, 2026-12-23): BIND factored + bf16 keep 19.4
+            against 46.4 ms a step eager, ACT 4.2 against 11.6, Motion Tracks 4.3 against 12.6, diffusion 8.6 against
+            35.2; a study cell trained that way beside an eager one scored level (88 / 66 against 84 / 70, loss 3.894
+            against 3.887) at 1.74x its samples/s (docs/results.md). The evaluations run eager; checkpoints are the same
+            either way.
         augment: Training-time image augmentation (`policy.train.augment`): "off" (default), or a comma list
             of "shift" (random translations up to `aug_shift_px` with the intrinsics moved to match) and "color"
             (brightness, contrast and saturation jitter of up to `aug_color`).
