@@ -132,7 +132,8 @@ JOBS = [
     #     re-planning every 8 frames: 94.6 / 94.8 against 84.1 / 88.3 on two seed-0 checkpoints, 2026-12-23), 3 seeds,
     #     in distribution, OOD object (cube_relative) and the 196 grid;
     # (2) BIND from 5 demos with image augmentation (without: 50 +- 6, memorized), 3 seeds;
-    # (3) the augment lever at 50 demos, seed 0, every split (does it lift the grid?);
+    # (3) the augment lever at 50 demos, seed 0, every split (does it lift the grid?), and BIND from 5 demos in
+    #     1,000 steps (80 passes over its frames instead of 320: less to memorize);
     # (4) the headline rows' unfinished cells (Motion Tracks' OOD object), resumed from the carried .device/ds;
     # then, on the new headline's checkpoints, the servo protocol's re-plan horizon (servo_waypoints=4 of 8, with
     # and without the grasp hold) beside the reference's whole-chunk servo, and the timed whole chunk for scale.
@@ -148,9 +149,12 @@ JOBS = [
                                   "train=augment=shift,color > $Q/bind5a.out 2>&1 &") + " "
             + resumable("aug", "python3 bench/ablation.py --root $Q/aug --jobs 2 --steps 4000 --levers augment "
                                "> $Q/aug.out 2>&1 &") + " "
+            + resumable("bind5s", "python3 -m bindgen.cli study data-scaling out=$Q/bind5s policies=bind demos=5 "
+                                  "seeds=0,1,2 ood=false steps=1000 batch=32 jobs=3 device=cuda "
+                                  "> $Q/bind5s.out 2>&1 &") + " "
             + resumable("ds", "python3 -m bindgen.cli study data-scaling out=$Q/ds policies=act,motion_tracks "
                               "demos=5,50 seeds=0,1,2 steps=4000 batch=32 jobs=3 device=cuda > $Q/base.out 2>&1; "
-                              "wait; tail -n 30 $Q/head2.out $Q/bind5a.out $Q/aug.out $Q/base.out")},
+                              "wait; tail -n 30 $Q/head2.out $Q/bind5a.out $Q/bind5s.out $Q/aug.out $Q/base.out")},
     # ---- issue 23: the viewpoint curricula (each cell: its 200-demo budget in ~13 simulated batches, see
     # policy/study.py VIEW_SIM_BATCHES), then data scaling (resumable the same way: .device/vp, .device/ds)
     {"name": "study_viewpoint", "est_s": 200, "done": None,
