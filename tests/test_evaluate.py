@@ -689,6 +689,8 @@ def test_candidate_subsample_keeps_the_mass():
     (dict(protocol="servo", n_action_steps=2), "n_action_steps is an option of the timed protocol"),
     (dict(protocol="servo", episode_s=12.0), "episode_s is an option of the timed protocol"),
     (dict(protocol="servo", max_s=0.1), "EvalConfig.max_s must be >= 0.2 s"),
+    (dict(servo_waypoints=4), "servo_waypoints is an option of protocol=servo"),
+    (dict(protocol="servo", servo_waypoints=0), "EvalConfig.servo_waypoints must be a positive integer or None"),
     (dict(protocol="servo", servo_tol=0.0), "EvalConfig.servo_tol must be a positive number, got 0.0"),
     (dict(protocol="servo", servo_ticks=0), "EvalConfig.servo_ticks must be a positive integer, got 0"),
 ])

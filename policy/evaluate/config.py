@@ -145,12 +145,12 @@ class EvalConfig:
         choice("protocol", self.protocol, PROTOCOLS)
         if self.protocol == "servo":
             check_servo_config(self)
-        elif self.servo_waypoints is not None:
-            raise ConfigError(f"servo_waypoints is an option of protocol=servo (got protocol={self.protocol}); the "
-                              f"timed protocol's re-plan horizon is n_action_steps")
             if self.max_s < 2 * task.frame_dt:
                 raise ConfigError(f"EvalConfig.max_s must be >= {2 * task.frame_dt:g} s (two recorded frames of "
                                   f"{self.scene!r}), got {self.max_s!r}")
+        elif self.servo_waypoints is not None:
+            raise ConfigError(f"servo_waypoints is an option of protocol=servo (got protocol={self.protocol}); the "
+                              f"timed protocol's re-plan horizon is n_action_steps")
         if self.res is not None:
             ok = isinstance(self.res, tuple) and len(self.res) == 2 and all(is_int(r, 8) for r in self.res)
             if not ok:
