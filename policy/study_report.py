@@ -77,6 +77,14 @@ def _fmt(c: dict) -> str:
     return f"{pm:.0f} ± {ps:.0f} / {sm:.0f}%" if c["seeds"] > 1 else f"{pm:.0f} / {sm:.0f}%"
 
 
+PAPER_DATA_SCALING = {
+    "bind": {3: 44, 5: 100, 20: 98, 30: 95, 40: 100, 50: 100, 60: 86, 70: 100},
+    "act": {3: 14, 5: 24, 20: 29, 30: 21, 40: 31, 50: 27, 60: 32, 70: 36},
+    "motion_tracks": {3: 4, 5: 4, 20: 16, 30: 3, 40: 18, 50: 15, 60: 16, 70: 31},
+}
+"""The paper's data-efficiency points (its real-robot cup pick-and-place table: score against demos; its sim study
+gives no curve), marked on the data-scaling figure for reference."""
+
 PROTOCOL_TITLES = {"timed": "timed protocol (each waypoint at its time, episodes as long as the demos)",
                    "servo": "servo protocol (the BIND reference's: waypoints to 5 mm / 25 ticks, up to 30 s; "
                             "what the paper's numbers compare with)"}
@@ -106,10 +114,37 @@ def write_data_scaling(root: Path, aggs: dict[str, dict], records: list[dict], h
             lines += ["", f"## OOD viewpoint (trained on the fixed camera, evaluated on the 196-view grid){t}", "",
                       "| policy | grid |", "| --- | ---: |"]
             lines += [f"| {p} | {_fmt(c)} |" for p, c in agg["ood_viewpoint"].items()]
+        lines += _data_scaling_shows(agg, t)
         lines += _stages_md(records, protocol)
     lines += _commands_md(records)
     (root / "results.md").write_text("\n".join(lines) + "\n")
     _plot_data_scaling(root / "data_scaling.png", aggs)
+
+
+def _data_scaling_shows(agg: dict, title: str) -> list[str]:
+    """"What this shows", from the in-distribution aggregate: how many demos each policy needs to reach 90 % of its
+    score at the largest size run, BIND's margin over ACT at every size run for both (issue 23's goal: >= 20), and
+    BIND from 5 demos against its goal of 80."""
+    ind = agg["in_distribution"]
+    out = []
+    for pol, d in ind.items():
+        sizes = sorted(int(n) for n in d)
+        if len(sizes) < 2:
+            continue
+        top = d[str(sizes[-1])]["progress_mean"]
+        need = next(n for n in sizes if d[str(n)]["progress_mean"] >= 0.9 * top)
+        out.append(f"- {pol}: {top:.0f} at {sizes[-1]} demos; 90 % of it ({0.9 * top:.0f}) first at {need} demos.")
+    if "bind" in ind and "act" in ind:
+        both = sorted({int(n) for n in ind["bind"]} & {int(n) for n in ind["act"]})
+        if both:
+            gaps = [(ind["bind"][str(n)]["progress_mean"] - ind["act"][str(n)]["progress_mean"], n) for n in both]
+            g, n = min(gaps)
+            out.append(f"- BIND - ACT: at least {g:.0f} points at every size run for both (the least at {n} demos; "
+                       f"the goal, >= 20: {'met' if g >= 20 else 'missed'}).")
+    if "5" in ind.get("bind", {}):
+        b5 = ind["bind"]["5"]["progress_mean"]
+        out.append(f"- BIND from 5 demos: {b5:.0f} (the goal, >= 80: {'met' if b5 >= 80 else 'missed'}).")
+    return ["", f"### What this shows{title}", "", *out] if out else []
 
 
 def _split_eval(name: str) -> tuple[str, str]:
@@ -168,22 +203,30 @@ def _plot_data_scaling(path: Path, aggs: dict[str, dict]) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6, 4), dpi=110)
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4), dpi=110)
     styles = {"timed": "-", "servo": "--"}
+    pols = list(dict.fromkeys(p for agg in aggs.values() for p in agg["in_distribution"]))
     for protocol, agg in aggs.items():
-        for i, (pol, d) in enumerate(agg["in_distribution"].items()):
+        for pol, d in agg["in_distribution"].items():
             n = np.array(sorted(int(k) for k in d))
-            m = np.array([d[str(k)]["progress_mean"] for k in n])
-            s = np.array([d[str(k)]["progress_std"] for k in n])
-            color = f"C{i}"
-            ax.plot(n, m, styles.get(protocol, ":"), marker="o", color=color,
-                    label=pol if len(aggs) == 1 else f"{pol} ({protocol})")
-            ax.fill_between(n, m - s, m + s, alpha=0.15, color=color)
-    ax.set_xlabel("training demos")
-    ax.set_ylabel("mean progress (0-100)")
-    ax.set_ylim(0, 100)
-    ax.grid(alpha=0.3)
-    ax.legend()
+            color = f"C{pols.index(pol)}"
+            for ax, key in zip(axes, ("progress", "success"), strict=True):
+                m = np.array([d[str(k)][f"{key}_mean"] for k in n])
+                s = np.array([d[str(k)][f"{key}_std"] for k in n])
+                ax.plot(n, m, styles.get(protocol, ":"), marker="o", color=color,
+                        label=pol if len(aggs) == 1 else f"{pol} ({protocol})")
+                ax.fill_between(n, m - s, m + s, alpha=0.15, color=color)
+    for pol in pols:
+        if pol in PAPER_DATA_SCALING:
+            pts = sorted(PAPER_DATA_SCALING[pol].items())
+            axes[0].plot([k for k, _ in pts], [v for _, v in pts], "x", color=f"C{pols.index(pol)}", markersize=7,
+                         label=f"{pol}, the paper (real-robot cup)")
+    for ax, ylabel in zip(axes, ("mean progress (0-100)", "success rate [%]"), strict=True):
+        ax.set_xlabel("training demos")
+        ax.set_ylabel(ylabel)
+        ax.set_ylim(0, 100)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7)
     fig.tight_layout()
     tmp = path.with_name(f".{path.name}.tmp.png")
     fig.savefig(tmp)
@@ -203,11 +246,35 @@ def write_viewpoint(root: Path, aggs: dict[str, dict], records: list[dict], head
             for cur, runs in d.items():
                 cols = [_fmt_runs(runs, k) for k in ("grid", "heldout", "full")]
                 lines.append(f"| {pol} | {cur} | {len(runs)} | " + " | ".join(cols) + " |")
+        lines += _viewpoint_shows(agg, f" — {protocol}")
         lines += _stages_md(records, protocol)
     lines += _commands_md(records)
     (root / "results.md").write_text("\n".join(lines) + "\n")
     for protocol, agg in aggs.items():
         _plot_heatmaps(root / f"viewpoint_heatmaps{eval_suffix(protocol)}.png", agg)
+
+
+def _viewpoint_shows(agg: dict, title: str) -> list[str]:
+    """"What this shows", per policy: the curriculum best on the held-out cameras and its margin over `wide`, its grid
+    mean against issue 23's goal (>= 75), and its in-distribution progress against the `fixed` cell's."""
+    def mean(runs, key):
+        v = [r[f"{key}_progress"] for r in runs]
+        return None if any(x is None for x in v) else float(np.mean(v))
+
+    out = []
+    for pol, d in agg.items():
+        held = {cur: mean(runs, "heldout") for cur, runs in d.items()}
+        best = max(held, key=lambda c: held[c])
+        line = f"- {pol}: `{best}` is best on the held-out cameras ({held[best]:.0f}"
+        if "wide" in held and best != "wide":
+            line += f", {held[best] - held['wide']:+.0f} over `wide`"
+        grid = mean(d[best], "grid")
+        line += f"); on the grid {grid:.0f} (the goal, >= 75: {'met' if grid >= 75 else 'missed'})"
+        full, fixed = mean(d[best], "full"), mean(d["fixed"], "full") if "fixed" in d else None
+        if full is not None and fixed is not None and best != "fixed":
+            line += f"; in distribution {full:.0f} against `fixed`'s {fixed:.0f}"
+        out.append(line + ".")
+    return ["", f"### What this shows{title}", "", *out] if out else []
 
 
 def _fmt_runs(runs: list[dict], key: str) -> str:

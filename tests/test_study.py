@@ -177,6 +177,44 @@ def test_viewpoint_table_says_not_run_for_a_cell_recorded_before_its_in_distribu
     assert row == "| bind | fixed | 2 | 41 ± 1 / 41% | 50 ± 0 / 50% | not run |"
 
 
+def test_what_this_shows_names_the_demos_to_90_percent_the_margin_and_the_goals(tmp_path):
+    """The data-scaling paragraph from the cell records: demos to reach 90 % of the largest size's score, BIND's
+    least margin over ACT, BIND from 5 demos against 80; the figure has progress and success panels."""
+    from policy.study_report import aggregate_data_scaling, write_data_scaling
+
+    score = {"bind": {5: 60, 20: 85, 70: 92}, "act": {5: 10, 20: 30, 70: 50}}
+    records = [{"name": f"{p}-d{n}-s{seed}", "meta": {"policy": p, "demos": n, "seed": seed, "split": "full"},
+                "commands": {"train": "just train"},
+                "results": {"full": {"mean_progress": v + seed, "success_rate": v / 200}}}
+               for p, d in score.items() for n, v in d.items() for seed in (0, 1)]
+    agg = aggregate_data_scaling(records)
+    write_data_scaling(tmp_path, {"timed": agg}, records, "# header")
+    md = (tmp_path / "results.md").read_text()
+    assert "- bind: 92 at 70 demos; 90 % of it (83) first at 20 demos." in md
+    assert "- act: 50 at 70 demos; 90 % of it (45) first at 70 demos." in md
+    assert "- BIND - ACT: at least 42 points at every size run for both (the least at 70 demos; the goal, >= 20: " \
+           "met)." in md
+    assert "- BIND from 5 demos: 60 (the goal, >= 80: missed)." in md
+    assert (tmp_path / "data_scaling.png").stat().st_size > 0
+
+
+def test_what_this_shows_names_the_best_curriculum_and_its_margin_over_wide(tmp_path):
+    from policy.study_report import aggregate_viewpoint, write_viewpoint
+
+    def summary(p):
+        return {"mean_progress": p, "success_rate": p / 100}
+
+    held = {"fixed": 30, "wide": 60, "adaptive": 70}
+    records = [{"name": f"bind-{c}-s0", "meta": {"policy": "bind", "curriculum": c, "seed": 0},
+                "commands": {"train": "just train"},
+                "results": {"grid": summary(h + 5), "heldout": summary(h), "full": summary(90 - (c != "fixed"))}}
+               for c, h in held.items()]
+    write_viewpoint(tmp_path, {"timed": aggregate_viewpoint(records)}, records, "# header")
+    md = (tmp_path / "results.md").read_text()
+    assert ("- bind: `adaptive` is best on the held-out cameras (70, +10 over `wide`); on the grid 75 (the goal, "
+            ">= 75: met); in distribution 89 against `fixed`'s 90.") in md
+
+
 def test_scene_reaches_every_training_command(capsys):
     assert cmd_study(["data-scaling", "policies=bind", "demos=5", "seeds=0", "scene=cube_relative",
                       "dry_run=true"]) == 0
