@@ -257,9 +257,9 @@ def write_viewpoint(root: Path, aggs: dict[str, dict], records: list[dict], head
 def _viewpoint_shows(agg: dict, title: str) -> list[str]:
     """"What this shows", per policy: the curriculum best on the held-out cameras and its margin over `wide`, its grid
     mean against issue 23's goal (>= 75), and its in-distribution progress against the `fixed` cell's."""
-    def mean(runs, key):
+    def mean(runs, key):  # over the seeds, as the table's `_fmt_runs`; None where a seed lacks the evaluation
         v = [r[f"{key}_progress"] for r in runs]
-        return None if any(x is None for x in v) else float(np.mean(v))
+        return None if any(x is None for x in v) else _ms(v)[0]
 
     out = []
     for pol, d in agg.items():
@@ -270,7 +270,8 @@ def _viewpoint_shows(agg: dict, title: str) -> list[str]:
             line += f", {held[best] - held['wide']:+.0f} over `wide`"
         grid = mean(d[best], "grid")
         line += f"); on the grid {grid:.0f} (the goal, >= 75: {'met' if grid >= 75 else 'missed'})"
-        full, fixed = mean(d[best], "full"), mean(d["fixed"], "full") if "fixed" in d else None
+        full = mean(d[best], "full")
+        fixed = mean(d["fixed"], "full") if "fixed" in d else None
         if full is not None and fixed is not None and best != "fixed":
             line += f"; in distribution {full:.0f} against `fixed`'s {fixed:.0f}"
         out.append(line + ".")
