@@ -195,6 +195,19 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: no space left on the file system ({e.filename or e}); free some space and run again",
               file=sys.stderr)
         return 2
+    except RuntimeError as e:  # torch.OutOfMemoryError and torch.AcceleratorError are RuntimeErrors
+        if not _out_of_memory(e):
+            raise
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        print(f"error: out of GPU memory ({first}); other processes may hold the card (nvidia-smi lists them): "
+              "free it, or lower batch= / nworld= / a study's jobs=, and run again", file=sys.stderr)
+        return 2
+
+
+def _out_of_memory(e: BaseException) -> bool:
+    """Whether `e` is a device allocation failure (torch's OutOfMemoryError, or the CUDA runtime's
+    cudaErrorMemoryAllocation raised as torch.AcceleratorError by whichever call met it)."""
+    return type(e).__name__ == "OutOfMemoryError" or "out of memory" in str(e).lower()
 
 
 if __name__ == "__main__":

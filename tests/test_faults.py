@@ -450,3 +450,32 @@ def test_shared_memory_frames_of_a_killed_writer_are_removed(tmp_path):
         f.write_bytes(b"frames")
     assert dataset_mod.remove_stale_frames(str(tmp_path)) == [theirs.name]
     assert _leftovers(tmp_path) == sorted([mine.name, other.name])
+
+
+@pytest.mark.parametrize("exc", ["OutOfMemoryError", "AcceleratorError", "other"])
+def test_out_of_gpu_memory_is_one_line(exc, monkeypatch, capsys):
+    """A device allocation failure (torch's OutOfMemoryError, or the CUDA runtime's out-of-memory error as
+    AcceleratorError, as a study's evaluation met it beside 16 other processes on one card) is one line naming
+    what to lower; any other RuntimeError still raises."""
+    import torch
+
+    import bindgen.cli as cli
+
+    def boom(words):
+        if exc == "OutOfMemoryError":
+            raise torch.OutOfMemoryError("CUDA out of memory. Tried to allocate 2.00 GiB\nmore details")
+        if exc == "AcceleratorError" and hasattr(torch, "AcceleratorError"):
+            raise torch.AcceleratorError("CUDA error: out of memory\nSearch for `cudaErrorMemoryAllocation'")
+        if exc == "AcceleratorError":
+            raise RuntimeError("CUDA error: out of memory")
+        raise RuntimeError("a bug")
+
+    monkeypatch.setitem(cli.COMMANDS, "boom", boom)
+    if exc == "other":
+        with pytest.raises(RuntimeError, match="a bug"):
+            main(["boom"])
+        return
+    assert main(["boom"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: out of GPU memory (CUDA")
+    assert "batch=" in err[0] and "jobs=" in err[0]
