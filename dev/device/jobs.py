@@ -11,17 +11,28 @@ def resumable(folder: str, cmd: str) -> str:
     return f"mkdir -p $Q/{folder} && cp -rn .device/{folder}/. $Q/{folder}/ 2>/dev/null; {cmd}"
 
 
-def eval_levers(folder: str, variants: tuple[str, ...]) -> str:
-    """Evaluation-only levers on every finished checkpoint under $Q/FOLDER/*/cells/ (no training: all at once, ~30 s
-    each): each variant "NAME:WORDS" gives `eval-lever-NAME` beside the cell's own evaluations, on the same 50
-    in-distribution episodes (cells trained on one half, `*-left-*`, are skipped); then every evaluation's mean
-    progress and success rate are printed."""
+def _lever_pass(folder: str, variants: tuple[str, ...]) -> str:
+    """One pass of `eval_levers`: every variant not yet tried on every finished cell, all at once, waited for."""
     loop = " ".join(f"'{v}'" for v in variants)
-    return (f"for c in $Q/{folder}/*/cells/*/; do [ -f $c/run/last.pt ] || continue; "
+    return (f"p=; for c in $Q/{folder}/*/cells/*/; do [ -f $c/cell.json ] && [ -f $c/run/last.pt ] || continue; "
             f"case $c in *-left-*) continue;; esac; for v in {loop}; do "
-            "k=${v%%:*}; w=${v#*:}; [ -f $c/eval-lever-$k/summary.json ] || python3 -m bindgen.cli eval "
+            "k=${v%%:*}; w=${v#*:}; [ -f $c/eval-lever-$k.log ] && continue; python3 -m bindgen.cli eval "
             "ckpt=$c/run/last.pt out=$c/eval-lever-$k n=50 seed=10000 split=full cameras=fixed device=cuda $w "
-            "> $c/eval-lever-$k.log 2>&1 & done; done; wait; "
+            '> $c/eval-lever-$k.log 2>&1 & p="$p $!"; done; done; [ -n "$p" ] && wait $p; ')
+
+
+def eval_levers(folder: str, variants: tuple[str, ...], while_running: str | None = None) -> str:
+    """Evaluation-only levers on every finished cell under $Q/FOLDER/*/cells/ (one with its cell.json: trained and
+    evaluated; no training, ~30 s an evaluation, all at once): each variant "NAME:WORDS" gives `eval-lever-NAME`
+    beside the cell's own evaluations, on the same 50 in-distribution episodes (cells trained on one half,
+    `*-left-*`, are skipped; a variant whose log exists was tried and is not run again). With `while_running`
+    (a command run in the background), a pass every 20 s while it runs, so a cell's levers run as soon as it is
+    done rather than after the slowest cell (a machine's time can end first, and its checkpoints with it); then
+    a last pass and every evaluation's mean progress and success rate are printed."""
+    one = _lever_pass(folder, variants)
+    run = (f"({while_running}) & A=$!; while kill -0 $A 2>/dev/null; do {one}sleep 20; done; "
+           if while_running else "")
+    return (run + one +
             "python3 -c \"import glob, json; [print(f, json.load(open(f))['summary']['mean_progress'], "
             "json.load(open(f))['summary']['success_rate']) for f in sorted(glob.glob("
             f"'$Q/{folder}/*/cells/*/eval-*/summary.json'))]\"")
@@ -137,7 +148,7 @@ JOBS = [
     # (4) the headline rows' unfinished cells (Motion Tracks' OOD object), resumed from the carried .device/ds;
     # then, on the new headline's checkpoints, the servo protocol's re-plan horizon (servo_waypoints=4 of 8, with
     # and without the grasp hold) beside the reference's whole-chunk servo, and the timed whole chunk for scale.
-    {"name": "science_next", "est_s": 200, "done": None,
+    {"name": "science_next", "est_s": 200, "done": f"{M}/study-headline-defaults-cells-h100-2026-12-23.json",
      "cmd": "(" + resumable("head2", "python3 bench/ablation.py --root $Q/head2 --jobs 6 --steps 4000 --levers "
                                      "defaults_cgraph --study-words 'seeds=0,1,2' > $Q/head2.out 2>&1; ")
             + eval_levers("head2", ("wp4:protocol=servo servo_waypoints=4",
@@ -155,6 +166,27 @@ JOBS = [
             + resumable("ds", "python3 -m bindgen.cli study data-scaling out=$Q/ds policies=act,motion_tracks "
                               "demos=5,50 seeds=0,1,2 steps=4000 batch=32 jobs=3 device=cuda > $Q/base.out 2>&1; "
                               "wait; tail -n 30 $Q/head2.out $Q/bind5a.out $Q/bind5s.out $Q/aug.out $Q/base.out")},
+    # ---- issue 16: what science_next (2026-12-23, second session) left, 10 trainings on the card instead of 17 (with
+    # 17, one evaluation met CUDA out of memory). The headline under today's defaults scored 93 / 93 / 45; the
+    # augment lever's seed-0 cell (shift, color) 95.5 / 87 timed / servo against the same seed's 88.5 / 76 without,
+    # and 5 demos with it 69 / 63 (seeds 1, 2) against 54 / 39 without; both runs' checkpoints went with the
+    # machine. So: (1) the augment lever, 3 seeds, every split, the re-plan levers on each in-distribution cell as
+    # soon as it is done (the servo re-plan horizon, the grasp hold, the whole chunk for scale); (2) BIND from 5
+    # demos with augmentation, 3 seeds; (3) the headline's unfinished cell (cube_relative, seed 1).
+    {"name": "science_next2", "est_s": 200, "done": None,
+     "cmd": "(" + resumable("aug", eval_levers(
+                "aug", ("wp4:protocol=servo servo_waypoints=4",
+                        "wp4settle:protocol=servo servo_waypoints=4 servo_settle=25",
+                        "settle25:protocol=servo servo_settle=25", "whole:n_action_steps=16"),
+                while_running="python3 bench/ablation.py --root $Q/aug --jobs 6 --steps 4000 --levers augment "
+                              "--study-words 'seeds=0,1,2' > $Q/aug.out 2>&1"))
+            + ") > $Q/aug_levers.log 2>&1 & "
+            + resumable("bind5a", "python3 -m bindgen.cli study data-scaling out=$Q/bind5a policies=bind demos=5 "
+                                  "seeds=0,1,2 ood=false steps=4000 batch=32 jobs=3 device=cuda "
+                                  "train=augment=shift,color > $Q/bind5a.out 2>&1 &") + " "
+            + resumable("head2", "python3 bench/ablation.py --root $Q/head2 --jobs 1 --steps 4000 --levers "
+                                 "defaults_cgraph --study-words 'seeds=0,1,2' > $Q/head2.out 2>&1; "
+                                 "wait; tail -n 30 $Q/aug.out $Q/bind5a.out $Q/head2.out")},
     # ---- issue 23: the viewpoint curricula (each cell: its 200-demo budget in ~13 simulated batches, see
     # policy/study.py VIEW_SIM_BATCHES), then data scaling (resumable the same way: .device/vp, .device/ds)
     {"name": "study_viewpoint", "est_s": 200, "done": None,
