@@ -11,7 +11,9 @@ gradient against the float32 torch reference (relative error and cosine similari
 * factored / factored_keep: policy/bind_ops/factored.py in float32, recomputing activations per chunk / keeping them;
 * factored_bf16 / factored_bf16_keep: the same under bf16 autocast (tensor-core GEMMs);
 * factored_bf16_det: factored_bf16 with `deterministic=True` (gather sampling, ordered backward): the cost of a
-  bit-reproducible backward (`bitwise_repeat`: two backward passes gave the same map gradient bit for bit).
+  bit-reproducible backward (`bitwise_repeat`: two backward passes gave the same map gradient bit for bit);
+* tiled / tiled_bf16: the factored scorer's per-candidate part as Warp tile kernels (policy/bind_ops/kernels/tiled.py),
+  float32 / bf16 GEMM operands (tensor cores on CUDA).
 
     python bench/scorer.py                       # GPU: reference shape (B16 N2 P56 D32 C32, 56 x 56) and B64 P32
     python bench/scorer.py --device cpu --small  # smoke test
@@ -41,7 +43,8 @@ SHAPES = {  # name: (B, N, P, D, C, map side)
 }
 SMALL = {"small": (2, 2, 8, 4, 8, 8)}
 CPU = {"cpu_b4_p32_d8": (4, 2, 32, 8, 32, 32)}  # a CPU-sized shape (the training grid, fewer heights)
-CASES = ("ref", "ref_bf16", "factored", "factored_keep", "factored_bf16", "factored_bf16_keep", "factored_bf16_det")
+CASES = ("ref", "ref_bf16", "factored", "factored_keep", "factored_bf16", "factored_bf16_keep", "factored_bf16_det",
+         "tiled", "tiled_bf16")
 
 
 def emit(rec: dict) -> None:
@@ -82,7 +85,7 @@ def bench_shape(name, B, N, P, D, C, hw, device, timer, cases) -> None:
                 if case.startswith("ref"):
                     return scorer(points, z, valid, f, K, T, IMAGE, queries).float()
                 return factored.score_volume(scorer, points, z, valid, f, K, T, IMAGE, queries, P, D,
-                                             recompute=not keep, deterministic=det)
+                                             recompute=not keep, deterministic=det, tiled=case.startswith("tiled"))
 
         def fb(fwd=fwd, f=f):
             out = fwd()

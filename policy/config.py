@@ -21,7 +21,7 @@ from bindgen.options import is_int, is_number
 
 BACKBONES = ("cnn", "vit")
 NORMALIZATIONS = ("mean_std", "min_max")
-BIND_BACKENDS = ("auto", "torch", "warp", "fused", "factored")
+BIND_BACKENDS = ("auto", "torch", "warp", "fused", "factored", "tiled")
 QUERY_CONDITIONS = ("none", "gripper", "state", "global", "global_state", "tcp_global")
 Z_PAD = 0.05
 """Padding of the data-driven height range on each side, as a fraction of the TCP z span (the BIND reference's
@@ -254,7 +254,10 @@ class BindConfig(PolicyConfig):
         offset_weight: Weight of the offset L1 loss.
         backend: How the candidates are scored: "torch", "warp" or "fused" (`policy.bind_ops.CandidateScorer`'s
             backends), "factored" (`policy.bind_ops.factored`: the first layer split into per-ray, per-height and
-            other-view terms, the last folded into the queries; same weights and results), or "auto" (default):
+            other-view terms, the last folded into the queries; same weights and results), "tiled" (the
+            factored scorer's per-candidate part as one Warp kernel per direction, `policy.bind_ops.kernels.tiled`:
+            activations on chip, bf16 GEMM operands under scorer_amp; 2 views and 2 hidden layers; CPU-tested,
+            not yet timed on a GPU), or "auto" (default):
             "factored" on CUDA, "torch" elsewhere, chosen per call from the tensors' device. All backends share
             one set of weights, so a checkpoint trained with one is evaluated with any. Why "factored" (with
             scorer_amp) on CUDA, H100 2026-12-21: with six cells sharing the card, as studies run, its cells
@@ -346,8 +349,12 @@ class BindConfig(PolicyConfig):
         for n in ("rot_weight", "gripper_weight", "offset_weight"):
             _check_nonneg(c, n, getattr(self, n))
         _check_choice(c, "backend", self.backend, BIND_BACKENDS)
-        if self.backend == "fused" and len(self.scorer_hidden) != 2:
-            raise _fail(c, "scorer_hidden", self.scorer_hidden, "backend 'fused' needs exactly 2 hidden layers")
+        if self.backend in ("fused", "tiled") and len(self.scorer_hidden) != 2:
+            raise _fail(c, "scorer_hidden", self.scorer_hidden,
+                        f"backend '{self.backend}' needs exactly 2 hidden layers")
+        if self.backend == "tiled" and self.n_views != 2:
+            raise _fail(c, "backend", self.backend,
+                        f"'tiled' needs 2 views (n_views={self.n_views}); use 'factored'")
         if not isinstance(self.scorer_recompute, bool):
             raise _fail(c, "scorer_recompute", self.scorer_recompute, "expected True or False")
         if not isinstance(self.scorer_deterministic, bool):

@@ -88,6 +88,8 @@ def stats(batch):
         (BindConfig, dict(gripper_bins=1), "gripper_bins"),
         (BindConfig, dict(backend="fused", scorer_hidden=(64,)), "scorer_hidden"),
         (BindConfig, dict(backend="fused", scorer_amp=True), "scorer_amp"),
+        (BindConfig, dict(backend="tiled", scorer_hidden=(64, 64, 64)), "scorer_hidden"),
+        (BindConfig, dict(backend="tiled", views=("scene",)), "backend"),
         (BindConfig, dict(scorer_amp="yes"), "scorer_amp"),
         (BindConfig, dict(scorer_deterministic=1), "scorer_deterministic"),
         (BindConfig, dict(image_size=(130, 128)), "image_size"),
@@ -890,7 +892,7 @@ def test_bind_factored_deterministic_agrees_with_the_default(batch, stats):
 
 
 @pytest.mark.skipif(not _warp_ok(), reason="Warp kernels (policy.bind_ops.kernels) not importable")
-@pytest.mark.parametrize("backend", ["warp", "fused", "factored"])
+@pytest.mark.parametrize("backend", ["warp", "fused", "factored", "tiled"])
 def test_bind_backends_agree_with_torch(batch, stats, backend):
     """Same weights, same batch: loss, backbone gradients and probabilities match the torch reference."""
     out = {}

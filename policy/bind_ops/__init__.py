@@ -8,8 +8,9 @@ What lives where:
 * `functional`: the public ops below (validate, then run `reference` or `warp_adapter`).
 * `warp_adapter`: torch tensors -> Warp arrays (zero-copy), torch's stream, autograd Functions for the kernels.
 * `scorer`: `CandidateScorer` (backends torch, warp, fused).
-* `factored`: the factored scorer (`score_volume`, backend "factored").
-* `kernels/`: the Warp kernels (volume, gather, fused, nearest; `geometry` holds their shared functions).
+* `factored`: the factored scorer (`score_volume`, backend "factored"; `tiled=True`, backend "tiled": its
+  per-candidate part on the Warp tile kernels of `kernels/tiled`).
+* `kernels/`: the Warp kernels (volume, gather, fused, tiled, nearest; `geometry` holds their shared functions).
 
 Every op has a pure-torch implementation (``backend="torch"``, any float dtype, CPU or CUDA, differentiable by
 autograd) and a Warp implementation (``backend="warp"``; the candidate scorer also has ``"fused"``), float32 only,

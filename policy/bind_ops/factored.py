@@ -146,6 +146,7 @@ def score_volume(
     recompute: bool = True,
     chunk_elems: int = CHUNK_ELEMS,
     deterministic: bool = False,
+    tiled: bool = False,
 ) -> torch.Tensor:
     """Logits of every candidate of a candidate volume for every chunk step, with `scorer`'s weights.
 
@@ -167,6 +168,10 @@ def score_volume(
         deterministic: Sample the maps by explicit gathers whose backward adds in a fixed order
             (`_GatherSample`): the feature-map gradient is bit-reproducible on CUDA too, where grid_sample's
             backward adds with atomics. Slower; the same values up to float rounding.
+        tiled: Run the per-candidate part (the other view's sample, the MLP, the folded last layer) as one Warp
+            kernel per direction (`kernels/tiled.py`: activations on chip, GEMM operands in bf16 under a bf16
+            autocast, else float32); two views and two hidden layers only. `recompute` and `deterministic` do not
+            apply (the kernel recomputes per tile; its map gradient adds with atomics).
 
     Returns:
         logits (B, T, V) float32.
@@ -201,6 +206,19 @@ def score_volume(
         q = queries.to(points.dtype)
         q_w = q @ last.weight.to(points.dtype)
         q_b = q @ last.bias.to(points.dtype)
+
+    if tiled:
+        if N != 2 or len(lins) != 3:
+            raise ConfigError(f"the tiled scorer needs 2 views and 2 hidden layers, got {N} views and "
+                              f"{len(lins) - 1} hidden layers; use backend 'factored'")
+        from policy.bind_ops.warp_adapter import tiled_logits
+
+        with torch.autocast(dev.type, enabled=False):
+            a_own32 = torch.einsum("bnlc,onc->bnol", own, W1_views)  # (B, N, H1, P*P) float32
+            logits = tiled_logits(a_own32, a_pe.view(B, N, D, H1), f32, W1_views.permute(1, 0, 2),
+                                  lins[1].weight.float(), lins[1].bias.float(), q_w, q_b, points, K, T_w2c, (H, W),
+                                  cdt == torch.bfloat16)
+        return logits.masked_fill(~valid[:, None, :], ops.INVALID_LOGIT)
 
     W_others = [W1_views[:, m].to(cdt) for m in range(N)]
     hid = [(lin.weight.to(cdt), lin.bias.to(cdt)) for lin in hidden]

@@ -263,3 +263,66 @@ def _fused_wp_weights(params):
     return {"b1": _wp(b1.detach().reshape(-1, 1).contiguous()), "Wpe": _wp(Wpe.detach().contiguous()),
             "W2": _wp(W2.detach().contiguous()), "b2": _wp(b2.detach().reshape(-1, 1).contiguous()),
             "W3": _wp(W3.detach().contiguous()), "b3": _wp(b3.detach().reshape(-1, 1).contiguous())}  # fmt: skip
+
+
+class _WarpTiledScorer(torch.autograd.Function):
+    """The factored scorer's per-candidate part in Warp tiles (`kernels/tiled.py`). Differentiable inputs: a_own
+    (B, N, H1, P2), a_pe (B, N, D, H1), feats (B, N, C, h, w), W1o (N, H1, C), W2 (H2, H1), b2 (H2,), Qw (B, T, H2),
+    Qb (B, T); then the geometry. Returns the raw logits (B, T, V) (the caller masks invalid candidates)."""
+
+    @staticmethod
+    def forward(ctx, a_own, a_pe, feats, W1o, W2, b2, Qw, Qb, points, K, T_w2c, image_size, bf16):
+        from policy.bind_ops.kernels import tiled
+
+        B, N, C, h, w = feats.shape
+        D, T = a_pe.shape[2], Qw.shape[1]
+        V = points.shape[1]
+        f32 = lambda t: t.detach().float().contiguous()  # noqa: E731
+        gemm = lambda t: t.detach().to(torch.bfloat16 if bf16 else torch.float32).contiguous()  # noqa: E731
+        keep = {"points": f32(points), "K": f32(K), "T_w2c": f32(T_w2c),
+                "feats": feats.detach().float().permute(0, 1, 3, 4, 2).contiguous(),
+                "a_own": f32(a_own).flatten(0, 1), "a_pe": f32(a_pe).flatten(0, 1), "W1o": gemm(W1o), "W2": gemm(W2),
+                "b2": f32(b2).view(-1, 1), "Qw": gemm(Qw), "Qb": f32(Qb).unsqueeze(-1)}  # fmt: skip
+        logits = torch.empty(B, T, V, dtype=torch.float32, device=points.device)
+        with _torch_stream(points.device):
+            tiled.tiled_forward(_tiled_arrays(keep), (h, w), image_size, D, bf16, _wp(logits))
+        ctx.save_for_backward(*keep.values())
+        ctx.meta = (tuple(keep), (h, w), image_size, D, bf16, feats.shape, feats.dtype, a_own.shape)
+        return logits
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad_logits):
+        from policy.bind_ops.kernels import tiled
+
+        names, map_hw, image_size, D, bf16, fshape, fdtype, own_shape = ctx.meta
+        keep = dict(zip(names, ctx.saved_tensors, strict=True))
+        dev = grad_logits.device
+        B, N, C, h, w = fshape
+        T, H2 = keep["Qw"].shape[1:]
+        H1, P2 = own_shape[2], own_shape[3]
+        nb, _ = tiled.n_blocks(B, P2, tiled.block_dim(_wp(keep["a_own"]).device, "backward"))
+        z = lambda *s: torch.zeros(*s, dtype=torch.float32, device=dev)  # noqa: E731
+        outs = {"grad_feats": z(B, N, h, w, C), "d_own": z(B * N, H1, P2), "d_pe": z(nb, D, H1), "dW1o": z(nb, H1, C),
+                "dW2": z(nb, H2, H1), "db2": z(nb, H2), "dQw": z(nb, T, H2), "dQb": z(nb, T)}  # fmt: skip
+        with _torch_stream(dev):
+            g = _wp(grad_logits.float().contiguous())
+            tiled.tiled_backward(_tiled_arrays(keep), map_hw, image_size, D, bf16, g,
+                                 {k: _wp(v.view(-1) if k == "grad_feats" else v) for k, v in outs.items()})
+        per_bn = nb // (B * N)  # blocks are ordered (sample, view, tile): partials summed in that fixed order
+        dW1o = outs["dW1o"].view(B, N, per_bn, H1, C).sum((0, 2)).flip(0)  # a view-n block's W1o is view 1 - n's
+        d_pe = outs["d_pe"].view(B, N, per_bn, D, H1).sum(2)
+        dQw = outs["dQw"].view(B, N * per_bn, T, H2).sum(1)
+        dQb = outs["dQb"].view(B, N * per_bn, T).sum(1)
+        grad_feats = outs["grad_feats"].permute(0, 1, 4, 2, 3).to(fdtype)
+        return (outs["d_own"].view(own_shape), d_pe, grad_feats, dW1o, outs["dW2"].sum(0), outs["db2"].sum(0), dQw,
+                dQb) + (None,) * 5  # fmt: skip
+
+
+def _tiled_arrays(keep: dict) -> dict:
+    return {k: _wp(v.view(-1) if k == "feats" else v) for k, v in keep.items()}
+
+
+def tiled_logits(a_own, a_pe, feats, W1o, W2, b2, Qw, Qb, points, K, T_w2c, image_size, bf16: bool):
+    """Raw logits (B, T, V) of the factored scorer's per-candidate part on Warp tiles (autograd included)."""
+    return _WarpTiledScorer.apply(a_own, a_pe, feats, W1o, W2, b2, Qw, Qb, points, K, T_w2c, tuple(image_size), bf16)
