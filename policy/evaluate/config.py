@@ -68,7 +68,8 @@ class EvalConfig:
         ik_workers: Processes of the mink IK (1 = in this process).
         n_action_steps: Frames executed per predicted chunk; None = as many frames as the chunk has actions (a
             new chunk every `chunk` frames: all of an unstrided chunk, the first half of a stride-2 one, which
-            scored 94.6 / 94.8 against 84.1 / 88.3 running the whole 16 frames; docs/results.md).
+            scored 94.6 / 94.8 against 84.1 / 88.3 running the whole 16 frames, and took the 3-seed headline
+            from 88 ± 4 to 93 ± 3 in distribution, H100 2026-12-23; docs/results.md).
         last_action: "hold" or "extrapolate" the chunk's last action over its ticks (`policy.evaluate`).
         rerun: Write a rerun log (.rrd) of the first episodes here.
         max_rerun_episodes: Episodes logged to `rerun`.
