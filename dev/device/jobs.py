@@ -188,13 +188,14 @@ JOBS = [
     # augment lever's seed-0 cell (shift, color) 95.5 / 87 timed / servo against the same seed's 88.5 / 76 without,
     # and 5 demos with it 69 / 63 (seeds 1, 2) against 54 / 39 without; both runs' checkpoints went with the
     # machine. So: (1) the augment lever, 3 seeds, every split, the re-plan levers on each in-distribution cell as
-    # soon as it is done (the servo re-plan horizon, the grasp hold, the whole chunk for scale); (2) BIND from 5
+    # soon as it is done (the servo re-plan horizon, the grasp hold, and the servo protocol with the batched Warp
+    # IK instead of mink's CPU one: 38-72 s of a 110-180 s servo evaluation was IK on 16 busy cores); (2) BIND from 5
     # demos with augmentation, 3 seeds; (3) the headline's unfinished cell (cube_relative, seed 1).
     {"name": "science_next2", "est_s": 200, "done": None,
      "cmd": "(" + resumable("aug", eval_levers(
                 "aug", ("wp4:protocol=servo servo_waypoints=4",
                         "wp4settle:protocol=servo servo_waypoints=4 servo_settle=25",
-                        "settle25:protocol=servo servo_settle=25", "whole:n_action_steps=16"),
+                        "settle25:protocol=servo servo_settle=25", "ikwarp:protocol=servo ik=warp"),
                 while_running="python3 bench/ablation.py --root $Q/aug --jobs 6 --steps 4000 --levers augment "
                               "--study-words 'seeds=0,1,2' > $Q/aug.out 2>&1"))
             + ") > $Q/aug_levers.log 2>&1 & "
