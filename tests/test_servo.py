@@ -305,3 +305,14 @@ def test_batches_of_different_lengths_concatenate_padded_with_their_last_frame(e
     np.testing.assert_array_equal(c.tcp_pos[0, 10:], np.repeat(a.tcp_pos[0, -1:], 10, 0))
     np.testing.assert_array_equal(c.object_pos[1:], b.object_pos)
     np.testing.assert_array_equal(c.diverged, np.concatenate([a.diverged, b.diverged]))
+
+
+def test_the_batched_warp_ik_servoes_the_expert_as_mink_does(expert):
+    """ik=warp (batched, on the simulator's device) in place of mink: the expert's chunks end at the same frames
+    with the same scores (the queue's `ikwarp` lever measures it on learned policies, where mink's CPU IK is a
+    third of a servo evaluation's time)."""
+    with Evaluator(EvalConfig(n=N, device="cpu", res=RES, protocol="servo", max_s=MAX_S, ik="warp")) as e:
+        r = e.run(ExpertPolicy(TASK, e.episodes()), keep_rollout=True)
+    assert r.summary["success_rate"] == 1.0 and r.summary["ik_unreachable"] == 0
+    np.testing.assert_array_equal(r.end_frame, expert.end_frame)
+    np.testing.assert_array_equal(r.outcome.progress, expert.outcome.progress)
