@@ -164,12 +164,12 @@ class BindPolicy(Policy):
         q = self.queries(token, batch["state"], feats, K, T_w2c).float()
         # Invalid candidates get ops.INVALID_LOGIT (finite), so they are never chosen nor take mass.
         c = self.config
+        backend = self._backend(points)
         with self._scorer_precision(points):
-            if self._backend(points) in ("factored", "tiled"):
+            if backend in ("factored", "tiled"):
                 logits = factored.score_volume(self.scorer, points, z, valid, feats, K, T_w2c, c.image_size, q,
                                                c.pixel_grid, c.n_heights, recompute=c.scorer_recompute,
-                                               deterministic=c.scorer_deterministic,
-                                               tiled=self._backend(points) == "tiled")
+                                               deterministic=c.scorer_deterministic, tiled=backend == "tiled")
             else:
                 logits = self.scorer(points, z, valid, feats, K, T_w2c, c.image_size, q).float()
         return feats, K, T_w2c, points, z, valid, logits

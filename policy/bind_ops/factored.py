@@ -184,6 +184,9 @@ def score_volume(
         raise ShapeError(f"points: backend 'factored' needs a candidate volume of N * D * P * P = {N} * {D} * {P}^2 = "
                          f"{N * D * P * P} points, got V = {V}")
     lins = _layers(scorer.mlp)
+    if tiled and (N != 2 or len(lins) != 3):
+        raise ConfigError(f"the tiled scorer needs 2 views and 2 hidden layers, got {N} views and "
+                          f"{len(lins) - 1} hidden layers; use backend 'factored'")
     first, hidden, last = lins[0], lins[1:-1], lins[-1]
     H1 = first.out_features
     cdt = torch.get_autocast_dtype(dev.type) if torch.is_autocast_enabled(dev.type) else points.dtype
@@ -197,7 +200,10 @@ def score_volume(
         own = torch.stack([_sample(f32[:, n], g[..., 0], g[..., 1], deterministic) for n in range(N)], 1)  # (B,N,PP,C)
         # In the compute dtype: a_own only ever enters a1 in it, and its weight gradient is a long-K reduction
         # (K = B * P * P) that float32 runs on the FFMA path (2.2 ms of a 31 ms B64 step, H100 profile).
-        a_own = torch.einsum("bnlc,onc->bnlo", own.to(cdt), W1_views.to(cdt))
+        if tiled:  # float32, feature-major (B, N, H1, P*P): the tiled kernels' layout
+            a_own = torch.einsum("bnlc,onc->bnol", own, W1_views)
+        else:
+            a_own = torch.einsum("bnlc,onc->bnlo", own.to(cdt), W1_views.to(cdt))
         # Height: one encoding per (sample, view, height) -> (B, N, D, H1).
         z_nd = z.view(B, N, D, P * P)[..., 0]
         pe = ops.height_encoding(z_nd, scorer.z_lo, scorer.z_hi, scorer.pe_dim)
@@ -208,16 +214,11 @@ def score_volume(
         q_b = q @ last.bias.to(points.dtype)
 
     if tiled:
-        if N != 2 or len(lins) != 3:
-            raise ConfigError(f"the tiled scorer needs 2 views and 2 hidden layers, got {N} views and "
-                              f"{len(lins) - 1} hidden layers; use backend 'factored'")
         from policy.bind_ops.warp_adapter import tiled_logits
 
         with torch.autocast(dev.type, enabled=False):
-            a_own32 = torch.einsum("bnlc,onc->bnol", own, W1_views)  # (B, N, H1, P*P) float32
-            logits = tiled_logits(a_own32, a_pe.view(B, N, D, H1), f32, W1_views.permute(1, 0, 2),
-                                  lins[1].weight.float(), lins[1].bias.float(), q_w, q_b, points, K, T_w2c, (H, W),
-                                  cdt == torch.bfloat16)
+            logits = tiled_logits(a_own, a_pe, f32, W1_views.permute(1, 0, 2), lins[1].weight.float(),
+                                  lins[1].bias.float(), q_w, q_b, points, K, T_w2c, (H, W), cdt == torch.bfloat16)
         return logits.masked_fill(~valid[:, None, :], ops.INVALID_LOGIT)
 
     W_others = [W1_views[:, m].to(cdt) for m in range(N)]

@@ -301,7 +301,9 @@ class _WarpTiledScorer(torch.autograd.Function):
         B, N, C, h, w = fshape
         T, H2 = keep["Qw"].shape[1:]
         H1, P2 = own_shape[2], own_shape[3]
-        nb, _ = tiled.n_blocks(B, P2, tiled.block_dim(_wp(keep["a_own"]).device, "backward"))
+        import warp as wp
+
+        nb, _ = tiled.n_blocks(B, P2, tiled.block_dim(wp.device_from_torch(dev), "backward"))
         z = lambda *s: torch.zeros(*s, dtype=torch.float32, device=dev)  # noqa: E731
         outs = {"grad_feats": z(B, N, h, w, C), "d_own": z(B * N, H1, P2), "d_pe": z(nb, D, H1), "dW1o": z(nb, H1, C),
                 "dW2": z(nb, H2, H1), "db2": z(nb, H2), "dQw": z(nb, T, H2), "dQb": z(nb, T)}  # fmt: skip

@@ -281,41 +281,31 @@ def n_blocks(B: int, n_pix: int, M: int) -> tuple[int, int]:
     return B * N_VIEWS * tiles, tiles
 
 
-def _common(points, K, T_w2c, feats, map_hw, image_size, a_own, a_pe, W1o, W2, b2, Qw, Qb, n_pix, tiles):
+def _launch(direction: str, arrays: dict, map_hw, image_size, n_heights: int, bf16: bool, device, extra: list,
+            outputs: list) -> None:
+    """Launches the "forward" or "backward" kernel over every block: `arrays` holds the inputs of the module
+    docstring (Warp arrays), `extra` the direction's further inputs, `outputs` its outputs."""
+    a = arrays
+    B, T, _ = a["Qw"].shape
+    H2, H1 = a["W2"].shape
+    n_pix = a["a_own"].shape[2]
+    M = block_dim(device, direction)
+    kernel = tiled_kernels(a["W1o"].shape[2], H1, H2, T, n_heights, M, bf16)[direction == "backward"]
+    nb, tiles = n_blocks(B, n_pix, M)
     (h, w), (H, W) = map_hw, image_size
-    return [points, K, T_w2c, feats, int(w), int(h), float(W), float(H), a_own, a_pe, W1o, W2, b2, Qw, Qb,
-            int(n_pix), int(tiles)]  # fmt: skip
+    inputs = [a["points"], a["K"], a["T_w2c"], a["feats"], int(w), int(h), float(W), float(H), a["a_own"], a["a_pe"],
+              a["W1o"], a["W2"], a["b2"], a["Qw"], a["Qb"], int(n_pix), int(tiles), *extra]  # fmt: skip
+    wp.launch_tiled(kernel, dim=[nb], inputs=inputs, outputs=outputs, block_dim=M, device=device)
 
 
 def tiled_forward(arrays: dict, map_hw, image_size, n_heights: int, bf16: bool, logits) -> None:
     """Launches the forward: `arrays` holds the inputs of the module docstring (Warp arrays), `logits` the output."""
-    a = arrays
-    B, T = a["Qw"].shape[0], a["Qw"].shape[1]
-    H2, H1 = a["W2"].shape
-    C = a["W1o"].shape[2]
-    n_pix = a["a_own"].shape[2]
-    M = block_dim(logits.device, "forward")
-    fwd, _ = tiled_kernels(C, H1, H2, T, n_heights, M, bf16)
-    nb, tiles = n_blocks(B, n_pix, M)
-    args = _common(a["points"], a["K"], a["T_w2c"], a["feats"], map_hw, image_size, a["a_own"], a["a_pe"], a["W1o"],
-                   a["W2"], a["b2"], a["Qw"], a["Qb"], n_pix, tiles)  # fmt: skip
-    wp.launch_tiled(fwd, dim=[nb], inputs=args, outputs=[logits], block_dim=M, device=logits.device)
+    _launch("forward", arrays, map_hw, image_size, n_heights, bf16, logits.device, [], [logits])
 
 
 def tiled_backward(arrays: dict, map_hw, image_size, n_heights: int, bf16: bool, grad_logits, outs: dict) -> None:
     """Launches the backward: `outs` holds grad_feats (zeroed), d_own, d_pe, dW1o, dW2, db2, dQw, dQb (module
     docstring shapes)."""
-    a = arrays
-    B, T = a["Qw"].shape[0], a["Qw"].shape[1]
-    H2, H1 = a["W2"].shape
-    C = a["W1o"].shape[2]
-    n_pix = a["a_own"].shape[2]
-    M = block_dim(grad_logits.device, "backward")
-    _, bwd = tiled_kernels(C, H1, H2, T, n_heights, M, bf16)
-    nb, tiles = n_blocks(B, n_pix, M)
-    args = _common(a["points"], a["K"], a["T_w2c"], a["feats"], map_hw, image_size, a["a_own"], a["a_pe"], a["W1o"],
-                   a["W2"], a["b2"], a["Qw"], a["Qb"], n_pix, tiles)  # fmt: skip
-    o = outs
-    wp.launch_tiled(bwd, dim=[nb], inputs=[*args, grad_logits],
-                    outputs=[o["grad_feats"], o["d_own"], o["d_pe"], o["dW1o"], o["dW2"], o["db2"], o["dQw"], o["dQb"]],
-                    block_dim=M, device=grad_logits.device)  # fmt: skip
+    names = ("grad_feats", "d_own", "d_pe", "dW1o", "dW2", "db2", "dQw", "dQb")
+    _launch("backward", arrays, map_hw, image_size, n_heights, bf16, grad_logits.device, [grad_logits],
+            [outs[k] for k in names])
