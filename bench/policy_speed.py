@@ -82,12 +82,14 @@ def profile_steps(step, n: int, cuda: bool, top: int = 12) -> tuple[list[dict], 
 
 
 def policy_overrides(name: str, backend: str, grid: int | None = None) -> dict:
-    """The config overrides a backend word names: BACKEND[+amp][+keep][+compile|+cgraph] (BIND's scorer; others:
-    {})."""
+    """The config overrides a backend word names: BACKEND[+amp][+keep][+logits][+compile|+cgraph] (BIND's scorer;
+    others: {})."""
     be, *flags = backend.split("+")
     cfg = {"backend": be, "scorer_amp": "amp" in flags} if name == "bind" else {}
     if name == "bind" and "keep" in flags:
         cfg["scorer_recompute"] = False
+    if name == "bind" and "logits" in flags:
+        cfg["scorer_fused_ce"] = False
     if name == "bind" and grid:
         cfg["pixel_grid"] = grid
     return cfg
@@ -163,7 +165,8 @@ def main():
     ap.add_argument("--batch", nargs="+", type=int, default=[64])
     ap.add_argument("--backend", nargs="+", default=["torch"],
                     help="BIND scorer backends to time; BACKEND+amp runs its candidate MLP in bf16 (scorer_amp), "
-                         "+keep keeps the factored scorer's activations (scorer_recompute=False), +compile "
+                         "+keep keeps the factored scorer's activations (scorer_recompute=False), +logits scores "
+                         "'tiled' with its logits kernel and torch's cross-entropy (scorer_fused_ce=False), +compile "
                          "wraps the policy in torch.compile, +cgraph in torch.compile(mode='reduce-overhead') with "
                          "its CUDA graphs (any policy)")
     ap.add_argument("--grid", type=int, default=None, help="BIND's pixel grid P (default: the config's)")

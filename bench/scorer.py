@@ -13,7 +13,11 @@ gradient against the float32 torch reference (relative error and cosine similari
 * factored_bf16_det: factored_bf16 with `deterministic=True` (gather sampling, ordered backward): the cost of a
   bit-reproducible backward (`bitwise_repeat`: two backward passes gave the same map gradient bit for bit);
 * tiled / tiled_bf16: the factored scorer's per-candidate part as Warp tile kernels (policy/bind_ops/kernels/tiled.py),
-  float32 / bf16 GEMM operands (tensor cores on CUDA).
+  float32 / bf16 GEMM operands (tensor cores on CUDA);
+* tiled_bf16_xent / tiled_bf16_ce: the training loss instead of the logits, against a random valid candidate per
+  chunk step: tiled_bf16's logits and torch's cross-entropy, and the cross-entropy fused into the tiled kernels
+  (`factored.cross_entropy_volume`: no (B, T, V) logits); the backward from the summed ce. The fused case's
+  errors are against the unfused one (`ce_rel_err`, `dfeats_cos`).
 
     python bench/scorer.py                       # GPU: reference shape (B16 N2 P56 D32 C32, 56 x 56) and B64 P32
     python bench/scorer.py --device cpu --small  # smoke test
@@ -44,7 +48,7 @@ SHAPES = {  # name: (B, N, P, D, C, map side)
 SMALL = {"small": (2, 2, 8, 4, 8, 8)}
 CPU = {"cpu_b4_p32_d8": (4, 2, 32, 8, 32, 32)}  # a CPU-sized shape (the training grid, fewer heights)
 CASES = ("ref", "ref_bf16", "factored", "factored_keep", "factored_bf16", "factored_bf16_keep", "factored_bf16_det",
-         "tiled", "tiled_bf16")
+         "tiled", "tiled_bf16", "tiled_bf16_xent", "tiled_bf16_ce")
 
 
 def emit(rec: dict) -> None:
@@ -70,26 +74,36 @@ def bench_shape(name, B, N, P, D, C, hw, device, timer, cases) -> None:
     feats = torch.randn(B, N, C, hw, hw, device=device)
     queries = torch.randn(B, N_QUERIES, 32, device=device)
     grad = torch.randn(B, N_QUERIES, V, device=device) * valid[:, None]
+    target = torch.multinomial(valid.float(), N_QUERIES, replacement=True)  # (B, T) valid candidates
     scorer = ops.CandidateScorer(N, C, (64, 64), 32, 16, 0.0, 0.5, backend="torch").to(device)
     shape = dict(shape=name, B=B, N=N, P=P, D=D, C=C, hw=hw, V=V, device=str(device),
                  card=torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu")
-    ref_logits = ref_grad = None
+    ref_logits = ref_grad = xent = None
     for case in cases:
         amp = "bf16" in case
         keep = case.endswith("_keep")
         det = case.endswith("_det")
         f = feats.clone().requires_grad_()
 
+        loss = case.endswith(("_xent", "_ce"))
+
         def fwd(f=f, case=case, amp=amp, keep=keep, det=det):
             with torch.autocast(device.type, dtype=torch.bfloat16, enabled=amp):
                 if case.startswith("ref"):
                     return scorer(points, z, valid, f, K, T, IMAGE, queries).float()
-                return factored.score_volume(scorer, points, z, valid, f, K, T, IMAGE, queries, P, D,
-                                             recompute=not keep, deterministic=det, tiled=case.startswith("tiled"))
+                if case.endswith("_ce"):
+                    return factored.cross_entropy_volume(scorer, points, z, valid, f, K, T, IMAGE, queries, P, D,
+                                                         target)[0]
+                out = factored.score_volume(scorer, points, z, valid, f, K, T, IMAGE, queries, P, D,
+                                            recompute=not keep, deterministic=det, tiled=case.startswith("tiled"))
+                if case.endswith("_xent"):
+                    return torch.nn.functional.cross_entropy(out.flatten(0, 1), target.flatten(),
+                                                             reduction="none").view(B, -1)
+                return out
 
-        def fb(fwd=fwd, f=f):
+        def fb(fwd=fwd, f=f, loss=loss):
             out = fwd()
-            (gf,) = torch.autograd.grad(out, [f], grad)
+            (gf,) = torch.autograd.grad(out.sum() if loss else out, [f], None if loss else grad)
             return out, gf
 
         try:
@@ -109,7 +123,13 @@ def bench_shape(name, B, N, P, D, C, hw, device, timer, cases) -> None:
             if case == "ref":
                 ref_logits, ref_grad = out.detach(), gf.detach()
             acc = {"bitwise_repeat": bool(torch.equal(gf, fb()[1]))}  # the same map gradient, bit for bit?
-            if ref_logits is not None:
+            if case.endswith("_xent"):
+                xent = out.detach(), gf.detach()
+            if loss:
+                if case.endswith("_ce") and xent is not None:
+                    acc.update(ce_rel_err=rel(out, xent[0]), dfeats_rel_err=rel(gf, xent[1]),
+                               dfeats_cos=cosine(gf, xent[1]))
+            elif ref_logits is not None:
                 ok = valid[:, None].expand_as(out)
                 acc.update(logits_rel_err=rel(out[ok], ref_logits[ok]), logits_cos=cosine(out[ok], ref_logits[ok]),
                            dfeats_rel_err=rel(gf, ref_grad), dfeats_cos=cosine(gf, ref_grad))

@@ -156,12 +156,18 @@ class BindPolicy(Policy):
         off = out[:, nr + ng:].unflatten(-1, (T, 3)) * self.config.offset_scale if self.config.offset else None
         return rot, grip, off
 
-    def _score(self, batch: dict[str, torch.Tensor]):
+    def _score_inputs(self, batch: dict[str, torch.Tensor]):
+        """What scoring takes: feats (B, N, C, h, w) float32, K, T_w2c, the candidate volume's points, z, valid
+        and the queries (B, T, out_dim)."""
         K, T_w2c = self.cameras(batch)
         feats, token = self.encode(batch)
         feats = feats.float()  # the ops take one float dtype (autocast may give bf16 maps)
         points, z, valid = self.volume(K, T_w2c)
         q = self.queries(token, batch["state"], feats, K, T_w2c).float()
+        return feats, K, T_w2c, points, z, valid, q
+
+    def _score(self, batch: dict[str, torch.Tensor]):
+        feats, K, T_w2c, points, z, valid, q = self._score_inputs(batch)
         # Invalid candidates get ops.INVALID_LOGIT (finite), so they are never chosen nor take mass.
         c = self.config
         backend = self._backend(points)
@@ -173,6 +179,29 @@ class BindPolicy(Policy):
             else:
                 logits = self.scorer(points, z, valid, feats, K, T_w2c, c.image_size, q).float()
         return feats, K, T_w2c, points, z, valid, logits
+
+    def _translation_ce(self, batch, action):
+        """The translation cross-entropy: (ce (B, T), its step mask (B, T), the target and argmax candidates (B, T),
+        feats, K, T_w2c, points, z, valid). Backend "tiled" with scorer_fused_ce fuses it into the kernels (no
+        (B, T, V) logits); every other path scores the logits and takes torch's cross-entropy."""
+        c = self.config
+        mask = ~batch["action_is_pad"]
+        if self._backend(batch["state"]) == "tiled" and c.scorer_fused_ce:
+            feats, K, T_w2c, points, z, valid, q = self._score_inputs(batch)
+            target = fp32(ops.nearest_candidate)(points, action[..., :3], valid, backend=self._ops(points))
+            with self._scorer_precision(points):
+                ce, pred_idx = factored.cross_entropy_volume(self.scorer, points, z, valid, feats, K, T_w2c,
+                                                             c.image_size, q, c.pixel_grid, c.n_heights,
+                                                             target.clamp_min(0))
+        else:
+            feats, K, T_w2c, points, z, valid, logits = self._score(batch)
+            B, T, V = logits.shape
+            target = fp32(ops.nearest_candidate)(points, action[..., :3], valid, backend=self._ops(points))
+            ce = F.cross_entropy(logits.reshape(B * T, V), target.clamp_min(0).reshape(-1),
+                                 reduction="none").view(B, T)
+            pred_idx = logits.detach().argmax(-1)
+        # -1 where a sample has no valid candidate: those steps are masked
+        return ce, mask & (target >= 0), target.clamp_min(0), pred_idx, feats, K, T_w2c, points, z, valid
 
     def _phi_at(self, idx, points, z, feats, K, T_w2c) -> tuple[torch.Tensor, torch.Tensor]:
         """The candidates idx (B, T): their points (B, T, 3) and phi (B, T, phi_dim)."""
@@ -217,22 +246,16 @@ class BindPolicy(Policy):
         self.check_batch(batch, train=True)
         c = self.config
         action = batch["action"].float()
-        mask = ~batch["action_is_pad"]
-        feats, K, T_w2c, points, z, valid, logits = self._score(batch)
-        B, T, V = logits.shape
-
-        # (B, T) nearest valid candidate; -1 where a sample has no valid candidate (those steps are masked).
-        target = fp32(ops.nearest_candidate)(points, action[..., :3], valid, backend=self._ops(points))
-        mask = mask & (target >= 0)
-        target = target.clamp_min(0)
-        ce = F.cross_entropy(logits.reshape(B * T, V), target.reshape(-1), reduction="none").view(B, T)
+        # (B, T) nearest valid candidate of each waypoint, its cross-entropy and the argmax
+        ce, mask, target, pred_idx, feats, K, T_w2c, points, z, valid = self._translation_ce(batch, action)
+        B, T = ce.shape
         loss_trans = masked_mean(ce, mask)
 
         # Teacher forcing: rotation/gripper (and offsets) from phi at the ground-truth candidates.
         p_tgt, phi = self._phi_at(target, points, z, feats, K, T_w2c)
         rot_logits, grip_logits, off = self._heads(phi)
         rot_tgt = self.rot_bins.encode(action[..., 3:9])  # (B, T, 3)
-        loss_rot = logits.new_zeros(())
+        loss_rot = ce.new_zeros(())
         for axis, lg in self.rot_bins.split_logits(rot_logits):
             ce_r = F.cross_entropy(lg.reshape(B * T, -1), rot_tgt[..., axis].reshape(-1), reduction="none")
             loss_rot = loss_rot + masked_mean(ce_r.view(B, T), mask)
@@ -247,7 +270,6 @@ class BindPolicy(Policy):
             logs["loss_offset"] = loss_off.detach()
 
         with torch.no_grad():
-            pred_idx = logits.argmax(-1)
             pred = _gather(points, pred_idx)
             logs["pos_err"] = masked_mean((pred - action[..., :3]).norm(dim=-1), mask)
             logs["quant_err"] = masked_mean((p_tgt - action[..., :3]).norm(dim=-1), mask)

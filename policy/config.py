@@ -281,6 +281,10 @@ class BindConfig(PolicyConfig):
             adds in a fixed order, so gradients are bit-reproducible run to run on CUDA too (grid_sample's
             backward adds with atomics); slower (`bench/scorer.py`'s `*_det` cases). The Warp backends are
             deterministic already.
+        scorer_fused_ce: Backend "tiled": fuse the translation cross-entropy into the tiled kernels in training
+            (`factored.cross_entropy_volume`: each ray's logits reduce on chip, the backward recomputes them), so
+            the (B, T, V) logits and their gradient are never written; False scores with the logits kernel and
+            torch's cross-entropy (the same loss up to float rounding). Inference always takes the logits.
     """
 
     chunk_stride: int = 2
@@ -307,6 +311,7 @@ class BindConfig(PolicyConfig):
     scorer_amp: bool | None = None
     scorer_recompute: bool = False
     scorer_deterministic: bool = False
+    scorer_fused_ce: bool = True
 
     def __post_init__(self):
         super().__post_init__()
@@ -359,6 +364,8 @@ class BindConfig(PolicyConfig):
             raise _fail(c, "scorer_recompute", self.scorer_recompute, "expected True or False")
         if not isinstance(self.scorer_deterministic, bool):
             raise _fail(c, "scorer_deterministic", self.scorer_deterministic, "expected True or False")
+        if not isinstance(self.scorer_fused_ce, bool):
+            raise _fail(c, "scorer_fused_ce", self.scorer_fused_ce, "expected True or False")
         if self.scorer_amp is not None and not isinstance(self.scorer_amp, bool):
             raise _fail(c, "scorer_amp", self.scorer_amp, "expected True, False or None (on where 'factored' runs)")
         if self.scorer_amp and self.backend == "fused":
@@ -523,7 +530,7 @@ def renamed_fields(name: str, data: dict[str, Any]) -> dict[str, Any]:
 
 
 COMPUTE_FIELDS: dict[str, tuple[str, ...]] = {
-    "bind": ("backend", "scorer_amp", "scorer_recompute", "scorer_deterministic")}
+    "bind": ("backend", "scorer_amp", "scorer_recompute", "scorer_deterministic", "scorer_fused_ce")}
 """Per policy, the config fields that say how it computes, not what: the same weights give the same results under
 any of their values (up to float rounding), so a run resumes under other values (e.g. an older run trained with
 backend "torch" under today's "auto")."""

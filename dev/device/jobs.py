@@ -169,16 +169,18 @@ JOBS = [
     # ---- issue 17: the tiled scorer (policy/bind_ops/kernels/tiled.py: the factored scorer's per-candidate part as
     # one Warp kernel per direction, activations on chip, bf16 GEMMs through cuBLASDx), built and CPU-tested
     # 2026-12-23; its CUDA kernels are compiled into the carried cache by prebuild.sh (prebuild_tiled.py). Its
-    # CUDA tests, then the scorer alone against ref_gather.py and the factored path, then the training step
-    # eager and graphed at P32 and P56, all in one call (carry .device/ref).
+    # CUDA tests, then the scorer alone against ref_gather.py and the factored path (and the loss with its
+    # cross-entropy fused or not), then the training step eager and graphed at P32 and P56, all in one call
+    # (carry .device/ref).
     {"name": "tiled_tests_cuda", "est_s": 90, "done": None,
      "cmd": "python3 -m pytest -q -p no:cacheprovider tests/test_tiled.py 2>&1 | tail -15"},
     {"name": "tiled_bench", "est_s": 120, "done": None,
      "cmd": f"python3 {REF} | tee $Q/ref_gather.jsonl; OUT=$Q python3 bench/scorer.py --iters 5 --shapes reference "
-            "train_b64_p32 --cases ref_bf16 factored_bf16_keep tiled_bf16"},
+            "train_b64_p32 --cases ref_bf16 factored_bf16_keep tiled_bf16 tiled_bf16_xent tiled_bf16_ce"},
     {"name": "policy_speed_tiled", "est_s": 150, "done": None,
      "cmd": "python3 bench/policy_speed.py --policies bind --batch 64 --steps 20 --backend factored+amp+keep "
-            "factored+amp+keep+cgraph tiled+amp tiled+amp+cgraph | tee $Q/policy_speed_tiled.jsonl; "
+            "factored+amp+keep+cgraph tiled+amp tiled+amp+cgraph tiled+amp+logits+cgraph "
+            "| tee $Q/policy_speed_tiled.jsonl; "
             "python3 bench/policy_speed.py --policies bind --batch 64 --steps 20 --grid 56 --backend "
             "factored+amp+keep+cgraph tiled+amp tiled+amp+cgraph | tee -a $Q/policy_speed_tiled.jsonl"},
     {"name": "equivalence_tiled", "est_s": 150, "done": None,  # issue 17's loss-curve check, with torch's noise floor

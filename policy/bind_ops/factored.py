@@ -176,49 +176,16 @@ def score_volume(
     Returns:
         logits (B, T, V) float32.
     """
-    H, W = scorer.check_score_inputs(points, z, valid, feats, K, T_w2c, image_size, queries)
-    dev = points.device
-    B, V = points.shape[:2]
-    N, C, P, D = scorer.n_views, scorer.feat_dim, int(grid), int(n_heights)
-    if V != N * D * P * P:
-        raise ShapeError(f"points: backend 'factored' needs a candidate volume of N * D * P * P = {N} * {D} * {P}^2 = "
-                         f"{N * D * P * P} points, got V = {V}")
-    lins = _layers(scorer.mlp)
-    if tiled and (N != 2 or len(lins) != 3):
-        raise ConfigError(f"the tiled scorer needs 2 views and 2 hidden layers, got {N} views and "
-                          f"{len(lins) - 1} hidden layers; use backend 'factored'")
-    first, hidden, last = lins[0], lins[1:-1], lins[-1]
-    H1 = first.out_features
-    cdt = torch.get_autocast_dtype(dev.type) if torch.is_autocast_enabled(dev.type) else points.dtype
-
-    with torch.autocast(dev.type, enabled=False):
-        f32 = feats.to(points.dtype)
-        W1 = first.weight.to(points.dtype)
-        W1_views, W1_pe = W1[:, : N * C].unflatten(1, (N, C)), W1[:, N * C :]
-        # Own view: each ray's pixel, sampled once -> (B, N, P*P, H1).
-        g = _grid_coords(P, points.dtype, dev).reshape(1, P * P, 2).expand(B, -1, -1)
-        own = torch.stack([_sample(f32[:, n], g[..., 0], g[..., 1], deterministic) for n in range(N)], 1)  # (B,N,PP,C)
-        # In the compute dtype: a_own only ever enters a1 in it, and its weight gradient is a long-K reduction
-        # (K = B * P * P) that float32 runs on the FFMA path (2.2 ms of a 31 ms B64 step, H100 profile).
-        if tiled:  # float32, feature-major (B, N, H1, P*P): the tiled kernels' layout
-            a_own = torch.einsum("bnlc,onc->bnol", own, W1_views)
-        else:
-            a_own = torch.einsum("bnlc,onc->bnlo", own.to(cdt), W1_views.to(cdt))
-        # Height: one encoding per (sample, view, height) -> (B, N, D, H1).
-        z_nd = z.view(B, N, D, P * P)[..., 0]
-        pe = ops.height_encoding(z_nd, scorer.z_lo, scorer.z_hi, scorer.pe_dim)
-        a_pe = pe @ W1_pe.T + first.bias.to(points.dtype)
-        # The last layer folded into the queries: (B, T, H_last) and (B, T).
-        q = queries.to(points.dtype)
-        q_w = q @ last.weight.to(points.dtype)
-        q_b = q @ last.bias.to(points.dtype)
-
+    t = _terms(scorer, points, z, valid, feats, K, T_w2c, image_size, queries, grid, n_heights, deterministic, tiled)
+    H, W, dev, B, N, P, D, lins, cdt = t.H, t.W, t.dev, t.B, t.N, t.P, t.D, t.lins, t.cdt
+    f32, W1_views, a_own, a_pe, q_w, q_b = t.f32, t.W1_views, t.a_own, t.a_pe, t.q_w, t.q_b
+    hidden = lins[1:-1]
+    H1 = lins[0].out_features
     if tiled:
         from policy.bind_ops.warp_adapter import tiled_logits
 
         with torch.autocast(dev.type, enabled=False):
-            logits = tiled_logits(a_own, a_pe, f32, W1_views.permute(1, 0, 2), lins[1].weight.float(),
-                                  lins[1].bias.float(), q_w, q_b, points, K, T_w2c, (H, W), cdt == torch.bfloat16)
+            logits = tiled_logits(*_tiled_args(t), points, K, T_w2c, (H, W), cdt == torch.bfloat16)
         return logits.masked_fill(~valid[:, None, :], ops.INVALID_LOGIT)
 
     W_others = [W1_views[:, m].to(cdt) for m in range(N)]
@@ -258,3 +225,94 @@ def score_volume(
                 out.append(chunk(*args))
     logits = torch.cat(out, dim=-1) if len(out) > 1 else out[0]
     return logits.masked_fill(~valid[:, None, :], ops.INVALID_LOGIT)
+
+
+class _Terms:
+    """What the factored scorer's paths share: the checked shapes, the MLP's layers, the compute dtype, the
+    float32 maps and the three first-layer terms (own view, height) and the folded last layer (q_w, q_b)."""
+
+    def __init__(self, **kw):
+        self.__dict__.update(kw)
+
+
+def _terms(scorer, points, z, valid, feats, K, T_w2c, image_size, queries, grid, n_heights, deterministic: bool,
+           tiled: bool) -> _Terms:
+    H, W = scorer.check_score_inputs(points, z, valid, feats, K, T_w2c, image_size, queries)
+    dev = points.device
+    B, V = points.shape[:2]
+    N, C, P, D = scorer.n_views, scorer.feat_dim, int(grid), int(n_heights)
+    if V != N * D * P * P:
+        raise ShapeError(f"points: backend 'factored' needs a candidate volume of N * D * P * P = {N} * {D} * {P}^2 = "
+                         f"{N * D * P * P} points, got V = {V}")
+    lins = _layers(scorer.mlp)
+    if tiled and (N != 2 or len(lins) != 3):
+        raise ConfigError(f"the tiled scorer needs 2 views and 2 hidden layers, got {N} views and "
+                          f"{len(lins) - 1} hidden layers; use backend 'factored'")
+    first, last = lins[0], lins[-1]
+    cdt = torch.get_autocast_dtype(dev.type) if torch.is_autocast_enabled(dev.type) else points.dtype
+
+    with torch.autocast(dev.type, enabled=False):
+        f32 = feats.to(points.dtype)
+        W1 = first.weight.to(points.dtype)
+        W1_views, W1_pe = W1[:, : N * C].unflatten(1, (N, C)), W1[:, N * C :]
+        # Own view: each ray's pixel, sampled once -> (B, N, P*P, H1).
+        g = _grid_coords(P, points.dtype, dev).reshape(1, P * P, 2).expand(B, -1, -1)
+        own = torch.stack([_sample(f32[:, n], g[..., 0], g[..., 1], deterministic) for n in range(N)], 1)  # (B,N,PP,C)
+        # In the compute dtype: a_own only ever enters a1 in it, and its weight gradient is a long-K reduction
+        # (K = B * P * P) that float32 runs on the FFMA path (2.2 ms of a 31 ms B64 step, H100 profile).
+        if tiled:  # float32, feature-major (B, N, H1, P*P): the tiled kernels' layout
+            a_own = torch.einsum("bnlc,onc->bnol", own, W1_views)
+        else:
+            a_own = torch.einsum("bnlc,onc->bnlo", own.to(cdt), W1_views.to(cdt))
+        # Height: one encoding per (sample, view, height) -> (B, N, D, H1).
+        z_nd = z.view(B, N, D, P * P)[..., 0]
+        pe = ops.height_encoding(z_nd, scorer.z_lo, scorer.z_hi, scorer.pe_dim)
+        a_pe = pe @ W1_pe.T + first.bias.to(points.dtype)
+        # The last layer folded into the queries: (B, T, H_last) and (B, T).
+        q = queries.to(points.dtype)
+        q_w = q @ last.weight.to(points.dtype)
+        q_b = q @ last.bias.to(points.dtype)
+    return _Terms(H=H, W=W, dev=dev, B=B, N=N, P=P, D=D, lins=lins, cdt=cdt, f32=f32, W1_views=W1_views,
+                  a_own=a_own, a_pe=a_pe, q_w=q_w, q_b=q_b)
+
+
+def _tiled_args(t: _Terms) -> tuple:
+    """The tiled kernels' differentiable inputs (a_own, a_pe, feats, W1o, W2, b2, Qw, Qb) from the shared terms."""
+    return (t.a_own, t.a_pe, t.f32, t.W1_views.permute(1, 0, 2), t.lins[1].weight.float(), t.lins[1].bias.float(),
+            t.q_w, t.q_b)
+
+
+def cross_entropy_volume(
+    scorer: ops.CandidateScorer,
+    points: torch.Tensor,
+    z: torch.Tensor,
+    valid: torch.Tensor,
+    feats: torch.Tensor,
+    K: torch.Tensor,
+    T_w2c: torch.Tensor,
+    image_size: tuple[int, int],
+    queries: torch.Tensor,
+    grid: int,
+    n_heights: int,
+    target: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The cross-entropy of `score_volume(..., tiled=True)`'s logits against target, fused into the tiled kernels:
+    the (B, T, V) logits are neither written nor read (each ray's D logits reduce on chip to a running max and
+    sum of exponentials, combined by torch over the rays; the backward recomputes them).
+
+    Args:
+        The inputs of `score_volume`; target: (B, T) int64, a candidate index per chunk step (>= 0; a step to be
+            masked may name any candidate: its ce is finite).
+
+    Returns:
+        ce (B, T) float32, equal to `F.cross_entropy(score_volume(...), target, reduction="none")` up to float
+        rounding (autograd through it), and the argmax candidate (B, T) int64.
+    """
+    t = _terms(scorer, points, z, valid, feats, K, T_w2c, image_size, queries, grid, n_heights, False, True)
+    if target.shape != t.q_w.shape[:2]:
+        raise ShapeError(f"target: expected (B, T) = {tuple(t.q_w.shape[:2])}, got {tuple(target.shape)}")
+    from policy.bind_ops.warp_adapter import tiled_cross_entropy
+
+    with torch.autocast(t.dev.type, enabled=False):
+        return tiled_cross_entropy(*_tiled_args(t), points, K, T_w2c, valid, target, (t.H, t.W),
+                                   t.cdt == torch.bfloat16)

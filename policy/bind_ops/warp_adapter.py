@@ -265,6 +265,46 @@ def _fused_wp_weights(params):
             "W3": _wp(W3.detach().contiguous()), "b3": _wp(b3.detach().reshape(-1, 1).contiguous())}  # fmt: skip
 
 
+def _tiled_keep(a_own, a_pe, feats, W1o, W2, b2, Qw, Qb, points, K, T_w2c, bf16: bool) -> dict:
+    """The tiled kernels' inputs (module docstring of `kernels/tiled.py`) as contiguous torch tensors: float32,
+    the map channel-last, the GEMM weights in bf16 (bf16 True) or float32."""
+    f32 = lambda t: t.detach().float().contiguous()  # noqa: E731
+    gemm = lambda t: t.detach().to(torch.bfloat16 if bf16 else torch.float32).contiguous()  # noqa: E731
+    return {"points": f32(points), "K": f32(K), "T_w2c": f32(T_w2c),
+            "feats": feats.detach().float().permute(0, 1, 3, 4, 2).contiguous(),
+            "a_own": f32(a_own).flatten(0, 1), "a_pe": f32(a_pe).flatten(0, 1), "W1o": gemm(W1o), "W2": gemm(W2),
+            "b2": f32(b2).view(-1, 1), "Qw": gemm(Qw), "Qb": f32(Qb).unsqueeze(-1)}  # fmt: skip
+
+
+def _tiled_backward(ctx, launch) -> tuple:
+    """The gradients of the tiled kernels' differentiable inputs (a_own, a_pe, feats, W1o, W2, b2, Qw, Qb): zeroed
+    per-block outputs, `launch(arrays, outs)` (the backward kernel of either variant), then the partials summed by
+    torch in a fixed order."""
+    from policy.bind_ops.kernels import tiled
+
+    names, map_hw, image_size, D, bf16, fshape, fdtype, own_shape = ctx.meta
+    keep = dict(zip(names, ctx.saved_tensors[: len(names)], strict=True))
+    dev = keep["points"].device
+    B, N, C, h, w = fshape
+    T, H2 = keep["Qw"].shape[1:]
+    H1, P2 = own_shape[2], own_shape[3]
+    import warp as wp
+
+    nb, _ = tiled.n_blocks(B, P2, tiled.block_dim(wp.device_from_torch(dev), "backward"))
+    z = lambda *s: torch.zeros(*s, dtype=torch.float32, device=dev)  # noqa: E731
+    outs = {"grad_feats": z(B, N, h, w, C), "d_own": z(B * N, H1, P2), "d_pe": z(nb, D, H1), "dW1o": z(nb, H1, C),
+            "dW2": z(nb, H2, H1), "db2": z(nb, H2), "dQw": z(nb, T, H2), "dQb": z(nb, T)}  # fmt: skip
+    with _torch_stream(dev):
+        launch(_tiled_arrays(keep), {k: _wp(v.view(-1) if k == "grad_feats" else v) for k, v in outs.items()})
+    per_bn = nb // (B * N)  # blocks are ordered (sample, view, tile): partials summed in that fixed order
+    dW1o = outs["dW1o"].view(B, N, per_bn, H1, C).sum((0, 2)).flip(0)  # a view-n block's W1o is view 1 - n's
+    d_pe = outs["d_pe"].view(B, N, per_bn, D, H1).sum(2)
+    dQw = outs["dQw"].view(B, N * per_bn, T, H2).sum(1)
+    dQb = outs["dQb"].view(B, N * per_bn, T).sum(1)
+    grad_feats = outs["grad_feats"].permute(0, 1, 4, 2, 3).to(fdtype)
+    return (outs["d_own"].view(own_shape), d_pe, grad_feats, dW1o, outs["dW2"].sum(0), outs["db2"].sum(0), dQw, dQb)
+
+
 class _WarpTiledScorer(torch.autograd.Function):
     """The factored scorer's per-candidate part in Warp tiles (`kernels/tiled.py`). Differentiable inputs: a_own
     (B, N, H1, P2), a_pe (B, N, D, H1), feats (B, N, C, h, w), W1o (N, H1, C), W2 (H2, H1), b2 (H2,), Qw (B, T, H2),
@@ -276,14 +316,8 @@ class _WarpTiledScorer(torch.autograd.Function):
 
         B, N, C, h, w = feats.shape
         D, T = a_pe.shape[2], Qw.shape[1]
-        V = points.shape[1]
-        f32 = lambda t: t.detach().float().contiguous()  # noqa: E731
-        gemm = lambda t: t.detach().to(torch.bfloat16 if bf16 else torch.float32).contiguous()  # noqa: E731
-        keep = {"points": f32(points), "K": f32(K), "T_w2c": f32(T_w2c),
-                "feats": feats.detach().float().permute(0, 1, 3, 4, 2).contiguous(),
-                "a_own": f32(a_own).flatten(0, 1), "a_pe": f32(a_pe).flatten(0, 1), "W1o": gemm(W1o), "W2": gemm(W2),
-                "b2": f32(b2).view(-1, 1), "Qw": gemm(Qw), "Qb": f32(Qb).unsqueeze(-1)}  # fmt: skip
-        logits = torch.empty(B, T, V, dtype=torch.float32, device=points.device)
+        keep = _tiled_keep(a_own, a_pe, feats, W1o, W2, b2, Qw, Qb, points, K, T_w2c, bf16)
+        logits = torch.empty(B, T, points.shape[1], dtype=torch.float32, device=points.device)
         with _torch_stream(points.device):
             tiled.tiled_forward(_tiled_arrays(keep), (h, w), image_size, D, bf16, _wp(logits))
         ctx.save_for_backward(*keep.values())
@@ -295,30 +329,57 @@ class _WarpTiledScorer(torch.autograd.Function):
     def backward(ctx, grad_logits):
         from policy.bind_ops.kernels import tiled
 
-        names, map_hw, image_size, D, bf16, fshape, fdtype, own_shape = ctx.meta
-        keep = dict(zip(names, ctx.saved_tensors, strict=True))
-        dev = grad_logits.device
-        B, N, C, h, w = fshape
-        T, H2 = keep["Qw"].shape[1:]
-        H1, P2 = own_shape[2], own_shape[3]
-        import warp as wp
+        _, map_hw, image_size, D, bf16 = ctx.meta[:5]
+        g = _wp(grad_logits.float().contiguous())
+        grads = _tiled_backward(ctx, lambda arrays, outs: tiled.tiled_backward(arrays, map_hw, image_size, D, bf16,
+                                                                               g, outs))
+        return grads + (None,) * 5
 
-        nb, _ = tiled.n_blocks(B, P2, tiled.block_dim(wp.device_from_torch(dev), "backward"))
-        z = lambda *s: torch.zeros(*s, dtype=torch.float32, device=dev)  # noqa: E731
-        outs = {"grad_feats": z(B, N, h, w, C), "d_own": z(B * N, H1, P2), "d_pe": z(nb, D, H1), "dW1o": z(nb, H1, C),
-                "dW2": z(nb, H2, H1), "db2": z(nb, H2), "dQw": z(nb, T, H2), "dQb": z(nb, T)}  # fmt: skip
+
+class _WarpTiledCE(torch.autograd.Function):
+    """The tiled scorer with its cross-entropy fused (`kernels/tiled.py`, `tiled_forward_ce`): the inputs of
+    `_WarpTiledScorer`, then valid (B, V) bool and target (B, T) int64 (a candidate per chunk step, >= 0). Returns
+    ce (B, T) = logsumexp_v(logit) - logit[target] over the masked logits (invalid candidates at INVALID_LOGIT) and
+    the argmax (B, T) int64, without writing the (B, T, V) logits; the backward recomputes them on chip."""
+
+    @staticmethod
+    def forward(ctx, a_own, a_pe, feats, W1o, W2, b2, Qw, Qb, points, K, T_w2c, valid, target, image_size, bf16):
+        from policy.bind_ops.kernels import tiled
+
+        B, N, C, h, w = feats.shape
+        D, T = a_pe.shape[2], Qw.shape[1]
+        dev = points.device
+        keep = _tiled_keep(a_own, a_pe, feats, W1o, W2, b2, Qw, Qb, points, K, T_w2c, bf16)
+        rays = N * a_own.shape[3]
+        valid_u8 = valid.to(torch.uint8).contiguous()
+        target_i = target.to(torch.int32).contiguous()
+        outs = {"pmax": torch.empty(B, T, rays, device=dev), "psum": torch.empty(B, T, rays, device=dev),
+                "parg": torch.empty(B, T, rays, dtype=torch.int32, device=dev),
+                "tlogit": torch.empty(B, T, device=dev)}  # fmt: skip
         with _torch_stream(dev):
-            g = _wp(grad_logits.float().contiguous())
-            tiled.tiled_backward(_tiled_arrays(keep), map_hw, image_size, D, bf16, g,
-                                 {k: _wp(v.view(-1) if k == "grad_feats" else v) for k, v in outs.items()})
-        per_bn = nb // (B * N)  # blocks are ordered (sample, view, tile): partials summed in that fixed order
-        dW1o = outs["dW1o"].view(B, N, per_bn, H1, C).sum((0, 2)).flip(0)  # a view-n block's W1o is view 1 - n's
-        d_pe = outs["d_pe"].view(B, N, per_bn, D, H1).sum(2)
-        dQw = outs["dQw"].view(B, N * per_bn, T, H2).sum(1)
-        dQb = outs["dQb"].view(B, N * per_bn, T).sum(1)
-        grad_feats = outs["grad_feats"].permute(0, 1, 4, 2, 3).to(fdtype)
-        return (outs["d_own"].view(own_shape), d_pe, grad_feats, dW1o, outs["dW2"].sum(0), outs["db2"].sum(0), dQw,
-                dQb) + (None,) * 5  # fmt: skip
+            tiled.tiled_forward_ce(_tiled_arrays(keep), (h, w), image_size, D, bf16, _wp(valid_u8), _wp(target_i),
+                                   {k: _wp(v) for k, v in outs.items()})
+        # the rays' partials combined in a fixed order: log-sum-exp, and the first ray at the max
+        top = outs["pmax"].max(-1, keepdim=True)
+        lse = top.values[..., 0] + (outs["psum"] * torch.exp(outs["pmax"] - top.values)).sum(-1).log()
+        argmax = outs["parg"].gather(-1, top.indices)[..., 0].long()
+        ctx.save_for_backward(*keep.values(), valid_u8, target_i, lse)
+        ctx.meta = (tuple(keep), (h, w), image_size, D, bf16, feats.shape, feats.dtype, a_own.shape)
+        ctx.mark_non_differentiable(argmax)
+        return lse - outs["tlogit"], argmax
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad_ce, _grad_argmax):
+        from policy.bind_ops.kernels import tiled
+
+        _, map_hw, image_size, D, bf16 = ctx.meta[:5]
+        valid_u8, target_i, lse = ctx.saved_tensors[-3:]
+        g = grad_ce.float().contiguous()
+        w = [_wp(t) for t in (valid_u8, target_i, lse, g)]
+        grads = _tiled_backward(ctx, lambda arrays, outs: tiled.tiled_backward_ce(arrays, map_hw, image_size, D,
+                                                                                  bf16, *w, outs))
+        return grads + (None,) * 7
 
 
 def _tiled_arrays(keep: dict) -> dict:
@@ -328,3 +389,11 @@ def _tiled_arrays(keep: dict) -> dict:
 def tiled_logits(a_own, a_pe, feats, W1o, W2, b2, Qw, Qb, points, K, T_w2c, image_size, bf16: bool):
     """Raw logits (B, T, V) of the factored scorer's per-candidate part on Warp tiles (autograd included)."""
     return _WarpTiledScorer.apply(a_own, a_pe, feats, W1o, W2, b2, Qw, Qb, points, K, T_w2c, tuple(image_size), bf16)
+
+
+def tiled_cross_entropy(a_own, a_pe, feats, W1o, W2, b2, Qw, Qb, points, K, T_w2c, valid, target, image_size,
+                        bf16: bool):
+    """(ce (B, T), argmax (B, T)) of the masked logits against target (B, T), on Warp tiles, the (B, T, V) logits
+    never written (autograd through ce)."""
+    return _WarpTiledCE.apply(a_own, a_pe, feats, W1o, W2, b2, Qw, Qb, points, K, T_w2c, valid, target,
+                              tuple(image_size), bf16)
