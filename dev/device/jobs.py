@@ -192,14 +192,15 @@ JOBS = [
     # machine. So: (1) the augment lever, 3 seeds, every split, the re-plan levers on each in-distribution cell as
     # soon as it is done (the servo re-plan horizon, the grasp hold, and the servo protocol with the batched Warp
     # IK instead of mink's CPU one: 38-72 s of a 110-180 s servo evaluation was IK on 16 busy cores); (2) BIND from 5
-    # demos with augmentation, 3 seeds; (3) the headline's unfinished cell (cube_relative, seed 1).
+    # demos with augmentation, 3 seeds; (3) the headline's unfinished cell (cube_relative, seed 1). The augment
+    # lever's OOD-object cells are left out (7 trainings, not 10): that target is met, and a call's time is short.
     {"name": "science_next2", "est_s": 200, "done": None,
      "cmd": "(" + resumable("aug", eval_levers(
                 "aug", ("wp4:protocol=servo servo_waypoints=4",
                         "wp4settle:protocol=servo servo_waypoints=4 servo_settle=25",
                         "settle25:protocol=servo servo_settle=25", "ikwarp:protocol=servo ik=warp"),
-                while_running="python3 bench/ablation.py --root $Q/aug --jobs 6 --steps 4000 --levers augment "
-                              "--study-words 'seeds=0,1,2' > $Q/aug.out 2>&1"))
+                while_running="python3 bench/ablation.py --root $Q/aug --jobs 3 --steps 4000 --levers augment "
+                              "--study-words 'seeds=0,1,2 ood=false' > $Q/aug.out 2>&1"))
             + ") > $Q/aug_levers.log 2>&1 & "
             + resumable("bind5a", "python3 -m bindgen.cli study data-scaling out=$Q/bind5a policies=bind demos=5 "
                                   "seeds=0,1,2 ood=false steps=4000 batch=32 jobs=3 device=cuda "
