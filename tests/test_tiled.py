@@ -42,6 +42,16 @@ from policy.bind_ops.kernels import tiled  # noqa: E402
 NAMES = ("feats", "queries", "W1", "b1", "W2", "b2", "W3", "b3")
 
 
+def _assert_close(pairs, amp: bool):
+    """Each (name, value, reference) within the named tolerance: float32's, or bf16's under amp."""
+    for name, a, b in pairs:
+        if amp:
+            assert cosine(a, b) >= BF16_COS, name
+            assert max_rel_err(a, b) < BF16_MAX, name
+        else:
+            assert rel_err(a, b) < TOL and max_rel_err(a, b) < TOL_MAX, name
+
+
 def _compare(scorer, inputs, amp: bool):
     ref, ref_grads = reference_run(scorer, *inputs)
     logits, grads = factored_run(scorer, *inputs, amp=amp, tiled=True)
@@ -51,26 +61,7 @@ def _compare(scorer, inputs, amp: bool):
     assert bool((logits.cpu()[~ok] == ops.INVALID_LOGIT).all())
     pairs = [("logits", logits.cpu()[ok], ref[ok])] + [
         (n, g.cpu(), gr) for n, g, gr in zip(NAMES, grads, ref_grads, strict=True)]
-    for name, a, b in pairs:
-        if amp:
-            assert cosine(a, b) >= BF16_COS, name
-            assert max_rel_err(a, b) < BF16_MAX, name
-        else:
-            assert rel_err(a, b) < TOL and max_rel_err(a, b) < TOL_MAX, name
-
-
-@pytest.mark.parametrize("amp", [False, True])
-def test_matches_reference_one_thread_blocks(amp):
-    scorer, *inputs = setup("cpu")
-    _compare(scorer, inputs, amp)
-
-
-@pytest.mark.parametrize("amp", [False, True])
-def test_cuda_tiling_on_cooperative_cpu_blocks(amp, monkeypatch):
-    monkeypatch.setattr(wp.config, "enable_cpu_blocks", True)
-    monkeypatch.setattr(tiled, "CPU_BLOCK", 16)
-    scorer, *inputs = setup("cpu", seed=1)
-    _compare(scorer, inputs, amp)
+    _assert_close(pairs, amp)
 
 
 def test_invalid_candidates_take_no_gradient():
@@ -87,15 +78,6 @@ def test_refuses_what_it_does_not_handle():
     scorer, *inputs = setup("cpu", hidden=(16,))
     with pytest.raises(ConfigError, match="2 views and 2 hidden layers"):
         factored_run(scorer, *inputs, tiled=True)
-
-
-@pytest.mark.gpu
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
-@pytest.mark.parametrize("amp", [False, True])
-def test_matches_reference_on_cuda(amp):
-    """The kernels as the GPU runs them: blocks of 64 pixels, bf16 GEMMs on tensor cores (cuBLASDx)."""
-    scorer, *inputs = setup("cuda")
-    _compare(scorer, inputs, amp)
 
 
 # ---- the fused cross-entropy (factored.cross_entropy_volume) ------------------------------------------------------
@@ -149,28 +131,9 @@ def _compare_ce(scorer, inputs, amp: bool):
     # rounding (the softmax sums to 1 against the one-hot's 1), so it is held to an absolute bound instead
     (_, b3, ref_b3), pairs = pairs[-1], pairs[:-1]
     assert ref_b3.abs().max() < 1e-9 and b3.abs().max() < (1e-2 if amp else 1e-5) * weight.sum()
-    for name, a, b in pairs:
-        if amp:
-            assert cosine(a, b) >= BF16_COS, name
-            assert max_rel_err(a, b) < BF16_MAX, name
-        else:
-            assert rel_err(a, b) < TOL and max_rel_err(a, b) < TOL_MAX, name
+    _assert_close(pairs, amp)
     if not amp:  # ties aside (none in random inputs), the same argmax
         assert torch.equal(arg.cpu(), ref_arg)
-
-
-@pytest.mark.parametrize("amp", [False, True])
-def test_fused_cross_entropy_matches_reference(amp):
-    scorer, *inputs = setup("cpu")
-    _compare_ce(scorer, inputs, amp)
-
-
-@pytest.mark.parametrize("amp", [False, True])
-def test_fused_cross_entropy_on_cooperative_cpu_blocks(amp, monkeypatch):
-    monkeypatch.setattr(wp.config, "enable_cpu_blocks", True)
-    monkeypatch.setattr(tiled, "CPU_BLOCK", 16)
-    scorer, *inputs = setup("cpu", seed=1)
-    _compare_ce(scorer, inputs, amp)
 
 
 def test_fused_cross_entropy_equals_the_logits_path():
@@ -198,9 +161,32 @@ def test_fused_cross_entropy_refuses_a_bad_target():
                                       torch.zeros(2, 1, dtype=torch.long))
 
 
+# ---- both variants (the logits; the fused cross-entropy) against the reference --------------------------------
+
+COMPARE = {"logits": _compare, "ce": _compare_ce}
+
+
+@pytest.mark.parametrize("what", list(COMPARE))
+@pytest.mark.parametrize("amp", [False, True])
+def test_matches_reference_one_thread_blocks(amp, what):
+    scorer, *inputs = setup("cpu")
+    COMPARE[what](scorer, inputs, amp)
+
+
+@pytest.mark.parametrize("what", list(COMPARE))
+@pytest.mark.parametrize("amp", [False, True])
+def test_cuda_tiling_on_cooperative_cpu_blocks(amp, what, monkeypatch):
+    monkeypatch.setattr(wp.config, "enable_cpu_blocks", True)
+    monkeypatch.setattr(tiled, "CPU_BLOCK", 16)
+    scorer, *inputs = setup("cpu", seed=1)
+    COMPARE[what](scorer, inputs, amp)
+
+
 @pytest.mark.gpu
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+@pytest.mark.parametrize("what", list(COMPARE))
 @pytest.mark.parametrize("amp", [False, True])
-def test_fused_cross_entropy_on_cuda(amp):
+def test_matches_reference_on_cuda(amp, what):
+    """The kernels as the GPU runs them: blocks of 64 pixels, bf16 GEMMs on tensor cores (cuBLASDx)."""
     scorer, *inputs = setup("cuda")
-    _compare_ce(scorer, inputs, amp)
+    COMPARE[what](scorer, inputs, amp)

@@ -194,7 +194,7 @@ JOBS = [
     # IK instead of mink's CPU one: 38-72 s of a 110-180 s servo evaluation was IK on 16 busy cores); (2) BIND from 5
     # demos with augmentation, 3 seeds; (3) the headline's unfinished cell (cube_relative, seed 1). The augment
     # lever's OOD-object cells are left out (7 trainings, not 10): that target is met, and a call's time is short.
-    {"name": "science_next2", "est_s": 200, "done": None,
+    {"name": "science_next2", "est_s": 120, "done": None,  # resumable: a 2-min slice is worth starting
      "cmd": "(" + resumable("aug", eval_levers(
                 "aug", ("wp4:protocol=servo servo_waypoints=4",
                         "wp4settle:protocol=servo servo_waypoints=4 servo_settle=25",
