@@ -208,6 +208,14 @@ JOBS = [
             + resumable("head2", "python3 bench/ablation.py --root $Q/head2 --jobs 1 --steps 4000 --levers "
                                  "defaults_cgraph --study-words 'seeds=0,1,2' > $Q/head2.out 2>&1; "
                                  "wait; tail -n 30 $Q/aug.out $Q/bind5a.out $Q/head2.out")},
+    # ---- issue 16, when a session has under ~16 min of device time: the augment lever's decisive slice alone.
+    # Seed 0 (2026-12-23, second session, `partial` in study-science-next-cells-h100-2026-12-23.json) scored 95.5
+    # timed in distribution against 88.5 without; seeds 1 and 2 in distribution and on the grid, the timed
+    # protocol only (a servo evaluation costs 4x a timed one), two trainings on the card.
+    {"name": "aug12", "est_s": 120, "done": None,  # resumable: a 2-min slice is worth starting
+     "cmd": resumable("aug12", "python3 bench/ablation.py --root $Q/aug12 --jobs 2 --steps 4000 --levers augment "
+                               "--study-words 'seeds=1,2 ood=false protocols=timed' > $Q/aug12.out 2>&1; "
+                               "tail -30 $Q/aug12.out")},
     # ---- issue 23: the viewpoint curricula (each cell: its 200-demo budget in ~13 simulated batches, see
     # policy/study.py VIEW_SIM_BATCHES), then data scaling (resumable the same way: .device/vp, .device/ds)
     {"name": "study_viewpoint", "est_s": 200, "done": None,
