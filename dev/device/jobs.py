@@ -177,8 +177,9 @@ JOBS = [
     {"name": "tiled_bench", "est_s": 120, "done": None,
      "cmd": f"python3 {REF} | tee $Q/ref_gather.jsonl; OUT=$Q python3 bench/scorer.py --iters 5 --shapes reference "
             "train_b64_p32 --cases ref_bf16 factored_bf16_keep tiled_bf16 tiled_bf16_xent tiled_bf16_ce"},
-    {"name": "policy_speed_tiled", "est_s": 150, "done": None,
-     "cmd": "python3 bench/policy_speed.py --policies bind --batch 64 --steps 20 --backend factored+amp+keep "
+    {"name": "policy_speed_tiled", "est_s": 200, "done": None,  # ACT and Motion Tracks in the same run (eager, graphed)
+     "cmd": "python3 bench/policy_speed.py --policies bind act motion_tracks --batch 64 --steps 20 "
+            "--backend factored+amp+keep "
             "factored+amp+keep+cgraph tiled+amp tiled+amp+cgraph tiled+amp+logits+cgraph "
             "| tee $Q/policy_speed_tiled.jsonl; "
             "python3 bench/policy_speed.py --policies bind --batch 64 --steps 20 --grid 56 --backend "
