@@ -35,7 +35,12 @@ EAGER = ["compile=off", "scorer_recompute=true"]
 """How every lever's cells trained before 2026-12-23 made the CUDA-graph step (and activations kept) the default:
 each lever but `defaults_cgraph` names them, so its row reproduces its record."""
 
-OLD = ["z_range=0,0.45", "cam_margin=0.05", "query_cond=gripper", "chunk_stride=1", "backend=torch", *EAGER]
+NO_AUG = ["augment=off"]
+"""How every cell trained before 2026-12-23 (third session) made image augmentation the default: each lever but
+`augment` and `defaults` names it, so its row reproduces its record."""
+
+OLD = ["z_range=0,0.45", "cam_margin=0.05", "query_cond=gripper", "chunk_stride=1", "backend=torch", *EAGER,
+       *NO_AUG]
 """The earlier defaults (before 2026-12-21's ablation picked today's): fixed heights 0-0.45 m, 5 cm below each
 camera, queries from the gripper opening, consecutive frames, the torch scorer in float32, the eager step. Every
 lever but `defaults_*` and `all*` starts from them, so each row changes one thing against the baseline whatever
@@ -53,7 +58,7 @@ LEVERS: dict[str, dict] = {
     "baseline": {"study": [], "train": _train(), "what": "the earlier defaults (backend torch, fixed heights)"},
     "factored": {"study": [], "train": _train("backend=factored", "scorer_amp=true"),
                  "what": "the factored scorer in bf16 (speed lever; its loss must track the baseline's)"},
-    "height_data": {"study": [], "train": ["query_cond=gripper", "chunk_stride=1", "backend=torch", *EAGER],
+    "height_data": {"study": [], "train": ["query_cond=gripper", "chunk_stride=1", "backend=torch", *EAGER, *NO_AUG],
                     "what": "heights from the data (TCP z +-5 %, 1 cm below cameras)"},
     "tcp_query": {"study": [], "train": _train("query_cond=tcp_global"), "what": "queries from the TCP's features"},
     "stride2": {"study": [], "train": _train("chunk_stride=2"), "what": "chunk of 8 waypoints 0.2 s apart"},
@@ -63,20 +68,22 @@ LEVERS: dict[str, dict] = {
                "what": "the reference's AdamW 5e-5 constant, weight decay 1e-4"},
     "steps2x": {"study": [], "steps_factor": 2, "train": _train(), "what": "twice the steps"},
     "all": {"study": [], "train": ["backend=factored", "scorer_amp=true", "query_cond=tcp_global", "chunk_stride=2",
-                                   *EAGER],
+                                   *EAGER, *NO_AUG],
             "what": "the levers together (heights from the data, factored, TCP queries, stride 2)"},
     "all_grid56": {"study": [], "train": ["backend=factored", "scorer_amp=true", "scorer_recompute=false",
-                                          "query_cond=tcp_global", "chunk_stride=2", "pixel_grid=56", "compile=off"],
+                                          "query_cond=tcp_global", "chunk_stride=2", "pixel_grid=56", "compile=off",
+                                          *NO_AUG],
                    "what": "the levers together at P = 56 (factored scorer keeping its activations: 79 against "
                            "176 ms a B64 step recomputing, docs/kernels.md)"},
-    "defaults_cgraph": {"study": [], "train": ["scorer_recompute=false", "compile=reduce-overhead"],
-                        "what": "today's defaults (since 2026-12-23): activations kept and the step in CUDA graphs "
-                                "(torch.compile reduce-overhead: 15.97 against 38.05 ms a B64 step eager, H200 "
-                                "2026-12-21)"},
-    "augment": {"study": [], "train": ["augment=shift,color"],
-                "what": "today's defaults with random image shifts (intrinsics moved to match, up to 6 px) and color "
-                        "jitter (20 %): the lever for BIND from 5 demos (50 against 80, memorized) and new views"},
-    "defaults_eager": {"study": [], "train": [*EAGER],
+    "defaults_cgraph": {"study": [], "train": ["scorer_recompute=false", "compile=reduce-overhead", *NO_AUG],
+                        "what": "the defaults of 2026-12-23 (second session): activations kept and the step in CUDA "
+                                "graphs (torch.compile reduce-overhead: 15.97 against 38.05 ms a B64 step eager, H200 "
+                                "2026-12-21), no augmentation"},
+    "augment": {"study": [], "train": ["scorer_recompute=false", "compile=reduce-overhead", "augment=shift,color"],
+                "what": "defaults_cgraph with random image shifts (intrinsics moved to match, up to 6 px) and color "
+                        "jitter (20 %): today's defaults since 2026-12-23 (third session)"},
+    "defaults": {"study": [], "train": [], "what": "today's defaults, whatever they are"},
+    "defaults_eager": {"study": [], "train": [*EAGER, *NO_AUG],
                        "what": "2026-12-21's defaults (heights from the data, TCP queries, stride 2, backend auto: "
                                "factored in bf16 on CUDA, recomputing; the eager step); the row `defaults` of "
                                "bind-cgraph-check-h100-2026-12-23"},

@@ -685,17 +685,21 @@ def test_compile_wraps_the_step_model_and_leaves_the_checkpoint_as_eager(tmp_pat
 
 
 def test_augment_trains_and_a_checkpoint_from_before_it_resumes(tmp_path, dataset):
-    """augment=shift,color trains (finite loss); resuming under augment=off is refused naming the field; a checkpoint
-    whose train config predates the augment fields resumes as augment=off (the behavior it trained with)."""
-    run = train(tiny_cfg(tmp_path / "a", "bind", steps=2, source=str(dataset), augment="shift,color"))
+    """augment (default shift,color) trains (finite loss); resuming under augment=off is refused naming the field;
+    a checkpoint whose train config predates the augment fields trained without it: resuming it under today's
+    default is refused, under augment=off it goes on."""
+    assert TrainConfig(policy="bind").augment == "shift,color"
+    run = train(tiny_cfg(tmp_path / "a", "bind", steps=2, source=str(dataset)))
     assert all(math.isfinite(m["loss"]) for m in metrics(run))
     with pytest.raises(ConfigError, match="augment: checkpoint 'shift,color' vs now 'off'"):
-        train(tiny_cfg(tmp_path / "a", "bind", steps=3, source=str(dataset), resume=True))
-    old = train(tiny_cfg(tmp_path / "old", "act", steps=2, source=str(dataset)))
+        train(tiny_cfg(tmp_path / "a", "bind", steps=3, source=str(dataset), resume=True, augment="off"))
+    old = train(tiny_cfg(tmp_path / "old", "act", steps=2, source=str(dataset), augment="off"))
     ckpt = torch.load(old / LAST, weights_only=False)
     for key in ("augment", "aug_shift_px", "aug_color"):
         del ckpt["train_config"][key]
     torch.save(ckpt, old / LAST)
     assert load_checkpoint(old / LAST)["step"] == 2
-    resumed = train(tiny_cfg(tmp_path / "old", "act", steps=3, source=str(dataset), resume=True))
+    with pytest.raises(ConfigError, match="augment: checkpoint 'off' vs now 'shift,color'"):
+        train(tiny_cfg(tmp_path / "old", "act", steps=3, source=str(dataset), resume=True))
+    resumed = train(tiny_cfg(tmp_path / "old", "act", steps=3, source=str(dataset), resume=True, augment="off"))
     assert load_checkpoint(resumed / LAST)["step"] == 3

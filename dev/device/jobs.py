@@ -217,15 +217,25 @@ JOBS = [
      "cmd": resumable("aug12", "python3 bench/ablation.py --root $Q/aug12 --jobs 2 --steps 4000 --levers augment "
                                "--study-words 'seeds=1,2 ood=false protocols=timed' > $Q/aug12.out 2>&1; "
                                "tail -30 $Q/aug12.out")},
+    # ---- issue 16: the headline under today's defaults (augment=shift,color since 2026-12-23, third session: the
+    # augment lever's 3 seeds in distribution 95.5 against 93.3, its 2 seeds on the grid 58.2 against 43.9), 3
+    # seeds, in distribution, the 196 grid and OOD object (cube_relative), both protocols; every evaluation with
+    # the batched Warp IK (ik=warp: a servo evaluation of 50 episodes took 27 s against 110-180 s with mink's CPU
+    # IK; the expert servoes identically with both, tests/test_servo.py).
+    {"name": "headline3", "est_s": 120, "done": None,  # resumable: a 2-min slice is worth starting
+     "cmd": resumable("head3", "python3 bench/ablation.py --root $Q/head3 --jobs 6 --steps 4000 --levers defaults "
+                               "--study-words 'seeds=0,1,2 eval=ik=warp' > $Q/head3.out 2>&1; tail -30 $Q/head3.out")},
     # ---- issue 23: the viewpoint curricula (each cell: its 200-demo budget in ~13 simulated batches, see
-    # policy/study.py VIEW_SIM_BATCHES), then data scaling (resumable the same way: .device/vp, .device/ds)
+    # policy/study.py VIEW_SIM_BATCHES), then data scaling (resumable the same way: .device/vp, .device/ds2), under
+    # today's defaults: the cells of .device/ds (the headline rows, trained without augmentation) would be refused
+    # by a study whose training words now augment, so data scaling starts a new folder. Evaluations with ik=warp.
     {"name": "study_viewpoint", "est_s": 200, "done": None,
      "cmd": resumable("vp", "python3 -m bindgen.cli study viewpoint out=$Q/vp policies=bind,act budget=200 "
-                            "steps=4000 batch=32 jobs=8 seeds=0,1,2 device=cuda > $Q/vp.out 2>&1; "
+                            "steps=4000 batch=32 jobs=8 seeds=0,1,2 device=cuda eval=ik=warp > $Q/vp.out 2>&1; "
                             "tail -40 $Q/vp.out")},
     {"name": "study_data_scaling", "est_s": 200, "done": None,
-     "cmd": resumable("ds", "python3 -m bindgen.cli study data-scaling out=$Q/ds steps=4000 batch=32 jobs=6 "
-                            "device=cuda > $Q/ds.out 2>&1; tail -40 $Q/ds.out")},
+     "cmd": resumable("ds2", "python3 -m bindgen.cli study data-scaling out=$Q/ds2 steps=4000 batch=32 jobs=6 "
+                             "device=cuda eval=ik=warp > $Q/ds2.out 2>&1; tail -40 $Q/ds2.out")},
     # ---- issue 20: the diffusion row on cube, and BIND / ACT / diffusion on stack (50 demos, one seed)
     {"name": "diffusion_stack", "est_s": 200, "done": None,
      "cmd": resumable("diff", "python3 -m bindgen.cli study data-scaling out=$Q/diff policies=diffusion demos=50 "

@@ -99,7 +99,8 @@ def train_options() -> dict:
         "compile": (Option(one_of("compile", COMPILE_MODES), "auto", "auto (CUDA graphs on CUDA, off on the CPU), "
                            "off or a torch.compile mode: default, reduce-overhead (+ CUDA graphs), max-autotune "
                            "(the first steps compile)"), "compile"),
-        "augment": (Option(_augment, "off", "off, or a comma list of shift (intrinsics moved to match) and color"),
+        "augment": (Option(_augment, "shift,color", "a comma list of shift (intrinsics moved to match) and color, "
+                                                    "or off"),
                     "augment"),
         "aug_shift_px": (Option(positive_int("aug_shift_px"), 6, "augment=shift: largest shift [px]"), "aug_shift_px"),
         "aug_color": (Option(nonneg_float("aug_color"), 0.2, "augment=color: largest relative change, in (0, 1)"),

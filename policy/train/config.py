@@ -95,9 +95,13 @@ class TrainConfig:
             35.2; a study cell trained that way beside an eager one scored level (88 / 66 against 84 / 70, loss 3.894
             against 3.887) at 1.74x its samples/s (docs/results.md). The evaluations run eager; checkpoints are the same
             either way.
-        augment: Training-time image augmentation (`policy.train.augment`): "off" (default), or a comma list
-            of "shift" (random translations up to `aug_shift_px` with the intrinsics moved to match) and "color"
-            (brightness, contrast and saturation jitter of up to `aug_color`).
+        augment: Training-time image augmentation (`policy.train.augment`): a comma list of "shift" (random
+            translations up to `aug_shift_px` with the intrinsics moved to match) and "color" (brightness,
+            contrast and saturation jitter of up to `aug_color`), or "off". Default "shift,color" since
+            2026-12-23: BIND, 50 demos, 4,000 steps (H100, docs/results.md), against the same seeds without it:
+            in distribution 95.5 / 92.5 / 98.7 against 88.5 / 96.0 / 95.3 progress (timed), on the 196-view grid
+            55.8 / 60.6 against 43.0 / 44.8 (seeds 1, 2), from 5 demos 69 / 63 against 54 / 39 (seeds 1, 2).
+            A checkpoint from before the field resumes as "off" (`EARLIER_DEFAULTS`).
         aug_shift_px: Largest shift [px of the training images] (6 at 128 px is DrQ's 4 at 84 px).
         aug_color: Largest relative brightness / contrast / saturation change, in (0, 1).
         overrides: Policy-config fields, e.g. {"pixel_grid": 16, "n_heights": 16, "chunk": 8, "backend": "warp",
@@ -134,7 +138,7 @@ class TrainConfig:
     refresh: int = 50
     progress: bool = True
     compile: str = "auto"
-    augment: str = "off"
+    augment: str = "shift,color"
     aug_shift_px: int = 6
     aug_color: float = 0.2
     overrides: dict[str, Any] = field(default_factory=dict)
@@ -252,6 +256,11 @@ def find_resume(cfg: TrainConfig, run_dir: Path) -> Path | None:
     return None
 
 
+EARLIER_DEFAULTS: dict[str, Any] = {"augment": "off"}
+"""A TrainConfig field's value for a run whose saved config predates the field, where that is no longer the
+field's default (augment: "off" until 2026-12-23)."""
+
+
 def check_resumable(saved: dict[str, Any] | None, cfg: TrainConfig, ckpt_path: Path) -> None:
     """ConfigError naming every field where the checkpoint's train config differs from `cfg`."""
     if saved is None:
@@ -261,10 +270,10 @@ def check_resumable(saved: dict[str, Any] | None, cfg: TrainConfig, ckpt_path: P
     from policy.config import model_fields, renamed_fields
 
     now = cfg.to_dict()
-    # A field the checkpoint's config lacks did not exist when it trained: it trained as that field's default
-    # (each new field defaults to the earlier behavior, e.g. augment=off).
-    saved = {**{f.name: f.default for f in dataclasses.fields(TrainConfig) if f.default is not dataclasses.MISSING},
-             **saved}
+    # A field the checkpoint's config lacks did not exist when it trained: it trained with the behavior from
+    # before the field (its first default, or EARLIER_DEFAULTS where the default has changed since).
+    saved = {**{f.name: EARLIER_DEFAULTS.get(f.name, f.default) for f in dataclasses.fields(TrainConfig)
+                if f.default is not dataclasses.MISSING}, **saved}
     # A run from before a rename: its policy-config keys and camera name under their current names; how the
     # policy computes (its COMPUTE_FIELDS, e.g. the scorer backend) may change on resume.
     if isinstance(saved.get("overrides"), dict):
