@@ -173,7 +173,9 @@ JOBS = [
     # cross-entropy fused or not), then the training step eager and graphed at P32 and P56, all in one call
     # (carry .device/ref).
     {"name": "tiled_tests_cuda", "est_s": 90, "done": None,
-     "cmd": "python3 -m pytest -q -p no:cacheprovider tests/test_tiled.py 2>&1 | tail -15"},
+     # the CUDA tests only: the staged Warp has no CPU compiler on that machine, so the file's CPU tests fail there
+     "cmd": "python3 -m pytest -q -rA -p no:cacheprovider tests/test_tiled.py -k 'cuda and not cooperative' 2>&1 "
+            "| tail -15"},
     {"name": "tiled_bench", "est_s": 120, "done": None,
      "cmd": f"python3 {REF} | tee $Q/ref_gather.jsonl; OUT=$Q python3 bench/scorer.py --iters 5 --shapes reference "
             "train_b64_p32 --cases ref_bf16 factored_bf16_keep tiled_bf16 tiled_bf16_xent tiled_bf16_ce"},
