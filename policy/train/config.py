@@ -100,7 +100,8 @@ class TrainConfig:
             contrast and saturation jitter of up to `aug_color`), or "off". Default "shift,color" since
             2026-12-23: BIND, 50 demos, 4,000 steps (H100, docs/results.md), against the same seeds without it:
             in distribution 95.5 / 92.5 / 98.7 against 88.5 / 96.0 / 95.3 progress (timed), on the 196-view grid
-            55.8 / 60.6 against 43.0 / 44.8 (seeds 1, 2), from 5 demos 69 / 63 against 54 / 39 (seeds 1, 2).
+            55.8 / 60.6 against 43.0 / 44.8 (seeds 1, 2), from 5 demos 69 / 63 against 57 / 46 (seeds 1, 2,
+            4,000 steps, the earlier whole-chunk evaluation).
             A checkpoint from before the field resumes as "off" (`EARLIER_DEFAULTS`).
         aug_shift_px: Largest shift [px of the training images] (6 at 128 px is DrQ's 4 at 84 px).
         aug_color: Largest relative brightness / contrast / saturation change, in (0, 1).
