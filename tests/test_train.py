@@ -91,8 +91,10 @@ def dataset(tmp_path_factory) -> Path:
 def test_bind_overfits_two_streamed_demos(tmp_path):
     """train() on a fixed pool of 2 simulated demos: translation CE falls > 10x on every training frame
     and the argmax candidate is, on average, within the candidate spacing of the demonstrated position
-    (an untrained model is several spacings off)."""
-    cfg = tiny_cfg(tmp_path / "run", steps=300, batch_size=32, lr=3e-3, warmup=10, log_every=50, pool=2, **STREAM)
+    (an untrained model is several spacings off). Without augmentation (on by default): it is there to keep a
+    policy from memorizing its demos, which is what this test asks for."""
+    cfg = tiny_cfg(tmp_path / "run", steps=300, batch_size=32, lr=3e-3, warmup=10, log_every=50, pool=2,
+                   augment="off", **STREAM)
     run = train(cfg)
     lines = metrics(run)
     assert [m["step"] for m in lines] == list(range(50, 301, 50))
