@@ -256,8 +256,9 @@ class BindConfig(PolicyConfig):
             backends), "factored" (`policy.bind_ops.factored`: the first layer split into per-ray, per-height and
             other-view terms, the last folded into the queries; same weights and results), "tiled" (the
             factored scorer's per-candidate part as one Warp kernel per direction, `policy.bind_ops.kernels.tiled`:
-            activations on chip, bf16 GEMM operands under scorer_amp; 2 views and 2 hidden layers; CPU-tested,
-            not yet timed on a GPU), or "auto" (default):
+            activations on chip, bf16 GEMM operands under scorer_amp; 2 views and 2 hidden layers; on an H100
+            19.5x less memory than the reference's scorer but a 66.7 against 16.8 ms B64 step, docs/kernels.md),
+            or "auto" (default):
             "factored" on CUDA, "torch" elsewhere, chosen per call from the tensors' device. All backends share
             one set of weights, so a checkpoint trained with one is evaluated with any. Why "factored" (with
             scorer_amp) on CUDA, H100 2026-12-21: with six cells sharing the card, as studies run, its cells
