@@ -172,21 +172,23 @@ JOBS = [
     # CUDA tests, then the scorer alone against ref_gather.py and the factored path (and the loss with its
     # cross-entropy fused or not), then the training step eager and graphed at P32 and P56, all in one call
     # (carry .device/ref).
-    {"name": "tiled_tests_cuda", "est_s": 90, "done": None,
+    {"name": "tiled_tests_cuda", "est_s": 90, "done": f"{M}/tiled-tests-cuda-h100-2026-12-23.log",
      # the CUDA tests only: the staged Warp has no CPU compiler on that machine, so the file's CPU tests fail there
      "cmd": "python3 -m pytest -q -rA -p no:cacheprovider tests/test_tiled.py -k 'cuda and not cooperative' 2>&1 "
             "| tail -15"},
-    {"name": "tiled_bench", "est_s": 120, "done": None,
+    {"name": "tiled_bench", "est_s": 120, "done": f"{M}/scorer-tiled-h100-2026-12-23.jsonl",
      "cmd": f"python3 {REF} | tee $Q/ref_gather.jsonl; OUT=$Q python3 bench/scorer.py --iters 5 --shapes reference "
             "train_b64_p32 --cases ref_bf16 factored_bf16_keep tiled_bf16 tiled_bf16_xent tiled_bf16_ce"},
-    {"name": "policy_speed_tiled", "est_s": 200, "done": None,  # ACT and Motion Tracks in the same run (eager, graphed)
+    {"name": "policy_speed_tiled", "est_s": 200, "done": f"{M}/policy-speed-tiled-h100-2026-12-23.jsonl",
+     # ACT and Motion Tracks in the same run (eager, graphed)
      "cmd": "python3 bench/policy_speed.py --policies bind act motion_tracks --batch 64 --steps 20 "
             "--backend factored+amp+keep "
             "factored+amp+keep+cgraph tiled+amp tiled+amp+cgraph tiled+amp+logits+cgraph "
             "| tee $Q/policy_speed_tiled.jsonl; "
             "python3 bench/policy_speed.py --policies bind --batch 64 --steps 20 --grid 56 --backend "
             "factored+amp+keep+cgraph tiled+amp tiled+amp+cgraph | tee -a $Q/policy_speed_tiled.jsonl"},
-    {"name": "equivalence_tiled", "est_s": 150, "done": None,  # issue 17's loss-curve check, with torch's noise floor
+    {"name": "equivalence_tiled", "est_s": 150, "done": f"{M}/equivalence-tiled-h100-2026-12-23.jsonl",
+     # issue 17's loss-curve check, with torch's noise floor
      "cmd": "OUT=$Q python3 bench/equivalence.py --backends torch torch factored+amp+keep tiled+amp --steps 500"},
     # ---- issue 16: what science_next (2026-12-23, second session) left, 10 trainings on the card instead of 17 (with
     # 17, one evaluation met CUDA out of memory). The headline under today's defaults scored 93 / 93 / 45; the
@@ -197,7 +199,8 @@ JOBS = [
     # IK instead of mink's CPU one: 38-72 s of a 110-180 s servo evaluation was IK on 16 busy cores); (2) BIND from 5
     # demos with augmentation, 3 seeds; (3) the headline's unfinished cell (cube_relative, seed 1). The augment
     # lever's OOD-object cells are left out (7 trainings, not 10): that target is met, and a call's time is short.
-    {"name": "science_next2", "est_s": 120, "done": None,  # resumable: a 2-min slice is worth starting
+    # Superseded by aug12 + headline3 once augmentation became the default (its marker: aug12's record).
+    {"name": "science_next2", "est_s": 120, "done": f"{M}/study-augment-cells-h100-2026-12-23.json",
      "cmd": "(" + resumable("aug", eval_levers(
                 "aug", ("wp4:protocol=servo servo_waypoints=4",
                         "wp4settle:protocol=servo servo_waypoints=4 servo_settle=25",
@@ -215,7 +218,7 @@ JOBS = [
     # Seed 0 (2026-12-23, second session, `partial` in study-science-next-cells-h100-2026-12-23.json) scored 95.5
     # timed in distribution against 88.5 without; seeds 1 and 2 in distribution and on the grid, the timed
     # protocol only (a servo evaluation costs 4x a timed one), two trainings on the card.
-    {"name": "aug12", "est_s": 120, "done": None,  # resumable: a 2-min slice is worth starting
+    {"name": "aug12", "est_s": 120, "done": f"{M}/study-augment-cells-h100-2026-12-23.json",
      "cmd": resumable("aug12", "python3 bench/ablation.py --root $Q/aug12 --jobs 2 --steps 4000 --levers augment "
                                "--study-words 'seeds=1,2 ood=false protocols=timed' > $Q/aug12.out 2>&1; "
                                "tail -30 $Q/aug12.out")},
