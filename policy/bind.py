@@ -168,40 +168,40 @@ class BindPolicy(Policy):
 
     def _score(self, batch: dict[str, torch.Tensor]):
         feats, K, T_w2c, points, z, valid, q = self._score_inputs(batch)
-        # Invalid candidates get ops.INVALID_LOGIT (finite), so they are never chosen nor take mass.
+        return feats, K, T_w2c, points, z, valid, self._logits(feats, K, T_w2c, points, z, valid, q)
+
+    def _logits(self, feats, K, T_w2c, points, z, valid, q) -> torch.Tensor:
+        """(B, T, V) float32 logits of the candidate volume; invalid candidates get ops.INVALID_LOGIT (finite), so
+        they are never chosen nor take mass."""
         c = self.config
         backend = self._backend(points)
         with self._scorer_precision(points):
             if backend in ("factored", "tiled"):
-                logits = factored.score_volume(self.scorer, points, z, valid, feats, K, T_w2c, c.image_size, q,
-                                               c.pixel_grid, c.n_heights, recompute=c.scorer_recompute,
-                                               deterministic=c.scorer_deterministic, tiled=backend == "tiled")
-            else:
-                logits = self.scorer(points, z, valid, feats, K, T_w2c, c.image_size, q).float()
-        return feats, K, T_w2c, points, z, valid, logits
+                return factored.score_volume(self.scorer, points, z, valid, feats, K, T_w2c, c.image_size, q,
+                                             c.pixel_grid, c.n_heights, recompute=c.scorer_recompute,
+                                             deterministic=c.scorer_deterministic, tiled=backend == "tiled")
+            return self.scorer(points, z, valid, feats, K, T_w2c, c.image_size, q).float()
 
     def _translation_ce(self, batch, action):
         """The translation cross-entropy: (ce (B, T), its step mask (B, T), the target and argmax candidates (B, T),
         feats, K, T_w2c, points, z, valid). Backend "tiled" with scorer_fused_ce fuses it into the kernels (no
         (B, T, V) logits); every other path scores the logits and takes torch's cross-entropy."""
         c = self.config
-        mask = ~batch["action_is_pad"]
-        if self._backend(batch["state"]) == "tiled" and c.scorer_fused_ce:
-            feats, K, T_w2c, points, z, valid, q = self._score_inputs(batch)
-            target = fp32(ops.nearest_candidate)(points, action[..., :3], valid, backend=self._ops(points))
+        feats, K, T_w2c, points, z, valid, q = self._score_inputs(batch)
+        # -1 where a sample has no valid candidate: those steps are masked
+        target = fp32(ops.nearest_candidate)(points, action[..., :3], valid, backend=self._ops(points))
+        mask = ~batch["action_is_pad"] & (target >= 0)
+        target = target.clamp_min(0)
+        if self._backend(points) == "tiled" and c.scorer_fused_ce:
             with self._scorer_precision(points):
                 ce, pred_idx = factored.cross_entropy_volume(self.scorer, points, z, valid, feats, K, T_w2c,
-                                                             c.image_size, q, c.pixel_grid, c.n_heights,
-                                                             target.clamp_min(0))
+                                                             c.image_size, q, c.pixel_grid, c.n_heights, target)
         else:
-            feats, K, T_w2c, points, z, valid, logits = self._score(batch)
+            logits = self._logits(feats, K, T_w2c, points, z, valid, q)
             B, T, V = logits.shape
-            target = fp32(ops.nearest_candidate)(points, action[..., :3], valid, backend=self._ops(points))
-            ce = F.cross_entropy(logits.reshape(B * T, V), target.clamp_min(0).reshape(-1),
-                                 reduction="none").view(B, T)
+            ce = F.cross_entropy(logits.reshape(B * T, V), target.reshape(-1), reduction="none").view(B, T)
             pred_idx = logits.detach().argmax(-1)
-        # -1 where a sample has no valid candidate: those steps are masked
-        return ce, mask & (target >= 0), target.clamp_min(0), pred_idx, feats, K, T_w2c, points, z, valid
+        return ce, mask, target, pred_idx, feats, K, T_w2c, points, z, valid
 
     def _phi_at(self, idx, points, z, feats, K, T_w2c) -> tuple[torch.Tensor, torch.Tensor]:
         """The candidates idx (B, T): their points (B, T, 3) and phi (B, T, phi_dim)."""
