@@ -230,6 +230,20 @@ JOBS = [
     {"name": "headline3", "est_s": 120, "done": None,  # resumable: a 2-min slice is worth starting
      "cmd": resumable("head3", "python3 bench/ablation.py --root $Q/head3 --jobs 6 --steps 4000 --levers defaults "
                                "--study-words 'seeds=0,1,2 eval=ik=warp' > $Q/head3.out 2>&1; tail -30 $Q/head3.out")},
+    # ---- issues 16 / 23, side by side on the card (14 processes at most, under the 17 that met CUDA out of memory
+    # once): (1) headline3, then BIND from 5 demos under the same defaults, 3 seeds (the data-scaling study's own
+    # cells in ds2, so study_data_scaling finds them done); (2) the viewpoint curricula, seed 0 (the new result; its
+    # cells wait on their stream's simulated batches, so they fill the card's gaps). Both resumable on a warm
+    # machine; a later `seeds=0,1,2` finds seed 0's cells done.
+    {"name": "science3", "est_s": 120, "done": None,
+     "cmd": "(" + resumable("head3", "python3 bench/ablation.py --root $Q/head3 --jobs 6 --steps 4000 --levers "
+                                     "defaults --study-words 'seeds=0,1,2 eval=ik=warp' > $Q/head3.out 2>&1; ")
+            + resumable("ds2", "python3 -m bindgen.cli study data-scaling out=$Q/ds2 policies=bind demos=5 "
+                               "seeds=0,1,2 ood=false steps=4000 batch=32 jobs=3 device=cuda eval=ik=warp "
+                               "> $Q/ds2.out 2>&1") + ") & "
+            + resumable("vp", "python3 -m bindgen.cli study viewpoint out=$Q/vp policies=bind,act budget=200 "
+                              "steps=4000 batch=32 jobs=8 seeds=0 device=cuda eval=ik=warp > $Q/vp.out 2>&1; ")
+            + "wait; tail -n 25 $Q/head3.out $Q/ds2.out $Q/vp.out"},
     # ---- issue 23: the viewpoint curricula (each cell: its 200-demo budget in ~13 simulated batches, see
     # policy/study.py VIEW_SIM_BATCHES), then data scaling (resumable the same way: .device/vp, .device/ds2), under
     # today's defaults: the cells of .device/ds (the headline rows, trained without augmentation) would be refused
