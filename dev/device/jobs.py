@@ -230,6 +230,12 @@ JOBS = [
     {"name": "headline3", "est_s": 120, "done": None,  # resumable: a 2-min slice is worth starting
      "cmd": resumable("head3", "python3 bench/ablation.py --root $Q/head3 --jobs 6 --steps 4000 --levers defaults "
                                "--study-words 'seeds=0,1,2 eval=ik=warp' > $Q/head3.out 2>&1; tail -30 $Q/head3.out")},
+    # ---- issue 16: BIND from 5 demos under today's defaults, 3 seeds, after headline3 when a call has room for one
+    # of the two only (the data-scaling study's own cells in ds2, as in science3)
+    {"name": "bind5_ds2", "est_s": 120, "done": None,
+     "cmd": resumable("ds2", "python3 -m bindgen.cli study data-scaling out=$Q/ds2 policies=bind demos=5 seeds=0,1,2 "
+                             "ood=false steps=4000 batch=32 jobs=3 device=cuda eval=ik=warp > $Q/ds2.out 2>&1; "
+                             "tail -n 25 $Q/ds2.out")},
     # ---- issues 16 / 23, side by side on the card (14 processes at most, under the 17 that met CUDA out of memory
     # once): (1) headline3, then BIND from 5 demos under the same defaults, 3 seeds (the data-scaling study's own
     # cells in ds2, so study_data_scaling finds them done); (2) the viewpoint curricula, seed 0 (the new result; its
