@@ -26,7 +26,7 @@ The result equals `CandidateScorer(backend="torch")` with the same weights up to
 from __future__ import annotations
 
 from contextlib import contextmanager
-from types import SimpleNamespace
+from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
@@ -228,10 +228,32 @@ def score_volume(
     return logits.masked_fill(~valid[:, None, :], ops.INVALID_LOGIT)
 
 
-def _terms(scorer, points, z, valid, feats, K, T_w2c, image_size, queries, grid, n_heights, deterministic: bool,
-           tiled: bool) -> SimpleNamespace:
+@dataclass
+class _Terms:
     """What the factored scorer's paths share: the checked shapes, the MLP's layers, the compute dtype, the
-    float32 maps, the first layer's own-view and height terms and the folded last layer (q_w, q_b)."""
+    float32 maps, the first layer's own-view and height terms and the folded last layer (q_w, q_b). A dataclass,
+    which torch.compile traces (a SimpleNamespace breaks the compiled step's graph)."""
+
+    H: int
+    W: int
+    dev: torch.device
+    B: int
+    N: int
+    P: int
+    D: int
+    lins: list
+    cdt: torch.dtype
+    f32: torch.Tensor
+    W1_views: torch.Tensor
+    a_own: torch.Tensor
+    a_pe: torch.Tensor
+    q_w: torch.Tensor
+    q_b: torch.Tensor
+
+
+def _terms(scorer, points, z, valid, feats, K, T_w2c, image_size, queries, grid, n_heights, deterministic: bool,
+           tiled: bool) -> _Terms:
+    """The factored scorer's shared terms (`_Terms`) for these inputs."""
     H, W = scorer.check_score_inputs(points, z, valid, feats, K, T_w2c, image_size, queries)
     dev = points.device
     B, V = points.shape[:2]
@@ -267,11 +289,11 @@ def _terms(scorer, points, z, valid, feats, K, T_w2c, image_size, queries, grid,
         q = queries.to(points.dtype)
         q_w = q @ last.weight.to(points.dtype)
         q_b = q @ last.bias.to(points.dtype)
-    return SimpleNamespace(H=H, W=W, dev=dev, B=B, N=N, P=P, D=D, lins=lins, cdt=cdt, f32=f32, W1_views=W1_views,
+    return _Terms(H=H, W=W, dev=dev, B=B, N=N, P=P, D=D, lins=lins, cdt=cdt, f32=f32, W1_views=W1_views,
                   a_own=a_own, a_pe=a_pe, q_w=q_w, q_b=q_b)
 
 
-def _tiled_args(t: SimpleNamespace) -> tuple:
+def _tiled_args(t: _Terms) -> tuple:
     """The tiled kernels' differentiable inputs (a_own, a_pe, feats, W1o, W2, b2, Qw, Qb) from the shared terms."""
     return (t.a_own, t.a_pe, t.f32, t.W1_views.permute(1, 0, 2), t.lins[1].weight.float(), t.lins[1].bias.float(),
             t.q_w, t.q_b)

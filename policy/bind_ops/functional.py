@@ -12,7 +12,7 @@ from bindgen.errors import ShapeError, UnknownChoiceError
 from policy.bind_ops.checks import _check, _check_cameras, _check_image_size, _float_dtypes, _resolve_backend
 from policy.bind_ops.constants import GATHER_BACKENDS
 from policy.bind_ops.reference import _candidate_volume_torch, _gather_torch, _nearest_torch
-from policy.bind_ops.warp_adapter import _warp_candidate_volume, _warp_nearest, _WarpGather
+from policy.bind_ops.warp_adapter import warp_candidate_volume, warp_gather, warp_nearest
 
 
 def candidate_volume(
@@ -54,7 +54,7 @@ def candidate_volume(
         raise UnknownChoiceError("backend", backend, GATHER_BACKENDS)
     be = _resolve_backend(backend, K.dtype)
     if be == "warp":
-        return _warp_candidate_volume(K, T_w2c, H, W, P, D, float(z_lo), float(z_hi), float(cam_margin))
+        return warp_candidate_volume(K, T_w2c, H, W, P, D, float(z_lo), float(z_hi), float(cam_margin))
     return _candidate_volume_torch(K, T_w2c, H, W, P, D, float(z_lo), float(z_hi), float(cam_margin))
 
 
@@ -113,7 +113,7 @@ def gather_features(
     _check_cameras(K, T_w2c, dims, dtypes=dt, device=dev)
     be = _resolve_backend(backend, points.dtype)
     if be == "warp":
-        return _WarpGather.apply(feats, points, K, T_w2c, (H, W), bool(deterministic))
+        return warp_gather(feats, points, K, T_w2c, H, W, bool(deterministic))
     return _gather_torch(points, feats, K, T_w2c, H, W)
 
 
@@ -140,5 +140,5 @@ def nearest_candidate(
         _check("valid", valid, ("B", "V"), dims, dtype=torch.bool, device=dev)
     be = _resolve_backend(backend, points.dtype)
     if be == "warp":
-        return _warp_nearest(points, targets, valid)
+        return warp_nearest(points, targets, valid)
     return _nearest_torch(points, targets, valid)

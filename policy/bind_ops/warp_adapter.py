@@ -1,6 +1,8 @@
 """Warp adapter of the BIND ops: the one place where torch tensors become Warp arrays (zero-copy), launches
 join torch's current stream, and the kernels (`kernels/`, imported lazily so `import policy.bind_ops` stays free
-of Warp) get autograd Functions: the gather (`_WarpGather`) and the fused scorer (`_WarpFusedScorer`)."""
+of Warp) get torch entry points: the geometry ops of every BIND step (candidate volume, gather, nearest
+candidate) as torch custom ops, which torch.compile traces without a graph break, and the opt-in scorers
+(`_WarpFusedScorer`, the tiled ones) as autograd Functions."""
 
 from __future__ import annotations
 
@@ -45,12 +47,21 @@ def _torch_stream(device: torch.device):
         yield
 
 
-def _warp_candidate_volume(K, T_w2c, H, W, P, D, z_lo, z_hi, cam_margin):
-    B, N = K.shape[:2]
-    V = N * D * P * P
-    points = torch.empty(B, V, 3, dtype=K.dtype, device=K.device)
-    z = torch.empty(B, V, dtype=K.dtype, device=K.device)
-    valid = torch.empty(B, V, dtype=torch.bool, device=K.device)
+# ---- the geometry ops as torch custom ops -----------------------------------------------------------------------
+# torch.compile treats a custom op as one opaque node with a known output shape (its fake), so a compiled training
+# step traces through the candidate volume, the gather and the nearest candidate instead of breaking its graph at
+# every Warp call (35 graph breaks in BIND's default step before). Tagged cudagraph-unsafe: under
+# compile=reduce-overhead inductor partitions the CUDA graphs around them and they launch eagerly (on torch's
+# stream) between the captured parts, as they did at the graph breaks; whether they may be captured too (the binned
+# backward's radix sort owns a cached scratch buffer) has not been tried on a GPU. Eager calls run the same kernels.
+_EAGER_ON_CUDA_GRAPHS = (torch.Tag.cudagraph_unsafe,)
+
+
+@torch.library.custom_op("bindgen::candidate_volume", mutates_args=(), tags=_EAGER_ON_CUDA_GRAPHS)
+def warp_candidate_volume(K: torch.Tensor, T_w2c: torch.Tensor, H: int, W: int, P: int, D: int, z_lo: float,
+                          z_hi: float, cam_margin: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """points (B, V, 3), z (B, V), valid (B, V) of `functional.candidate_volume`, on Warp."""
+    points, z, valid = _candidate_volume_like(K, P, D)
     with _torch_stream(K.device):
         _kernels().candidate_volume(
             _wp(K), _wp(T_w2c), (H, W), P, D, z_lo, z_hi, cam_margin, _wp(points), _wp(z), _wp(valid)
@@ -58,7 +69,20 @@ def _warp_candidate_volume(K, T_w2c, H, W, P, D, z_lo, z_hi, cam_margin):
     return points, z, valid
 
 
-def _warp_nearest(points, targets, valid):
+def _candidate_volume_like(K: torch.Tensor, P: int, D: int):
+    B, N = K.shape[:2]
+    V = N * D * P * P
+    return (K.new_empty(B, V, 3), K.new_empty(B, V), torch.empty(B, V, dtype=torch.bool, device=K.device))
+
+
+@warp_candidate_volume.register_fake
+def _(K, T_w2c, H, W, P, D, z_lo, z_hi, cam_margin):
+    return _candidate_volume_like(K, P, D)
+
+
+@torch.library.custom_op("bindgen::nearest_candidate", mutates_args=(), tags=_EAGER_ON_CUDA_GRAPHS)
+def warp_nearest(points: torch.Tensor, targets: torch.Tensor, valid: torch.Tensor | None) -> torch.Tensor:
+    """(B, T) int64 index of `functional.nearest_candidate`, on Warp."""
     k = _kernels()
     B, V = points.shape[:2]
     T = targets.shape[1]
@@ -71,6 +95,11 @@ def _warp_nearest(points, targets, valid):
     with _torch_stream(points.device):
         k.nearest_candidate(_wp(points), _wp(targets), _wp(valid), use_valid, _wp(best_d), _wp(best_i), _wp(index))
     return index
+
+
+@warp_nearest.register_fake
+def _(points, targets, valid):
+    return torch.empty(points.shape[0], targets.shape[1], dtype=torch.int64, device=points.device)
 
 
 def _empty_like_layout(shape, stride, dtype, device, zero: bool) -> torch.Tensor:
@@ -136,37 +165,60 @@ def _channel_last(feats: torch.Tensor) -> torch.Tensor:
     return feats.detach().permute(0, 1, 3, 4, 2).contiguous().permute(0, 1, 4, 2, 3)
 
 
-class _WarpGather(torch.autograd.Function):
-    """gather_features on Warp: forward kernel, backward scatter-add to the feature maps (atomic or binned)."""
+@torch.library.custom_op("bindgen::gather_forward", mutates_args=(), tags=_EAGER_ON_CUDA_GRAPHS)
+def warp_gather(feats: torch.Tensor, points: torch.Tensor, K: torch.Tensor, T_w2c: torch.Tensor, H: int, W: int,
+                deterministic: bool) -> tuple[torch.Tensor, torch.Tensor]:
+    """samples (B, V, N * C) and valid (B, V, N) of `functional.gather_features`, on Warp; differentiable in
+    `feats` (backward: the scatter-add to the maps, binned when `deterministic`, else float atomics)."""
+    k = _kernels()
+    samples, valid = _gather_like(feats, points)
+    C = feats.shape[2]
+    maps = _channel_last(feats) if C % 4 == 0 else feats  # the vectorized kernel's layout (a small copy)
+    with _torch_stream(points.device):
+        k.gather_forward(_wp(points), _wp(K), _wp(T_w2c), _wp(maps.flatten(0, 1)), (H, W), _wp(samples), _wp(valid))
+    return samples, valid
 
-    @staticmethod
-    def forward(ctx, feats, points, K, T_w2c, image_size, deterministic):
-        k = _kernels()
-        B, V = points.shape[:2]
-        N, C = feats.shape[1], feats.shape[2]
-        samples = torch.empty(B, V, N * C, dtype=torch.float32, device=points.device)
-        valid = torch.empty(B, V, N, dtype=torch.bool, device=points.device)
-        maps = _channel_last(feats) if C % 4 == 0 else feats  # the vectorized kernel's layout (a small copy)
-        with _torch_stream(points.device):
-            k.gather_forward(
-                _wp(points), _wp(K), _wp(T_w2c), _wp(maps.flatten(0, 1)), image_size, _wp(samples), _wp(valid)
-            )
-        ctx.save_for_backward(points, K, T_w2c)
-        ctx.meta = (tuple(feats.shape), _dense_stride(feats), image_size, deterministic)
-        ctx.mark_non_differentiable(valid)
-        return samples, valid
 
-    @staticmethod
-    @torch.autograd.function.once_differentiable
-    def backward(ctx, grad_samples, _grad_valid):
-        points, K, T_w2c = ctx.saved_tensors
-        shape, stride, image_size, deterministic = ctx.meta
-        if not ctx.needs_input_grad[0] or grad_samples is None:
-            return None, None, None, None, None, None
-        grad_feats = _scatter_to_maps(
-            points, K, T_w2c, grad_samples, shape[2], image_size, shape, stride, deterministic
-        )
-        return grad_feats, None, None, None, None, None
+def _gather_like(feats: torch.Tensor, points: torch.Tensor):
+    B, V = points.shape[:2]
+    N, C = feats.shape[1], feats.shape[2]
+    return (torch.empty(B, V, N * C, dtype=torch.float32, device=points.device),
+            torch.empty(B, V, N, dtype=torch.bool, device=points.device))
+
+
+@warp_gather.register_fake
+def _(feats, points, K, T_w2c, H, W, deterministic):
+    return _gather_like(feats, points)
+
+
+@torch.library.custom_op("bindgen::gather_backward", mutates_args=(), tags=_EAGER_ON_CUDA_GRAPHS)
+def _warp_gather_backward(points: torch.Tensor, K: torch.Tensor, T_w2c: torch.Tensor, grad: torch.Tensor, H: int,
+                          W: int, shape: list[int], stride: list[int], deterministic: bool) -> torch.Tensor:
+    """dL/dfeats of `warp_gather` (`shape`/`stride`: the maps'), from dL/dsamples `grad`."""
+    return _scatter_to_maps(points, K, T_w2c, grad, shape[2], (H, W), tuple(shape), tuple(stride), deterministic)
+
+
+@_warp_gather_backward.register_fake
+def _(points, K, T_w2c, grad, H, W, shape, stride, deterministic):
+    return torch.empty_strided(shape, stride, dtype=torch.float32, device=points.device)
+
+
+def _gather_setup(ctx, inputs, output) -> None:
+    feats, points, K, T_w2c, H, W, deterministic = inputs
+    ctx.save_for_backward(points, K, T_w2c)
+    ctx.meta = (list(feats.shape), list(_dense_stride(feats)), H, W, deterministic)
+
+
+def _gather_backward(ctx, grad_samples, _grad_valid):
+    if not ctx.needs_input_grad[0] or grad_samples is None:
+        return (None,) * 7
+    points, K, T_w2c = ctx.saved_tensors
+    shape, stride, H, W, deterministic = ctx.meta
+    grad = _warp_gather_backward(points, K, T_w2c, grad_samples, H, W, shape, stride, deterministic)
+    return (grad,) + (None,) * 6
+
+
+warp_gather.register_autograd(_gather_backward, setup_context=_gather_setup)
 
 
 def _fused_weights(scorer: CandidateScorer, feats: torch.Tensor):
