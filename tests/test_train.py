@@ -10,6 +10,7 @@ import dataclasses
 import json
 import math
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -463,7 +464,9 @@ def test_ddp_two_ranks_gloo(tmp_path):
                      "from policy.train.cli import main\n"
                      "rc = main(sys.argv[1:])\n"
                      "names = [open(p).read().strip() for p in glob.glob('/proc/self/task/*/comm')]\n"
-                     "print('THREADS_LEFT ' + json.dumps(sorted(n for n in names if 'gloo' in n)), file=sys.stderr)\n"
+                     # one write of a whole line (the two ranks share one stderr pipe; print's two writes interleave)
+                     "sys.stderr.write('THREADS_LEFT ' + json.dumps(sorted(n for n in names if 'gloo' in n)) + '\\n')\n"
+                     "sys.stderr.flush()\n"
                      "raise SystemExit(rc)\n")
     words = ["policy=bind", "source=stream", "steps=4", "batch=4", "log_every=2", "ckpt_every=2", "device=cpu",
              "res=32", "nworld=4", "ik_workers=0", "refresh=2", "chunk=4", "pixel_grid=8", "heights=8",
@@ -473,8 +476,7 @@ def test_ddp_two_ranks_gloo(tmp_path):
                         str(entry), *words], cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-3000:]
     if Path("/proc/self/task").is_dir():  # Linux: each rank names the gloo threads it still runs
-        left = [json.loads(line.split("THREADS_LEFT ", 1)[1]) for line in r.stderr.splitlines()
-                if "THREADS_LEFT " in line]
+        left = [json.loads(x) for x in re.findall(r"THREADS_LEFT (\[[^\]]*\])", r.stderr)]
         assert left == [[], []], left
     final = json.loads(r.stdout.strip().splitlines()[-1])
     assert final["world_size"] == 2 and final["steps"] == 4
