@@ -317,14 +317,20 @@ def run_cell(cell: Cell, root: Path, log, device: str = "") -> dict:
     """Trains and evaluates one cell unless its cell.json exists (then reads it back).
 
     `device` (the card's name) is recorded with the cell, so a study whose cells were run on different
-    machines (its cells/*/cell.json carried from one to the next) says which card produced each."""
+    machines (its cells/*/cell.json carried from one to the next) says which card produced each.
+
+    The timed evaluations run before the servo ones (a servo evaluation costs several timed ones), and
+    `partial.json` (cell.json's fields so far, "partial": true) is rewritten after the training and after every
+    evaluation: a study stopped mid-cell leaves what it measured, and the same command on the same machine (the
+    checkpoint still there) reuses those evaluations instead of repeating them. cell.json replaces it at the end."""
     cdir = root / "cells" / cell.name
     done = cdir / "cell.json"
+    partial_path = cdir / "partial.json"
     run = cdir / "run"
     train_words = ["train", *cell.train, f"out={run}", "resume=true", "progress=false"]
     commands = {"train": _shell("train", train_words[1:])}
     eval_words = {name: ["eval", f"ckpt={run / 'last.pt'}", f"out={cdir / f'eval-{name}'}", *words]
-                  for name, words in cell.evals.items()}
+                  for name, words in sorted(cell.evals.items(), key=lambda kv: kv[0].endswith(eval_suffix("servo")))}
     commands.update({f"eval_{name}": _shell("eval", ew[1:]) for name, ew in eval_words.items()})
     old = json.loads(done.read_text()) if done.is_file() else None
     if old is not None and old["commands"]["train"] != commands["train"]:
@@ -340,6 +346,12 @@ def run_cell(cell: Cell, root: Path, log, device: str = "") -> dict:
         missing = sorted(k for k in commands if old["commands"].get(k) != commands[k])
         log(f"{cell.name}: its record lacks {', '.join(missing)} and its checkpoint is not here: training it again")
         old = None
+    if old is None and partial_path.is_file() and (run / "last.pt").is_file():
+        # Stopped mid-cell on this machine: its evaluations were made from this checkpoint (they start only once
+        # the training has finished), which the training below finds finished and leaves as it is.
+        prev = json.loads(partial_path.read_text())
+        if prev["commands"].get("train") == commands["train"]:
+            old = prev
     # New, or trained with these options but evaluated otherwise (e.g. eval= or view_eval= changed): the
     # training is kept (resume=true finds it finished) and only the evaluations not made yet are run.
     cdir.mkdir(parents=True, exist_ok=True)
@@ -347,6 +359,25 @@ def run_cell(cell: Cell, root: Path, log, device: str = "") -> dict:
     _run(train_words, cdir / "train.log", cell.name)
     t_train = time.perf_counter() - t0
     results = {}
+
+    def record() -> dict:
+        rec = {"name": cell.name, "meta": cell.meta, "device": device if old is None else old.get("device", device),
+               "commands": commands, "results": results,
+               "seconds": {"train": t_train if old is None else old["seconds"]["train"],
+                           "total": time.perf_counter() - t0 + (0.0 if old is None else old["seconds"]["total"])}}
+        train_summary = run / "summary.json"
+        if train_summary.is_file():
+            rec["train"] = json.loads(train_summary.read_text())
+            # the training's own wall time, summed over the calls a resumed cell took (the timer above sees the
+            # last); the total then counts that training whole, plus the evaluations (this call's and any kept)
+            summed = rec["train"].get("train_seconds")
+            if summed is not None:
+                if old is None:
+                    rec["seconds"]["total"] += max(0.0, summed - t_train)
+                rec["seconds"]["train"] = summed
+        return rec
+
+    _atomic_json(partial_path, {**record(), "partial": True})
     for name, ew in eval_words.items():
         key = f"eval_{name}"
         if old is not None and old["commands"].get(key) == commands[key] and name in old["results"]:
@@ -355,23 +386,12 @@ def run_cell(cell: Cell, root: Path, log, device: str = "") -> dict:
         _run(ew, cdir / f"eval-{name}.log", cell.name)
         doc = json.loads((cdir / f"eval-{name}" / "summary.json").read_text())
         results[name] = {**doc["summary"], "grid": doc.get("grid", {}).get("progress")}
-    record = {"name": cell.name, "meta": cell.meta, "device": device if old is None else old.get("device", device),
-              "commands": commands, "results": results,
-              "seconds": {"train": t_train if old is None else old["seconds"]["train"],
-                          "total": time.perf_counter() - t0 + (0.0 if old is None else old["seconds"]["total"])}}
-    train_summary = run / "summary.json"
-    if train_summary.is_file():
-        record["train"] = json.loads(train_summary.read_text())
-        # the training's own wall time, summed over the calls a resumed cell took (the timer above sees the last);
-        # the total then counts that training whole, plus the evaluations (this call's and any kept)
-        summed = record["train"].get("train_seconds")
-        if summed is not None:
-            if old is None:
-                record["seconds"]["total"] += max(0.0, summed - t_train)
-            record["seconds"]["train"] = summed
-    _atomic_json(done, record)
-    log(f"done {cell.name} in {record['seconds']['total']:.0f} s")
-    return record
+        _atomic_json(partial_path, {**record(), "partial": True})
+    final = record()
+    _atomic_json(done, final)
+    partial_path.unlink(missing_ok=True)
+    log(f"done {cell.name} in {final['seconds']['total']:.0f} s")
+    return final
 
 
 class _Children:

@@ -401,3 +401,59 @@ def test_a_failing_cell_names_itself_its_exit_status_and_its_log(tmp_path, monke
                                           r"log .*train\.log:\nCUDA out of memory"):
         run_cell(cell, tmp_path, print)
     assert not (tmp_path / "cells" / "bind-d5-s0" / "cell.json").exists()
+
+
+def test_a_cell_stopped_mid_evaluation_keeps_what_it_measured_and_resumes_there(tmp_path, monkeypatch):
+    """Timed evaluations run before servo ones; partial.json holds the training and every finished evaluation
+    of a cell that was stopped, the same call on the same machine runs only the evaluations still missing, and
+    without the checkpoint (another machine) nothing of the partial record is reused."""
+    import policy.study as study
+    from policy.study import Cell, run_cell
+
+    calls: list[str] = []
+    stop_at = {"n": None}
+
+    def fake_run(words, log_path, name):
+        kw = dict(w.split("=", 1) for w in words[1:] if "=" in w)
+        if words[0] == "train":
+            run = tmp_path / "cells" / name / "run"
+            run.mkdir(parents=True, exist_ok=True)
+            (run / "last.pt").write_bytes(b"ckpt")
+            (run / "summary.json").write_text(json.dumps({"train_seconds": 5.0}))
+            calls.append("train")
+            return
+        out = kw["out"].rsplit("/", 1)[-1]
+        if stop_at["n"] is not None and len([c for c in calls if c != "train"]) == stop_at["n"]:
+            raise Interrupted("SIGTERM", signal.SIGTERM)
+        calls.append(out)
+        from pathlib import Path
+
+        Path(kw["out"]).mkdir(parents=True, exist_ok=True)
+        (Path(kw["out"]) / "summary.json").write_text(json.dumps({"summary": {"mean_progress": float(len(calls))}}))
+
+    monkeypatch.setattr(study, "_run", fake_run)
+    cell = Cell(name="bind-d50-s0", meta={}, train=["policy=bind"],
+                evals={"full": ["split=full"], "full-servo": ["split=full", "protocol=servo"],
+                       "grid": ["cameras=viewgrid"], "grid-servo": ["cameras=viewgrid", "protocol=servo"]})
+    cdir = tmp_path / "cells" / cell.name
+    stop_at["n"] = 3  # stopped in the fourth evaluation
+    with pytest.raises(Interrupted):
+        run_cell(cell, tmp_path, print)
+    assert calls == ["train", "eval-full", "eval-grid", "eval-full-servo"]  # timed first
+    part = json.loads((cdir / "partial.json").read_text())
+    assert part["partial"] and set(part["results"]) == {"full", "grid", "full-servo"}
+    assert not (cdir / "cell.json").exists()
+    assert part["train"] == {"train_seconds": 5.0}
+    calls.clear()
+    stop_at["n"] = None
+    rec = run_cell(cell, tmp_path, print)
+    assert calls == ["train", "eval-grid-servo"]  # the training finds itself finished
+    assert rec["results"]["full"] == part["results"]["full"] and set(rec["results"]) == set(cell.evals)
+    assert json.loads((cdir / "cell.json").read_text()) == rec and not (cdir / "partial.json").exists()
+    # On another machine a partial record without its checkpoint is not reused: the training is a new one.
+    (cdir / "cell.json").unlink()
+    (cdir / "partial.json").write_text(json.dumps(part))
+    (cdir / "run" / "last.pt").unlink()
+    calls.clear()
+    run_cell(cell, tmp_path, print)
+    assert calls == ["train", "eval-full", "eval-grid", "eval-full-servo", "eval-grid-servo"]
