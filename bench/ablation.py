@@ -83,6 +83,10 @@ LEVERS: dict[str, dict] = {
                 "what": "defaults_cgraph with random image shifts (intrinsics moved to match, up to 6 px) and color "
                         "jitter (20 %): today's defaults since 2026-12-23 (third session)"},
     "defaults": {"study": [], "train": [], "what": "today's defaults, whatever they are"},
+    "augment_color": {"study": [], "train": ["augment=color"],
+                      "what": "today's defaults with color jitter alone, no shifts (2026-12-23, fourth session: with "
+                              "shifts the OOD-object half fell to 84.5 against 93.5 without augmentation, while the "
+                              "grid rose to 58.7 from 44.8; is the shift the part that costs it?)"},
     "defaults_eager": {"study": [], "train": [*EAGER, *NO_AUG],
                        "what": "2026-12-21's defaults (heights from the data, TCP queries, stride 2, backend auto: "
                                "factored in bf16 on CUDA, recomputing; the eager step); the row `defaults` of "

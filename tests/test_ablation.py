@@ -36,5 +36,6 @@ def test_levers_change_one_thing_against_the_earlier_defaults():
     together = set(ablation.LEVERS["all"]["train"]) - {"scorer_recompute=true"}
     assert together | {"scorer_recompute=false", "pixel_grid=56"} == set(ablation.LEVERS["all_grid56"]["train"])
     for lever, spec in ablation.LEVERS.items():  # every row trains as its record did (eager, no augmentation)
-        assert ("compile=off" in spec["train"]) == (lever not in ("defaults_cgraph", "augment", "defaults")), lever
-        assert ("augment=off" in spec["train"]) == (lever not in ("augment", "defaults")), lever
+        assert ("compile=off" in spec["train"]) == (lever not in ("defaults_cgraph", "augment", "defaults",
+                                                                   "augment_color")), lever
+        assert ("augment=off" in spec["train"]) == (lever not in ("augment", "defaults", "augment_color")), lever
