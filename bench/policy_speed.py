@@ -115,11 +115,19 @@ def bench(name: str, B: int, backend: str, device: torch.device, steps: int, war
         loss.backward()
         opt.step()
 
-    for _ in range(warmup):
+    torch._dynamo.reset()
+    torch._dynamo.utils.counters.clear()
+    t_first = time.perf_counter()
+    for i in range(warmup):
         step()
+        if i == 0:
+            if cuda:
+                torch.cuda.synchronize()
+            first_s = time.perf_counter() - t_first  # with torch.compile: tracing, compiling and capturing
     if cuda:
         torch.cuda.synchronize()
         torch.cuda.reset_peak_memory_stats()
+    graphs = int(torch._dynamo.utils.counters["stats"]["unique_graphs"])
     t0 = time.perf_counter()
     for _ in range(steps):
         step()
@@ -149,6 +157,7 @@ def bench(name: str, B: int, backend: str, device: torch.device, steps: int, war
         "policy": name, "backend": backend if name == "bind" else backend.replace("torch", "-"),
         "card": torch.cuda.get_device_name(device) if cuda else "cpu", "batch": B, "device": str(device),
         "train_step_ms": round(dt * 1e3, 2), "train_samples_per_s": round(B / dt, 1),
+        "first_step_s": round(first_s, 2) if warmup else None, "compiled_graphs": graphs,
         "infer_chunk_ms": round(dt_inf * 1e3, 2),
         "peak_GiB": round(torch.cuda.max_memory_allocated() / 2**30, 2) if cuda else None,
         "params": sum(p.numel() for p in pol.parameters()),
