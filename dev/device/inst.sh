@@ -15,6 +15,17 @@ if [ ! -f /tmp/cache_in ]; then
   touch /tmp/cache_in
 fi
 export PYTHONPATH=/tmp/sc:/tmp/site:$PWD PYTHONUNBUFFERED=1
+# torch.compile's caches (inductor's FX-graph cache with its bundled Triton kernels, Triton's own) under /root/.cache
+# too, so a carried inductor.tgz (packcache's, saved in .device/cache1/) unpacks beside the Warp cache and a cell's
+# step compiles from it: 133 s for the first 50 steps of each of six cells compiling at once (H200, 2026-12-23).
+export TORCHINDUCTOR_CACHE_DIR=/root/.cache/torchinductor TRITON_CACHE_DIR=/root/.cache/triton
 nvidia-smi --query-gpu=name,driver_version,memory.used,memory.total --format=csv,noheader
 # (the tiled scorer's cubins, ~80 MB, are built here by prebuild_tiled.py and carried in, so they stay out)
-packcache() { tar -C /root/.cache --exclude='*__tiled_*' -czf "$OUT/warpcache.tgz" warp 2>/dev/null; }
+# torch's caches come back as inductor.tgz when under 16 MiB (a file's limit back; call 1 carries it in .device/cache1).
+packcache() {
+  tar -C /root/.cache --exclude='*__tiled_*' -czf "$OUT/warpcache.tgz" warp 2>/dev/null
+  tar -C /root/.cache -czf "$OUT/inductor.tgz" $(cd /root/.cache && ls -d torchinductor triton 2>/dev/null) 2>/dev/null
+  if [ "$(stat -c %s "$OUT/inductor.tgz" 2>/dev/null || echo 0)" -gt $((16 << 20)) ]; then
+    echo "inductor cache $(du -h "$OUT/inductor.tgz" | cut -f1): too large to come back"; rm -f "$OUT/inductor.tgz"
+  fi
+}

@@ -227,9 +227,29 @@ JOBS = [
     # seeds, in distribution, the 196 grid and OOD object (cube_relative), both protocols; every evaluation with
     # the batched Warp IK (ik=warp: a servo evaluation of 50 episodes took 27 s against 110-180 s with mink's CPU
     # IK; the expert servoes identically with both, tests/test_servo.py).
-    {"name": "headline3", "est_s": 120, "done": None,  # resumable: a 2-min slice is worth starting
+    {"name": "headline3", "est_s": 120, "done": f"{M}/study-headline3-cells-h200-2026-12-23.json",  # timed rows
      "cmd": resumable("head3", "python3 bench/ablation.py --root $Q/head3 --jobs 6 --steps 4000 --levers defaults "
                                "--study-words 'seeds=0,1,2 eval=ik=warp' > $Q/head3.out 2>&1; tail -30 $Q/head3.out")},
+    # ---- issue 17 (and a smoke test of the next jobs' step): since 2026-12-23 (fourth session) the Warp geometry ops
+    # are torch custom ops, so BIND's compiled step traces as 1 graph instead of 36 (CPU: compile 114 -> 69 s for a
+    # tiny model). The graphed step at P32 and P56 with ACT and Motion Tracks in the same run, and each case's first
+    # step (tracing, compiling, capturing: 133 s for the first 50 steps of six cells compiling at once, H200).
+    {"name": "policy_speed_onegraph", "est_s": 150, "done": None,
+     "cmd": "python3 bench/policy_speed.py --policies bind act motion_tracks --batch 64 --steps 20 "
+            "--backend factored+amp+keep+cgraph | tee $Q/policy_speed_onegraph.jsonl; "
+            "python3 bench/policy_speed.py --policies bind --batch 64 --steps 20 --grid 56 "
+            "--backend factored+amp+keep+cgraph | tee -a $Q/policy_speed_onegraph.jsonl"},
+    # ---- issues 16 / 23 side by side (14 processes at most): (1) the OOD-object question of headline3 (2026-12-23,
+    # fourth session: with shifts and color, 94.7 / 84.5 / 58.7 timed; without augmentation 93.3 / 93.5 / 44.8): the
+    # same defaults with color jitter alone, 3 seeds, every split, both protocols; if it keeps the grid and the OOD
+    # object, it is the default and this run the headline; (2) the viewpoint curricula, seed 0.
+    {"name": "science4", "est_s": 120, "done": None,
+     "cmd": "(" + resumable("abl4", "python3 bench/ablation.py --root $Q/abl4 --jobs 6 --steps 4000 "
+                                    "--levers augment_color --study-words 'seeds=0,1,2 eval=ik=warp' "
+                                    "> $Q/abl4.out 2>&1") + ") & "
+            + resumable("vp", "python3 -m bindgen.cli study viewpoint out=$Q/vp policies=bind,act budget=200 "
+                              "steps=4000 batch=32 jobs=8 seeds=0 device=cuda eval=ik=warp > $Q/vp.out 2>&1; ")
+            + "wait; tail -n 25 $Q/abl4.out $Q/vp.out"},
     # ---- issue 16: BIND from 5 demos under today's defaults, 3 seeds, after headline3 when a call has room for one
     # of the two only (the data-scaling study's own cells in ds2, as in science3)
     {"name": "bind5_ds2", "est_s": 120, "done": None,
