@@ -38,6 +38,14 @@ def eval_levers(folder: str, variants: tuple[str, ...], while_running: str | Non
             f"'$Q/{folder}/*/cells/*/eval-*/summary.json'))]\"")
 
 
+VP_SEED0 = resumable("vp", "python3 -m bindgen.cli study viewpoint out=$Q/vp policies=bind,act budget=200 steps=4000 "
+                           "batch=32 jobs=8 seeds=0 device=cuda eval=ik=warp > $Q/vp.out 2>&1; ")
+"""The viewpoint curricula's seed 0 (8 cells at once), the part of study_viewpoint a science call runs beside others."""
+BIND5_DS2 = resumable("ds2", "python3 -m bindgen.cli study data-scaling out=$Q/ds2 policies=bind demos=5 seeds=0,1,2 "
+                             "ood=false steps=4000 batch=32 jobs=3 device=cuda eval=ik=warp > $Q/ds2.out 2>&1")
+"""BIND from 5 demos, 3 seeds: the data-scaling study's own cells (ds2), so study_data_scaling finds them done."""
+
+
 JOBS = [
     # ---- issue 17: the scorer's CUDA tests and timing, the torch baseline in the same call -----------------
     {"name": "scorer_tests_cuda", "est_s": 60, "done": f"{M}/scorer-tests-cuda-h100-2026-12-21.log",
@@ -247,15 +255,12 @@ JOBS = [
      "cmd": "(" + resumable("abl4", "python3 bench/ablation.py --root $Q/abl4 --jobs 6 --steps 4000 "
                                     "--levers augment_color --study-words 'seeds=0,1,2 eval=ik=warp' "
                                     "> $Q/abl4.out 2>&1") + ") & "
-            + resumable("vp", "python3 -m bindgen.cli study viewpoint out=$Q/vp policies=bind,act budget=200 "
-                              "steps=4000 batch=32 jobs=8 seeds=0 device=cuda eval=ik=warp > $Q/vp.out 2>&1; ")
+            + VP_SEED0
             + "wait; tail -n 25 $Q/abl4.out $Q/vp.out"},
     # ---- issue 16: BIND from 5 demos under today's defaults, 3 seeds, after headline3 when a call has room for one
     # of the two only (the data-scaling study's own cells in ds2, as in science3)
     {"name": "bind5_ds2", "est_s": 120, "done": None,
-     "cmd": resumable("ds2", "python3 -m bindgen.cli study data-scaling out=$Q/ds2 policies=bind demos=5 seeds=0,1,2 "
-                             "ood=false steps=4000 batch=32 jobs=3 device=cuda eval=ik=warp > $Q/ds2.out 2>&1; "
-                             "tail -n 25 $Q/ds2.out")},
+     "cmd": BIND5_DS2 + "; tail -n 25 $Q/ds2.out"},
     # ---- issues 16 / 23, side by side on the card (14 processes at most, under the 17 that met CUDA out of memory
     # once): (1) headline3, then BIND from 5 demos under the same defaults, 3 seeds (the data-scaling study's own
     # cells in ds2, so study_data_scaling finds them done); (2) the viewpoint curricula, seed 0 (the new result; its
@@ -264,11 +269,8 @@ JOBS = [
     {"name": "science3", "est_s": 120, "done": None,
      "cmd": "(" + resumable("head3", "python3 bench/ablation.py --root $Q/head3 --jobs 6 --steps 4000 --levers "
                                      "defaults --study-words 'seeds=0,1,2 eval=ik=warp' > $Q/head3.out 2>&1; ")
-            + resumable("ds2", "python3 -m bindgen.cli study data-scaling out=$Q/ds2 policies=bind demos=5 "
-                               "seeds=0,1,2 ood=false steps=4000 batch=32 jobs=3 device=cuda eval=ik=warp "
-                               "> $Q/ds2.out 2>&1") + ") & "
-            + resumable("vp", "python3 -m bindgen.cli study viewpoint out=$Q/vp policies=bind,act budget=200 "
-                              "steps=4000 batch=32 jobs=8 seeds=0 device=cuda eval=ik=warp > $Q/vp.out 2>&1; ")
+            + BIND5_DS2 + ") & "
+            + VP_SEED0
             + "wait; tail -n 25 $Q/head3.out $Q/ds2.out $Q/vp.out"},
     # ---- issue 23: the viewpoint curricula (each cell: its 200-demo budget in ~13 simulated batches, see
     # policy/study.py VIEW_SIM_BATCHES), then data scaling (resumable the same way: .device/vp, .device/ds2), under
