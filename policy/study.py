@@ -359,22 +359,22 @@ def run_cell(cell: Cell, root: Path, log, device: str = "") -> dict:
     _run(train_words, cdir / "train.log", cell.name)
     t_train = time.perf_counter() - t0
     results = {}
+    train_summary = json.loads((run / "summary.json").read_text()) if (run / "summary.json").is_file() else None
+    # the training's own wall time, summed over the calls a resumed cell took (the timer above sees the last); the
+    # total then counts that training whole, plus the evaluations (this call's and any kept)
+    summed = (train_summary or {}).get("train_seconds")
+    train_s = summed if summed is not None else (t_train if old is None else old["seconds"]["train"])
+    if old is not None:
+        before = old["seconds"]["total"]
+    else:
+        before = max(0.0, summed - t_train) if summed is not None else 0.0
 
     def record() -> dict:
         rec = {"name": cell.name, "meta": cell.meta, "device": device if old is None else old.get("device", device),
                "commands": commands, "results": results,
-               "seconds": {"train": t_train if old is None else old["seconds"]["train"],
-                           "total": time.perf_counter() - t0 + (0.0 if old is None else old["seconds"]["total"])}}
-        train_summary = run / "summary.json"
-        if train_summary.is_file():
-            rec["train"] = json.loads(train_summary.read_text())
-            # the training's own wall time, summed over the calls a resumed cell took (the timer above sees the
-            # last); the total then counts that training whole, plus the evaluations (this call's and any kept)
-            summed = rec["train"].get("train_seconds")
-            if summed is not None:
-                if old is None:
-                    rec["seconds"]["total"] += max(0.0, summed - t_train)
-                rec["seconds"]["train"] = summed
+               "seconds": {"train": train_s, "total": time.perf_counter() - t0 + before}}
+        if train_summary is not None:
+            rec["train"] = train_summary
         return rec
 
     _atomic_json(partial_path, {**record(), "partial": True})
