@@ -242,8 +242,12 @@ JOBS = [
     # are torch custom ops, so BIND's compiled step traces as 1 graph instead of 36 (CPU: compile 114 -> 69 s for a
     # tiny model). The graphed step at P32 and P56 with ACT and Motion Tracks in the same run, and each case's first
     # step (tracing, compiling, capturing: 133 s for the first 50 steps of six cells compiling at once, H200).
-    {"name": "policy_speed_onegraph", "est_s": 150, "done": None,
-     "cmd": "python3 bench/policy_speed.py --policies bind act motion_tracks --batch 64 --steps 20 "
+    {"name": "policy_speed_onegraph", "est_s": 200, "done": None,
+     # first the custom ops' CUDA tests (opcheck; the compiled step, aot_eager and inductor with CUDA graphs,
+     # against eager): the training jobs after this one compile the same step
+     "cmd": "python3 -m pytest -q -rA -p no:cacheprovider tests/test_compile.py -k cuda 2>&1 | tail -15 "
+            "| tee $Q/compile_tests_cuda.log; "
+            "python3 bench/policy_speed.py --policies bind act motion_tracks --batch 64 --steps 20 "
             "--backend factored+amp+keep+cgraph | tee $Q/policy_speed_onegraph.jsonl; "
             "python3 bench/policy_speed.py --policies bind --batch 64 --steps 20 --grid 56 "
             "--backend factored+amp+keep+cgraph | tee -a $Q/policy_speed_onegraph.jsonl"},
