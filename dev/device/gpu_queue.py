@@ -69,7 +69,40 @@ def _small(info: tarfile.TarInfo) -> tarfile.TarInfo | None:
     return None if info.isfile() and (info.name.endswith(".pt") or info.size > 4 << 20) else info
 
 
-def pack(out: Path) -> None:
+def slim_checkpoints(out: Path, budget_mib: float) -> list[str]:
+    """Weights-only copies (optimizer, scheduler and RNG states dropped: a BIND one is ~11.5 MB of 35) of the
+    checkpoints of cells whose evaluations are unfinished (a run/last.pt, no cell.json), as flat files
+    $OUT/ck-FOLDER-...-CELL.pt, within `budget_mib` and a file's 16 MiB: they come back, so the evaluations the
+    call had no time for run on this machine's CPUs (`bindgen.cli eval ckpt=... device=cpu`) instead of costing
+    GPU time in a later call (a later call would train the cell again: the machine and its checkpoints are gone)."""
+    import torch
+
+    done, left = [], budget_mib * 2**20
+    for ck in sorted(Q.glob("**/cells/*/run/last.pt")):
+        cell = ck.parent.parent
+        if (cell / "cell.json").is_file():
+            continue
+        dst = out / ("ck-" + "-".join(cell.relative_to(Q).parts).replace("-cells-", "-") + ".pt")
+        try:
+            c = torch.load(ck, map_location="cpu", weights_only=True)
+            c.update(optimizer=None, scheduler=None, rng=None)
+            torch.save(c, dst)
+        except Exception as e:  # a checkpoint being written right now, a full disk: the record still packs
+            print(f"slim {ck}: {e}")
+            dst.unlink(missing_ok=True)
+            continue
+        size = dst.stat().st_size
+        if size > min(left, 16 * 2**20):
+            dst.unlink()
+            continue
+        left -= size
+        done.append(dst.name)
+    return done
+
+
+def pack(out: Path, ckpt_mib: float = 0) -> None:
+    if ckpt_mib > 0:
+        print("checkpoints back:", ", ".join(slim_checkpoints(out, ckpt_mib)) or "none")
     with tarfile.open(out / "q.tgz", "w:gz") as tar:
         tar.add(Q, arcname="q", filter=_small)
     for log in sorted(Q.glob("*.log")):
@@ -83,6 +116,8 @@ def main() -> int:
     ap.add_argument("--budget", type=float, default=540, help="seconds this call may use")
     ap.add_argument("--only", nargs="*", default=None, help="these jobs, in this order")
     ap.add_argument("--skip", nargs="*", default=[])
+    ap.add_argument("--ckpt-mib", type=float, default=0,
+                    help="bring back weights-only checkpoints of unfinished cells, this many MiB at most")
     args = ap.parse_args()
     t0 = time.time()
     Q.mkdir(parents=True, exist_ok=True)
@@ -113,7 +148,7 @@ def main() -> int:
             print(status[-1], flush=True)
     finally:
         (Q / "status.txt").write_text("\n".join(status) + f"\ntotal {time.time() - t0:.0f} s\n")
-        pack(out)
+        pack(out, args.ckpt_mib)
         print("\n".join(status))
     return 0
 

@@ -23,7 +23,8 @@ nvidia-smi --query-gpu=name,driver_version,memory.used,memory.total --format=csv
 # (the tiled scorer's cubins, ~80 MB, are built here by prebuild_tiled.py and carried in, so they stay out)
 # torch's caches come back as inductor.tgz when under 16 MiB (a file's limit back; call 1 carries it in .device/cache1).
 packcache() {
-  tar -C /root/.cache --exclude='*__tiled_*' -czf "$OUT/warpcache.tgz" warp 2>/dev/null
+  # PACK_WARP=0: the carried Warp cache is current (no kernel changed), leave its 12 MB of $OUT to checkpoints
+  [ "${PACK_WARP:-1}" = 0 ] || tar -C /root/.cache --exclude='*__tiled_*' -czf "$OUT/warpcache.tgz" warp 2>/dev/null
   tar -C /root/.cache -czf "$OUT/inductor.tgz" $(cd /root/.cache && ls -d torchinductor triton 2>/dev/null) 2>/dev/null
   if [ "$(stat -c %s "$OUT/inductor.tgz" 2>/dev/null || echo 0)" -gt $((16 << 20)) ]; then
     echo "inductor cache $(du -h "$OUT/inductor.tgz" | cut -f1): too large to come back"; rm -f "$OUT/inductor.tgz"
