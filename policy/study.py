@@ -384,8 +384,7 @@ def run_cell(cell: Cell, root: Path, log, device: str = "") -> dict:
             results[name] = old["results"][name]
             continue
         _run(ew, cdir / f"eval-{name}.log", cell.name)
-        doc = json.loads((cdir / f"eval-{name}" / "summary.json").read_text())
-        results[name] = {**doc["summary"], "grid": doc.get("grid", {}).get("progress")}
+        results[name] = eval_result(cdir / f"eval-{name}")
         _atomic_json(partial_path, {**record(), "partial": True})
     final = record()
     _atomic_json(done, final)
@@ -433,6 +432,13 @@ class _Children:
 
 
 CHILDREN = _Children()
+
+
+def eval_result(out: Path) -> dict:
+    """A cell's record of one evaluation: the summary.json `bindgen eval` wrote in `out`, with the grid's
+    per-view progress when it evaluated a view grid."""
+    doc = json.loads((out / "summary.json").read_text())
+    return {**doc["summary"], "grid": doc.get("grid", {}).get("progress")}
 
 
 def _run(words: list[str], log_path: Path, name: str) -> None:

@@ -69,6 +69,11 @@ def _small(info: tarfile.TarInfo) -> tarfile.TarInfo | None:
     return None if info.isfile() and (info.name.endswith(".pt") or info.size > 4 << 20) else info
 
 
+def ck_name(cell: Path) -> str:
+    """The returned file name of a cell's weights: FOLDER/.../cells/CELL -> ck-FOLDER-...-CELL.pt."""
+    return "ck-" + "-".join(p for p in cell.parts if p != "cells") + ".pt"
+
+
 def slim_checkpoints(out: Path, budget_mib: float) -> list[str]:
     """Weights-only copies (optimizer, scheduler and RNG states dropped: a BIND one is ~11.5 MB of 35) of the
     checkpoints of cells whose evaluations are unfinished (a run/last.pt, no cell.json), as flat files
@@ -82,7 +87,7 @@ def slim_checkpoints(out: Path, budget_mib: float) -> list[str]:
         cell = ck.parent.parent
         if (cell / "cell.json").is_file():
             continue
-        dst = out / ("ck-" + "-".join(cell.relative_to(Q).parts).replace("-cells-", "-") + ".pt")
+        dst = out / ck_name(cell.relative_to(Q))
         try:
             c = torch.load(ck, map_location="cpu", weights_only=True)
             c.update(optimizer=None, scheduler=None, rng=None)
