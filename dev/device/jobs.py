@@ -261,6 +261,15 @@ JOBS = [
                                     "> $Q/abl4.out 2>&1") + ") & "
             + VP_SEED0
             + "wait; tail -n 25 $Q/abl4.out $Q/vp.out"},
+    # ---- issue 16 for a short lease (the viewpoint cells of science4 need more than one call has, so they would
+    # only slow these): the augment_color ablation and BIND from 5 demos side by side, 9 trainings at once; the
+    # evaluations a call has no time for run on the CPU here from the weights `--ckpt-mib` brings back
+    {"name": "science5", "est_s": 120, "done": None,
+     "cmd": "(" + resumable("abl4", "python3 bench/ablation.py --root $Q/abl4 --jobs 6 --steps 4000 "
+                                    "--levers augment_color --study-words 'seeds=0,1,2 eval=ik=warp' "
+                                    "> $Q/abl4.out 2>&1") + ") & "
+            + BIND5_DS2
+            + "; wait; tail -n 25 $Q/abl4.out $Q/ds2.out"},
     # ---- issue 16: BIND from 5 demos under today's defaults, 3 seeds, after headline3 when a call has room for one
     # of the two only (the data-scaling study's own cells in ds2, as in science3)
     {"name": "bind5_ds2", "est_s": 120, "done": None,
