@@ -304,7 +304,7 @@ JOBS = [
                                  "policies=bind,act,diffusion demos=50 seeds=0 ood=false view_eval=false steps=4000 "
                                  "batch=32 jobs=3 device=cuda 2>&1 | tail -20")},
     # ---- issue 18: the >= 20,000-demo soak (about 5 min on an H100 at the best measured JPEG rate, 4,431/min)
-    {"name": "soak", "est_s": 360, "done": None,
+    {"name": "soak", "est_s": 330, "done": None,
      "cmd": "python3 bench/soak.py --jsonl $Q/soak.jsonl -- n=20000 image_format=jpeg out=/tmp/soak 2>&1 | tail -20"},
     {"name": "policy_speed_compile", "est_s": 120, "done": f"{M}/policy-speed-compile-h100-2026-12-21.jsonl",
      "cmd": "python3 bench/policy_speed.py --policies bind act --batch 64 --steps 20 "
