@@ -245,12 +245,13 @@ JOBS = [
     {"name": "policy_speed_onegraph", "est_s": 200, "done": None,
      # first the custom ops' CUDA tests (opcheck; the compiled step, aot_eager and inductor with CUDA graphs,
      # against eager): the training jobs after this one compile the same step
-     "cmd": "python3 -m pytest -q -rA -p no:cacheprovider tests/test_compile.py -k cuda 2>&1 | tail -15 "
-            "| tee $Q/compile_tests_cuda.log; "
+     # (eager beside graphed: the ratio in the same run)
+     "cmd": "timeout -s TERM 150 python3 -m pytest -q -rA -p no:cacheprovider tests/test_compile.py -k cuda 2>&1 "
+            "| tail -15 | tee $Q/compile_tests_cuda.log; "
             "python3 bench/policy_speed.py --policies bind act motion_tracks --batch 64 --steps 20 "
-            "--backend factored+amp+keep+cgraph | tee $Q/policy_speed_onegraph.jsonl; "
+            "--backend factored+amp+keep factored+amp+keep+cgraph | tee $Q/policy_speed_onegraph.jsonl; "
             "python3 bench/policy_speed.py --policies bind --batch 64 --steps 20 --grid 56 "
-            "--backend factored+amp+keep+cgraph | tee -a $Q/policy_speed_onegraph.jsonl"},
+            "--backend factored+amp+keep factored+amp+keep+cgraph | tee -a $Q/policy_speed_onegraph.jsonl"},
     # ---- issues 16 / 23 side by side (14 processes at most): (1) the OOD-object question of headline3 (2026-12-23,
     # fourth session: with shifts and color, 94.7 / 84.5 / 58.7 timed; without augmentation 93.3 / 93.5 / 44.8): the
     # same defaults with color jitter alone, 3 seeds, every split, both protocols; if it keeps the grid and the OOD
@@ -304,7 +305,9 @@ JOBS = [
                                  "policies=bind,act,diffusion demos=50 seeds=0 ood=false view_eval=false steps=4000 "
                                  "batch=32 jobs=3 device=cuda 2>&1 | tail -20")},
     # ---- issue 18: the >= 20,000-demo soak (about 5 min on an H100 at the best measured JPEG rate, 4,431/min)
-    {"name": "soak", "est_s": 330, "done": None,
+    # (started when 4 minutes are left, below its ~5: a soak stopped at the call's limit still has every batch's
+    # memory and rate samples, the flatness question, if not the 20,000 demos)
+    {"name": "soak", "est_s": 240, "done": None,
      "cmd": "python3 bench/soak.py --jsonl $Q/soak.jsonl -- n=20000 image_format=jpeg out=/tmp/soak 2>&1 | tail -20"},
     {"name": "policy_speed_compile", "est_s": 120, "done": f"{M}/policy-speed-compile-h100-2026-12-21.jsonl",
      "cmd": "python3 bench/policy_speed.py --policies bind act --batch 64 --steps 20 "
