@@ -45,6 +45,10 @@ BIND5_DS2 = resumable("ds2", "python3 -m bindgen.cli study data-scaling out=$Q/d
                              "ood=false steps=4000 batch=32 jobs=3 device=cuda eval=ik=warp > $Q/ds2.out 2>&1")
 """BIND from 5 demos, 3 seeds: the data-scaling study's own cells (ds2), so study_data_scaling finds them done."""
 
+ABL4_BG = "(" + resumable("abl4", "python3 bench/ablation.py --root $Q/abl4 --jobs 6 --steps 4000 --levers "
+                                  "augment_color --study-words 'seeds=0,1,2 eval=ik=warp' > $Q/abl4.out 2>&1") + ") & "
+"""The augment_color ablation (3 seeds, every split, both protocols) in the background of a science call."""
+
 
 JOBS = [
     # ---- issue 17: the scorer's CUDA tests and timing, the torch baseline in the same call -----------------
@@ -257,19 +261,13 @@ JOBS = [
     # same defaults with color jitter alone, 3 seeds, every split, both protocols; if it keeps the grid and the OOD
     # object, it is the default and this run the headline; (2) the viewpoint curricula, seed 0.
     {"name": "science4", "est_s": 120, "done": None,
-     "cmd": "(" + resumable("abl4", "python3 bench/ablation.py --root $Q/abl4 --jobs 6 --steps 4000 "
-                                    "--levers augment_color --study-words 'seeds=0,1,2 eval=ik=warp' "
-                                    "> $Q/abl4.out 2>&1") + ") & "
-            + VP_SEED0
+     "cmd": ABL4_BG + VP_SEED0
             + "wait; tail -n 25 $Q/abl4.out $Q/vp.out"},
     # ---- issue 16 for a short lease (the viewpoint cells of science4 need more than one call has, so they would
     # only slow these): the augment_color ablation and BIND from 5 demos side by side, 9 trainings at once; the
     # evaluations a call has no time for run on the CPU here from the weights `--ckpt-mib` brings back
     {"name": "science5", "est_s": 120, "done": None,
-     "cmd": "(" + resumable("abl4", "python3 bench/ablation.py --root $Q/abl4 --jobs 6 --steps 4000 "
-                                    "--levers augment_color --study-words 'seeds=0,1,2 eval=ik=warp' "
-                                    "> $Q/abl4.out 2>&1") + ") & "
-            + BIND5_DS2
+     "cmd": ABL4_BG + BIND5_DS2
             + "; wait; tail -n 25 $Q/abl4.out $Q/ds2.out"},
     # ---- issue 16: BIND from 5 demos under today's defaults, 3 seeds, after headline3 when a call has room for one
     # of the two only (the data-scaling study's own cells in ds2, as in science3)
