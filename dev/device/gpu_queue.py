@@ -76,7 +76,7 @@ def ck_name(cell: Path) -> str:
 
 def slim_checkpoints(out: Path, budget_mib: float) -> list[str]:
     """Weights-only copies (optimizer, scheduler and RNG states dropped: a BIND one is ~11.5 MB of 35) of the
-    checkpoints of cells whose evaluations are unfinished (a run/last.pt, no cell.json), as flat files
+    checkpoints of cells trained but not yet fully evaluated (a partial.json, no cell.json), as flat files
     $OUT/ck-FOLDER-...-CELL.pt, within `budget_mib` and a file's 16 MiB: they come back, so the evaluations the
     call had no time for run on this machine's CPUs (`bindgen.cli eval ckpt=... device=cpu`) instead of costing
     GPU time in a later call (a later call would train the cell again: the machine and its checkpoints are gone)."""
@@ -85,7 +85,9 @@ def slim_checkpoints(out: Path, budget_mib: float) -> list[str]:
     done, left = [], budget_mib * 2**20
     for ck in sorted(Q.glob("**/cells/*/run/last.pt")):
         cell = ck.parent.parent
-        if (cell / "cell.json").is_file():
+        # partial.json is first written once the training has finished (policy.study.run_cell): without it,
+        # last.pt is a training's periodic checkpoint, not the cell's model
+        if (cell / "cell.json").is_file() or not (cell / "partial.json").is_file():
             continue
         dst = out / ck_name(cell.relative_to(Q))
         try:
