@@ -87,6 +87,10 @@ LEVERS: dict[str, dict] = {
                       "what": "today's defaults with color jitter alone, no shifts (2026-12-23, fourth session: with "
                               "shifts the OOD-object half fell to 84.5 against 93.5 without augmentation, while the "
                               "grid rose to 58.7 from 44.8; is the shift the part that costs it?)"},
+    "defaults_2x": {"study": [], "steps_factor": 2, "train": [],
+                    "what": "today's defaults trained twice as long (2026-12-24: with augmentation the seeds' spread "
+                            "widened, 77-94 on the OOD-object half against 93-94 without, and the weak seeds were "
+                            "weaker on the half they trained on too; does an augmented run need more steps?)"},
     "defaults_eager": {"study": [], "train": [*EAGER, *NO_AUG],
                        "what": "2026-12-21's defaults (heights from the data, TCP queries, stride 2, backend auto: "
                                "factored in bf16 on CUDA, recomputing; the eager step); the row `defaults` of "

@@ -23,7 +23,7 @@ def test_every_lever_is_a_valid_study(lever, tmp_path, capsys):
     assert cmd_study(words[1:] + ["dry_run=true"]) == 0
     trains = [line for line in capsys.readouterr().out.splitlines() if "just train" in line]
     assert len(trains) == 1 and " pool=50 " in trains[0] and " batch=32 " in trains[0]
-    assert f" steps={4000 if lever == 'steps2x' else 2000} " in trains[0]
+    assert f" steps={4000 if lever in ('steps2x', 'defaults_2x') else 2000} " in trains[0]
 
 
 def test_levers_change_one_thing_against_the_earlier_defaults():
@@ -36,6 +36,6 @@ def test_levers_change_one_thing_against_the_earlier_defaults():
     together = set(ablation.LEVERS["all"]["train"]) - {"scorer_recompute=true"}
     assert together | {"scorer_recompute=false", "pixel_grid=56"} == set(ablation.LEVERS["all_grid56"]["train"])
     for lever, spec in ablation.LEVERS.items():  # every row trains as its record did (eager, no augmentation)
-        assert ("compile=off" in spec["train"]) == (lever not in ("defaults_cgraph", "augment", "defaults",
-                                                                   "augment_color")), lever
-        assert ("augment=off" in spec["train"]) == (lever not in ("augment", "defaults", "augment_color")), lever
+        today = ("defaults", "augment_color", "defaults_2x")  # today's defaults, whatever they are, plus one change
+        assert ("compile=off" in spec["train"]) == (lever not in ("defaults_cgraph", "augment", *today)), lever
+        assert ("augment=off" in spec["train"]) == (lever not in ("augment", *today)), lever

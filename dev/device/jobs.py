@@ -269,6 +269,11 @@ JOBS = [
     {"name": "science5", "est_s": 120, "done": None,
      "cmd": ABL4_BG + BIND5_DS2
             + "; wait; tail -n 25 $Q/abl4.out $Q/ds2.out"},
+    # ---- issue 16, after science5's answer: is the augmented runs' seed spread (OOD object 77-94) undertraining?
+    # Today's defaults at 8,000 steps, 3 seeds, every split (about two calls: 6 trainings of twice 426 s)
+    {"name": "science6", "est_s": 120, "done": None,
+     "cmd": resumable("abl6", "python3 bench/ablation.py --root $Q/abl6 --jobs 6 --steps 4000 --levers defaults_2x "
+                              "--study-words 'seeds=0,1,2 eval=ik=warp' > $Q/abl6.out 2>&1; tail -30 $Q/abl6.out")},
     # ---- issue 16: BIND from 5 demos under today's defaults, 3 seeds, after headline3 when a call has room for one
     # of the two only (the data-scaling study's own cells in ds2, as in science3)
     {"name": "bind5_ds2", "est_s": 120, "done": None,
