@@ -10,6 +10,7 @@ import sys
 from pathlib import Path
 
 import torch
+from test_compile import TINY
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "dev" / "device"))
@@ -19,10 +20,6 @@ import gpu_queue  # noqa: E402
 
 from policy import make_policy  # noqa: E402
 from policy.checkpoint import load_policy, save_checkpoint  # noqa: E402
-
-TINY = dict(backbone=dict(name="cnn", feature_dim=8, widths=(8, 16, 16), norm_groups=4, token_dim=16, stride=4),
-            image_size=(32, 32), chunk=2, pixel_grid=4, n_heights=4, scorer_hidden=(16,), phi_dim=8,
-            head_hidden=(16,), query_hidden=16, z_range=(0.0, 0.45))
 
 
 def _cell(q: Path, rel: str, *, trained: bool, finished: bool = False) -> Path:
@@ -53,7 +50,7 @@ def test_only_finished_trainings_come_back_without_their_optimizer(tmp_path, mon
     assert gpu_queue.slim_checkpoints(out, 40) == ["ck-abl4-augment_color-bind-d50-s0.pt"]
     slim = torch.load(out / "ck-abl4-augment_color-bind-d50-s0.pt", weights_only=True)
     assert slim["optimizer"] is None and slim["rng"] is None and slim["step"] == 7
-    pol, meta = load_policy(out / "ck-abl4-augment_color-bind-d50-s0.pt")
+    pol, _ = load_policy(out / "ck-abl4-augment_color-bind-d50-s0.pt")
     full = torch.load(q / "abl4/augment_color/cells/bind-d50-s0/run/last.pt", weights_only=True)
     assert all(torch.allclose(v, full["model"][k], rtol=0, atol=0, equal_nan=True)  # stats unset: NaN
                for k, v in pol.state_dict().items())

@@ -6,6 +6,7 @@ import signal
 import sys
 import threading
 import time
+from pathlib import Path
 
 import pytest
 
@@ -426,8 +427,6 @@ def test_a_cell_stopped_mid_evaluation_keeps_what_it_measured_and_resumes_there(
         if stop_at["n"] is not None and len([c for c in calls if c != "train"]) == stop_at["n"]:
             raise Interrupted("SIGTERM", signal.SIGTERM)
         calls.append(out)
-        from pathlib import Path
-
         Path(kw["out"]).mkdir(parents=True, exist_ok=True)
         (Path(kw["out"]) / "summary.json").write_text(json.dumps({"summary": {"mean_progress": float(len(calls))}}))
 

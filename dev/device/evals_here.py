@@ -18,6 +18,7 @@ import argparse
 import json
 import platform
 import shlex
+import shutil
 import subprocess
 import sys
 import threading
@@ -28,6 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 from gpu_queue import ck_name  # noqa: E402
 
+from bindgen.outdir import write_text_atomic  # noqa: E402
 from policy.study import eval_result  # noqa: E402
 
 
@@ -60,7 +62,7 @@ def run_one(cdir: Path, name: str, words: list[str]) -> int:
     if (out / "summary.json").is_file():  # an earlier try's, finished but not merged (stopped right then)
         return 0
     if out.exists():  # an earlier try's, stopped part-way: eval refuses an existing out=
-        subprocess.run(["rm", "-rf", str(out)], check=True)
+        shutil.rmtree(out)
     with open(cdir / f"eval-{name}-here.log", "w") as log:
         return subprocess.call([sys.executable, "-m", "bindgen.cli", "eval", *words], stdout=log,
                                stderr=subprocess.STDOUT)
@@ -76,10 +78,10 @@ def merge(cdir: Path, name: str, where: str) -> bool:
     finished = all(e in rec["results"] for e in evals)
     if finished:
         rec.pop("partial", None)
-        (cdir / "cell.json").write_text(json.dumps(rec, indent=1, default=float))
+        write_text_atomic(cdir / "cell.json", json.dumps(rec, indent=1, default=float))
         path.unlink()
     else:
-        path.write_text(json.dumps(rec, indent=1, default=float))
+        write_text_atomic(path, json.dumps(rec, indent=1, default=float))
     return finished
 
 
