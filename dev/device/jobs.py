@@ -269,6 +269,9 @@ JOBS = [
     {"name": "science5", "est_s": 120, "done": None,
      "cmd": ABL4_BG + BIND5_DS2
             + "; wait; tail -n 25 $Q/abl4.out $Q/ds2.out"},
+    # ---- issue 16, the augment_color ablation alone (3 trainings), for a call with room for nothing more
+    {"name": "abl4", "est_s": 120, "done": None,
+     "cmd": ABL4_BG + "wait; tail -n 25 $Q/abl4.out"},
     # ---- issue 16, after science5's answer: is the augmented runs' seed spread (OOD object 77-94) undertraining?
     # Today's defaults at 8,000 steps, 3 seeds, every split (about two calls: 6 trainings of twice 426 s)
     {"name": "science6", "est_s": 120, "done": None,
