@@ -255,7 +255,11 @@ JOBS = [
             "python3 bench/policy_speed.py --policies bind act motion_tracks --batch 64 --steps 20 "
             "--backend factored+amp+keep factored+amp+keep+cgraph | tee $Q/policy_speed_onegraph.jsonl; "
             "python3 bench/policy_speed.py --policies bind --batch 64 --steps 20 --grid 56 "
-            "--backend factored+amp+keep factored+amp+keep+cgraph | tee -a $Q/policy_speed_onegraph.jsonl"},
+            "--backend factored+amp+keep factored+amp+keep+cgraph | tee -a $Q/policy_speed_onegraph.jsonl; "
+            # what bounds the graphed P56 step (issue 17 asks it of every missed target), apart from the timing
+            # above so that a profiler failing under CUDA graphs costs no timing record
+            "OUT=$Q python3 bench/policy_speed.py --policies bind --batch 64 --steps 5 --grid 56 --profile 3 "
+            "--backend factored+amp+keep+cgraph > $Q/policy_speed_p56_profile.jsonl 2>&1"},
     # ---- issues 16 / 23 side by side (14 processes at most): (1) the OOD-object question of headline3 (2026-12-23,
     # fourth session: with shifts and color, 94.7 / 84.5 / 58.7 timed; without augmentation 93.3 / 93.5 / 44.8): the
     # same defaults with color jitter alone, 3 seeds, every split, both protocols; if it keeps the grid and the OOD
