@@ -309,11 +309,14 @@ JOBS = [
                              "device=cuda eval=ik=warp > $Q/ds2.out 2>&1; tail -40 $Q/ds2.out")},
     # ---- issue 20: the diffusion row on cube, and BIND / ACT / diffusion on stack (50 demos, one seed)
     {"name": "diffusion_stack", "est_s": 200, "done": None,
-     "cmd": resumable("diff", "python3 -m bindgen.cli study data-scaling out=$Q/diff policies=diffusion demos=50 "
-                              "seeds=0 steps=4000 batch=32 jobs=3 device=cuda 2>&1 | tail -20") + "; "
+     # both studies at once (5 trainings: the card holds 14), evaluations with the batched Warp IK as the others
+     "cmd": "(" + resumable("diff", "python3 -m bindgen.cli study data-scaling out=$Q/diff policies=diffusion "
+                                   "demos=50 seeds=0 steps=4000 batch=32 jobs=3 device=cuda eval=ik=warp "
+                                   "> $Q/diff.out 2>&1") + ") & "
             + resumable("stack", "python3 -m bindgen.cli study data-scaling out=$Q/stack scene=stack "
                                  "policies=bind,act,diffusion demos=50 seeds=0 ood=false view_eval=false steps=4000 "
-                                 "batch=32 jobs=3 device=cuda 2>&1 | tail -20")},
+                                 "batch=32 jobs=3 device=cuda eval=ik=warp > $Q/stack.out 2>&1")
+            + "; wait; tail -n 20 $Q/diff.out $Q/stack.out"},
     # ---- issue 18: the >= 20,000-demo soak (about 5 min on an H100 at the best measured JPEG rate, 4,431/min)
     # (started when 4 minutes are left, below its ~5: a soak stopped at the call's limit still has every batch's
     # memory and rate samples, the flatness question, if not the 20,000 demos)
