@@ -42,6 +42,7 @@ def _torch_stream(device: torch.device):
         return
     import warp as wp
 
+    wp.init()  # idempotent; stream_from_torch needs Warp's runtime, which a custom op may be first to use
     stream = wp.stream_from_torch(torch.cuda.current_stream(device))
     with wp.ScopedStream(stream, sync_enter=False):
         yield
