@@ -65,6 +65,9 @@ def test_the_warp_ops_pass_torch_opcheck(device):
     # inductor with CUDA graphs (the trainer's compile=auto on a GPU): the custom ops are cudagraph-unsafe, so the
     # captured graphs are partitioned around them
     pytest.param("cuda", "reduce-overhead", marks=CUDA),
+    # inductor alone (no CUDA graphs): beside the row above, it tells inductor's kernels from the graphs' replay
+    # (the factored step failed under reduce-overhead on an H200, 2026-12-24: this row had not been run)
+    pytest.param("cuda", "default", marks=CUDA),
 ])
 def test_bind_step_compiles_as_one_graph_and_matches_eager(backend, device, compiler):
     batch = make_batch(2, T, H, W, seed=0)
@@ -92,6 +95,11 @@ def test_bind_step_compiles_as_one_graph_and_matches_eager(backend, device, comp
         loss_e, grads_e = step(pol)
     assert abs(loss_c - loss_e) <= tol * abs(loss_e)
     assert grads_c.keys() == grads_e.keys() and grads_e
+    # every parameter's error, so that a failure says which part of the model is off, not only the first one
+    off = []
     for name, g in grads_e.items():
         scale = g.abs().max().clamp_min(1e-12)
-        assert (grads_c[name] - g).abs().max() <= tol * scale, name
+        err = float((grads_c[name] - g).abs().max())
+        if err > tol * scale:
+            off.append(f"{name} {err / scale:.3g} (max error {err:.3g}, scale {scale:.3g})")
+    assert not off, f"{len(off)} of {len(grads_e)} gradients off by more than {tol} of their scale: " + "; ".join(off)
