@@ -179,7 +179,8 @@ class BindPolicy(Policy):
             if backend in ("factored", "tiled"):
                 return factored.score_volume(self.scorer, points, z, valid, feats, K, T_w2c, c.image_size, q,
                                              c.pixel_grid, c.n_heights, recompute=c.scorer_recompute,
-                                             deterministic=c.scorer_deterministic, tiled=backend == "tiled")
+                                             deterministic=c.scorer_deterministic, tiled=backend == "tiled",
+                                             sampler=c.scorer_sampler)
             return self.scorer(points, z, valid, feats, K, T_w2c, c.image_size, q).float()
 
     def _translation_ce(self, batch, action):

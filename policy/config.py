@@ -22,6 +22,8 @@ from bindgen.options import is_int, is_number
 BACKBONES = ("cnn", "vit")
 NORMALIZATIONS = ("mean_std", "min_max")
 BIND_BACKENDS = ("auto", "torch", "warp", "fused", "factored", "tiled")
+SCORER_SAMPLERS = ("grid_sample", "warp")
+"""BindConfig.scorer_sampler's choices (`policy.bind_ops.factored.score_volume`'s `sampler`)."""
 QUERY_CONDITIONS = ("none", "gripper", "state", "global", "global_state", "tcp_global")
 Z_PAD = 0.05
 """Padding of the data-driven height range on each side, as a fraction of the TCP z span (the BIND reference's
@@ -282,6 +284,10 @@ class BindConfig(PolicyConfig):
             adds in a fixed order, so gradients are bit-reproducible run to run on CUDA too (grid_sample's
             backward adds with atomics); slower (`bench/scorer.py`'s `*_det` cases). The Warp backends are
             deterministic already.
+        scorer_sampler: Backend "factored": how each candidate samples the other view's map, "grid_sample"
+            (default) or "warp" (the Warp gather: its backward sorts instead of adding with atomics, so it is
+            bit-reproducible; `factored.score_volume`'s `sampler`). Not yet timed in a training step: grid_sample's
+            backward is a quarter of the graphed B64 P56 step (H200, 2026-12-24, docs/kernels.md).
         scorer_fused_ce: Backend "tiled": fuse the translation cross-entropy into the tiled kernels in training
             (`factored.cross_entropy_volume`: each ray's logits reduce on chip, the backward recomputes them), so
             the (B, T, V) logits and their gradient are never written; False scores with the logits kernel and
@@ -312,6 +318,7 @@ class BindConfig(PolicyConfig):
     scorer_amp: bool | None = None
     scorer_recompute: bool = False
     scorer_deterministic: bool = False
+    scorer_sampler: str = "grid_sample"
     scorer_fused_ce: bool = True
 
     def __post_init__(self):
@@ -365,6 +372,7 @@ class BindConfig(PolicyConfig):
             raise _fail(c, "scorer_recompute", self.scorer_recompute, "expected True or False")
         if not isinstance(self.scorer_deterministic, bool):
             raise _fail(c, "scorer_deterministic", self.scorer_deterministic, "expected True or False")
+        _check_choice(c, "scorer_sampler", self.scorer_sampler, SCORER_SAMPLERS)
         if not isinstance(self.scorer_fused_ce, bool):
             raise _fail(c, "scorer_fused_ce", self.scorer_fused_ce, "expected True or False")
         if self.scorer_amp is not None and not isinstance(self.scorer_amp, bool):
@@ -531,7 +539,7 @@ def renamed_fields(name: str, data: dict[str, Any]) -> dict[str, Any]:
 
 
 COMPUTE_FIELDS: dict[str, tuple[str, ...]] = {
-    "bind": ("backend", "scorer_amp", "scorer_recompute", "scorer_deterministic", "scorer_fused_ce")}
+    "bind": ("backend", "scorer_amp", "scorer_recompute", "scorer_deterministic", "scorer_sampler", "scorer_fused_ce")}
 """Per policy, the config fields that say how it computes, not what: the same weights give the same results under
 any of their values (up to float rounding), so a run resumes under other values (e.g. an older run trained with
 backend "torch" under today's "auto")."""

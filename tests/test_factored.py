@@ -14,7 +14,7 @@ import pytest
 import torch
 from test_kernels_reference import IMAGE, devices, max_rel_err, random_rig, ref_logits, rel_err
 
-from bindgen.errors import ShapeError
+from bindgen.errors import ConfigError, ShapeError
 from policy import bind_ops as ops
 from policy.bind_ops import factored
 
@@ -157,11 +157,35 @@ def test_deterministic_scoring_matches_the_default_path(device):
         assert rel_err(x.cpu(), y.cpu()) < 1e-5
 
 
+@pytest.mark.parametrize("device", devices())
+def test_warp_sampler_matches_grid_sample_and_the_reference(device):
+    """sampler="warp" samples the other view with the Warp gather (projection in the kernel, binned backward):
+    the grid_sample path's logits and gradients up to float rounding, and the float64 reference's."""
+    data = setup(device, seed=6)
+    a, ga = factored_run(*data)
+    b, gb = factored_run(*data, sampler="warp")
+    ref, gref = reference_run(*data)
+    valid = data[3][:, None, :].expand_as(a)
+    assert torch.equal(a[~valid], b[~valid])
+    assert max_rel_err(b[valid].cpu(), a[valid].cpu()) < 1e-5
+    assert rel_err(b[valid].cpu().double(), ref[valid]) < TOL
+    for x, y, r in zip(gb, ga, gref, strict=True):
+        assert rel_err(x.cpu(), y.cpu()) < 1e-5
+        assert rel_err(x.cpu().double(), r) < TOL
+
+
+def test_an_unknown_sampler_is_refused():
+    data = setup("cpu")
+    with pytest.raises(ConfigError, match="'bilinear' is not one of grid_sample, warp"):
+        factored_run(*data, sampler="bilinear")
+
+
 @pytest.mark.gpu
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
-def test_deterministic_backward_is_bitwise_reproducible_on_cuda():
-    """On CUDA grid_sample's backward adds with atomics; deterministic=True gives the same gradients bit for bit
-    run to run (at a size where many candidates share map pixels)."""
+@pytest.mark.parametrize("kw", [dict(deterministic=True), dict(sampler="warp")])
+def test_deterministic_backward_is_bitwise_reproducible_on_cuda(kw):
+    """On CUDA grid_sample's backward adds with atomics; deterministic=True, and the Warp sampler's binned
+    backward, give the same gradients bit for bit run to run (at a size where many candidates share map pixels)."""
     gen = np.random.default_rng(5)
     torch.manual_seed(5)
     scorer = ops.CandidateScorer(N, C, HID, OUT, PE, Z_LO, Z_HI, backend="torch").cuda()
@@ -175,8 +199,7 @@ def test_deterministic_backward_is_bitwise_reproducible_on_cuda():
     def run():
         f = feats.clone().requires_grad_()
         with torch.autocast("cuda", dtype=torch.bfloat16):
-            logits = factored.score_volume(scorer, points, z, valid, f, K, T, IMAGE, queries, P2, D2,
-                                           deterministic=True)
+            logits = factored.score_volume(scorer, points, z, valid, f, K, T, IMAGE, queries, P2, D2, **kw)
         return torch.autograd.grad(logits, [f, *scorer.parameters()], grad)
 
     first = run()

@@ -35,6 +35,7 @@ from torch.utils.checkpoint import checkpoint
 from bindgen.errors import ConfigError, ShapeError
 from policy import bind_ops as ops
 from policy.bind_ops.reference import _project_torch
+from policy.config import SCORER_SAMPLERS
 
 CHUNK_ELEMS = 1 << 25
 """Hidden activations (B * candidates * width) processed per chunk when recomputing (64 MiB in bf16)."""
@@ -123,6 +124,16 @@ def _other_coords(points_n, K, T_w2c, m: int, H: int, W: int):
     return gx, gy
 
 
+def _other_sample(points_n, f32, K, T_w2c, m: int, H: int, W: int, deterministic: bool, sampler: str):
+    """View m's maps (f32: (B, N, C, h, w) float32) sampled at points (B, L, 3) -> (B, L, C), by `sampler`."""
+    if sampler == "warp":
+        s, _ = ops.gather_features(points_n, f32[:, m : m + 1], K[:, m : m + 1], T_w2c[:, m : m + 1], (H, W),
+                                   backend="warp", deterministic=True)
+        return s
+    gx, gy = _other_coords(points_n, K, T_w2c, m, H, W)
+    return _sample(f32[:, m], gx, gy, deterministic)
+
+
 def _layers(mlp: torch.nn.Sequential) -> list[torch.nn.Linear]:
     lins = [m for m in mlp if isinstance(m, torch.nn.Linear)]
     acts = [m for m in mlp if not isinstance(m, torch.nn.Linear)]
@@ -148,6 +159,7 @@ def score_volume(
     chunk_elems: int = CHUNK_ELEMS,
     deterministic: bool = False,
     tiled: bool = False,
+    sampler: str = "grid_sample",
 ) -> torch.Tensor:
     """Logits of every candidate of a candidate volume for every chunk step, with `scorer`'s weights.
 
@@ -173,10 +185,17 @@ def score_volume(
             kernel per direction (`kernels/tiled.py`: activations on chip, GEMM operands in bf16 under a bf16
             autocast, else float32); two views and two hidden layers only. `recompute` and `deterministic` do not
             apply (the kernel recomputes per tile; its map gradient adds with atomics).
+        sampler: How the other views are sampled per candidate: "grid_sample" (torch's; its CUDA backward adds
+            the map gradient with float atomics, 24.8 % of the graphed B64 P56 step on an H200, 2026-12-24) or
+            "warp" (`ops.gather_features` on Warp: the projection in the kernel, the map gradient by the binned,
+            sort-based backward: bit-reproducible, and 1.4-2.1x grid_sample's fwd+bwd in `bench/kernels.py`,
+            H100 2026-12-14). The same samples up to float rounding; `deterministic` then does not apply.
 
     Returns:
         logits (B, T, V) float32.
     """
+    if sampler not in SCORER_SAMPLERS:
+        raise ConfigError(f"sampler: {sampler!r} is not one of {', '.join(SCORER_SAMPLERS)}")
     t = _terms(scorer, points, z, valid, feats, K, T_w2c, image_size, queries, grid, n_heights, deterministic, tiled)
     H, W, dev, B, N, P, D, lins, cdt = t.H, t.W, t.dev, t.B, t.N, t.P, t.D, t.lins, t.cdt
     f32, W1_views, a_own, a_pe, q_w, q_b = t.f32, t.W1_views, t.a_own, t.a_pe, t.q_w, t.q_b
@@ -204,8 +223,7 @@ def score_volume(
         a1 = a1.flatten(1, 2)
         for k, m in enumerate(mm for mm in range(N) if mm != n):
             with torch.autocast(dev.type, enabled=False):
-                gx, gy = _other_coords(p, K, T_w2c, m, H, W)
-                s = _sample(f32[:, m], gx, gy, deterministic)  # (B, L, C) float32
+                s = _other_sample(p, f32, K, T_w2c, m, H, W, deterministic, sampler)  # (B, L, C) float32
             a1 = torch.baddbmm(a1, s.to(cdt), w_oth[k].T.expand(B, -1, -1))
         h = F.gelu(a1)
         for i in range(0, len(w_hid), 2):
