@@ -82,14 +82,16 @@ def profile_steps(step, n: int, cuda: bool, top: int = 12) -> tuple[list[dict], 
 
 
 def policy_overrides(name: str, backend: str, grid: int | None = None) -> dict:
-    """The config overrides a backend word names: BACKEND[+amp][+keep][+logits][+compile|+cgraph] (BIND's scorer;
-    others: {})."""
+    """The config overrides a backend word names: BACKEND[+amp][+keep][+logits][+wgather][+compile|+cgraph] (BIND's
+    scorer; +wgather: scorer_sampler "warp"; others: {})."""
     be, *flags = backend.split("+")
     cfg = {"backend": be, "scorer_amp": "amp" in flags} if name == "bind" else {}
     if name == "bind" and "keep" in flags:
         cfg["scorer_recompute"] = False
     if name == "bind" and "logits" in flags:
         cfg["scorer_fused_ce"] = False
+    if name == "bind" and "wgather" in flags:
+        cfg["scorer_sampler"] = "warp"
     if name == "bind" and grid:
         cfg["pixel_grid"] = grid
     return cfg

@@ -12,6 +12,8 @@ gradient against the float32 torch reference (relative error and cosine similari
 * factored_bf16 / factored_bf16_keep: the same under bf16 autocast (tensor-core GEMMs);
 * factored_bf16_det: factored_bf16 with `deterministic=True` (gather sampling, ordered backward): the cost of a
   bit-reproducible backward (`bitwise_repeat`: two backward passes gave the same map gradient bit for bit);
+* factored_bf16_keep_wgather: factored_bf16_keep sampling the other view with the Warp gather (`sampler="warp"`:
+  projection in the kernel, binned backward) instead of grid_sample;
 * tiled / tiled_bf16: the factored scorer's per-candidate part as Warp tile kernels (policy/bind_ops/kernels/tiled.py),
   float32 / bf16 GEMM operands (tensor cores on CUDA);
 * tiled_bf16_xent / tiled_bf16_ce: the training loss instead of the logits, against a random valid candidate per
@@ -48,7 +50,7 @@ SHAPES = {  # name: (B, N, P, D, C, map side)
 SMALL = {"small": (2, 2, 8, 4, 8, 8)}
 CPU = {"cpu_b4_p32_d8": (4, 2, 32, 8, 32, 32)}  # a CPU-sized shape (the training grid, fewer heights)
 CASES = ("ref", "ref_bf16", "factored", "factored_keep", "factored_bf16", "factored_bf16_keep", "factored_bf16_det",
-         "tiled", "tiled_bf16", "tiled_bf16_xent", "tiled_bf16_ce")
+         "factored_bf16_keep_wgather", "tiled", "tiled_bf16", "tiled_bf16_xent", "tiled_bf16_ce")
 
 
 def emit(rec: dict) -> None:
@@ -81,13 +83,14 @@ def bench_shape(name, B, N, P, D, C, hw, device, timer, cases) -> None:
     ref_logits = ref_grad = xent = None
     for case in cases:
         amp = "bf16" in case
-        keep = case.endswith("_keep")
+        keep = "_keep" in case
         det = case.endswith("_det")
+        sampler = "warp" if case.endswith("_wgather") else "grid_sample"
         f = feats.clone().requires_grad_()
 
         loss = case.endswith(("_xent", "_ce"))
 
-        def fwd(f=f, case=case, amp=amp, keep=keep, det=det):
+        def fwd(f=f, case=case, amp=amp, keep=keep, det=det, sampler=sampler):
             with torch.autocast(device.type, dtype=torch.bfloat16, enabled=amp):
                 if case.startswith("ref"):
                     return scorer(points, z, valid, f, K, T, IMAGE, queries).float()
@@ -95,7 +98,8 @@ def bench_shape(name, B, N, P, D, C, hw, device, timer, cases) -> None:
                     return factored.cross_entropy_volume(scorer, points, z, valid, f, K, T, IMAGE, queries, P, D,
                                                          target)[0]
                 out = factored.score_volume(scorer, points, z, valid, f, K, T, IMAGE, queries, P, D,
-                                            recompute=not keep, deterministic=det, tiled=case.startswith("tiled"))
+                                            recompute=not keep, deterministic=det, tiled=case.startswith("tiled"),
+                                            sampler=sampler)
                 if case.endswith("_xent"):
                     return torch.nn.functional.cross_entropy(out.flatten(0, 1), target.flatten(),
                                                              reduction="none").view(B, -1)

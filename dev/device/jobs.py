@@ -268,6 +268,18 @@ JOBS = [
             # above so that a profiler failing under CUDA graphs costs no timing record
             "OUT=$Q python3 bench/policy_speed.py --policies bind --batch 64 --steps 5 --grid 56 --profile 3 "
             "--backend factored+amp+keep+cgraph > $Q/policy_speed_p56_profile.jsonl 2>&1"},
+    # ---- issue 17: the P56 step's largest kernel is grid_sample's backward (24.8 % of the graphed step, H200
+    # 2026-12-24). scorer_sampler="warp" samples the other view with the Warp gather (binned backward, measured
+    # 1.4-2.1x grid_sample's fwd+bwd in bench/kernels.py): the scorer alone against ref_gather.py, then the step at
+    # P56 and P32, grid_sample and Warp sampling in the same run
+    {"name": "wgather_speed", "est_s": 420, "done": None,
+     "cmd": f"python3 {REF} | tee $Q/ref_gather.jsonl; OUT=$Q python3 bench/scorer.py --iters 5 --shapes reference "
+            "train_b64_p32 --cases factored_bf16_keep factored_bf16_keep_wgather; "
+            "python3 bench/policy_speed.py --policies bind --batch 64 --steps 20 --grid 56 "
+            "--backend factored+amp+keep+cgraph factored+amp+keep+wgather+cgraph | tee $Q/policy_speed_wgather.jsonl; "
+            "python3 bench/policy_speed.py --policies bind --batch 64 --steps 20 "
+            "--backend factored+amp+keep+cgraph factored+amp+keep+wgather+cgraph "
+            "| tee -a $Q/policy_speed_wgather.jsonl"},
     # ---- issues 16 / 23 side by side (14 processes at most): (1) the OOD-object question of headline3 (2026-12-23,
     # fourth session: with shifts and color, 94.7 / 84.5 / 58.7 timed; without augmentation 93.3 / 93.5 / 44.8): the
     # same defaults with color jitter alone, 3 seeds, every split, both protocols; if it keeps the grid and the OOD
