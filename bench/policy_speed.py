@@ -10,6 +10,10 @@ does not depend on content).
     PYTHONPATH=$PWD python bench/policy_speed.py --batch 32 128 --policies bind --backend torch warp fused
     PYTHONPATH=$PWD python bench/policy_speed.py --policies bind --backend torch torch+amp   # scorer_amp
     PYTHONPATH=$PWD python bench/policy_speed.py --policies bind --profile 3   # + where a step's time goes
+    PYTHONPATH=$PWD python bench/policy_speed.py --policies bind --backend factored+amp+keep+tf32+cgraph
+
+A `+tf32` flag lets the case's float32 GEMMs run on TF32 tensor cores (`torch.backends.cuda.matmul.allow_tf32`;
+the trainer keeps torch's default, off; cuDNN's convolutions use TF32 by default already), for that case only.
 
 `--profile N` records N more training steps with torch.profiler and adds the ops with the most self time
 (device time on CUDA, CPU time on CPU) to the JSON line as `top_ops` [ms per step], and writes the whole table
@@ -100,6 +104,17 @@ def policy_overrides(name: str, backend: str, grid: int | None = None) -> dict:
 def bench(name: str, B: int, backend: str, device: torch.device, steps: int, warmup: int, profile_n: int = 0,
           grid: int | None = None) -> dict:
     flags = backend.split("+")[1:]
+    before = torch.backends.cuda.matmul.allow_tf32
+    if "tf32" in flags:
+        torch.backends.cuda.matmul.allow_tf32 = True
+    try:
+        return _bench(name, B, backend, flags, device, steps, warmup, profile_n, grid)
+    finally:
+        torch.backends.cuda.matmul.allow_tf32 = before
+
+
+def _bench(name: str, B: int, backend: str, flags: list[str], device: torch.device, steps: int, warmup: int,
+           profile_n: int, grid: int | None) -> dict:
     cfg = policy_overrides(name, backend, grid)
     batch = synthetic_batch(B, config_from_dict(name, cfg), device)
     # the stats also give BIND its (data-driven) height range

@@ -271,12 +271,13 @@ JOBS = [
     # ---- issue 17: the P56 step's largest kernel is grid_sample's backward (24.8 % of the graphed step, H200
     # 2026-12-24). scorer_sampler="warp" samples the other view with the Warp gather (binned backward, measured
     # 1.4-2.1x grid_sample's fwd+bwd in bench/kernels.py): the scorer alone against ref_gather.py, then the step at
-    # P56 and P32, grid_sample and Warp sampling in the same run
-    {"name": "wgather_speed", "est_s": 420, "done": None,
+    # P56 and P32, grid_sample and Warp sampling in the same run (at P56 also with TF32 for its float32 GEMM, 1.16 ms)
+    {"name": "wgather_speed", "est_s": 480, "done": None,
      "cmd": f"python3 {REF} | tee $Q/ref_gather.jsonl; OUT=$Q python3 bench/scorer.py --iters 5 --shapes reference "
             "train_b64_p32 --cases factored_bf16_keep factored_bf16_keep_wgather; "
             "python3 bench/policy_speed.py --policies bind --batch 64 --steps 20 --grid 56 "
-            "--backend factored+amp+keep+cgraph factored+amp+keep+wgather+cgraph | tee $Q/policy_speed_wgather.jsonl; "
+            "--backend factored+amp+keep+cgraph factored+amp+keep+wgather+cgraph factored+amp+keep+wgather+tf32+cgraph "
+            "| tee $Q/policy_speed_wgather.jsonl; "
             "python3 bench/policy_speed.py --policies bind --batch 64 --steps 20 "
             "--backend factored+amp+keep+cgraph factored+amp+keep+wgather+cgraph "
             "| tee -a $Q/policy_speed_wgather.jsonl"},
