@@ -249,10 +249,12 @@ JOBS = [
     # ---- issue 17: the one-graph step's CUDA tests, run alone first. On an H200 (2026-12-24) the factored step under
     # reduce-overhead gave a gradient 6 % off eager's (backbone.view_embed, the first checked); the test now lists
     # every gradient off and has a row of inductor without CUDA graphs, so this run says which of the two it is.
-    # (300 s: cold, the five cases did not finish in 150)
-    {"name": "compile_tests_cuda", "est_s": 300, "done": None,
-     "cmd": "timeout -s TERM 300 python3 -m pytest -q -rA -p no:cacheprovider tests/test_compile.py -k cuda "
-            "--tb=line 2>&1 | grep -v -i warn | tail -30 | tee $Q/compile_tests_cuda.log"},
+    # (cold, five cases did not finish in 150 s; these are seven: opcheck, and both factored samplers under aot_eager,
+    # inductor alone and inductor with CUDA graphs; the torch backend's passed on the H200)
+    {"name": "compile_tests_cuda", "est_s": 360, "done": None,
+     "cmd": "timeout -s TERM 360 python3 -m pytest -q -rA -p no:cacheprovider tests/test_compile.py "
+            "-k 'cuda and (opcheck or factored)' --tb=line 2>&1 | grep -v -i warn | tail -30 "
+            "| tee $Q/compile_tests_cuda.log"},
     # timed on an H200 2026-12-24 (471 s with its tests): P32 15.09 ms graphed, P56 38.12, profile beside them
     {"name": "policy_speed_onegraph", "est_s": 480, "done": f"{M}/policy-speed-onegraph-h200-2026-12-24.jsonl",
      # first the custom ops' CUDA tests (opcheck; the compiled step, aot_eager and inductor with CUDA graphs,
