@@ -35,6 +35,7 @@ from bindgen.rotation import quat_to_mat
 from policy import make_policy
 from policy.config import config_from_dict
 from policy.processing import compute_stats
+from policy.train.config import compile_model
 
 
 def synthetic_batch(B: int, cfg, device, seed: int = 0) -> dict[str, torch.Tensor]:
@@ -120,8 +121,8 @@ def _bench(name: str, B: int, backend: str, flags: list[str], device: torch.devi
     # the stats also give BIND its (data-driven) height range
     pol = make_policy(name, cfg, stats=compute_stats(batch["state"], batch["action"])).to(device)
     # +compile: torch.compile's default mode; +cgraph: mode "reduce-overhead" (CUDA graphs), the trainer's compile=
-    model = (torch.compile(pol, mode="reduce-overhead") if "cgraph" in flags else
-             torch.compile(pol) if "compile" in flags else pol)
+    model = (compile_model(pol, "reduce-overhead") if "cgraph" in flags else
+             compile_model(pol, "default") if "compile" in flags else pol)
     opt = torch.optim.AdamW(pol.parameters(), lr=1e-4)
     cuda = device.type == "cuda"
 

@@ -17,6 +17,7 @@ from test_kernels_reference import IMAGE, random_rig
 from policy import make_policy
 from policy.bind_ops import warp_adapter
 from policy.processing import compute_stats
+from policy.train.config import compile_model
 
 H = W = 32
 T = 3
@@ -90,7 +91,7 @@ def test_bind_step_compiles_as_one_graph_and_matches_eager(backend, device, comp
     if compiler == "aot_eager":
         compiled, tol = torch.compile(pol, backend="aot_eager", fullgraph=True), TOL
     else:
-        compiled, tol = torch.compile(pol, mode=compiler, fullgraph=True), TOL_INDUCTOR
+        compiled, tol = compile_model(pol, compiler, fullgraph=True), TOL_INDUCTOR  # as the trainer compiles
     with _no_tf32():
         for _ in range(3 if compiler == "reduce-overhead" else 1):  # warm-up, record, then a replayed graph
             loss_c, grads_c = step(compiled)

@@ -707,3 +707,22 @@ def test_augment_trains_and_a_checkpoint_from_before_it_resumes(tmp_path, datase
         train(tiny_cfg(tmp_path / "old", "act", steps=3, source=str(dataset), resume=True))
     resumed = train(tiny_cfg(tmp_path / "old", "act", steps=3, source=str(dataset), resume=True, augment="off"))
     assert load_checkpoint(resumed / LAST)["step"] == 3
+
+
+def test_compile_model_turns_inductor_mix_order_reduction_off_unless_the_environment_names_it(monkeypatch):
+    """The trainer's compile (`compile_model`) disables inductor's mix-order reduction (a GPU fusion with known silent
+    gradient bugs in this torch), and leaves it to TORCHINDUCTOR_MIX_ORDER_REDUCTION when that is set."""
+    import torch._inductor.config as inductor_config
+
+    from policy.train.config import MIX_ORDER_ENV, compile_model
+
+    monkeypatch.setattr(inductor_config.triton, "mix_order_reduction", True)
+    monkeypatch.delenv(MIX_ORDER_ENV, raising=False)
+    lin = torch.nn.Linear(2, 2)
+    compiled = compile_model(lin, "default")
+    assert inductor_config.triton.mix_order_reduction is False
+    assert isinstance(compiled, torch.nn.Module) and compiled._orig_mod is lin
+    monkeypatch.setattr(inductor_config.triton, "mix_order_reduction", True)
+    monkeypatch.setenv(MIX_ORDER_ENV, "1")
+    compile_model(lin, "reduce-overhead")
+    assert inductor_config.triton.mix_order_reduction is True

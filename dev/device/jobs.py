@@ -251,10 +251,16 @@ JOBS = [
     # every gradient off and has a row of inductor without CUDA graphs, so this run says which of the two it is.
     # (cold, five cases did not finish in 150 s; these are seven: opcheck, and both factored samplers under aot_eager,
     # inductor alone and inductor with CUDA graphs; the torch backend's passed on the H200)
-    {"name": "compile_tests_cuda", "est_s": 360, "done": None,
-     "cmd": "timeout -s TERM 360 python3 -m pytest -q -rA -p no:cacheprovider tests/test_compile.py "
+    # Since then the trainer compiles with inductor's mix-order reduction off (`compile_model`: a GPU-only fusion with
+    # known silent gradient bugs in this torch); the second run turns it back on for the failing case: if only that
+    # one fails, the fusion was the cause.
+    {"name": "compile_tests_cuda", "est_s": 420, "done": None,
+     "cmd": "timeout -s TERM 330 python3 -m pytest -q -rA -p no:cacheprovider tests/test_compile.py "
             "-k 'cuda and (opcheck or factored)' --tb=line 2>&1 | grep -v -i warn | tail -30 "
-            "| tee $Q/compile_tests_cuda.log"},
+            "| tee $Q/compile_tests_cuda.log; "
+            "TORCHINDUCTOR_MIX_ORDER_REDUCTION=1 timeout -s TERM 90 python3 -m pytest -q -rA -p no:cacheprovider "
+            "tests/test_compile.py -k 'cuda and reduce and factored and not wgather' --tb=line 2>&1 "
+            "| grep -v -i warn | tail -8 | tee $Q/compile_tests_cuda_mix_order.log"},
     # timed on an H200 2026-12-24 (471 s with its tests): P32 15.09 ms graphed, P56 38.12, profile beside them
     {"name": "policy_speed_onegraph", "est_s": 480, "done": f"{M}/policy-speed-onegraph-h200-2026-12-24.jsonl",
      # first the custom ops' CUDA tests (opcheck; the compiled step, aot_eager and inductor with CUDA graphs,

@@ -37,6 +37,32 @@ def resolve_compile(mode: str, device, distributed: bool = False) -> str:
     return "reduce-overhead" if cuda and importlib.util.find_spec("triton") is not None else "off"
 
 
+MIX_ORDER_ENV = "TORCHINDUCTOR_MIX_ORDER_REDUCTION"
+
+
+def compile_model(model, mode: str, **kwargs):
+    """`torch.compile(model, mode=mode, **kwargs)` as a training run compiles its step (the trainer, the speed bench
+    and the compile tests all call this): with inductor's mix-order reduction off, unless TORCHINDUCTOR_MIX_ORDER_
+    REDUCTION is set in the environment (then inductor's own reading of it stands).
+
+    Why: that fusion (two reductions of one tensor, along rows and along columns, in one GPU kernel; inductor's
+    default since torch 2.10, GPU only) has silently miscomputed gradients, e.g. pytorch/pytorch#190796 (a conv
+    bias beside a broadcast per-channel add, BIND's `view_embed` pattern) and #193061, whose fix (#193103) the
+    torch 2.13 code here does not have. BIND's compiled factored step on an H200 (2026-12-24) gave `view_embed` a
+    gradient 6 % off eager's while inductor on the CPU, which never fuses so, matched; whether this fusion is the
+    cause is the queue's `compile_tests_cuda` question (run with and without it). Inductor's global config: it
+    holds for the process."""
+    import os
+
+    import torch
+
+    if MIX_ORDER_ENV not in os.environ:
+        import torch._inductor.config as inductor_config
+
+        inductor_config.triton.mix_order_reduction = False
+    return torch.compile(model, mode=mode, **kwargs)
+
+
 RUN_FILES = ("config.json", "metrics.jsonl", "summary.json", LAST)
 DEFAULT_RES = (128, 128)
 

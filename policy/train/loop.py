@@ -15,7 +15,14 @@ from bindgen.errors import ConfigError, Interrupted
 from bindgen.outdir import json_safe, write_text_atomic
 from policy.checkpoint import LAST, load_checkpoint, rng_state, save_checkpoint, set_rng_state
 from policy.train.augment import Augment, parse_augment
-from policy.train.config import TrainConfig, check_resumable, default_run_dir, find_resume, resolve_compile
+from policy.train.config import (
+    TrainConfig,
+    check_resumable,
+    compile_model,
+    default_run_dir,
+    find_resume,
+    resolve_compile,
+)
 from policy.train.run import (
     StopSignal,
     _all_gather,
@@ -105,7 +112,7 @@ def train(cfg: TrainConfig, source=None) -> Path:
         model = wrap_ddp(policy, dist) if dist.enabled else policy
         compile_mode = resolve_compile(cfg.compile, dist.device, dist.enabled)
         if compile_mode != "off":  # the step's model only: checkpoints, evaluations and the curriculum use `policy`
-            model = torch.compile(model, mode=compile_mode)
+            model = compile_model(model, compile_mode)
         optimizer = make_optimizer(policy, cfg)
         scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(s, cfg))
         if ckpt is not None:
