@@ -255,7 +255,9 @@ JOBS = [
     # known silent gradient bugs in this torch); the second run turns it back on for the failing case: if only that
     # one fails, the fusion was the cause.
     {"name": "compile_tests_cuda", "est_s": 420, "done": None,
-     "cmd": "timeout -s TERM 330 python3 -m pytest -q -rA -p no:cacheprovider tests/test_compile.py "
+     "cmd": "python3 -c 'import torch, triton; print(\"torch\", torch.__version__, \"triton\", triton.__version__)' "
+            "| tee $Q/compile_tests_cuda_versions.log; "
+            "timeout -s TERM 330 python3 -m pytest -q -rA -p no:cacheprovider tests/test_compile.py "
             "-k 'cuda and (opcheck or factored)' --tb=line 2>&1 | grep -v -i warn | tail -30 "
             "| tee $Q/compile_tests_cuda.log; "
             "TORCHINDUCTOR_MIX_ORDER_REDUCTION=1 timeout -s TERM 90 python3 -m pytest -q -rA -p no:cacheprovider "
