@@ -282,15 +282,17 @@ JOBS = [
     # 2026-12-24). scorer_sampler="warp" samples the other view with the Warp gather (binned backward, measured
     # 1.4-2.1x grid_sample's fwd+bwd in bench/kernels.py): the scorer alone against ref_gather.py, then the step at
     # P56 and P32, grid_sample and Warp sampling in the same run (at P56 also with TF32 for its float32 GEMM, 1.16 ms)
-    {"name": "wgather_speed", "est_s": 480, "done": None,
+    {"name": "wgather_speed", "est_s": 330, "done": None,
      "cmd": f"python3 {REF} | tee $Q/ref_gather.jsonl; OUT=$Q python3 bench/scorer.py --iters 5 --shapes reference "
             "train_b64_p32 --cases factored_bf16_keep factored_bf16_keep_wgather; "
             "python3 bench/policy_speed.py --policies bind --batch 64 --steps 20 --grid 56 "
             "--backend factored+amp+keep+cgraph factored+amp+keep+wgather+cgraph factored+amp+keep+wgather+tf32+cgraph "
-            "| tee $Q/policy_speed_wgather.jsonl; "
-            "python3 bench/policy_speed.py --policies bind --batch 64 --steps 20 "
+            "| tee $Q/policy_speed_wgather.jsonl"},
+    # (the P32 pair, after: its step target is met, 15.09 ms; two more cold compiles of ~80 s each)
+    {"name": "wgather_speed_p32", "est_s": 200, "done": None,
+     "cmd": "python3 bench/policy_speed.py --policies bind --batch 64 --steps 20 "
             "--backend factored+amp+keep+cgraph factored+amp+keep+wgather+cgraph "
-            "| tee -a $Q/policy_speed_wgather.jsonl"},
+            "| tee $Q/policy_speed_wgather_p32.jsonl"},
     # ---- issues 16 / 23 side by side (14 processes at most): (1) the OOD-object question of headline3 (2026-12-23,
     # fourth session: with shifts and color, 94.7 / 84.5 / 58.7 timed; without augmentation 93.3 / 93.5 / 44.8): the
     # same defaults with color jitter alone, 3 seeds, every split, both protocols; if it keeps the grid and the OOD
