@@ -50,6 +50,17 @@ ABL4_BG = "(" + resumable("abl4", "python3 bench/ablation.py --root $Q/abl4 --jo
 """The augment_color ablation (3 seeds, every split, both protocols) in the background of a science call."""
 
 
+_COMPILE_TESTS = (
+    "python3 -c 'import torch, triton; print(\"torch\", torch.__version__, \"triton\", triton.__version__)' "
+    "| tee $Q/compile_tests_cuda_versions.log; "
+    "timeout -s TERM 330 python3 -m pytest -q -rA -p no:cacheprovider tests/test_compile.py "
+    "-k 'cuda and (opcheck or factored)' --tb=line 2>&1 | grep -v -i warn | tail -30 "
+    "| tee $Q/compile_tests_cuda.log; "
+    "TORCHINDUCTOR_MIX_ORDER_REDUCTION=1 timeout -s TERM 90 python3 -m pytest -q -rA -p no:cacheprovider "
+    "tests/test_compile.py -k 'cuda and reduce and factored and not wgather' --tb=line 2>&1 "
+    "| grep -v -i warn | tail -8 | tee $Q/compile_tests_cuda_mix_order.log")
+"""The one-graph step's CUDA tests (see compile_tests_cuda)."""
+
 JOBS = [
     # ---- issue 17: the scorer's CUDA tests and timing, the torch baseline in the same call -----------------
     {"name": "scorer_tests_cuda", "est_s": 60, "done": f"{M}/scorer-tests-cuda-h100-2026-12-21.log",
@@ -255,14 +266,12 @@ JOBS = [
     # known silent gradient bugs in this torch); the second run turns it back on for the failing case: if only that
     # one fails, the fusion was the cause.
     {"name": "compile_tests_cuda", "est_s": 420, "done": None,
-     "cmd": "python3 -c 'import torch, triton; print(\"torch\", torch.__version__, \"triton\", triton.__version__)' "
-            "| tee $Q/compile_tests_cuda_versions.log; "
-            "timeout -s TERM 330 python3 -m pytest -q -rA -p no:cacheprovider tests/test_compile.py "
-            "-k 'cuda and (opcheck or factored)' --tb=line 2>&1 | grep -v -i warn | tail -30 "
-            "| tee $Q/compile_tests_cuda.log; "
-            "TORCHINDUCTOR_MIX_ORDER_REDUCTION=1 timeout -s TERM 90 python3 -m pytest -q -rA -p no:cacheprovider "
-            "tests/test_compile.py -k 'cuda and reduce and factored and not wgather' --tb=line 2>&1 "
-            "| grep -v -i warn | tail -8 | tee $Q/compile_tests_cuda_mix_order.log"},
+     "cmd": _COMPILE_TESTS},
+    # the same tests with the augment_color ablation's trainings behind them (nice'd: the tests' compiles come
+    # first), so a call's minutes past the tests go to issue 16; correctness only, no timing is taken in this call
+    {"name": "tests_abl4", "est_s": 420, "done": None,
+     "cmd": ABL4_BG.replace("python3 bench/ablation.py", "nice -n 10 python3 bench/ablation.py")
+            + "(" + _COMPILE_TESTS + "); wait; tail -n 25 $Q/abl4.out"},
     # timed on an H200 2026-12-24 (471 s with its tests): P32 15.09 ms graphed, P56 38.12, profile beside them
     {"name": "policy_speed_onegraph", "est_s": 480, "done": f"{M}/policy-speed-onegraph-h200-2026-12-24.jsonl",
      # first the custom ops' CUDA tests (opcheck; the compiled step, aot_eager and inductor with CUDA graphs,
