@@ -267,6 +267,21 @@ JOBS = [
     # one fails, the fusion was the cause.
     {"name": "compile_tests_cuda", "est_s": 420, "done": None,
      "cmd": _COMPILE_TESTS},
+    # ---- issue 17 for a call of ~450 s (2026-12-24, third session: machines taken back, starts refused): the scorer
+    # against ref_gather.py, the P56 step with grid_sample and with the Warp sampler, then the failing compile case
+    # with mix-order reduction off (the workaround) and on; TF32 last, as time allows. Each record is written as it
+    # completes, so a call stopped at its limit keeps what finished.
+    {"name": "short17", "est_s": 300, "done": None,
+     "cmd": f"python3 {REF} | tee $Q/ref_gather.jsonl; OUT=$Q python3 bench/scorer.py --iters 5 --shapes reference "
+            "train_b64_p32 --cases factored_bf16_keep factored_bf16_keep_wgather; "
+            "python3 bench/policy_speed.py --policies bind --batch 64 --steps 20 --grid 56 "
+            "--backend factored+amp+keep+cgraph factored+amp+keep+wgather+cgraph "
+            "| tee $Q/policy_speed_wgather.jsonl; "
+            "for m in 0 1; do TORCHINDUCTOR_MIX_ORDER_REDUCTION=$m timeout -s TERM 120 python3 -m pytest -q -rA "
+            "-p no:cacheprovider tests/test_compile.py -k 'cuda and reduce and factored and not wgather' --tb=line "
+            "2>&1 | grep -v -i warn | tail -8 | tee $Q/compile_tests_cuda_mix_order_$m.log; done; "
+            "python3 bench/policy_speed.py --policies bind --batch 64 --steps 20 --grid 56 "
+            "--backend factored+amp+keep+wgather+tf32+cgraph | tee -a $Q/policy_speed_wgather.jsonl"},
     # the same tests with the augment_color ablation's trainings behind them (nice'd: the tests' compiles come
     # first), so a call's minutes past the tests go to issue 16; correctness only, no timing is taken in this call
     {"name": "tests_abl4", "est_s": 420, "done": None,
