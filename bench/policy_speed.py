@@ -87,8 +87,8 @@ def profile_steps(step, n: int, cuda: bool, top: int = 12) -> tuple[list[dict], 
 
 
 def policy_overrides(name: str, backend: str, grid: int | None = None) -> dict:
-    """The config overrides a backend word names: BACKEND[+amp][+keep][+logits][+wgather][+compile|+cgraph] (BIND's
-    scorer; +wgather: scorer_sampler "warp"; others: {})."""
+    """The config overrides a backend word names: BACKEND[+amp][+keep][+logits][+wgather|+gsample][+compile|+cgraph]
+    (BIND's scorer; +wgather / +gsample: scorer_sampler "warp" (the default) / "grid_sample"; others: {})."""
     be, *flags = backend.split("+")
     cfg = {"backend": be, "scorer_amp": "amp" in flags} if name == "bind" else {}
     if name == "bind" and "keep" in flags:
@@ -97,6 +97,8 @@ def policy_overrides(name: str, backend: str, grid: int | None = None) -> dict:
         cfg["scorer_fused_ce"] = False
     if name == "bind" and "wgather" in flags:
         cfg["scorer_sampler"] = "warp"
+    if name == "bind" and "gsample" in flags:
+        cfg["scorer_sampler"] = "grid_sample"
     if name == "bind" and grid:
         cfg["pixel_grid"] = grid
     return cfg

@@ -284,10 +284,12 @@ class BindConfig(PolicyConfig):
             adds in a fixed order, so gradients are bit-reproducible run to run on CUDA too (grid_sample's
             backward adds with atomics); slower (`bench/scorer.py`'s `*_det` cases). The Warp backends are
             deterministic already.
-        scorer_sampler: Backend "factored": how each candidate samples the other view's map, "grid_sample"
-            (default) or "warp" (the Warp gather: its backward sorts instead of adding with atomics, so it is
-            bit-reproducible; `factored.score_volume`'s `sampler`). Not yet timed in a training step: grid_sample's
-            backward is a quarter of the graphed B64 P56 step (H200, 2026-12-24, docs/kernels.md).
+        scorer_sampler: Backend "factored": how each candidate samples the other view's map, "warp" (default
+            since 2026-12-24: the Warp gather, projecting in the kernel; its backward sorts instead of adding
+            with atomics, so it is bit-reproducible) or "grid_sample" (torch's; its backward was a quarter of
+            the graphed B64 P56 step). `factored.score_volume`'s `sampler`; the same function within 1e-5.
+            Measured on an H200 in one call (2026-12-24): scorer fwd+bwd 13.59 -> 12.81 ms at the reference
+            shape and 17.33 -> 13.96 ms at B64 P32; the eager B64 P56 step 58.49 -> 52.00 ms (docs/kernels.md).
         scorer_fused_ce: Backend "tiled": fuse the translation cross-entropy into the tiled kernels in training
             (`factored.cross_entropy_volume`: each ray's logits reduce on chip, the backward recomputes them), so
             the (B, T, V) logits and their gradient are never written; False scores with the logits kernel and
@@ -318,7 +320,7 @@ class BindConfig(PolicyConfig):
     scorer_amp: bool | None = None
     scorer_recompute: bool = False
     scorer_deterministic: bool = False
-    scorer_sampler: str = "grid_sample"
+    scorer_sampler: str = "warp"
     scorer_fused_ce: bool = True
 
     def __post_init__(self):

@@ -53,11 +53,11 @@ ABL4_BG = "(" + resumable("abl4", "python3 bench/ablation.py --root $Q/abl4 --jo
 _COMPILE_TESTS = (
     "python3 -c 'import torch, triton; print(\"torch\", torch.__version__, \"triton\", triton.__version__)' "
     "| tee $Q/compile_tests_cuda_versions.log; "
-    "timeout -s TERM 330 python3 -m pytest -q -rA -p no:cacheprovider tests/test_compile.py "
-    "-k 'cuda and (opcheck or factored)' --tb=line 2>&1 | grep -v -i warn | tail -30 "
+    "timeout -s TERM 330 python3 -m pytest -q -rA -p no:cacheprovider tests/test_compile.py tests/test_factored.py "
+    "-k 'cuda and (opcheck or factored or sampler or bitwise)' --tb=line 2>&1 | grep -v -i warn | tail -30 "
     "| tee $Q/compile_tests_cuda.log; "
     "TORCHINDUCTOR_MIX_ORDER_REDUCTION=1 timeout -s TERM 90 python3 -m pytest -q -rA -p no:cacheprovider "
-    "tests/test_compile.py -k 'cuda and reduce and factored and not wgather' --tb=line 2>&1 "
+    "tests/test_compile.py -k 'cuda and reduce and factored and gsample' --tb=line 2>&1 "
     "| grep -v -i warn | tail -8 | tee $Q/compile_tests_cuda_mix_order.log")
 """The one-graph step's CUDA tests (see compile_tests_cuda)."""
 
@@ -267,21 +267,12 @@ JOBS = [
     # one fails, the fusion was the cause.
     {"name": "compile_tests_cuda", "est_s": 420, "done": None,
      "cmd": _COMPILE_TESTS},
-    # ---- issue 17 for a call of ~450 s (2026-12-24, third session: machines taken back, starts refused): the scorer
-    # against ref_gather.py, the P56 step with grid_sample and with the Warp sampler, then the failing compile case
-    # with mix-order reduction off (the workaround) and on; TF32 last, as time allows. Each record is written as it
-    # completes, so a call stopped at its limit keeps what finished.
-    {"name": "short17", "est_s": 300, "done": None,
+    # ---- issue 17 for a call of ~450 s (2026-12-24, third session: machines taken back, starts refused). Ran its
+    # first part only (the scorer beside ref_gather.py; by hand after it: the P56 step eager with each sampler and
+    # TF32, and graphed with both levers, 32.32 ms); the rest went to wgather_speed.
+    {"name": "short17", "est_s": 300, "done": f"{M}/scorer-wgather-h200-2026-12-24.jsonl",
      "cmd": f"python3 {REF} | tee $Q/ref_gather.jsonl; OUT=$Q python3 bench/scorer.py --iters 5 --shapes reference "
-            "train_b64_p32 --cases factored_bf16_keep factored_bf16_keep_wgather; "
-            "python3 bench/policy_speed.py --policies bind --batch 64 --steps 20 --grid 56 "
-            "--backend factored+amp+keep+cgraph factored+amp+keep+wgather+cgraph "
-            "| tee $Q/policy_speed_wgather.jsonl; "
-            "for m in 0 1; do TORCHINDUCTOR_MIX_ORDER_REDUCTION=$m timeout -s TERM 120 python3 -m pytest -q -rA "
-            "-p no:cacheprovider tests/test_compile.py -k 'cuda and reduce and factored and not wgather' --tb=line "
-            "2>&1 | grep -v -i warn | tail -8 | tee $Q/compile_tests_cuda_mix_order_$m.log; done; "
-            "python3 bench/policy_speed.py --policies bind --batch 64 --steps 20 --grid 56 "
-            "--backend factored+amp+keep+wgather+tf32+cgraph | tee -a $Q/policy_speed_wgather.jsonl"},
+            "train_b64_p32 --cases factored_bf16_keep factored_bf16_keep_wgather"},
     # the same tests with the augment_color ablation's trainings behind them (nice'd: the tests' compiles come
     # first), so a call's minutes past the tests go to issue 16; correctness only, no timing is taken in this call
     {"name": "tests_abl4", "est_s": 420, "done": None,
@@ -302,20 +293,18 @@ JOBS = [
             # above so that a profiler failing under CUDA graphs costs no timing record
             "OUT=$Q python3 bench/policy_speed.py --policies bind --batch 64 --steps 5 --grid 56 --profile 3 "
             "--backend factored+amp+keep+cgraph > $Q/policy_speed_p56_profile.jsonl 2>&1"},
-    # ---- issue 17: the P56 step's largest kernel is grid_sample's backward (24.8 % of the graphed step, H200
-    # 2026-12-24). scorer_sampler="warp" samples the other view with the Warp gather (binned backward, measured
-    # 1.4-2.1x grid_sample's fwd+bwd in bench/kernels.py): the scorer alone against ref_gather.py, then the step at
-    # P56 and P32, grid_sample and Warp sampling in the same run (at P56 also with TF32 for its float32 GEMM, 1.16 ms)
-    {"name": "wgather_speed", "est_s": 330, "done": None,
-     "cmd": f"python3 {REF} | tee $Q/ref_gather.jsonl; OUT=$Q python3 bench/scorer.py --iters 5 --shapes reference "
-            "train_b64_p32 --cases factored_bf16_keep factored_bf16_keep_wgather; "
-            "python3 bench/policy_speed.py --policies bind --batch 64 --steps 20 --grid 56 "
-            "--backend factored+amp+keep+cgraph factored+amp+keep+wgather+cgraph factored+amp+keep+wgather+tf32+cgraph "
+    # ---- issue 17: the P56 step's largest kernel was grid_sample's backward (24.8 % of the graphed step, H200
+    # 2026-12-24), so scorer_sampler="warp" is the default since (the scorer and the eager step measured faster in
+    # one call: docs/measurements/*wgather*-h200-2026-12-24*) and the trainer's bf16 runs use TF32 for the float32
+    # GEMMs. Graphed, in one run: grid_sample, the Warp sampler, and both levers (32.32 ms alone in a later call);
+    # then the P32 pair (its target, <= 20 ms, was met with grid_sample: 15.09 ms)
+    {"name": "wgather_speed", "est_s": 260, "done": None,
+     "cmd": "python3 bench/policy_speed.py --policies bind --batch 64 --steps 20 --grid 56 --backend "
+            "factored+amp+keep+gsample+cgraph factored+amp+keep+wgather+cgraph factored+amp+keep+wgather+tf32+cgraph "
             "| tee $Q/policy_speed_wgather.jsonl"},
-    # (the P32 pair, after: its step target is met, 15.09 ms; two more cold compiles of ~80 s each)
     {"name": "wgather_speed_p32", "est_s": 200, "done": None,
      "cmd": "python3 bench/policy_speed.py --policies bind --batch 64 --steps 20 "
-            "--backend factored+amp+keep+cgraph factored+amp+keep+wgather+cgraph "
+            "--backend factored+amp+keep+gsample+cgraph factored+amp+keep+wgather+tf32+cgraph "
             "| tee $Q/policy_speed_wgather_p32.jsonl"},
     # ---- issues 16 / 23 side by side (14 processes at most): (1) the OOD-object question of headline3 (2026-12-23,
     # fourth session: with shifts and color, 94.7 / 84.5 / 58.7 timed; without augmentation 93.3 / 93.5 / 44.8): the

@@ -94,7 +94,8 @@ class TrainConfig:
             none); a path: continue from that checkpoint file or run directory.
         overwrite: Replace a run directory that already has a checkpoint (instead of an error).
         device: "cpu", "cuda", "cuda:N" or None (CUDA when available); under torchrun cuda:LOCAL_RANK.
-        amp: "auto" (bf16 autocast on CUDA, off on CPU), "bf16" or "off".
+        amp: "auto" (bf16 autocast on CUDA, off on CPU), "bf16" or "off". On CUDA, mixed precision also
+            runs the float32 matrix products autocast leaves on TF32 tensor cores (for the run's duration).
         scene: Registered scene of the stream source.
         pool: Stream: a fixed pool of exactly this many demos (the first successful ones of the
             seed, the same every run), or None for an endless stream of new demos.

@@ -61,6 +61,7 @@ def train(cfg: TrainConfig, source=None) -> Path:
         run_dir = Path(cfg.resume) if Path(cfg.resume).is_dir() else Path(cfg.resume).parent
     own_source = source is None
     stop = StopSignal()
+    tf32_before = None  # torch's TF32 matmul flag as it was, while this run changed it
     created: list[Path] = []
     try:
         stop.__enter__()
@@ -126,6 +127,12 @@ def train(cfg: TrainConfig, source=None) -> Path:
                 source.sample_rng.set_state(samplers[dist.rank])
         amp = cfg.amp == "bf16" or (cfg.amp == "auto" and dist.device.type == "cuda")
         autocast = (lambda: torch.autocast(dist.device.type, dtype=torch.bfloat16)) if amp else nullcontext
+        if amp and dist.device.type == "cuda":
+            # Mixed precision also lets the float32 GEMMs autocast leaves (the scorer's logits, kept float32) run
+            # on TF32 tensor cores: 1.16 ms of the graphed B64 P56 step without, 52.00 -> 49.93 ms eager (H200,
+            # 2026-12-24, docs/kernels.md). Restored when the run ends (`finally` below).
+            tf32_before = torch.backends.cuda.matmul.allow_tf32
+            torch.backends.cuda.matmul.allow_tf32 = True
         train_dict = cfg.to_dict()
         if dist.main:
             write_text_atomic(run_dir / "config.json", json.dumps(json_safe(
@@ -253,6 +260,8 @@ def train(cfg: TrainConfig, source=None) -> Path:
         raise
     finally:
         stop.__exit__()
+        if tf32_before is not None:
+            torch.backends.cuda.matmul.allow_tf32 = tf32_before
         if own_source and source is not None:
             source.close()
         if dist.enabled and torch.distributed.is_initialized():
