@@ -88,7 +88,8 @@ def profile_steps(step, n: int, cuda: bool, top: int = 12) -> tuple[list[dict], 
 
 def policy_overrides(name: str, backend: str, grid: int | None = None) -> dict:
     """The config overrides a backend word names: BACKEND[+amp][+keep][+logits][+wgather|+gsample][+compile|+cgraph]
-    (BIND's scorer; +wgather / +gsample: scorer_sampler "warp" (the default) / "grid_sample"; others: {})."""
+    (BIND's scorer; +wgather / +gsample: scorer_sampler "warp" / "grid_sample", where the default, "auto", is
+    "warp" on CUDA; others: {})."""
     be, *flags = backend.split("+")
     cfg = {"backend": be, "scorer_amp": "amp" in flags} if name == "bind" else {}
     if name == "bind" and "keep" in flags:

@@ -22,7 +22,7 @@ from bindgen.options import is_int, is_number
 BACKBONES = ("cnn", "vit")
 NORMALIZATIONS = ("mean_std", "min_max")
 BIND_BACKENDS = ("auto", "torch", "warp", "fused", "factored", "tiled")
-SCORER_SAMPLERS = ("grid_sample", "warp")
+SCORER_SAMPLERS = ("auto", "grid_sample", "warp")
 """BindConfig.scorer_sampler's choices (`policy.bind_ops.factored.score_volume`'s `sampler`)."""
 QUERY_CONDITIONS = ("none", "gripper", "state", "global", "global_state", "tcp_global")
 Z_PAD = 0.05
@@ -284,12 +284,14 @@ class BindConfig(PolicyConfig):
             adds in a fixed order, so gradients are bit-reproducible run to run on CUDA too (grid_sample's
             backward adds with atomics); slower (`bench/scorer.py`'s `*_det` cases). The Warp backends are
             deterministic already.
-        scorer_sampler: Backend "factored": how each candidate samples the other view's map, "warp" (default
-            since 2026-12-24: the Warp gather, projecting in the kernel; its backward sorts instead of adding
-            with atomics, so it is bit-reproducible) or "grid_sample" (torch's; its backward was a quarter of
-            the graphed B64 P56 step). `factored.score_volume`'s `sampler`; the same function within 1e-5.
-            Measured on an H200 in one call (2026-12-24): scorer fwd+bwd 13.59 -> 12.81 ms at the reference
-            shape and 17.33 -> 13.96 ms at B64 P32; the eager B64 P56 step 58.49 -> 52.00 ms (docs/kernels.md).
+        scorer_sampler: Backend "factored": how each candidate samples the other view's map: "warp" (the Warp
+            gather, projecting in the kernel; its backward sorts instead of adding with atomics, so it is
+            bit-reproducible), "grid_sample" (torch's; its backward was a quarter of the graphed B64 P56 step),
+            or "auto" (default since 2026-12-24): "warp" on CUDA, "grid_sample" on the CPU, the faster on each.
+            `factored.score_volume`'s `sampler`; the same function within 1e-5, so a checkpoint moves between
+            devices. Measured, same call each: on an H200 (2026-12-24) scorer fwd+bwd 13.59 -> 12.81 ms at the
+            reference shape and 17.33 -> 13.96 ms at B64 P32, the eager B64 P56 step 58.49 -> 52.00 ms; on 2 CPU
+            cores (B8 P32) the Warp one is the slower, a step 1.92 -> 2.08 s (docs/kernels.md).
         scorer_fused_ce: Backend "tiled": fuse the translation cross-entropy into the tiled kernels in training
             (`factored.cross_entropy_volume`: each ray's logits reduce on chip, the backward recomputes them), so
             the (B, T, V) logits and their gradient are never written; False scores with the logits kernel and
@@ -320,7 +322,7 @@ class BindConfig(PolicyConfig):
     scorer_amp: bool | None = None
     scorer_recompute: bool = False
     scorer_deterministic: bool = False
-    scorer_sampler: str = "warp"
+    scorer_sampler: str = "auto"
     scorer_fused_ce: bool = True
 
     def __post_init__(self):

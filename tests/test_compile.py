@@ -59,7 +59,7 @@ def test_the_warp_ops_pass_torch_opcheck(device):
                               (feats.requires_grad_(), pts, K, Tw, IMAGE[0], IMAGE[1], deterministic))
 
 
-@pytest.mark.parametrize("backend", ["factored", "torch", "factored+gsample"])
+@pytest.mark.parametrize("backend", ["factored+gsample", "torch", "factored+wgather"])
 @pytest.mark.parametrize("device, compiler", [
     ("cpu", "aot_eager"),
     pytest.param("cuda", "aot_eager", marks=CUDA),
@@ -76,7 +76,8 @@ def test_bind_step_compiles_as_one_graph_and_matches_eager(backend, device, comp
     batch = {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
     torch.manual_seed(0)
     be, *flags = backend.split("+")
-    extra = {"scorer_sampler": "grid_sample"} if "gsample" in flags else {}  # "factored": the default, "warp"
+    # both samplers by name (the default, "auto", is the Warp one on CUDA and grid_sample on the CPU)
+    extra = {"scorer_sampler": "grid_sample" if "gsample" in flags else "warp"} if flags else {}
     pol = make_policy("bind", dict(TINY, backend=be, **extra), stats=stats).to(device).train()
     pol.backbone.eval()  # no dropout anywhere: both runs must see the same function (GroupNorm has no batch state)
 

@@ -148,8 +148,8 @@ def test_gather_sampling_equals_grid_sample(hw):
 def test_deterministic_scoring_matches_the_default_path(device):
     """deterministic=True changes how the maps are sampled and their gradient summed, not the result."""
     data = setup(device, seed=4)
-    a, ga = factored_run(*data)
-    b, gb = factored_run(*data, deterministic=True)
+    a, ga = factored_run(*data, sampler="grid_sample")  # deterministic applies to grid_sample's sampling
+    b, gb = factored_run(*data, sampler="grid_sample", deterministic=True)
     valid = data[3][:, None, :].expand_as(a)
     assert torch.equal(a[~valid], b[~valid])
     assert max_rel_err(b[valid].cpu(), a[valid].cpu()) < 1e-5
@@ -162,7 +162,7 @@ def test_warp_sampler_matches_grid_sample_and_the_reference(device):
     """sampler="warp" samples the other view with the Warp gather (projection in the kernel, binned backward):
     the grid_sample path's logits and gradients up to float rounding, and the float64 reference's."""
     data = setup(device, seed=6)
-    a, ga = factored_run(*data)
+    a, ga = factored_run(*data, sampler="grid_sample")
     b, gb = factored_run(*data, sampler="warp")
     ref, gref = reference_run(*data)
     valid = data[3][:, None, :].expand_as(a)
@@ -174,15 +174,24 @@ def test_warp_sampler_matches_grid_sample_and_the_reference(device):
         assert rel_err(x.cpu().double(), r) < TOL
 
 
+@pytest.mark.parametrize("device", devices())
+def test_auto_sampler_is_warp_on_cuda_and_grid_sample_on_the_cpu(device):
+    """The default, "auto", is the faster sampler of each device (measured: docs/kernels.md): bit for bit."""
+    data = setup(device, seed=7)
+    a, ga = factored_run(*data)
+    b, gb = factored_run(*data, sampler="warp" if device == "cuda" else "grid_sample")
+    assert torch.equal(a, b) and all(torch.equal(x, y) for x, y in zip(ga, gb, strict=True))
+
+
 def test_an_unknown_sampler_is_refused():
     data = setup("cpu")
-    with pytest.raises(ConfigError, match="'bilinear' is not one of grid_sample, warp"):
+    with pytest.raises(ConfigError, match="'bilinear' is not one of auto, grid_sample, warp"):
         factored_run(*data, sampler="bilinear")
 
 
 @pytest.mark.gpu
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
-@pytest.mark.parametrize("kw", [dict(deterministic=True), dict(sampler="warp")])
+@pytest.mark.parametrize("kw", [dict(deterministic=True, sampler="grid_sample"), dict(sampler="warp")])
 def test_deterministic_backward_is_bitwise_reproducible_on_cuda(kw):
     """On CUDA grid_sample's backward adds with atomics; deterministic=True, and the Warp sampler's binned
     backward, give the same gradients bit for bit run to run (at a size where many candidates share map pixels)."""

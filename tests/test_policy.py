@@ -894,17 +894,17 @@ def test_bind_factored_deterministic_agrees_with_the_default(batch, stats):
 
 
 @pytest.mark.skipif(not _warp_ok(), reason="Warp kernels (policy.bind_ops.kernels) not importable")
-@pytest.mark.parametrize("backend", ["warp", "fused", "factored", "factored+gsample", "tiled", "tiled+logits"])
+@pytest.mark.parametrize("backend", ["warp", "fused", "factored", "factored+wgather", "tiled", "tiled+logits"])
 def test_bind_backends_agree_with_torch(batch, stats, backend):
     """Same weights, same batch: loss, backbone gradients and probabilities match the torch reference ("tiled"
-    with its cross-entropy fused into the kernels, "tiled+logits" with scorer_fused_ce=False, "factored" sampling the
-    other view with the Warp gather (the default), "factored+gsample" with grid_sample)."""
+    with its cross-entropy fused into the kernels, "tiled+logits" with scorer_fused_ce=False, "factored" with the
+    default sampler ("auto": grid_sample on the CPU), "factored+wgather" with the Warp gather (sampler "warp"))."""
     out = {}
     for be in ("torch", backend):
         torch.manual_seed(0)
         kw = dict(backend=be.split("+")[0], scorer_fused_ce="+logits" not in be)
-        if "+gsample" in be:
-            kw["scorer_sampler"] = "grid_sample"
+        if "+wgather" in be:
+            kw["scorer_sampler"] = "warp"
         pol = make_policy("bind", tiny("bind", scorer_hidden=(16, 16), **kw), stats=stats)
         loss, _ = pol(batch)
         loss.backward()

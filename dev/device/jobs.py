@@ -294,9 +294,10 @@ JOBS = [
             "OUT=$Q python3 bench/policy_speed.py --policies bind --batch 64 --steps 5 --grid 56 --profile 3 "
             "--backend factored+amp+keep+cgraph > $Q/policy_speed_p56_profile.jsonl 2>&1"},
     # ---- issue 17: the P56 step's largest kernel was grid_sample's backward (24.8 % of the graphed step, H200
-    # 2026-12-24), so scorer_sampler="warp" is the default since (the scorer and the eager step measured faster in
-    # one call: docs/measurements/*wgather*-h200-2026-12-24*) and the trainer's bf16 runs use TF32 for the float32
-    # GEMMs. Graphed, in one run: grid_sample, the Warp sampler, and both levers (32.32 ms alone in a later call);
+    # 2026-12-24), so scorer_sampler="auto" (the Warp one on CUDA) is the default since (the scorer and the eager
+    # step measured faster in one call: docs/measurements/*wgather*-h200-2026-12-24*) and the trainer's bf16 runs
+    # use TF32 for the float32 GEMMs.
+    # Graphed, in one run: grid_sample, the Warp sampler, and both levers (32.32 ms alone in a later call);
     # then the P32 pair (its target, <= 20 ms, was met with grid_sample: 15.09 ms)
     {"name": "wgather_speed", "est_s": 260, "done": None,
      "cmd": "python3 bench/policy_speed.py --policies bind --batch 64 --steps 20 --grid 56 --backend "

@@ -159,7 +159,7 @@ def score_volume(
     chunk_elems: int = CHUNK_ELEMS,
     deterministic: bool = False,
     tiled: bool = False,
-    sampler: str = "grid_sample",
+    sampler: str = "auto",
 ) -> torch.Tensor:
     """Logits of every candidate of a candidate volume for every chunk step, with `scorer`'s weights.
 
@@ -185,7 +185,8 @@ def score_volume(
             kernel per direction (`kernels/tiled.py`: activations on chip, GEMM operands in bf16 under a bf16
             autocast, else float32); two views and two hidden layers only. `recompute` and `deterministic` do not
             apply (the kernel recomputes per tile; its map gradient adds with atomics).
-        sampler: How the other views are sampled per candidate: "grid_sample" (torch's; its CUDA backward adds
+        sampler: How the other views are sampled per candidate: "auto" (the Warp gather on CUDA, grid_sample on
+            the CPU: the faster of the two on each, measured), "grid_sample" (torch's; its CUDA backward adds
             the map gradient with float atomics, 24.8 % of the graphed B64 P56 step on an H200, 2026-12-24) or
             "warp" (`ops.gather_features` on Warp: the projection in the kernel, the map gradient by the binned,
             sort-based backward: bit-reproducible, and 1.4-2.1x grid_sample's fwd+bwd in `bench/kernels.py`,
@@ -196,6 +197,8 @@ def score_volume(
     """
     if sampler not in SCORER_SAMPLERS:
         raise ConfigError(f"sampler: {sampler!r} is not one of {', '.join(SCORER_SAMPLERS)}")
+    if sampler == "auto":
+        sampler = "warp" if feats.is_cuda else "grid_sample"
     t = _terms(scorer, points, z, valid, feats, K, T_w2c, image_size, queries, grid, n_heights, deterministic, tiled)
     H, W, dev, B, N, P, D, lins, cdt = t.H, t.W, t.dev, t.B, t.N, t.P, t.D, t.lins, t.cdt
     f32, W1_views, a_own, a_pe, q_w, q_b = t.f32, t.W1_views, t.a_own, t.a_pe, t.q_w, t.q_b
