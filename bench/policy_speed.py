@@ -13,7 +13,8 @@ does not depend on content).
     PYTHONPATH=$PWD python bench/policy_speed.py --policies bind --backend factored+amp+keep+tf32+cgraph
 
 A `+tf32` flag lets the case's float32 GEMMs run on TF32 tensor cores (`torch.backends.cuda.matmul.allow_tf32`;
-the trainer keeps torch's default, off; cuDNN's convolutions use TF32 by default already), for that case only.
+a bf16 training run on CUDA turns it on too, `policy/train/loop.py`; cuDNN's convolutions use TF32 by default
+already), for that case only.
 
 `--profile N` records N more training steps with torch.profiler and adds the ops with the most self time
 (device time on CUDA, CPU time on CPU) to the JSON line as `top_ops` [ms per step], and writes the whole table

@@ -45,9 +45,16 @@ BIND5_DS2 = resumable("ds2", "python3 -m bindgen.cli study data-scaling out=$Q/d
                              "ood=false steps=4000 batch=32 jobs=3 device=cuda eval=ik=warp > $Q/ds2.out 2>&1")
 """BIND from 5 demos, 3 seeds: the data-scaling study's own cells (ds2), so study_data_scaling finds them done."""
 
-ABL4_BG = "(" + resumable("abl4", "python3 bench/ablation.py --root $Q/abl4 --jobs 6 --steps 4000 --levers "
-                                  "augment_color --study-words 'seeds=0,1,2 eval=ik=warp' > $Q/abl4.out 2>&1") + ") & "
-"""The augment_color ablation (3 seeds, every split, both protocols) in the background of a science call."""
+
+def _abl4_bg(prefix: str = "") -> str:
+    """The augment_color ablation (3 seeds, every split, both protocols) in the background of a call; `prefix`
+    goes before its command (e.g. `nice -n 10`)."""
+    return "(" + resumable("abl4", f"{prefix}python3 bench/ablation.py --root $Q/abl4 --jobs 6 --steps 4000 "
+                                   "--levers augment_color --study-words 'seeds=0,1,2 eval=ik=warp' "
+                                   "> $Q/abl4.out 2>&1") + ") & "
+
+
+ABL4_BG = _abl4_bg()
 
 
 _COMPILE_TESTS = (
@@ -276,7 +283,7 @@ JOBS = [
     # the same tests with the augment_color ablation's trainings behind them (nice'd: the tests' compiles come
     # first), so a call's minutes past the tests go to issue 16; correctness only, no timing is taken in this call
     {"name": "tests_abl4", "est_s": 420, "done": None,
-     "cmd": ABL4_BG.replace("python3 bench/ablation.py", "nice -n 10 python3 bench/ablation.py")
+     "cmd": _abl4_bg("nice -n 10 ")
             + "(" + _COMPILE_TESTS + "); wait; tail -n 25 $Q/abl4.out"},
     # timed on an H200 2026-12-24 (471 s with its tests): P32 15.09 ms graphed, P56 38.12, profile beside them
     {"name": "policy_speed_onegraph", "est_s": 480, "done": f"{M}/policy-speed-onegraph-h200-2026-12-24.jsonl",
