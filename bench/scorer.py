@@ -14,6 +14,10 @@ gradient against the float32 torch reference (relative error and cosine similari
   bit-reproducible backward (`bitwise_repeat`: two backward passes gave the same map gradient bit for bit);
 * factored_bf16_keep_wgather: factored_bf16_keep sampling the other view with the Warp gather (`sampler="warp"`:
   projection in the kernel, binned backward) instead of grid_sample;
+* factored_bf16_keep_wgather_graphed: the same scorer as the trainer runs it on CUDA (`compile=auto`): its
+  forward through `policy.train.config.compile_model(mode="reduce-overhead")` (inductor fuses the elementwise
+  passes over the (B, V, hidden) activations; CUDA graphs on a GPU), the backward from autograd, graphed with it;
+  fwd+bwd only (`fwd_ms` null: an inference graph would be a second compile), compile time in `compile_s`;
 * tiled / tiled_bf16: the factored scorer's per-candidate part as Warp tile kernels (policy/bind_ops/kernels/tiled.py),
   float32 / bf16 GEMM operands (tensor cores on CUDA);
 * tiled_bf16_xent / tiled_bf16_ce: the training loss instead of the logits, against a random valid candidate per
@@ -41,6 +45,7 @@ from kernels import IMAGE, N_QUERIES, Timer, cameras  # noqa: E402
 
 from policy import bind_ops as ops  # noqa: E402
 from policy.bind_ops import factored  # noqa: E402
+from policy.train.config import compile_model  # noqa: E402
 
 SHAPES = {  # name: (B, N, P, D, C, map side)
     "reference": (16, 2, 56, 32, 32, 56),
@@ -50,7 +55,8 @@ SHAPES = {  # name: (B, N, P, D, C, map side)
 SMALL = {"small": (2, 2, 8, 4, 8, 8)}
 CPU = {"cpu_b4_p32_d8": (4, 2, 32, 8, 32, 32)}  # a CPU-sized shape (the training grid, fewer heights)
 CASES = ("ref", "ref_bf16", "factored", "factored_keep", "factored_bf16", "factored_bf16_keep", "factored_bf16_det",
-         "factored_bf16_keep_wgather", "tiled", "tiled_bf16", "tiled_bf16_xent", "tiled_bf16_ce")
+         "factored_bf16_keep_wgather", "factored_bf16_keep_wgather_graphed", "tiled", "tiled_bf16", "tiled_bf16_xent",
+         "tiled_bf16_ce")
 
 
 def emit(rec: dict) -> None:
@@ -85,7 +91,8 @@ def bench_shape(name, B, N, P, D, C, hw, device, timer, cases) -> None:
         amp = "bf16" in case
         keep = "_keep" in case
         det = case.endswith("_det")
-        sampler = "warp" if case.endswith("_wgather") else "grid_sample"
+        graphed = case.endswith("_graphed")
+        sampler = "warp" if case.removesuffix("_graphed").endswith("_wgather") else "grid_sample"
         f = feats.clone().requires_grad_()
 
         loss = case.endswith(("_xent", "_ce"))
@@ -105,14 +112,31 @@ def bench_shape(name, B, N, P, D, C, hw, device, timer, cases) -> None:
                                                              reduction="none").view(B, -1)
                 return out
 
-        def fb(fwd=fwd, f=f, loss=loss):
+        if graphed:
+            fwd = compile_model(fwd, "reduce-overhead")
+
+        def fb(fwd=fwd, f=f, loss=loss, graphed=graphed):
+            if graphed:  # a new step: the graph's outputs of the last call may be overwritten now
+                torch.compiler.cudagraph_mark_step_begin()
             out = fwd()
             (gf,) = torch.autograd.grad(out.sum() if loss else out, [f], None if loss else grad)
+            if graphed:  # the graph's own buffers: the next replay writes over them
+                out, gf = out.clone(), gf.clone()
             return out, gf
 
         try:
-            with torch.no_grad():
-                t_f = timer(fwd)
+            acc = {}
+            if graphed:
+                t0 = time.perf_counter()
+                for _ in range(3):  # compile; cudagraph trees record on a later call than the first
+                    fb()
+                if device.type == "cuda":
+                    torch.cuda.synchronize()
+                acc["compile_s"] = round(time.perf_counter() - t0, 1)
+                t_f = None
+            else:
+                with torch.no_grad():
+                    t_f = timer(fwd)
             t_fb = timer(fb)
             peak = None
             if device.type == "cuda":
@@ -126,7 +150,7 @@ def bench_shape(name, B, N, P, D, C, hw, device, timer, cases) -> None:
                 out, gf = fb()
             if case == "ref":
                 ref_logits, ref_grad = out.detach(), gf.detach()
-            acc = {"bitwise_repeat": bool(torch.equal(gf, fb()[1]))}  # the same map gradient, bit for bit?
+            acc["bitwise_repeat"] = bool(torch.equal(gf, fb()[1]))  # the same map gradient, bit for bit?
             if case.endswith("_xent"):
                 xent = out.detach(), gf.detach()
             if loss:
@@ -137,7 +161,8 @@ def bench_shape(name, B, N, P, D, C, hw, device, timer, cases) -> None:
                 ok = valid[:, None].expand_as(out)
                 acc.update(logits_rel_err=rel(out[ok], ref_logits[ok]), logits_cos=cosine(out[ok], ref_logits[ok]),
                            dfeats_rel_err=rel(gf, ref_grad), dfeats_cos=cosine(gf, ref_grad))
-            emit({"case": f"scorer/{case}", **shape, "fwd_ms": round(t_f, 3), "fwdbwd_ms": round(t_fb, 3),
+            t_f = None if t_f is None else round(t_f, 3)
+            emit({"case": f"scorer/{case}", **shape, "fwd_ms": t_f, "fwdbwd_ms": round(t_fb, 3),
                   "peak_above_inputs_GiB": None if peak is None else round(peak, 3), **acc})
             del out, gf
         except torch.cuda.OutOfMemoryError as e:
