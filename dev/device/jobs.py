@@ -277,7 +277,7 @@ JOBS = [
     # ---- issue 17: the scorer as the trainer runs it on CUDA (compiled, inductor's fused elementwise passes, CUDA
     # graphs) against its eager self and ref_gather.py in the same call: the ">= 5x" and "<= 3 ms" targets were
     # measured eager only (12.81 ms, 1.86x; 13.96 ms at B64 P32, H200 2026-12-24)
-    {"name": "scorer_graphed", "est_s": 200, "done": None,
+    {"name": "scorer_graphed", "est_s": 150, "done": None,
      "cmd": f"python3 {REF} | tee $Q/ref_gather_graphed.jsonl; OUT=$Q python3 bench/scorer.py --iters 10 --shapes "
             "reference train_b64_p32 --cases factored_bf16_keep_wgather factored_bf16_keep_wgather_graphed"},
     # ---- issue 17 for a call of ~450 s (2026-12-24, third session: machines taken back, starts refused). Ran its
