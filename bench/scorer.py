@@ -18,6 +18,7 @@ gradient against the float32 torch reference (relative error and cosine similari
   forward through `policy.train.config.compile_model(mode="reduce-overhead")` (inductor fuses the elementwise
   passes over the (B, V, hidden) activations; CUDA graphs on a GPU), the backward from autograd, graphed with it;
   fwd+bwd only (`fwd_ms` null: an inference graph would be a second compile), compile time in `compile_s`;
+  factored_bf16_keep_graphed: the same with grid_sample (the sampler the CPU uses; needs no Warp);
 * tiled / tiled_bf16: the factored scorer's per-candidate part as Warp tile kernels (policy/bind_ops/kernels/tiled.py),
   float32 / bf16 GEMM operands (tensor cores on CUDA);
 * tiled_bf16_xent / tiled_bf16_ce: the training loss instead of the logits, against a random valid candidate per
@@ -55,8 +56,8 @@ SHAPES = {  # name: (B, N, P, D, C, map side)
 SMALL = {"small": (2, 2, 8, 4, 8, 8)}
 CPU = {"cpu_b4_p32_d8": (4, 2, 32, 8, 32, 32)}  # a CPU-sized shape (the training grid, fewer heights)
 CASES = ("ref", "ref_bf16", "factored", "factored_keep", "factored_bf16", "factored_bf16_keep", "factored_bf16_det",
-         "factored_bf16_keep_wgather", "factored_bf16_keep_wgather_graphed", "tiled", "tiled_bf16", "tiled_bf16_xent",
-         "tiled_bf16_ce")
+         "factored_bf16_keep_graphed", "factored_bf16_keep_wgather", "factored_bf16_keep_wgather_graphed", "tiled",
+         "tiled_bf16", "tiled_bf16_xent", "tiled_bf16_ce")
 
 
 def emit(rec: dict) -> None:
