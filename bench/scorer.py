@@ -127,20 +127,28 @@ def bench_shape(name, B, N, P, D, C, hw, device, timer, cases) -> None:
 
         try:
             acc = {}
+            peak = None
             if graphed:
+                # the graph's memory pool is allocated while it records and stays allocated: its peak is measured
+                # here, from before the compile (after it, memory_allocated already holds the pool and a replay
+                # allocates nothing, so the measurement below would read ~0)
+                if device.type == "cuda":
+                    torch.cuda.synchronize()
+                    base = torch.cuda.memory_allocated()
+                    torch.cuda.reset_peak_memory_stats()
                 t0 = time.perf_counter()
                 for _ in range(3):  # compile; cudagraph trees record on a later call than the first
                     fb()
                 if device.type == "cuda":
                     torch.cuda.synchronize()
+                    peak = (torch.cuda.max_memory_allocated() - base) / 2**30
                 acc["compile_s"] = round(time.perf_counter() - t0, 1)
                 t_f = None
             else:
                 with torch.no_grad():
                     t_f = timer(fwd)
             t_fb = timer(fb)
-            peak = None
-            if device.type == "cuda":
+            if device.type == "cuda" and not graphed:
                 torch.cuda.synchronize()
                 base = torch.cuda.memory_allocated()
                 torch.cuda.reset_peak_memory_stats()
