@@ -275,11 +275,19 @@ JOBS = [
     {"name": "compile_tests_cuda", "est_s": 420, "done": None,
      "cmd": _COMPILE_TESTS},
     # ---- issue 17: the scorer as the trainer runs it on CUDA (compiled, inductor's fused elementwise passes, CUDA
-    # graphs) against its eager self and ref_gather.py in the same call: the ">= 5x" and "<= 3 ms" targets were
-    # measured eager only (12.81 ms, 1.86x; 13.96 ms at B64 P32, H200 2026-12-24)
+    # graphs) against its eager self and ref_gather.py in the same call. With grid_sample it ran on a bare H200
+    # (2026-12-24, fourth session: 9.87 ms, 2.42x ref_gather.py; 12.93 ms at B64 P32), but its peak was read after
+    # the graph's pool existed (fixed in the bench since). This job: the Warp sampler's graphed scorer (the CUDA
+    # default, needs the staged site) beside grid_sample's, both peaks measured from before their compile.
     {"name": "scorer_graphed", "est_s": 150, "done": None,
      "cmd": f"python3 {REF} | tee $Q/ref_gather_graphed.jsonl; OUT=$Q python3 bench/scorer.py --iters 10 --shapes "
-            "reference train_b64_p32 --cases factored_bf16_keep_wgather factored_bf16_keep_wgather_graphed"},
+            "reference train_b64_p32 --cases factored_bf16_keep_graphed factored_bf16_keep_wgather_graphed"},
+    # the torch-only part of it, for the staging call (call 1 carries .device/ref beside .device/p1 and runs this
+    # after copying the site's first part: no staged package is needed), so a machine taken back between the
+    # two calls has returned something
+    {"name": "scorer_graphed_bare", "est_s": 90, "done": None,
+     "cmd": f"python3 {REF} | tee $Q/ref_gather_bare.jsonl; OUT=$Q python3 bench/scorer.py --iters 10 --shapes "
+            "reference train_b64_p32 --cases factored_bf16_keep factored_bf16_keep_graphed"},
     # ---- issue 17 for a call of ~450 s (2026-12-24, third session: machines taken back, starts refused). Ran its
     # first part only (the scorer beside ref_gather.py; by hand after it: the P56 step eager with each sampler and
     # TF32, and graphed with both levers, 32.32 ms); the rest went to wgather_speed.
