@@ -42,7 +42,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from kernels import IMAGE, N_QUERIES, Timer, cameras  # noqa: E402
+from kernels import IMAGE, N_QUERIES, Timer, cameras, peak_gib  # noqa: E402
 
 from policy import bind_ops as ops  # noqa: E402
 from policy.bind_ops import factored  # noqa: E402
@@ -129,19 +129,11 @@ def bench_shape(name, B, N, P, D, C, hw, device, timer, cases) -> None:
             acc = {}
             peak = None
             if graphed:
-                # the graph's memory pool is allocated while it records and stays allocated: its peak is measured
-                # here, from before the compile (after it, memory_allocated already holds the pool and a replay
-                # allocates nothing, so the measurement below would read ~0)
-                if device.type == "cuda":
-                    torch.cuda.synchronize()
-                    base = torch.cuda.memory_allocated()
-                    torch.cuda.reset_peak_memory_stats()
+                # compile (cudagraph trees record on a later call than the first); the graph's memory pool is
+                # allocated while it records and stays allocated, so its peak is measured over these calls (after
+                # them memory_allocated already holds the pool and a replay allocates nothing)
                 t0 = time.perf_counter()
-                for _ in range(3):  # compile; cudagraph trees record on a later call than the first
-                    fb()
-                if device.type == "cuda":
-                    torch.cuda.synchronize()
-                    peak = (torch.cuda.max_memory_allocated() - base) / 2**30
+                _, peak = peak_gib(device, lambda: [fb() for _ in range(3)])
                 acc["compile_s"] = round(time.perf_counter() - t0, 1)
                 t_f = None
             else:

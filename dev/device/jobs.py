@@ -57,6 +57,13 @@ def _abl4_bg(prefix: str = "") -> str:
 ABL4_BG = _abl4_bg()
 
 
+def _scorer_beside_ref(tag: str, cases: str) -> str:
+    """`ref_gather.py` (the issue's baseline), then `bench/scorer.py`'s CASES at the reference and training shapes,
+    in one call (the ratio needs both on the same card)."""
+    return (f"python3 {REF} | tee $Q/ref_gather_{tag}.jsonl; OUT=$Q python3 bench/scorer.py --iters 10 --shapes "
+            f"reference train_b64_p32 --cases {cases}")
+
+
 _COMPILE_TESTS = (
     "python3 -c 'import torch, triton; print(\"torch\", torch.__version__, \"triton\", triton.__version__)' "
     "| tee $Q/compile_tests_cuda_versions.log; "
@@ -280,14 +287,12 @@ JOBS = [
     # the graph's pool existed (fixed in the bench since). This job: the Warp sampler's graphed scorer (the CUDA
     # default, needs the staged site) beside grid_sample's, both peaks measured from before their compile.
     {"name": "scorer_graphed", "est_s": 150, "done": None,
-     "cmd": f"python3 {REF} | tee $Q/ref_gather_graphed.jsonl; OUT=$Q python3 bench/scorer.py --iters 10 --shapes "
-            "reference train_b64_p32 --cases factored_bf16_keep_graphed factored_bf16_keep_wgather_graphed"},
+     "cmd": _scorer_beside_ref("graphed", "factored_bf16_keep_graphed factored_bf16_keep_wgather_graphed")},
     # the torch-only part of it, for the staging call (call 1 carries .device/ref beside .device/p1 and runs this
     # after copying the site's first part: no staged package is needed), so a machine taken back between the
     # two calls has returned something
     {"name": "scorer_graphed_bare", "est_s": 90, "done": None,
-     "cmd": f"python3 {REF} | tee $Q/ref_gather_bare.jsonl; OUT=$Q python3 bench/scorer.py --iters 10 --shapes "
-            "reference train_b64_p32 --cases factored_bf16_keep factored_bf16_keep_graphed"},
+     "cmd": _scorer_beside_ref("bare", "factored_bf16_keep factored_bf16_keep_graphed")},
     # ---- issue 17 for a call of ~450 s (2026-12-24, third session: machines taken back, starts refused). Ran its
     # first part only (the scorer beside ref_gather.py; by hand after it: the P56 step eager with each sampler and
     # TF32, and graphed with both levers, 32.32 ms); the rest went to wgather_speed.
