@@ -87,6 +87,10 @@ LEVERS: dict[str, dict] = {
                       "what": "today's defaults with color jitter alone, no shifts (2026-12-23, fourth session: with "
                               "shifts the OOD-object half fell to 84.5 against 93.5 without augmentation, while the "
                               "grid rose to 58.7 from 44.8; is the shift the part that costs it?)"},
+    "augment_shift3": {"study": [], "train": ["aug_shift_px=3"],
+                       "what": "today's defaults with shifts of up to 3 px instead of 6 (2026-12-24, fifth session, "
+                               "3 seeds, timed: color alone 92.1 / 46.1 / 92.1 in distribution / grid / OOD object, "
+                               "shifts and color 94.7 / 58.7 / 84.5; does half the shift keep some of each?)"},
     "defaults_2x": {"study": [], "steps_factor": 2, "train": [],
                     "what": "today's defaults trained twice as long (2026-12-24: with augmentation the seeds' spread "
                             "widened, 77-94 on the OOD-object half against 93-94 without, and the weak seeds were "

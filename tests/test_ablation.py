@@ -36,6 +36,7 @@ def test_levers_change_one_thing_against_the_earlier_defaults():
     together = set(ablation.LEVERS["all"]["train"]) - {"scorer_recompute=true"}
     assert together | {"scorer_recompute=false", "pixel_grid=56"} == set(ablation.LEVERS["all_grid56"]["train"])
     for lever, spec in ablation.LEVERS.items():  # every row trains as its record did (eager, no augmentation)
-        today = ("defaults", "augment_color", "defaults_2x")  # today's defaults, whatever they are, plus one change
+        # today's defaults, whatever they are, and one change of them
+        today = ("defaults", "augment_color", "augment_shift3", "defaults_2x")
         assert ("compile=off" in spec["train"]) == (lever not in ("defaults_cgraph", "augment", *today)), lever
         assert ("augment=off" in spec["train"]) == (lever not in ("augment", *today)), lever

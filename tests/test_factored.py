@@ -167,11 +167,17 @@ def test_warp_sampler_matches_grid_sample_and_the_reference(device):
     ref, gref = reference_run(*data)
     valid = data[3][:, None, :].expand_as(a)
     assert torch.equal(a[~valid], b[~valid])
-    assert max_rel_err(b[valid].cpu(), a[valid].cpu()) < 1e-5
-    assert rel_err(b[valid].cpu().double(), ref[valid]) < TOL
-    for x, y, r in zip(gb, ga, gref, strict=True):
-        assert rel_err(x.cpu(), y.cpu()) < 1e-5
-        assert rel_err(x.cpu().double(), r) < TOL
+    # each bound's measured value in its message: a CUDA failure (H200, 2026-12-24) came back without one
+    err = max_rel_err(b[valid].cpu(), a[valid].cpu())
+    assert err < 1e-5, f"logits, Warp against grid_sample: max rel. error {err:.3g}"
+    err = rel_err(b[valid].cpu().double(), ref[valid])
+    assert err < TOL, f"logits, Warp against the float64 reference: rel. error {err:.3g}"
+    names = ["feats", "queries"] + [n for n, _ in data[0].named_parameters()]
+    for name, x, y, r in zip(names, gb, ga, gref, strict=True):
+        err = rel_err(x.cpu(), y.cpu())
+        assert err < 1e-5, f"d/d{name}, Warp against grid_sample: rel. error {err:.3g}"
+        err = rel_err(x.cpu().double(), r)
+        assert err < TOL, f"d/d{name}, Warp against the float64 reference: rel. error {err:.3g}"
 
 
 @pytest.mark.parametrize("device", devices())

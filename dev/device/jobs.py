@@ -46,12 +46,17 @@ BIND5_DS2 = resumable("ds2", "python3 -m bindgen.cli study data-scaling out=$Q/d
 """BIND from 5 demos, 3 seeds: the data-scaling study's own cells (ds2), so study_data_scaling finds them done."""
 
 
+def _lever_bg(folder: str, lever: str, prefix: str = "") -> str:
+    """`bench/ablation.py --levers LEVER` (3 seeds, every split, both protocols) in $Q/FOLDER, in the background of
+    a call; `prefix` goes before its command (e.g. `nice -n 10`)."""
+    return "(" + resumable(folder, f"{prefix}python3 bench/ablation.py --root $Q/{folder} --jobs 6 --steps 4000 "
+                                   f"--levers {lever} --study-words 'seeds=0,1,2 eval=ik=warp' "
+                                   f"> $Q/{folder}.out 2>&1") + ") & "
+
+
 def _abl4_bg(prefix: str = "") -> str:
-    """The augment_color ablation (3 seeds, every split, both protocols) in the background of a call; `prefix`
-    goes before its command (e.g. `nice -n 10`)."""
-    return "(" + resumable("abl4", f"{prefix}python3 bench/ablation.py --root $Q/abl4 --jobs 6 --steps 4000 "
-                                   "--levers augment_color --study-words 'seeds=0,1,2 eval=ik=warp' "
-                                   "> $Q/abl4.out 2>&1") + ") & "
+    """The augment_color ablation in the background of a call (see _lever_bg)."""
+    return _lever_bg("abl4", "augment_color", prefix)
 
 
 ABL4_BG = _abl4_bg()
@@ -64,15 +69,31 @@ def _scorer_beside_ref(tag: str, cases: str) -> str:
             f"reference train_b64_p32 --cases {cases}")
 
 
+def _pytest_in(config: str, select: str, log: str, limit_s: int) -> str:
+    """The compile tests SELECT (a -k expression) in one pytest process whose inductor CONFIG (python statements on
+    `c`, torch._inductor.config) is set first; the whole output, less dynamo's DEBUG and warning lines, in $Q/LOG
+    (`--tb=short`: each failure's assertion message, which lists every gradient off), its summary on stdout.
+    (2026-12-24, fifth session: `--tb=line | tail -30` kept the summary and lost the messages.)"""
+    code = (f"import pytest, sys, torch._inductor.config as c; {config}; "
+            f"sys.exit(pytest.main(['-q', '-rA', '-p', 'no:cacheprovider', '--tb=short', '-k', {select!r}, "
+            "'tests/test_compile.py', 'tests/test_factored.py']))")
+    return (f"timeout -s TERM {limit_s} python3 -c \"{code}\" 2>&1 "
+            f"| grep -v -e 'DEBUG ' -e 'Warning: ' -e 'warnings.warn' > $Q/{log}; "
+            f"grep -e '^E ' -e PASSED -e FAILED -e ' passed' -e ' failed' $Q/{log} | tail -40")
+
+
 _COMPILE_TESTS = (
     "python3 -c 'import torch, triton; print(\"torch\", torch.__version__, \"triton\", triton.__version__)' "
     "| tee $Q/compile_tests_cuda_versions.log; "
-    "timeout -s TERM 330 python3 -m pytest -q -rA -p no:cacheprovider tests/test_compile.py tests/test_factored.py "
-    "-k 'cuda and (opcheck or factored or sampler or bitwise)' --tb=line 2>&1 | grep -v -i warn | tail -30 "
-    "| tee $Q/compile_tests_cuda.log; "
-    "TORCHINDUCTOR_MIX_ORDER_REDUCTION=1 timeout -s TERM 90 python3 -m pytest -q -rA -p no:cacheprovider "
-    "tests/test_compile.py -k 'cuda and reduce and factored and gsample' --tb=line 2>&1 "
-    "| grep -v -i warn | tail -8 | tee $Q/compile_tests_cuda_mix_order.log")
+    # the CUDA rows as the trainer compiles (mix-order reduction off: compile_model)
+    + _pytest_in("pass", "cuda and (opcheck or factored or sampler or bitwise)", "compile_tests_cuda.log", 330) + "; "
+    # 2026-12-24 (fifth session): reduce-overhead failed for both samplers with mix-order off, inductor without CUDA
+    # graphs ("default") passed, so the graphs are at fault. Which part: without graph partitioning (the unsafe
+    # custom ops then keep the graphs off the step's pieces that hold them), and without CUDA-graph trees
+    + _pytest_in("c.graph_partition = False", "cuda and reduce and factored", "compile_tests_cuda_nopartition.log",
+                 120) + "; "
+    + _pytest_in("c.triton.cudagraph_trees = False", "cuda and reduce and factored", "compile_tests_cuda_notrees.log",
+                 120))
 """The one-graph step's CUDA tests (see compile_tests_cuda)."""
 
 JOBS = [
@@ -279,19 +300,19 @@ JOBS = [
     # Since then the trainer compiles with inductor's mix-order reduction off (`compile_model`: a GPU-only fusion with
     # known silent gradient bugs in this torch); the second run turns it back on for the failing case: if only that
     # one fails, the fusion was the cause.
-    {"name": "compile_tests_cuda", "est_s": 420, "done": None,
+    {"name": "compile_tests_cuda", "est_s": 330, "done": None,
      "cmd": _COMPILE_TESTS},
     # ---- issue 17: the scorer as the trainer runs it on CUDA (compiled, inductor's fused elementwise passes, CUDA
     # graphs) against its eager self and ref_gather.py in the same call. With grid_sample it ran on a bare H200
     # (2026-12-24, fourth session: 9.87 ms, 2.42x ref_gather.py; 12.93 ms at B64 P32), but its peak was read after
     # the graph's pool existed (fixed in the bench since). This job: the Warp sampler's graphed scorer (the CUDA
     # default, needs the staged site) beside grid_sample's, both peaks measured from before their compile.
-    {"name": "scorer_graphed", "est_s": 150, "done": None,
+    {"name": "scorer_graphed", "est_s": 150, "done": f"{M}/scorer-graphed-h200-2026-12-24b.jsonl",
      "cmd": _scorer_beside_ref("graphed", "factored_bf16_keep_graphed factored_bf16_keep_wgather_graphed")},
     # the torch-only part of it, for the staging call (call 1 carries .device/ref beside .device/p1 and runs this
     # after copying the site's first part: no staged package is needed), so a machine taken back between the
     # two calls has returned something
-    {"name": "scorer_graphed_bare", "est_s": 90, "done": None,
+    {"name": "scorer_graphed_bare", "est_s": 90, "done": f"{M}/scorer-graphed-h200-2026-12-24b.jsonl",
      "cmd": _scorer_beside_ref("bare", "factored_bf16_keep factored_bf16_keep_graphed")},
     # ---- issue 17 for a call of ~450 s (2026-12-24, third session: machines taken back, starts refused). Ran its
     # first part only (the scorer beside ref_gather.py; by hand after it: the P56 step eager with each sampler and
@@ -301,7 +322,7 @@ JOBS = [
             "train_b64_p32 --cases factored_bf16_keep factored_bf16_keep_wgather"},
     # the same tests with the augment_color ablation's trainings behind them (nice'd: the tests' compiles come
     # first), so a call's minutes past the tests go to issue 16; correctness only, no timing is taken in this call
-    {"name": "tests_abl4", "est_s": 420, "done": None,
+    {"name": "tests_abl4", "est_s": 420, "done": f"{M}/study-augment-color-cells-h200-2026-12-24.json",
      "cmd": _abl4_bg("nice -n 10 ")
             + "(" + _COMPILE_TESTS + "); wait; tail -n 25 $Q/abl4.out"},
     # timed on an H200 2026-12-24 (471 s with its tests): P32 15.09 ms graphed, P56 38.12, profile beside them
@@ -336,19 +357,25 @@ JOBS = [
     # ---- issues 16 / 23 side by side (14 processes at most): (1) the OOD-object question of headline3 (2026-12-23,
     # fourth session: with shifts and color, 94.7 / 84.5 / 58.7 timed; without augmentation 93.3 / 93.5 / 44.8): the
     # same defaults with color jitter alone, 3 seeds, every split, both protocols; if it keeps the grid and the OOD
-    # object, it is the default and this run the headline; (2) the viewpoint curricula, seed 0.
-    {"name": "science4", "est_s": 120, "done": None,
+    # object, it is the default and this run the headline; (2) the viewpoint curricula, seed 0. (1) ran as abl4
+    # (2026-12-24, fifth session), (2) is study_viewpoint's.
+    {"name": "science4", "est_s": 120, "done": f"{M}/study-augment-color-cells-h200-2026-12-24.json",
      "cmd": ABL4_BG + VP_SEED0
             + "wait; tail -n 25 $Q/abl4.out $Q/vp.out"},
     # ---- issue 16 for a short lease (the viewpoint cells of science4 need more than one call has, so they would
     # only slow these): the augment_color ablation and BIND from 5 demos side by side, 9 trainings at once; the
     # evaluations a call has no time for run on the CPU here from the weights `--ckpt-mib` brings back
-    {"name": "science5", "est_s": 120, "done": None,
+    {"name": "science5", "est_s": 120, "done": f"{M}/study-bind5-ds2-cells-h200-2026-12-24.json",
      "cmd": ABL4_BG + BIND5_DS2
             + "; wait; tail -n 25 $Q/abl4.out $Q/ds2.out"},
     # ---- issue 16, the augment_color ablation alone (3 trainings), for a call with room for nothing more
-    {"name": "abl4", "est_s": 120, "done": None,
+    {"name": "abl4", "est_s": 120, "done": f"{M}/study-augment-color-cells-h200-2026-12-24.json",
      "cmd": ABL4_BG + "wait; tail -n 25 $Q/abl4.out"},
+    # ---- issue 16, after abl4's answer (2026-12-24, fifth session, H200, 3 seeds, timed: color jitter alone 92.1 /
+    # 46.1 / 92.1 in distribution / grid / OOD object, shifts and color 94.7 / 58.7 / 84.5, neither 93.3 / 44.8 /
+    # 93.5): the shift buys the grid and costs the OOD object; does half of it (3 px) keep some of each?
+    {"name": "abl7", "est_s": 120, "done": None,
+     "cmd": _lever_bg("abl7", "augment_shift3") + "wait; tail -n 25 $Q/abl7.out"},
     # ---- issue 16, after science5's answer: is the augmented runs' seed spread (OOD object 77-94) undertraining?
     # Today's defaults at 8,000 steps, 3 seeds, every split (about two calls: 6 trainings of twice 426 s)
     {"name": "science6", "est_s": 120, "done": None,
@@ -356,7 +383,7 @@ JOBS = [
                               "--study-words 'seeds=0,1,2 eval=ik=warp' > $Q/abl6.out 2>&1; tail -30 $Q/abl6.out")},
     # ---- issue 16: BIND from 5 demos under today's defaults, 3 seeds, after headline3 when a call has room for one
     # of the two only (the data-scaling study's own cells in ds2, as in science3)
-    {"name": "bind5_ds2", "est_s": 120, "done": None,
+    {"name": "bind5_ds2", "est_s": 120, "done": f"{M}/study-bind5-ds2-cells-h200-2026-12-24.json",
      "cmd": BIND5_DS2 + "; tail -n 25 $Q/ds2.out"},
     # ---- issues 16 / 23, side by side on the card (14 processes at most, under the 17 that met CUDA out of memory
     # once): (1) headline3, then BIND from 5 demos under the same defaults, 3 seeds (the data-scaling study's own

@@ -49,9 +49,9 @@ def compile_model(model, mode: str, **kwargs):
     default since torch 2.10, GPU only) has silently miscomputed gradients, e.g. pytorch/pytorch#190796 (a conv
     bias beside a broadcast per-channel add, BIND's `view_embed` pattern) and #193061, whose fix (#193103) the
     torch 2.13 code here does not have. BIND's compiled factored step on an H200 (2026-12-24) gave `view_embed` a
-    gradient 6 % off eager's while inductor on the CPU, which never fuses so, matched; whether this fusion is the
-    cause is the queue's `compile_tests_cuda` question (run with and without it). Inductor's global config: it
-    holds for the process."""
+    gradient 6 % off eager's under reduce-overhead; measured since (H200, torch 2.11): the same with the fusion off
+    and on, and inductor without CUDA graphs matches, so the fusion is not that failure's cause (docs/kernels.md);
+    it stays off as a guard against the bugs above. Inductor's global config: it holds for the process."""
     import os
 
     import torch
@@ -128,7 +128,11 @@ class TrainConfig:
             2026-12-23: BIND, 50 demos, 4,000 steps (H100, docs/results.md), against the same seeds without it:
             in distribution 95.5 / 92.5 / 98.7 against 88.5 / 96.0 / 95.3 progress (timed), on the 196-view grid
             55.8 / 60.6 against 43.0 / 44.8 (seeds 1, 2), from 5 demos 69 / 63 against 57 / 46 (seeds 1, 2,
-            4,000 steps, the earlier whole-chunk evaluation).
+            4,000 steps, the earlier whole-chunk evaluation). The shift is what moves the scores: 3 seeds each
+            (2026-12-23/24, timed; "off" on an H100, the others on an H200), in distribution / grid / OOD
+            object (`cube_relative`'s mirrored half): "shift,color" 94.7 / 58.7 / 84.5, "color" 92.1 / 46.1 /
+            92.1, "off" 93.3 / 44.8 / 93.5. For the OOD-object protocol, where the shift costs 8-9 points,
+            "color" or "off" is the setting.
             A checkpoint from before the field resumes as "off" (`EARLIER_DEFAULTS`).
         aug_shift_px: Largest shift [px of the training images] (6 at 128 px is DrQ's 4 at 84 px).
         aug_color: Largest relative brightness / contrast / saturation change, in (0, 1).
