@@ -24,7 +24,10 @@ gradient against the float32 torch reference (relative error and cosine similari
 * tiled_bf16_xent / tiled_bf16_ce: the training loss instead of the logits, against a random valid candidate per
   chunk step: tiled_bf16's logits and torch's cross-entropy, and the cross-entropy fused into the tiled kernels
   (`factored.cross_entropy_volume`: no (B, T, V) logits); the backward from the summed ce. The fused case's
-  errors are against the unfused one (`ce_rel_err`, `dfeats_cos`).
+  errors are against the unfused one (`ce_rel_err`, `dfeats_cos`);
+* triton / triton_bf16: the same per-candidate part as Triton kernels (policy/bind_ops/kernels/triton_scorer.py:
+  tiles in registers, float32 (IEEE) / bf16 dot operands); triton_bf16_graphed: through compile_model as
+  factored_bf16_keep_graphed is. A Triton case that fails to compile or launch is recorded with its error.
 
     python bench/scorer.py                       # GPU: reference shape (B16 N2 P56 D32 C32, 56 x 56) and B64 P32
     python bench/scorer.py --device cpu --small  # smoke test
@@ -53,11 +56,11 @@ SHAPES = {  # name: (B, N, P, D, C, map side)
     "train_b64_p32": (64, 2, 32, 32, 32, 32),
     "train_b64_p56": (64, 2, 56, 32, 32, 32),
 }
-SMALL = {"small": (2, 2, 8, 4, 8, 8)}
+SMALL = {"small": (2, 2, 8, 4, 16, 8)}  # C = 16: the smallest width the Triton dots tile
 CPU = {"cpu_b4_p32_d8": (4, 2, 32, 8, 32, 32)}  # a CPU-sized shape (the training grid, fewer heights)
 CASES = ("ref", "ref_bf16", "factored", "factored_keep", "factored_bf16", "factored_bf16_keep", "factored_bf16_det",
          "factored_bf16_keep_graphed", "factored_bf16_keep_wgather", "factored_bf16_keep_wgather_graphed", "tiled",
-         "tiled_bf16", "tiled_bf16_xent", "tiled_bf16_ce")
+         "tiled_bf16", "tiled_bf16_xent", "tiled_bf16_ce", "triton", "triton_bf16", "triton_bf16_graphed")
 
 
 def emit(rec: dict) -> None:
@@ -107,7 +110,7 @@ def bench_shape(name, B, N, P, D, C, hw, device, timer, cases) -> None:
                                                          target)[0]
                 out = factored.score_volume(scorer, points, z, valid, f, K, T, IMAGE, queries, P, D,
                                             recompute=not keep, deterministic=det, tiled=case.startswith("tiled"),
-                                            sampler=sampler)
+                                            sampler=sampler, triton=case.startswith("triton"))
                 if case.endswith("_xent"):
                     return torch.nn.functional.cross_entropy(out.flatten(0, 1), target.flatten(),
                                                              reduction="none").view(B, -1)
@@ -168,6 +171,10 @@ def bench_shape(name, B, N, P, D, C, hw, device, timer, cases) -> None:
             del out, gf
         except torch.cuda.OutOfMemoryError as e:
             emit({"case": f"scorer/{case}", **shape, "error": f"OOM: {str(e)[:120]}"})
+        except Exception as e:  # a case that fails to compile or launch is a datum of the run, not its end
+            if not case.startswith("triton"):
+                raise
+            emit({"case": f"scorer/{case}", **shape, "error": f"{type(e).__name__}: {str(e)[:300]}"})
         if device.type == "cuda":
             torch.cuda.empty_cache()
 

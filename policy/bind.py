@@ -71,7 +71,7 @@ class BindPolicy(Policy):
         self.scorer = ops.CandidateScorer(
             n_views=config.n_views, feat_dim=self.backbone.feature_dim, hidden=config.scorer_hidden, out_dim=phi,
             pe_dim=config.pe_dim, z_lo=config.z_range[0], z_hi=config.z_range[1],
-            backend="torch" if config.backend in ("factored", "tiled", "auto") else config.backend)
+            backend="torch" if config.backend in ("factored", "tiled", "triton", "auto") else config.backend)
         N, C, D = config.n_views, self.backbone.feature_dim, self.backbone.token_dim
         if config.query_cond == "tcp_global":
             # The reference's queries: an MLP's output, no per-step embedding (and no zero-initialized last
@@ -176,11 +176,11 @@ class BindPolicy(Policy):
         c = self.config
         backend = self._backend(points)
         with self._scorer_precision(points):
-            if backend in ("factored", "tiled"):
+            if backend in ("factored", "tiled", "triton"):
                 return factored.score_volume(self.scorer, points, z, valid, feats, K, T_w2c, c.image_size, q,
                                              c.pixel_grid, c.n_heights, recompute=c.scorer_recompute,
                                              deterministic=c.scorer_deterministic, tiled=backend == "tiled",
-                                             sampler=c.scorer_sampler)
+                                             sampler=c.scorer_sampler, triton=backend == "triton")
             return self.scorer(points, z, valid, feats, K, T_w2c, c.image_size, q).float()
 
     def _translation_ce(self, batch, action):
@@ -228,14 +228,14 @@ class BindPolicy(Policy):
         """The volume / gather / nearest-candidate ops' backend that goes with the scorer's: the Warp kernels
         for "warp" and "fused", the Warp kernels where they import for "factored" (else torch), torch for
         "torch"."""
-        return {"torch": "torch", "factored": "auto"}.get(self._backend(x), "warp")  # "tiled": Warp
+        return {"torch": "torch", "factored": "auto", "triton": "auto"}.get(self._backend(x), "warp")  # "tiled": Warp
 
     def _scorer_precision(self, points: torch.Tensor):
         """Autocast context of the scorer: the trainer's (for its MLP) with `scorer_amp` (None: where the
         scorer runs "factored"), else float32 throughout. The scorer itself keeps projection, sampling and the
         query dot product in float32."""
         amp = self.config.scorer_amp
-        if amp or (amp is None and self._backend(points) in ("factored", "tiled")):
+        if amp or (amp is None and self._backend(points) in ("factored", "tiled", "triton")):
             return contextlib.nullcontext()
         return torch.autocast(points.device.type, enabled=False)
 

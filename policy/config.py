@@ -21,7 +21,7 @@ from bindgen.options import is_int, is_number
 
 BACKBONES = ("cnn", "vit")
 NORMALIZATIONS = ("mean_std", "min_max")
-BIND_BACKENDS = ("auto", "torch", "warp", "fused", "factored", "tiled")
+BIND_BACKENDS = ("auto", "torch", "warp", "fused", "factored", "tiled", "triton")
 SCORER_SAMPLERS = ("auto", "grid_sample", "warp")
 """BindConfig.scorer_sampler's choices (`policy.bind_ops.factored.score_volume`'s `sampler`)."""
 QUERY_CONDITIONS = ("none", "gripper", "state", "global", "global_state", "tcp_global")
@@ -260,7 +260,9 @@ class BindConfig(PolicyConfig):
             factored scorer's per-candidate part as one Warp kernel per direction, `policy.bind_ops.kernels.tiled`:
             activations on chip, bf16 GEMM operands under scorer_amp; 2 views and 2 hidden layers; on an H100
             19.5x less memory than the reference's scorer but a 66.7 against 16.8 ms B64 step, docs/kernels.md),
-            or "auto" (default):
+            "triton" (the same part as one Triton kernel per direction, `policy.bind_ops.kernels.triton_scorer`:
+            tiles in registers, GEMMs on tensor cores; 2 views, 2 hidden layers, widths powers of two >= 16;
+            CUDA only; not timed yet), or "auto" (default):
             "factored" on CUDA, "torch" elsewhere, chosen per call from the tensors' device. All backends share
             one set of weights, so a checkpoint trained with one is evaluated with any. Why "factored" (with
             scorer_amp) on CUDA, H100 2026-12-21: with six cells sharing the card, as studies run, its cells
@@ -366,12 +368,12 @@ class BindConfig(PolicyConfig):
         for n in ("rot_weight", "gripper_weight", "offset_weight"):
             _check_nonneg(c, n, getattr(self, n))
         _check_choice(c, "backend", self.backend, BIND_BACKENDS)
-        if self.backend in ("fused", "tiled") and len(self.scorer_hidden) != 2:
+        if self.backend in ("fused", "tiled", "triton") and len(self.scorer_hidden) != 2:
             raise _fail(c, "scorer_hidden", self.scorer_hidden,
                         f"backend '{self.backend}' needs exactly 2 hidden layers")
-        if self.backend == "tiled" and self.n_views != 2:
+        if self.backend in ("tiled", "triton") and self.n_views != 2:
             raise _fail(c, "backend", self.backend,
-                        f"'tiled' needs 2 views (n_views={self.n_views}); use 'factored'")
+                        f"'{self.backend}' needs 2 views (n_views={self.n_views}); use 'factored'")
         if not isinstance(self.scorer_recompute, bool):
             raise _fail(c, "scorer_recompute", self.scorer_recompute, "expected True or False")
         if not isinstance(self.scorer_deterministic, bool):

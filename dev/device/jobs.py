@@ -292,6 +292,22 @@ JOBS = [
     # are torch custom ops, so BIND's compiled step traces as 1 graph instead of 36 (CPU: compile 114 -> 69 s for a
     # tiny model). The graphed step at P32 and P56 with ACT and Motion Tracks in the same run, and each case's first
     # step (tracing, compiling, capturing: 133 s for the first 50 steps of six cells compiling at once, H200).
+    # ---- issue 17: the Triton scorer (backend "triton", 2026-12-24, fifth session; tested on the CPU under Triton's
+    # interpreter in float32 only). Its CUDA tests (bf16 included) and its time beside ref_gather.py and the graphed
+    # factored scorer, in one call. Torch and Triton only (the device image has both): the staging call runs it
+    {"name": "triton17_bare", "est_s": 150, "done": None,
+     "cmd": "python3 -m pytest -q -rA -p no:cacheprovider --tb=short tests/test_triton_scorer.py "
+            "> $Q/triton_tests_cuda.log 2>&1; grep -e '^E ' -e PASSED -e FAILED -e SKIPPED $Q/triton_tests_cuda.log "
+            "| tail -20; "
+            + _scorer_beside_ref("triton", "factored_bf16_keep_graphed triton triton_bf16 triton_bf16_graphed")},
+    # the same beside the Warp sampler's graphed scorer (the CUDA default), then the training step with it, P32 and P56
+    {"name": "triton17", "est_s": 300, "done": None,
+     "cmd": _scorer_beside_ref("triton2", "factored_bf16_keep_wgather_graphed triton_bf16 triton_bf16_graphed") + "; "
+            "python3 bench/policy_speed.py --policies bind --batch 64 --steps 20 --backend "
+            "factored+amp+keep+wgather+tf32+cgraph triton+amp+tf32 triton+amp+tf32+cgraph "
+            "| tee $Q/policy_speed_triton.jsonl; "
+            "python3 bench/policy_speed.py --policies bind --batch 64 --steps 20 --grid 56 --backend "
+            "factored+amp+keep+wgather+tf32+cgraph triton+amp+tf32+cgraph | tee $Q/policy_speed_triton_p56.jsonl"},
     # ---- issue 17: the one-graph step's CUDA tests, run alone first. On an H200 (2026-12-24) the factored step under
     # reduce-overhead gave a gradient 6 % off eager's (backbone.view_embed, the first checked); the test now lists
     # every gradient off and has a row of inductor without CUDA graphs, so this run says which of the two it is.

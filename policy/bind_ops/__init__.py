@@ -9,7 +9,8 @@ What lives where:
 * `warp_adapter`: torch tensors -> Warp arrays (zero-copy), torch's stream, autograd Functions for the kernels.
 * `scorer`: `CandidateScorer` (backends torch, warp, fused).
 * `factored`: the factored scorer (`score_volume`, backend "factored"; `tiled=True`, backend "tiled": its
-  per-candidate part on the Warp tile kernels of `kernels/tiled`).
+  per-candidate part on the Warp tile kernels of `kernels/tiled`; `triton=True`, backend "triton": on the Triton
+  kernels of `kernels/triton_scorer`).
 * `kernels/`: the Warp kernels (volume, gather, fused, tiled, nearest; `geometry` holds their shared functions).
 
 Every op has a pure-torch implementation (``backend="torch"``, any float dtype, CPU or CUDA, differentiable by

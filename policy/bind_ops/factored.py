@@ -25,6 +25,7 @@ The result equals `CandidateScorer(backend="torch")` with the same weights up to
 
 from __future__ import annotations
 
+import os
 from contextlib import contextmanager
 from dataclasses import dataclass
 
@@ -116,6 +117,76 @@ class _GatherSample(torch.autograd.Function):
         return grad.view(B, h, w, C).permute(0, 3, 1, 2).contiguous(), None, None
 
 
+class _TritonScore(torch.autograd.Function):
+    """The per-candidate part as the Triton kernels of `kernels/triton_scorer.py` (two views): logits (B, T, V) from
+    the own-view and height terms, the channel-last float32 maps, the first layer's per-view weights (N, C, H1), the
+    second layer (H1, H2), (H2,) and the padded folded queries (B, H2, TP), (B, TP). `xy` (no gradient) holds each
+    candidate's pixel coordinates in the other view's map."""
+
+    @staticmethod
+    def forward(ctx, a_own, a_pe, maps, Wt, W2t, b2, Qt, Qb, xy, T: int, bf16: bool):
+        from policy.bind_ops.kernels import triton_scorer
+
+        B, N, PP, _ = a_own.shape
+        out = torch.empty(B, T, N * a_pe.shape[2] * PP, dtype=torch.float32, device=a_own.device)
+        ins = [x.contiguous() for x in (a_own, a_pe, maps, xy, Wt, W2t, b2, Qt, Qb)]
+        triton_scorer.launch_forward(*ins, out, T, bf16)
+        ctx.save_for_backward(*ins[:8])
+        ctx.T, ctx.bf16 = T, bf16
+        return out
+
+    @staticmethod
+    def backward(ctx, grad):
+        from policy.bind_ops.kernels import triton_scorer
+
+        a_own, a_pe, maps, xy, Wt, W2t, b2, Qt = ctx.saved_tensors
+        grads = [torch.empty(a_own.shape, dtype=torch.float32, device=a_own.device)]
+        grads += [torch.zeros(x.shape, dtype=torch.float32, device=x.device) for x in (a_pe, maps, Wt, W2t, b2, Qt)]
+        grads.append(torch.zeros(Qt.shape[0], Qt.shape[2], dtype=torch.float32, device=Qt.device))
+        triton_scorer.launch_backward(a_own, a_pe, maps, xy, Wt, W2t, b2, Qt, grad.contiguous(), grads, ctx.T,
+                                      ctx.bf16)
+        d_own, d_pe, d_maps, d_wt, d_w2t, d_b2, d_qt, d_qb = grads
+        return d_own.to(a_own.dtype), d_pe, d_maps, d_wt, d_w2t, d_b2, d_qt, d_qb, None, None, None
+
+
+def _triton_logits(t, points, K, T_w2c, hidden) -> torch.Tensor:
+    """`score_volume`'s logits (B, T, V) through `_TritonScore` (all but the masking of invalid candidates)."""
+    B, N, P, D, H, W = t.B, t.N, t.P, t.D, t.H, t.W
+    if N != 2 or len(hidden) != 1:
+        raise ConfigError(f"backend 'triton' needs 2 views and 2 hidden layers, got {N} views and "
+                          f"{len(hidden) + 1} hidden layers; use 'factored'")
+    # before the kernels' module is first imported: Triton decides at decoration whether a kernel is interpreted
+    if not points.is_cuda and os.environ.get("TRITON_INTERPRET") != "1":
+        raise ConfigError("backend 'triton' runs on CUDA (on the CPU only under TRITON_INTERPRET=1, for tests); "
+                          "use 'factored' on the CPU")
+    try:
+        from policy.bind_ops.kernels import triton_scorer
+    except ImportError as e:
+        raise ConfigError(f"backend 'triton' needs the triton package ({e}); use 'factored'") from None
+
+    C, H1, H2 = t.f32.shape[2], t.lins[0].out_features, hidden[0].out_features
+    triton_scorer.check_dims(C, H1, H2)
+    bf16 = t.cdt == torch.bfloat16
+    T = t.q_w.shape[1]
+    TP = max(16, 1 << (T - 1).bit_length())
+    with torch.no_grad():  # each candidate's pixel coordinates in the other view's map (the candidates are fixed)
+        h, w = t.f32.shape[-2:]
+        pts = points.view(B, N, D * P * P, 3)
+        xy = []
+        for n in range(N):
+            gx, gy = _other_coords(pts[:, n], K, T_w2c, 1 - n, H, W)
+            xy.append(torch.stack([((gx + 1.0) * w - 1.0) * 0.5, ((gy + 1.0) * h - 1.0) * 0.5], -1))
+        xy = torch.cat(xy, 1).float()
+    with torch.autocast(t.dev.type, enabled=False):
+        maps = t.f32.float().permute(0, 1, 3, 4, 2)  # (B, N, h, w, C)
+        Wt = t.W1_views.float().permute(1, 2, 0)  # (N, C, H1)
+        lin2 = hidden[0]
+        Qt = F.pad(t.q_w.float().transpose(1, 2), (0, TP - T))  # (B, H2, TP)
+        Qb = F.pad(t.q_b.float(), (0, TP - T))
+        return _TritonScore.apply(t.a_own, t.a_pe.float(), maps, Wt, lin2.weight.float().t(), lin2.bias.float(), Qt,
+                                  Qb, xy, T, bf16)
+
+
 def _other_coords(points_n, K, T_w2c, m: int, H: int, W: int):
     """Normalized sampling coordinates (B, L) of points (B, L, 3) in view m (zero sample behind the camera)."""
     u, v, _, _ = _project_torch(points_n, K[:, m : m + 1], T_w2c[:, m : m + 1], H, W)
@@ -160,6 +231,7 @@ def score_volume(
     deterministic: bool = False,
     tiled: bool = False,
     sampler: str = "auto",
+    triton: bool = False,
 ) -> torch.Tensor:
     """Logits of every candidate of a candidate volume for every chunk step, with `scorer`'s weights.
 
@@ -185,6 +257,11 @@ def score_volume(
             kernel per direction (`kernels/tiled.py`: activations on chip, GEMM operands in bf16 under a bf16
             autocast, else float32); two views and two hidden layers only. `recompute` and `deterministic` do not
             apply (the kernel recomputes per tile; its map gradient adds with atomics).
+        triton: Run the per-candidate part (the other view's sample, the MLP, the folded last layer) as one Triton
+            kernel per direction (`kernels/triton_scorer.py`: tiles in registers, the GEMMs on tensor cores with
+            bf16 operands under a bf16 autocast, else float32); two views and two hidden layers, widths powers
+            of two >= 16; CUDA (the CPU only under TRITON_INTERPRET=1). `recompute`, `deterministic` and `sampler`
+            do not apply (the kernel recomputes per tile; its map gradient adds with atomics).
         sampler: How the other views are sampled per candidate: "auto" (the Warp gather on CUDA, grid_sample on
             the CPU: the faster of the two on each, measured), "grid_sample" (torch's; its CUDA backward adds
             the map gradient with float atomics, 24.8 % of the graphed B64 P56 step on an H200, 2026-12-24) or
@@ -210,6 +287,9 @@ def score_volume(
         with torch.autocast(dev.type, enabled=False):
             logits = tiled_logits(*_tiled_args(t), points, K, T_w2c, (H, W), cdt == torch.bfloat16)
         return logits.masked_fill(~valid[:, None, :], ops.INVALID_LOGIT)
+
+    if triton:
+        return _triton_logits(t, points, K, T_w2c, hidden).masked_fill(~valid[:, None, :], ops.INVALID_LOGIT)
 
     W_others = [W1_views[:, m].to(cdt) for m in range(N)]
     hid = [(lin.weight.to(cdt), lin.bias.to(cdt)) for lin in hidden]
