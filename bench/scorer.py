@@ -27,7 +27,8 @@ gradient against the float32 torch reference (relative error and cosine similari
   errors are against the unfused one (`ce_rel_err`, `dfeats_cos`);
 * triton / triton_bf16: the same per-candidate part as Triton kernels (policy/bind_ops/kernels/triton_scorer.py:
   tiles in registers, float32 (IEEE) / bf16 dot operands); triton_bf16_graphed: through compile_model as
-  factored_bf16_keep_graphed is. A Triton case that fails to compile or launch is recorded with its error.
+  factored_bf16_keep_graphed is; triton_bf16_b128 / _w4 / _b32_w4: other tiles and warps (`TRITON_TUNING`).
+  A Triton case that fails to compile or launch is recorded with its error.
 
     python bench/scorer.py                       # GPU: reference shape (B16 N2 P56 D32 C32, 56 x 56) and B64 P32
     python bench/scorer.py --device cpu --small  # smoke test
@@ -60,7 +61,10 @@ SMALL = {"small": (2, 2, 8, 4, 16, 8)}  # C = 16: the smallest width the Triton 
 CPU = {"cpu_b4_p32_d8": (4, 2, 32, 8, 32, 32)}  # a CPU-sized shape (the training grid, fewer heights)
 CASES = ("ref", "ref_bf16", "factored", "factored_keep", "factored_bf16", "factored_bf16_keep", "factored_bf16_det",
          "factored_bf16_keep_graphed", "factored_bf16_keep_wgather", "factored_bf16_keep_wgather_graphed", "tiled",
-         "tiled_bf16", "tiled_bf16_xent", "tiled_bf16_ce", "triton", "triton_bf16", "triton_bf16_graphed")
+         "tiled_bf16", "tiled_bf16_xent", "tiled_bf16_ce", "triton", "triton_bf16", "triton_bf16_graphed",
+         "triton_bf16_b128", "triton_bf16_w4", "triton_bf16_b32_w4")
+TRITON_TUNING = {"_b128": {"block": 128}, "_w4": {"warps": 4}, "_b32_w4": {"block": 32, "warps": 4}}
+"""The Triton cases' tile size / warps other than the defaults (`triton_scorer.TUNING`), by case-name suffix."""
 
 
 def emit(rec: dict) -> None:
@@ -92,6 +96,15 @@ def bench_shape(name, B, N, P, D, C, hw, device, timer, cases) -> None:
                  card=torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu")
     ref_logits = ref_grad = xent = None
     for case in cases:
+        tuning = next((t for sfx, t in sorted(TRITON_TUNING.items(), key=lambda kv: -len(kv[0]))
+                       if case.endswith(sfx)), {})  # the longest suffix: "_b32_w4" before "_w4"
+        if case.startswith("triton"):
+            from policy.bind_ops.kernels import triton_scorer
+
+            triton_scorer.TUNING.update({"block": 64, "warps": 8, **tuning})
+            shape_t = dict(triton_tuning=dict(triton_scorer.TUNING))
+        else:
+            shape_t = {}
         amp = "bf16" in case
         keep = "_keep" in case
         det = case.endswith("_det")
@@ -166,7 +179,7 @@ def bench_shape(name, B, N, P, D, C, hw, device, timer, cases) -> None:
                 acc.update(logits_rel_err=rel(out[ok], ref_logits[ok]), logits_cos=cosine(out[ok], ref_logits[ok]),
                            dfeats_rel_err=rel(gf, ref_grad), dfeats_cos=cosine(gf, ref_grad))
             t_f = None if t_f is None else round(t_f, 3)
-            emit({"case": f"scorer/{case}", **shape, "fwd_ms": t_f, "fwdbwd_ms": round(t_fb, 3),
+            emit({"case": f"scorer/{case}", **shape, **shape_t, "fwd_ms": t_f, "fwdbwd_ms": round(t_fb, 3),
                   "peak_above_inputs_GiB": None if peak is None else round(peak, 3), **acc})
             del out, gf
         except torch.cuda.OutOfMemoryError as e:

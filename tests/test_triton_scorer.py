@@ -60,7 +60,11 @@ def names(scorer):
     return ["feats", "queries"] + [n for n, _ in scorer.named_parameters()]
 
 
-def test_float32_matches_the_reference_and_the_torch_path():
+@pytest.mark.parametrize("block", [64, 32])  # one ragged tile of 81 pixels, or three (32, 32, 17)
+def test_float32_matches_the_reference_and_the_torch_path(block, monkeypatch):
+    from policy.bind_ops.kernels import triton_scorer
+
+    monkeypatch.setitem(triton_scorer.TUNING, "block", block)
     data = setup()
     ref, ref_grads = reference(*data)
     logits, grads = run(*data, triton=True)
@@ -142,3 +146,10 @@ def test_the_cpu_without_the_interpreter_is_refused(monkeypatch):
     monkeypatch.delenv("TRITON_INTERPRET")
     with pytest.raises(ConfigError, match="backend 'triton' runs on CUDA .*use 'factored' on the CPU"):
         run(*setup(), triton=True)
+
+
+def test_bf16_under_the_interpreter_is_refused():
+    if torch.cuda.is_available():
+        pytest.skip("the refusal is the CPU interpreter's")
+    with pytest.raises(ConfigError, match="runs float32 dots only .* without the bf16 autocast"):
+        run(*setup(), amp=True, triton=True)

@@ -299,7 +299,8 @@ JOBS = [
      "cmd": "python3 -m pytest -q -rA -p no:cacheprovider --tb=short tests/test_triton_scorer.py "
             "> $Q/triton_tests_cuda.log 2>&1; grep -e '^E ' -e PASSED -e FAILED -e SKIPPED $Q/triton_tests_cuda.log "
             "| tail -20; "
-            + _scorer_beside_ref("triton", "factored_bf16_keep_graphed triton triton_bf16 triton_bf16_graphed")},
+            + _scorer_beside_ref("triton", "factored_bf16_keep_graphed triton triton_bf16 triton_bf16_graphed "
+                                 "triton_bf16_b128 triton_bf16_w4 triton_bf16_b32_w4")},
     # the same beside the Warp sampler's graphed scorer (the CUDA default), then the training step with it, P32 and P56
     {"name": "triton17", "est_s": 300, "done": None,
      "cmd": _scorer_beside_ref("triton2", "factored_bf16_keep_wgather_graphed triton_bf16 triton_bf16_graphed") + "; "

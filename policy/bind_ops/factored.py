@@ -167,6 +167,9 @@ def _triton_logits(t, points, K, T_w2c, hidden) -> torch.Tensor:
     C, H1, H2 = t.f32.shape[2], t.lins[0].out_features, hidden[0].out_features
     triton_scorer.check_dims(C, H1, H2)
     bf16 = t.cdt == torch.bfloat16
+    if bf16 and not points.is_cuda:
+        raise ConfigError("backend 'triton' under Triton's CPU interpreter runs float32 dots only (its bfloat16 is "
+                          "wrong); run it without the bf16 autocast (scorer_amp=false)")
     T = t.q_w.shape[1]
     TP = max(16, 1 << (T - 1).bit_length())
     with torch.no_grad():  # each candidate's pixel coordinates in the other view's map (the candidates are fixed)

@@ -6,12 +6,13 @@ What it computes is `factored.score_volume`'s chunk: for every candidate l of vi
     h1 = gelu(a1),  h2 = gelu(h1 W2^T + b2),  logit[t] = h2 . Qw[b, t] + Qb[b, t]
 
 with the first layer's own-view and height terms and the folded last layer precomputed by torch (`factored._terms`).
-A program owns BLOCK pixels of one (sample, view) and walks the D heights of their rays, so the a1, h1 and h2 tiles
-stay in registers, the three GEMMs run on tensor cores (`tl.dot`, operands in the dot dtype, float32 accumulators),
-and neither (B, V, H1) nor (B, V, H2) is ever written. The backward recomputes the forward per tile; the own-view
-term's gradient is summed over the heights in registers and written once (a program owns its pixels); the height
-term's, the weights' and the queries' gradients are summed per program and added with atomics; the maps' gradient
-is scattered to the four bilinear corners with float32 atomics (so not bit-reproducible run to run).
+A program owns `TUNING["block"]` pixels of one (sample, view) and walks the D heights of their rays, so the a1, h1
+and h2 tiles stay in registers, the three GEMMs run on tensor cores (`tl.dot` on bf16 operands under a bf16
+autocast, float32 accumulators), and neither (B, V, H1) nor (B, V, H2) is ever written. The backward recomputes
+the forward per tile; the own-view term's gradient is summed over the heights in registers and written once (a
+program owns its pixels); the height term's, the weights' and the queries' gradients are summed per program and
+added with atomics; the maps' gradient is scattered to the four bilinear corners with float32 atomics (so not
+bit-reproducible run to run).
 
 Shapes (all contiguous, float32 unless said):
     a_own (B, N, PP, H1) [any float], a_pe (B, N, D, H1), maps (B, N, h, w, C) channel-last,
@@ -31,7 +32,9 @@ import triton.language as tl
 
 from bindgen.errors import ConfigError
 
-BLOCK = 64  # pixels per program (one tile of candidates per height)
+TUNING = {"block": 64, "warps": 8}
+"""Pixels per program (one tile of candidates per height; a power of two >= 16) and warps per program, of both
+kernels. Untimed defaults; `bench/scorer.py`'s triton_bf16_* cases set others to compare them."""
 
 
 def check_dims(C: int, H1: int, H2: int) -> None:
@@ -216,9 +219,10 @@ def launch_forward(a_own, a_pe, maps, xy, Wt, W2t, b2, Qt, Qb, out, T: int, bf16
     """Writes the logits (B, T, V) of the valid and invalid candidates alike into `out` (see the module doc)."""
     B, N, PP, H1 = a_own.shape
     D, (h, w, C), H2, TP = a_pe.shape[2], maps.shape[2:], W2t.shape[1], Qt.shape[2]
-    grid = (B * N, triton.cdiv(PP, BLOCK))
+    block, warps = TUNING["block"], TUNING["warps"]
+    grid = (B * N, triton.cdiv(PP, block))
     _score_fwd[grid](a_own, a_pe, maps, xy, Wt, W2t, b2, Qt, Qb, out, N, PP, T, h, w, D=D, C=C, H1=H1, H2=H2, TP=TP,
-                     BLOCK=BLOCK, BF16=bf16, num_warps=8)
+                     BLOCK=block, BF16=bf16, num_warps=warps)
 
 
 def launch_backward(a_own, a_pe, maps, xy, Wt, W2t, b2, Qt, grad, grads, T: int, bf16: bool) -> None:
@@ -226,6 +230,7 @@ def launch_backward(a_own, a_pe, maps, xy, Wt, W2t, b2, Qt, grad, grads, T: int,
     must be zero on entry."""
     B, N, PP, H1 = a_own.shape
     D, (h, w, C), H2, TP = a_pe.shape[2], maps.shape[2:], W2t.shape[1], Qt.shape[2]
-    grid = (B * N, triton.cdiv(PP, BLOCK))
+    block, warps = TUNING["block"], TUNING["warps"]
+    grid = (B * N, triton.cdiv(PP, block))
     _score_bwd[grid](a_own, a_pe, maps, xy, Wt, W2t, b2, Qt, grad, *grads, N, PP, T, h, w, D=D, C=C, H1=H1, H2=H2,
-                     TP=TP, BLOCK=BLOCK, BF16=bf16, num_warps=8)
+                     TP=TP, BLOCK=block, BF16=bf16, num_warps=warps)
