@@ -295,7 +295,7 @@ JOBS = [
     # ---- issue 17: the Triton scorer (backend "triton", 2026-12-24, fifth session; tested on the CPU under Triton's
     # interpreter in float32 only). Its CUDA tests (bf16 included) and its time beside ref_gather.py and the graphed
     # factored scorer, in one call. Torch and Triton only (the device image has both): the staging call runs it
-    {"name": "triton17_bare", "est_s": 150, "done": None,
+    {"name": "triton17_bare", "est_s": 200, "done": None,
      "cmd": "python3 -m pytest -q -rA -p no:cacheprovider --tb=short tests/test_triton_scorer.py "
             "> $Q/triton_tests_cuda.log 2>&1; grep -e '^E ' -e PASSED -e FAILED -e SKIPPED $Q/triton_tests_cuda.log "
             "| tail -20; "
