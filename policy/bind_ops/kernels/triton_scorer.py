@@ -83,7 +83,8 @@ def _corner(xy_x, xy_y, DX: tl.constexpr, DY: tl.constexpr, h, w, rows_ok):
 @triton.jit
 def _tile_forward(a_own_t, ape_ptr, maps_ptr, xy_ptr, wt_m, w2t, b2, d, v0, rows, rows_ok, cols_c, cols_h1, h, w,
                   map_base, C: tl.constexpr, H1: tl.constexpr, BLOCK: tl.constexpr, BF16: tl.constexpr):
-    """One height's tile: the other view's sample s (BLOCK, C), the pre-activations a1 (BLOCK, H1), z2 (BLOCK, H2)."""
+    """One height's tile: the other view's sample s (BLOCK, C) at pixel coordinates (x, y), the pre-activations
+    a1 (BLOCK, H1) and z2 (BLOCK, H2)."""
     v = v0 + rows
     x = tl.load(xy_ptr + v * 2, mask=rows_ok, other=-8.0)
     y = tl.load(xy_ptr + v * 2 + 1, mask=rows_ok, other=-8.0)
@@ -95,7 +96,7 @@ def _tile_forward(a_own_t, ape_ptr, maps_ptr, xy_ptr, wt_m, w2t, b2, d, v0, rows
     a_pe = tl.load(ape_ptr + d * H1 + cols_h1)
     a1 = a_own_t + a_pe[None, :] + _mm(s, wt_m, BF16)
     z2 = _mm(_gelu(a1), w2t, BF16) + b2[None, :]
-    return s, a1, z2
+    return s, a1, z2, x, y
 
 
 @triton.jit
@@ -147,8 +148,8 @@ def _score_fwd(
     out_mask = rows_ok[:, None] & (cols_t[None, :] < T)
     for d in range(D):
         v0 = (n * D + d) * PP
-        s, a1, z2 = _tile_forward(a_own_t, ape_bn, maps_ptr, xy_b, wt_m, w2t, b2, d, v0, rows, rows_ok, cols_c,
-                                  cols_h1, h, w, map_base, C, H1, BLOCK, BF16)
+        s, a1, z2, _, _ = _tile_forward(a_own_t, ape_bn, maps_ptr, xy_b, wt_m, w2t, b2, d, v0, rows, rows_ok,
+                                        cols_c, cols_h1, h, w, map_base, C, H1, BLOCK, BF16)
         logits = _mm(_gelu(z2), qt, BF16) + qb[None, :]
         tl.store(out_ptr + b * T * V + cols_t[None, :] * V + (v0 + rows)[:, None], logits, mask=out_mask)
 
@@ -184,8 +185,8 @@ def _score_bwd(
     d_qb = tl.zeros((TP,), dtype=tl.float32)
     for d in range(D):
         v0 = (n * D + d) * PP
-        s, a1, z2 = _tile_forward(a_own_t, ape_bn, maps_ptr, xy_b, wt_m, w2t, b2, d, v0, rows, rows_ok, cols_c,
-                                  cols_h1, h, w, map_base, C, H1, BLOCK, BF16)
+        s, a1, z2, x, y = _tile_forward(a_own_t, ape_bn, maps_ptr, xy_b, wt_m, w2t, b2, d, v0, rows, rows_ok,
+                                        cols_c, cols_h1, h, w, map_base, C, H1, BLOCK, BF16)
         h1 = _gelu(a1)
         h2 = _gelu(z2)
         g = tl.load(grad_ptr + b * T * V + cols_t[None, :] * V + (v0 + rows)[:, None], mask=g_mask, other=0.0)
@@ -200,9 +201,6 @@ def _score_bwd(
         tl.atomic_add(d_a_pe_ptr + bn * D * H1 + d * H1 + cols_h1, tl.sum(da1, axis=0))
         d_wt += _mm(tl.trans(s), da1, BF16)
         ds = _mm(da1, tl.trans(wt_m), BF16)
-        v = v0 + rows
-        x = tl.load(xy_b + v * 2, mask=rows_ok, other=-8.0)
-        y = tl.load(xy_b + v * 2 + 1, mask=rows_ok, other=-8.0)
         for k in tl.static_range(4):
             flat, wt, inside = _corner(x, y, k % 2, k // 2, h, w, rows_ok)
             tl.atomic_add(d_maps_ptr + map_base + flat[:, None] * C + cols_c[None, :], ds * wt[:, None],
