@@ -96,12 +96,12 @@ def bench_shape(name, B, N, P, D, C, hw, device, timer, cases) -> None:
                  card=torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu")
     ref_logits = ref_grad = xent = None
     for case in cases:
-        tuning = next((t for sfx, t in sorted(TRITON_TUNING.items(), key=lambda kv: -len(kv[0]))
-                       if case.endswith(sfx)), {})  # the longest suffix: "_b32_w4" before "_w4"
         if case.startswith("triton"):
             from policy.bind_ops.kernels import triton_scorer
 
-            triton_scorer.TUNING.update({"block": 64, "warps": 8, **tuning})
+            tuning = next((t for sfx, t in sorted(TRITON_TUNING.items(), key=lambda kv: -len(kv[0]))
+                           if case.endswith(sfx)), {})  # the longest suffix: "_b32_w4" before "_w4"
+            triton_scorer.TUNING.update({**triton_scorer.DEFAULT_TUNING, **tuning})
             shape_t = dict(triton_tuning=dict(triton_scorer.TUNING))
         else:
             shape_t = {}

@@ -42,7 +42,7 @@ from bindgen.errors import ConfigError
 from policy import bind_ops as ops
 from policy.base import Policy, masked_mean, mlp
 from policy.bind_ops import factored
-from policy.config import BindConfig
+from policy.config import FACTORED_BACKENDS, BindConfig
 from policy.processing import GripperBins, RotationBins, fp32, rot6d_to_mat, rotation_angle
 
 
@@ -71,7 +71,7 @@ class BindPolicy(Policy):
         self.scorer = ops.CandidateScorer(
             n_views=config.n_views, feat_dim=self.backbone.feature_dim, hidden=config.scorer_hidden, out_dim=phi,
             pe_dim=config.pe_dim, z_lo=config.z_range[0], z_hi=config.z_range[1],
-            backend="torch" if config.backend in ("factored", "tiled", "triton", "auto") else config.backend)
+            backend="torch" if config.backend in (*FACTORED_BACKENDS, "auto") else config.backend)
         N, C, D = config.n_views, self.backbone.feature_dim, self.backbone.token_dim
         if config.query_cond == "tcp_global":
             # The reference's queries: an MLP's output, no per-step embedding (and no zero-initialized last
@@ -176,7 +176,7 @@ class BindPolicy(Policy):
         c = self.config
         backend = self._backend(points)
         with self._scorer_precision(points):
-            if backend in ("factored", "tiled", "triton"):
+            if backend in FACTORED_BACKENDS:
                 return factored.score_volume(self.scorer, points, z, valid, feats, K, T_w2c, c.image_size, q,
                                              c.pixel_grid, c.n_heights, recompute=c.scorer_recompute,
                                              deterministic=c.scorer_deterministic, tiled=backend == "tiled",
@@ -235,7 +235,7 @@ class BindPolicy(Policy):
         scorer runs "factored"), else float32 throughout. The scorer itself keeps projection, sampling and the
         query dot product in float32."""
         amp = self.config.scorer_amp
-        if amp or (amp is None and self._backend(points) in ("factored", "tiled", "triton")):
+        if amp or (amp is None and self._backend(points) in FACTORED_BACKENDS):
             return contextlib.nullcontext()
         return torch.autocast(points.device.type, enabled=False)
 

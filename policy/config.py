@@ -22,6 +22,9 @@ from bindgen.options import is_int, is_number
 BACKBONES = ("cnn", "vit")
 NORMALIZATIONS = ("mean_std", "min_max")
 BIND_BACKENDS = ("auto", "torch", "warp", "fused", "factored", "tiled", "triton")
+FACTORED_BACKENDS = ("factored", "tiled", "triton")
+"""BIND backends that score through `policy.bind_ops.factored.score_volume` (the torch CandidateScorer holds their
+weights; the MLP runs under the trainer's autocast unless scorer_amp says otherwise)."""
 SCORER_SAMPLERS = ("auto", "grid_sample", "warp")
 """BindConfig.scorer_sampler's choices (`policy.bind_ops.factored.score_volume`'s `sampler`)."""
 QUERY_CONDITIONS = ("none", "gripper", "state", "global", "global_state", "tcp_global")

@@ -30,25 +30,25 @@ def cosine(a: torch.Tensor, b: torch.Tensor) -> float:
     return float((a @ b) / (a.norm() * b.norm()).clamp_min(1e-300))
 
 
-def setup(device, seed=0, hidden=HID, h=12, w=16):
+def setup(device, seed=0, hidden=HID, h=12, w=16, c=C, grid=P, heights=D):
     gen = np.random.default_rng(seed)
     torch.manual_seed(seed)
-    scorer = ops.CandidateScorer(N, C, hidden, OUT, PE, Z_LO, Z_HI, backend="torch").to(device)
+    scorer = ops.CandidateScorer(N, c, hidden, OUT, PE, Z_LO, Z_HI, backend="torch").to(device)
     K, T = random_rig(2, gen)
     K, T = K.float().to(device), T.float().to(device)
-    points, z, valid = ops.candidate_volume(K, T, IMAGE, P, D, Z_LO, Z_HI, 0.05, backend="torch")
-    feats = torch.tensor(gen.normal(size=(2, N, C, h, w)), dtype=torch.float32, device=device)
+    points, z, valid = ops.candidate_volume(K, T, IMAGE, grid, heights, Z_LO, Z_HI, 0.05, backend="torch")
+    feats = torch.tensor(gen.normal(size=(2, N, c, h, w)), dtype=torch.float32, device=device)
     queries = torch.tensor(gen.normal(size=(2, NQ, OUT)), dtype=torch.float32, device=device)
     grad = torch.tensor(gen.normal(size=(2, NQ, points.shape[1])), dtype=torch.float32, device=device)
     return scorer, points, z, valid, feats, K, T, queries, grad
 
 
-def factored_run(scorer, points, z, valid, feats, K, T, queries, grad, amp=False, **kw):
+def factored_run(scorer, points, z, valid, feats, K, T, queries, grad, amp=False, grid=P, heights=D, **kw):
     f = feats.clone().requires_grad_()
     q = queries.clone().requires_grad_()
     dev = points.device.type
     with torch.autocast(dev, dtype=torch.bfloat16, enabled=amp):
-        logits = factored.score_volume(scorer, points, z, valid, f, K, T, IMAGE, q, P, D, **kw)
+        logits = factored.score_volume(scorer, points, z, valid, f, K, T, IMAGE, q, grid, heights, **kw)
     grads = torch.autograd.grad(logits, [f, q, *scorer.parameters()], grad)
     return logits, grads
 

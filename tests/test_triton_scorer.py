@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import os
 
-import numpy as np
 import pytest
 import torch
 
@@ -20,40 +19,26 @@ if not torch.cuda.is_available():
     os.environ.setdefault("TRITON_INTERPRET", "1")  # before Triton is imported (its jit reads it)
 pytest.importorskip("triton")
 
-from test_factored import cosine  # noqa: E402
+import test_factored  # noqa: E402
+from test_factored import NQ, cosine  # noqa: E402
 from test_factored import reference_run as reference  # noqa: E402  (float64, on the CPU; depends on no grid size)
-from test_kernels_reference import IMAGE, max_rel_err, random_rig, rel_err  # noqa: E402
+from test_kernels_reference import max_rel_err, rel_err  # noqa: E402
 
 from bindgen.errors import ConfigError  # noqa: E402
-from policy import bind_ops as ops  # noqa: E402
-from policy.bind_ops import factored  # noqa: E402
 
-N, C, HID, OUT, PE, NQ = 2, 16, (16, 32), 8, 4, 3
+C, HID = 16, (16, 32)  # the views, queries, output width, height encoding and range are test_factored's
 P, D = 9, 3
-Z_LO, Z_HI = 0.0, 0.5
 TOL, TOL_MAX = 1e-5, 1e-4
 BF16_COS, BF16_MAX = 0.999, 3e-2
 DEVICE = "cuda" if torch.cuda.is_available() else "cpu"
 
 
 def setup(seed=0, hidden=HID, c=C):
-    gen = np.random.default_rng(seed)
-    torch.manual_seed(seed)
-    scorer = ops.CandidateScorer(N, c, hidden, OUT, PE, Z_LO, Z_HI, backend="torch").to(DEVICE)
-    K, T = (x.float().to(DEVICE) for x in random_rig(2, gen))
-    points, z, valid = ops.candidate_volume(K, T, IMAGE, P, D, Z_LO, Z_HI, 0.05, backend="torch")
-    feats = torch.tensor(gen.normal(size=(2, N, c, 12, 16)), dtype=torch.float32, device=DEVICE)
-    queries = torch.tensor(gen.normal(size=(2, NQ, OUT)), dtype=torch.float32, device=DEVICE)
-    grad = torch.tensor(gen.normal(size=(2, NQ, points.shape[1])), dtype=torch.float32, device=DEVICE)
-    return scorer, points, z, valid, feats, K, T, queries, grad
+    return test_factored.setup(DEVICE, seed, hidden, c=c, grid=P, heights=D)
 
 
-def run(scorer, points, z, valid, feats, K, T, queries, grad, amp=False, **kw):
-    f = feats.clone().requires_grad_()
-    q = queries.clone().requires_grad_()
-    with torch.autocast(points.device.type, dtype=torch.bfloat16, enabled=amp):
-        logits = factored.score_volume(scorer, points, z, valid, f, K, T, IMAGE, q, P, D, **kw)
-    return logits, torch.autograd.grad(logits, [f, q, *scorer.parameters()], grad)
+def run(*data, **kw):
+    return test_factored.factored_run(*data, grid=P, heights=D, **kw)
 
 
 def names(scorer):

@@ -54,12 +54,7 @@ def _lever_bg(folder: str, lever: str, prefix: str = "") -> str:
                                    f"> $Q/{folder}.out 2>&1") + ") & "
 
 
-def _abl4_bg(prefix: str = "") -> str:
-    """The augment_color ablation in the background of a call (see _lever_bg)."""
-    return _lever_bg("abl4", "augment_color", prefix)
-
-
-ABL4_BG = _abl4_bg()
+ABL4_BG = _lever_bg("abl4", "augment_color")
 
 
 def _scorer_beside_ref(tag: str, cases: str) -> str:
@@ -340,7 +335,7 @@ JOBS = [
     # the same tests with the augment_color ablation's trainings behind them (nice'd: the tests' compiles come
     # first), so a call's minutes past the tests go to issue 16; correctness only, no timing is taken in this call
     {"name": "tests_abl4", "est_s": 420, "done": f"{M}/study-augment-color-cells-h200-2026-12-24.json",
-     "cmd": _abl4_bg("nice -n 10 ")
+     "cmd": _lever_bg("abl4", "augment_color", "nice -n 10 ")
             + "(" + _COMPILE_TESTS + "); wait; tail -n 25 $Q/abl4.out"},
     # timed on an H200 2026-12-24 (471 s with its tests): P32 15.09 ms graphed, P56 38.12, profile beside them
     {"name": "policy_speed_onegraph", "est_s": 480, "done": f"{M}/policy-speed-onegraph-h200-2026-12-24.jsonl",

@@ -32,7 +32,8 @@ import triton.language as tl
 
 from bindgen.errors import ConfigError
 
-TUNING = {"block": 64, "warps": 8}
+DEFAULT_TUNING = {"block": 64, "warps": 8}
+TUNING = dict(DEFAULT_TUNING)
 """Pixels per program (one tile of candidates per height; a power of two >= 16) and warps per program, of both
 kernels. Untimed defaults; `bench/scorer.py`'s triton_bf16_* cases set others to compare them."""
 
