@@ -102,7 +102,7 @@ def train_options() -> dict:
         "augment": (Option(_augment, "shift,color", "a comma list of shift (intrinsics moved to match) and color, "
                                                     "or off"),
                     "augment"),
-        "aug_shift_px": (Option(positive_int("aug_shift_px"), 6, "augment=shift: largest shift [px]"), "aug_shift_px"),
+        "aug_shift_px": (Option(positive_int("aug_shift_px"), 3, "augment=shift: largest shift [px]"), "aug_shift_px"),
         "aug_color": (Option(nonneg_float("aug_color"), 0.2, "augment=color: largest relative change, in (0, 1)"),
                       "aug_color"),
         "scene": (Option(str, "cube", "stream: scene"), "scene"),

@@ -131,10 +131,12 @@ class TrainConfig:
             4,000 steps, the earlier whole-chunk evaluation). The shift is what moves the scores: 3 seeds each
             (2026-12-23/24, timed; "off" on an H100, the others on an H200), in distribution / grid / OOD
             object (`cube_relative`'s mirrored half): "shift,color" 94.7 / 58.7 / 84.5, "color" 92.1 / 46.1 /
-            92.1, "off" 93.3 / 44.8 / 93.5. For the OOD-object protocol, where the shift costs 8-9 points,
-            "color" or "off" is the setting.
+            92.1, "off" 93.3 / 44.8 / 93.5. Half the shift (`aug_shift_px` 3, the default since 2026-12-24,
+            H200, 3 seeds) keeps both: 94.7 / 54.5 / 97.9 timed, 86.9 / 57.6 / 91.1 servo, the only measured
+            setting that meets all three of issue 16's targets (timed).
             A checkpoint from before the field resumes as "off" (`EARLIER_DEFAULTS`).
-        aug_shift_px: Largest shift [px of the training images] (6 at 128 px is DrQ's 4 at 84 px).
+        aug_shift_px: Largest shift [px of the training images]. 3 by default (6, DrQ's 4 at 84 px scaled to
+            128 px, until 2026-12-24: +4 on the grid, -13 on the OOD object's mirrored half, docs/results.md).
         aug_color: Largest relative brightness / contrast / saturation change, in (0, 1).
         overrides: Policy-config fields, e.g. {"pixel_grid": 16, "n_heights": 16, "chunk": 8, "backend": "warp",
             "backbone": {"name": "vit"}}. views, image_size and gripper_values come from the data.
@@ -171,7 +173,7 @@ class TrainConfig:
     progress: bool = True
     compile: str = "auto"
     augment: str = "shift,color"
-    aug_shift_px: int = 6
+    aug_shift_px: int = 3
     aug_color: float = 0.2
     overrides: dict[str, Any] = field(default_factory=dict)
 
