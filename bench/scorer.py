@@ -25,7 +25,7 @@ gradient against the float32 torch reference (relative error and cosine similari
   chunk step: tiled_bf16's logits and torch's cross-entropy, and the cross-entropy fused into the tiled kernels
   (`factored.cross_entropy_volume`: no (B, T, V) logits); the backward from the summed ce. The fused case's
   errors are against the unfused one (`ce_rel_err`, `dfeats_cos`);
-* triton / triton_bf16: the same per-candidate part as Triton kernels (policy/bind_ops/kernels/triton_scorer.py:
+* triton / triton_bf16: the same per-candidate part as Triton kernels (policy/bind_ops/triton_scorer.py:
   tiles in registers, float32 (IEEE) / bf16 dot operands); triton_bf16_graphed: through compile_model as
   factored_bf16_keep_graphed is; triton_bf16_b128 / _w4 / _b32_w4: other tiles and warps (`TRITON_TUNING`).
   A Triton case that fails to compile or launch is recorded with its error.
@@ -97,7 +97,7 @@ def bench_shape(name, B, N, P, D, C, hw, device, timer, cases) -> None:
     ref_logits = ref_grad = xent = None
     for case in cases:
         if case.startswith("triton"):
-            from policy.bind_ops.kernels import triton_scorer
+            from policy.bind_ops import triton_scorer
 
             tuning = next((t for sfx, t in sorted(TRITON_TUNING.items(), key=lambda kv: -len(kv[0]))
                            if case.endswith(sfx)), {})  # the longest suffix: "_b32_w4" before "_w4"

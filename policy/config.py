@@ -263,7 +263,7 @@ class BindConfig(PolicyConfig):
             factored scorer's per-candidate part as one Warp kernel per direction, `policy.bind_ops.kernels.tiled`:
             activations on chip, bf16 GEMM operands under scorer_amp; 2 views and 2 hidden layers; on an H100
             19.5x less memory than the reference's scorer but a 66.7 against 16.8 ms B64 step, docs/kernels.md),
-            "triton" (the same part as one Triton kernel per direction, `policy.bind_ops.kernels.triton_scorer`:
+            "triton" (the same part as one Triton kernel per direction, `policy.bind_ops.triton_scorer`:
             tiles in registers, GEMMs on tensor cores; 2 views, 2 hidden layers, widths powers of two >= 16;
             CUDA only; not timed yet), or "auto" (default):
             "factored" on CUDA, "torch" elsewhere, chosen per call from the tensors' device. All backends share

@@ -106,6 +106,17 @@ def test_invalid_candidates_take_no_gradient(device):
         assert float(g.abs().max()) == 0.0
 
 
+@pytest.mark.parametrize("device", devices())
+def test_sampling_coordinates_ignore_a_bf16_autocast(device):
+    """The other view's sampling coordinates stay float32 under the scorer's bf16 autocast (the triton backend
+    takes them as they are: computed in bf16 they moved its samples and its logits were 3.6 % off, CUDA)."""
+    _, points, _, _, _, K, T, _, _ = setup(device, seed=3)
+    gx, gy = factored._other_coords(points, K, T, 1, *IMAGE)
+    with torch.autocast(points.device.type, dtype=torch.bfloat16):
+        bx, by = factored._other_coords(points, K, T, 1, *IMAGE)
+    assert bx.dtype == torch.float32 and torch.equal(bx, gx) and torch.equal(by, gy)
+
+
 def test_recompute_and_chunking_change_only_the_summation_order():
     data = setup("cpu", seed=2)
     a, ga = factored_run(*data, recompute=True, chunk_elems=1)  # one height per chunk

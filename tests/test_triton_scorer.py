@@ -1,4 +1,4 @@
-"""The factored scorer's Triton kernels (backend "triton", policy/bind_ops/kernels/triton_scorer.py) against the
+"""The factored scorer's Triton kernels (backend "triton", policy/bind_ops/triton_scorer.py) against the
 float64 reference scoring path and the factored torch path.
 
 On the CPU the kernels run under Triton's interpreter (TRITON_INTERPRET=1, set before Triton is imported), in
@@ -47,7 +47,7 @@ def names(scorer):
 
 @pytest.mark.parametrize("block", [64, 32])  # one ragged tile of 81 pixels, or three (32, 32, 17)
 def test_float32_matches_the_reference_and_the_torch_path(block, monkeypatch):
-    from policy.bind_ops.kernels import triton_scorer
+    from policy.bind_ops import triton_scorer
 
     monkeypatch.setitem(triton_scorer.TUNING, "block", block)
     data = setup()

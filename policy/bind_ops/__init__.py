@@ -10,7 +10,8 @@ What lives where:
 * `scorer`: `CandidateScorer` (backends torch, warp, fused).
 * `factored`: the factored scorer (`score_volume`, backend "factored"; `tiled=True`, backend "tiled": its
   per-candidate part on the Warp tile kernels of `kernels/tiled`; `triton=True`, backend "triton": on the Triton
-  kernels of `kernels/triton_scorer`).
+  kernels of `triton_scorer`).
+* `triton_scorer`: those Triton kernels (torch and Triton only, no Warp).
 * `kernels/`: the Warp kernels (volume, gather, fused, tiled, nearest; `geometry` holds their shared functions).
 
 Every op has a pure-torch implementation (``backend="torch"``, any float dtype, CPU or CUDA, differentiable by

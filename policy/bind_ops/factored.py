@@ -118,14 +118,14 @@ class _GatherSample(torch.autograd.Function):
 
 
 class _TritonScore(torch.autograd.Function):
-    """The per-candidate part as the Triton kernels of `kernels/triton_scorer.py` (two views): logits (B, T, V) from
+    """The per-candidate part as the Triton kernels of `triton_scorer.py` (two views): logits (B, T, V) from
     the own-view and height terms, the channel-last float32 maps, the first layer's per-view weights (N, C, H1), the
     second layer (H1, H2), (H2,) and the padded folded queries (B, H2, TP), (B, TP). `xy` (no gradient) holds each
     candidate's pixel coordinates in the other view's map."""
 
     @staticmethod
     def forward(ctx, a_own, a_pe, maps, Wt, W2t, b2, Qt, Qb, xy, T: int, bf16: bool):
-        from policy.bind_ops.kernels import triton_scorer
+        from policy.bind_ops import triton_scorer
 
         B, N, PP, _ = a_own.shape
         out = torch.empty(B, T, N * a_pe.shape[2] * PP, dtype=torch.float32, device=a_own.device)
@@ -137,7 +137,7 @@ class _TritonScore(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, grad):
-        from policy.bind_ops.kernels import triton_scorer
+        from policy.bind_ops import triton_scorer
 
         a_own, a_pe, maps, xy, Wt, W2t, b2, Qt = ctx.saved_tensors
         grads = [torch.empty(a_own.shape, dtype=torch.float32, device=a_own.device)]
@@ -160,7 +160,7 @@ def _triton_logits(t, points, K, T_w2c, hidden) -> torch.Tensor:
         raise ConfigError("backend 'triton' runs on CUDA (on the CPU only under TRITON_INTERPRET=1, for tests); "
                           "use 'factored' on the CPU")
     try:
-        from policy.bind_ops.kernels import triton_scorer
+        from policy.bind_ops import triton_scorer
     except ImportError as e:
         raise ConfigError(f"backend 'triton' needs the triton package ({e}); use 'factored'") from None
 
@@ -191,8 +191,11 @@ def _triton_logits(t, points, K, T_w2c, hidden) -> torch.Tensor:
 
 
 def _other_coords(points_n, K, T_w2c, m: int, H: int, W: int):
-    """Normalized sampling coordinates (B, L) of points (B, L, 3) in view m (zero sample behind the camera)."""
-    u, v, _, _ = _project_torch(points_n, K[:, m : m + 1], T_w2c[:, m : m + 1], H, W)
+    """Normalized sampling coordinates (B, L) of points (B, L, 3) in view m (zero sample behind the camera), in the
+    points' dtype whatever the autocast (a bf16 projection would move a sample by up to 0.06 px of a 16 px map: the
+    Triton scorer's logits were 3.6 % off the reference that way, its float32 path 1e-4)."""
+    with torch.autocast(points_n.device.type, enabled=False):
+        u, v, _, _ = _project_torch(points_n, K[:, m : m + 1], T_w2c[:, m : m + 1], H, W)
     gx = torch.clamp(2.0 * u[:, 0] / W - 1.0, -4.0, 4.0)
     gy = torch.clamp(2.0 * v[:, 0] / H - 1.0, -4.0, 4.0)
     return gx, gy
@@ -261,7 +264,7 @@ def score_volume(
             autocast, else float32); two views and two hidden layers only. `recompute` and `deterministic` do not
             apply (the kernel recomputes per tile; its map gradient adds with atomics).
         triton: Run the per-candidate part (the other view's sample, the MLP, the folded last layer) as one Triton
-            kernel per direction (`kernels/triton_scorer.py`: tiles in registers, the GEMMs on tensor cores with
+            kernel per direction (`triton_scorer.py`: tiles in registers, the GEMMs on tensor cores with
             bf16 operands under a bf16 autocast, else float32); two views and two hidden layers, widths powers
             of two >= 16; CUDA (the CPU only under TRITON_INTERPRET=1). `recompute`, `deterministic` and `sampler`
             do not apply (the kernel recomputes per tile; its map gradient adds with atomics).
