@@ -27,7 +27,8 @@ gradient against the float32 torch reference (relative error and cosine similari
   errors are against the unfused one (`ce_rel_err`, `dfeats_cos`);
 * triton / triton_bf16: the same per-candidate part as Triton kernels (policy/bind_ops/triton_scorer.py:
   tiles in registers, float32 (IEEE) / bf16 dot operands); triton_bf16_graphed: through compile_model as
-  factored_bf16_keep_graphed is; triton_bf16_b128 / _w4 / _b32_w4: other tiles and warps (`TRITON_TUNING`).
+  factored_bf16_keep_graphed is; triton_bf16_b128 / _w8 / _w2 / _b32 (and _graphed): other tiles and warps
+  (`TRITON_TUNING`).
   A Triton case that fails to compile or launch is recorded with its error.
 
     python bench/scorer.py                       # GPU: reference shape (B16 N2 P56 D32 C32, 56 x 56) and B64 P32
@@ -62,9 +63,10 @@ CPU = {"cpu_b4_p32_d8": (4, 2, 32, 8, 32, 32)}  # a CPU-sized shape (the trainin
 CASES = ("ref", "ref_bf16", "factored", "factored_keep", "factored_bf16", "factored_bf16_keep", "factored_bf16_det",
          "factored_bf16_keep_graphed", "factored_bf16_keep_wgather", "factored_bf16_keep_wgather_graphed", "tiled",
          "tiled_bf16", "tiled_bf16_xent", "tiled_bf16_ce", "triton", "triton_bf16", "triton_bf16_graphed",
-         "triton_bf16_b128", "triton_bf16_w4", "triton_bf16_b32_w4")
-TRITON_TUNING = {"_b128": {"block": 128}, "_w4": {"warps": 4}, "_b32_w4": {"block": 32, "warps": 4}}
-"""The Triton cases' tile size / warps other than the defaults (`triton_scorer.TUNING`), by case-name suffix."""
+         "triton_bf16_b128", "triton_bf16_b128_graphed", "triton_bf16_w8", "triton_bf16_w2", "triton_bf16_b32")
+TRITON_TUNING = {"_b128": {"block": 128}, "_w8": {"warps": 8}, "_w2": {"warps": 2}, "_b32": {"block": 32}}
+"""The Triton cases' tile size / warps other than the defaults (`triton_scorer.TUNING`), by case-name suffix (before
+"_graphed"); each record names the tuning it ran."""
 
 
 def emit(rec: dict) -> None:
@@ -99,8 +101,8 @@ def bench_shape(name, B, N, P, D, C, hw, device, timer, cases) -> None:
         if case.startswith("triton"):
             from policy.bind_ops import triton_scorer
 
-            tuning = next((t for sfx, t in sorted(TRITON_TUNING.items(), key=lambda kv: -len(kv[0]))
-                           if case.endswith(sfx)), {})  # the longest suffix: "_b32_w4" before "_w4"
+            base = case.removesuffix("_graphed")
+            tuning = next((t for sfx, t in TRITON_TUNING.items() if base.endswith(sfx)), {})
             triton_scorer.TUNING.update({**triton_scorer.DEFAULT_TUNING, **tuning})
             shape_t = dict(triton_tuning=dict(triton_scorer.TUNING))
         else:

@@ -337,6 +337,17 @@ def run_cell(cell: Cell, root: Path, log, device: str = "") -> dict:
         raise ConfigError(f"cell {cell.name} in {root} was trained with other options:\n  "
                           f"{old['commands']['train']}\nnot\n  {commands['train']}\n"
                           f"give the study another out= directory")
+    if old is not None and old.get("train_config") is not None:
+        # The same words, but what they mean may have changed since (a default, e.g. aug_shift_px 6 -> 3 on
+        # 2026-12-24): the cell's record of its run's config says what it trained with.
+        from policy.train.cli import config_from_words
+        from policy.train.config import config_changes
+
+        diff = config_changes(old["train_config"], config_from_words(train_words[1:]))
+        if diff:
+            raise ConfigError(f"cell {cell.name} in {root} was trained with a config its options no longer give ("
+                              + "; ".join(diff) + "): a default has changed since; give the study another out= "
+                              "directory")
     if old is not None and old["commands"] == commands:
         return old
     if old is not None and not (run / "last.pt").is_file():
@@ -360,6 +371,10 @@ def run_cell(cell: Cell, root: Path, log, device: str = "") -> dict:
     t_train = time.perf_counter() - t0
     results = {}
     train_summary = json.loads((run / "summary.json").read_text()) if (run / "summary.json").is_file() else None
+    # the run's own train config (every field, defaults resolved), so a later study can tell whether the same
+    # words still mean the same run
+    run_config = run / "config.json"
+    train_config = json.loads(run_config.read_text()).get("train") if run_config.is_file() else None
     # the training's own wall time, summed over the calls a resumed cell took (the timer above sees the last); the
     # total then counts that training whole, plus the evaluations (this call's and any kept)
     summed = (train_summary or {}).get("train_seconds")
@@ -375,6 +390,8 @@ def run_cell(cell: Cell, root: Path, log, device: str = "") -> dict:
                "seconds": {"train": train_s, "total": time.perf_counter() - t0 + before}}
         if train_summary is not None:
             rec["train"] = train_summary
+        if train_config is not None:
+            rec["train_config"] = train_config
         return rec
 
     _atomic_json(partial_path, {**record(), "partial": True})

@@ -33,6 +33,8 @@ def test_data_scaling_study_end_to_end_and_resume(tmp_path):
             assert 0 <= summary["mean_progress"] <= 100 and summary["n"] == (3 if name == "grid" else 2)
         assert c["commands"]["train"].startswith("just train policy=act source=stream pool=")
         assert c["seconds"]["train"] == c["train"]["train_seconds"] > 0  # the training's own, summed over resumes
+        # the run's own config, every default resolved (what a later study checks its words against)
+        assert c["train_config"] == json.loads((out / "cells" / c["name"] / "run" / "config.json").read_text())["train"]
     assert "split=right" in cells["act-left-d1-s0"]["commands"]["eval_right"]
     assert "cameras=viewgrid" in cells["act-d1-s0"]["commands"]["eval_grid"] and "eval_grid" not in cells["act-d2-s0"][
         "commands"]
@@ -314,6 +316,27 @@ def test_finished_cell_with_other_options_is_refused(tmp_path):
     (cdir / "cell.json").write_text(json.dumps({"commands": {"train": "just train policy=bind grid=32"}}))
     with pytest.raises(ConfigError, match="(?s)trained with other options.*grid=32.*another out="):
         run_cell(cell, tmp_path, print)
+
+
+def test_finished_cell_trained_under_a_changed_default_is_refused(tmp_path):
+    """The same words, but the cell's record of its run's config says it trained with another default (augment's
+    shifts were 6 px until 2026-12-24): refused, naming the field; with the config the words give now it is read
+    back as it is."""
+    from policy.study import Cell, _shell, run_cell
+    from policy.train.cli import config_from_words
+
+    cell = Cell(name="act-d5-s0", meta={}, train=["policy=act", "pool=5"])
+    cdir = tmp_path / "cells" / cell.name
+    cdir.mkdir(parents=True)
+    words = [*cell.train, f"out={cdir / 'run'}", "resume=true", "progress=false"]
+    now = config_from_words(words).to_dict()
+    rec = {"commands": {"train": _shell("train", words)}, "results": {}, "train_config": {**now, "aug_shift_px": 6}}
+    (cdir / "cell.json").write_text(json.dumps(rec))
+    with pytest.raises(ConfigError, match="(?s)no longer give.*aug_shift_px: checkpoint 6 vs now 3.*another out="):
+        run_cell(cell, tmp_path, print)
+    rec["train_config"] = json.loads(json.dumps(now))
+    (cdir / "cell.json").write_text(json.dumps(rec))
+    assert run_cell(cell, tmp_path, print) == rec
 
 
 def test_a_signal_to_the_study_reaches_each_cell_once_and_nothing_new_starts(tmp_path):

@@ -289,16 +289,25 @@ JOBS = [
     # step (tracing, compiling, capturing: 133 s for the first 50 steps of six cells compiling at once, H200).
     # ---- issue 17: the Triton scorer (backend "triton", 2026-12-24, fifth session; tested on the CPU under Triton's
     # interpreter in float32 only). Its CUDA tests (bf16 included) and its time beside ref_gather.py and the graphed
-    # factored scorer, in one call. Torch and Triton only (the device image has both): the staging call runs it
-    {"name": "triton17_bare", "est_s": 200, "done": None,
+    # factored scorer, in one call. Torch and Triton only (the device image has both): the staging call runs it.
+    # Ran 2026-12-24 (sixth session, H200): 19x less memory than the reference, time level with the graphed default;
+    # the bf16 test failed (3.6 % against < 3 %: the sampling coordinates were projected in bf16, fixed since)
+    {"name": "triton17_bare", "est_s": 200, "done": f"{M}/scorer-triton-h200-2026-12-24.jsonl",
      "cmd": "python3 -m pytest -q -rA -p no:cacheprovider --tb=short tests/test_triton_scorer.py "
             "> $Q/triton_tests_cuda.log 2>&1; grep -e '^E ' -e PASSED -e FAILED -e SKIPPED $Q/triton_tests_cuda.log "
             "| tail -20; "
             + _scorer_beside_ref("triton", "factored_bf16_keep_graphed triton triton_bf16 triton_bf16_graphed "
-                                 "triton_bf16_b128 triton_bf16_w4 triton_bf16_b32_w4")},
-    # the same beside the Warp sampler's graphed scorer (the CUDA default), then the training step with it, P32 and P56
+                                 "triton_bf16_b128 triton_bf16_w8 triton_bf16_b32")},
+    # the CUDA tests again after the fix (with the coordinates' own test), for the staging call (torch + Triton)
+    {"name": "triton_tests_bare", "est_s": 90, "done": None,
+     "cmd": "python3 -m pytest -q -rA -p no:cacheprovider --tb=short tests/test_triton_scorer.py "
+            "tests/test_factored.py -k 'triton or autocast' > $Q/triton_tests_cuda2.log 2>&1; "
+            "grep -e '^E ' -e PASSED -e FAILED -e SKIPPED $Q/triton_tests_cuda2.log | tail -20"},
+    # the tuned kernel (4 warps, the default since) and tiles of 128 graphed, beside the Warp sampler's graphed
+    # scorer (the CUDA default; needs the staged site), then the training step with it, P32 and P56
     {"name": "triton17", "est_s": 300, "done": None,
-     "cmd": _scorer_beside_ref("triton2", "factored_bf16_keep_wgather_graphed triton_bf16 triton_bf16_graphed") + "; "
+     "cmd": _scorer_beside_ref("triton2", "factored_bf16_keep_wgather_graphed triton_bf16 triton_bf16_graphed "
+                                          "triton_bf16_b128_graphed triton_bf16_w2") + "; "
             "python3 bench/policy_speed.py --policies bind --batch 64 --steps 20 --backend "
             "factored+amp+keep+wgather+tf32+cgraph triton+amp+tf32 triton+amp+tf32+cgraph "
             "| tee $Q/policy_speed_triton.jsonl; "

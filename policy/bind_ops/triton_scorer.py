@@ -32,10 +32,12 @@ import triton.language as tl
 
 from bindgen.errors import ConfigError
 
-DEFAULT_TUNING = {"block": 64, "warps": 8}
+DEFAULT_TUNING = {"block": 64, "warps": 4}
 TUNING = dict(DEFAULT_TUNING)
 """Pixels per program (one tile of candidates per height; a power of two >= 16) and warps per program, of both
-kernels. Untimed defaults; `bench/scorer.py`'s triton_bf16_* cases set others to compare them."""
+kernels. Measured on an H200 (2026-12-24, bf16, forward + backward, B16 P56 / B64 P32): 64 and 4 warps 12.38 /
+13.57 ms, 8 warps 15.05 / 17.44, tiles of 128 (8 warps) 12.72 / 13.75, of 32 (4 warps) 15.30 / 18.23
+(docs/kernels.md); `bench/scorer.py`'s triton_bf16_* cases set others to compare them."""
 
 
 def check_dims(C: int, H1: int, H2: int) -> None:

@@ -300,6 +300,16 @@ def check_resumable(saved: dict[str, Any] | None, cfg: TrainConfig, ckpt_path: P
     if saved is None:
         raise ConfigError(f"checkpoint {ckpt_path} was not written by the trainer (no train config); "
                           f"load it with policy.checkpoint.load_policy instead")
+    diff = config_changes(saved, cfg)
+    if diff:
+        raise ConfigError(f"cannot resume from {ckpt_path}: it was trained with a different config ("
+                          + "; ".join(diff) + "); use another out= or overwrite=true")
+
+
+def config_changes(saved: dict[str, Any], cfg: TrainConfig) -> list[str]:
+    """"FIELD: checkpoint A vs now B" for every field (but RESUMABLE_CHANGES) where a run's saved train config
+    (its checkpoint's, or a study cell's record of it) differs from `cfg`: what the run trained with, against what
+    the same words mean now (a default may have changed since)."""
     from bindgen.randomize import OLD_CAMERA_NAMES
     from policy.config import model_fields, renamed_fields
 
@@ -317,8 +327,5 @@ def check_resumable(saved: dict[str, Any] | None, cfg: TrainConfig, ckpt_path: P
         now = {**now, "overrides": model_fields(cfg.policy, now["overrides"])}
     if saved.get("cameras") in OLD_CAMERA_NAMES:
         saved = {**saved, "cameras": OLD_CAMERA_NAMES[saved["cameras"]]}
-    diff = [f"{k}: checkpoint {saved.get(k)!r} vs now {now[k]!r}" for k in now
+    return [f"{k}: checkpoint {saved.get(k)!r} vs now {now[k]!r}" for k in now
             if k not in RESUMABLE_CHANGES and json_safe(saved.get(k)) != json_safe(now[k])]
-    if diff:
-        raise ConfigError(f"cannot resume from {ckpt_path}: it was trained with a different config ("
-                          + "; ".join(diff) + "); use another out= or overwrite=true")
