@@ -22,5 +22,6 @@ def emit(rec: dict, path: str | Path | None = None) -> None:
     line = json.dumps(rec)
     print(line, flush=True)
     if path is not None:
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
         with open(path, "a") as f:
             f.write(line + "\n")
