@@ -395,8 +395,21 @@ JOBS = [
     # ---- issue 16, after abl4's answer (2026-12-24, fifth session, H200, 3 seeds, timed: color jitter alone 92.1 /
     # 46.1 / 92.1 in distribution / grid / OOD object, shifts and color 94.7 / 58.7 / 84.5, neither 93.3 / 44.8 /
     # 93.5): the shift buys the grid and costs the OOD object; does half of it (3 px) keep some of each?
-    {"name": "abl7", "est_s": 120, "done": None,
+    {"name": "abl7", "est_s": 120, "done": f"{M}/study-augment-shift3-cells-h200-2026-12-24.json",
      "cmd": _lever_bg("abl7", "augment_shift3") + "wait; tail -n 25 $Q/abl7.out"},
+    # ---- issue 16, after abl7's answer (2026-12-24, sixth session, H200, 3 seeds, timed: shifts of up to 3 px give
+    # 94.7 / 54.5 / 97.9, all three targets; the default since): the headline's other rows under it, 3 seeds, both
+    # protocols: BIND from 5 demos (target >= 80; 75.6 with 6 px) and ACT / Motion Tracks from 50 demos with their
+    # OOD-object and grid cells (the data-scaling study's own cells in ds3, so study_data_scaling finds them done;
+    # ds2's cells trained with 6 px shifts). 9 trainings at once; about two calls, resumable on a warm machine.
+    {"name": "science7", "est_s": 120, "done": None,
+     "cmd": "(" + resumable("ds3b", "python3 -m bindgen.cli study data-scaling out=$Q/ds3b policies=bind demos=5 "
+                                    "seeds=0,1,2 ood=false steps=4000 batch=32 jobs=3 device=cuda eval=ik=warp "
+                                    "> $Q/ds3b.out 2>&1") + ") & "
+            + resumable("ds3", "python3 -m bindgen.cli study data-scaling out=$Q/ds3 policies=act,motion_tracks "
+                               "demos=50 seeds=0,1,2 steps=4000 batch=32 jobs=6 device=cuda eval=ik=warp "
+                               "> $Q/ds3.out 2>&1")
+            + "; wait; tail -n 25 $Q/ds3b.out $Q/ds3.out"},
     # ---- issue 16, after science5's answer: is the augmented runs' seed spread (OOD object 77-94) undertraining?
     # Today's defaults at 8,000 steps, 3 seeds, every split (about two calls: 6 trainings of twice 426 s)
     {"name": "science6", "est_s": 120, "done": None,
@@ -418,7 +431,7 @@ JOBS = [
             + VP_SEED0
             + "wait; tail -n 25 $Q/head3.out $Q/ds2.out $Q/vp.out"},
     # ---- issue 23: the viewpoint curricula (each cell: its 200-demo budget in ~13 simulated batches, see
-    # policy/study.py VIEW_SIM_BATCHES), then data scaling (resumable the same way: .device/vp, .device/ds2), under
+    # policy/study.py VIEW_SIM_BATCHES), then data scaling (resumable the same way: .device/vp, .device/ds3), under
     # today's defaults: the cells of .device/ds (the headline rows, trained without augmentation) would be refused
     # by a study whose training words now augment, so data scaling starts a new folder. Evaluations with ik=warp.
     {"name": "study_viewpoint", "est_s": 200, "done": None,
@@ -426,8 +439,8 @@ JOBS = [
                             "steps=4000 batch=32 jobs=8 seeds=0,1,2 device=cuda eval=ik=warp > $Q/vp.out 2>&1; "
                             "tail -40 $Q/vp.out")},
     {"name": "study_data_scaling", "est_s": 200, "done": None,
-     "cmd": resumable("ds2", "python3 -m bindgen.cli study data-scaling out=$Q/ds2 steps=4000 batch=32 jobs=6 "
-                             "device=cuda eval=ik=warp > $Q/ds2.out 2>&1; tail -40 $Q/ds2.out")},
+     "cmd": resumable("ds3", "python3 -m bindgen.cli study data-scaling out=$Q/ds3 steps=4000 batch=32 jobs=6 "
+                             "device=cuda eval=ik=warp > $Q/ds3.out 2>&1; tail -40 $Q/ds3.out")},
     # ---- issue 20: the diffusion row on cube, and BIND / ACT / diffusion on stack (50 demos, one seed)
     {"name": "diffusion_stack", "est_s": 200, "done": None,
      # both studies at once (5 trainings: the card holds 14), evaluations with the batched Warp IK as the others
