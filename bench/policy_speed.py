@@ -28,6 +28,7 @@ import json
 import os
 import time
 
+import benchlog  # bench/ is sys.path[0] when a bench script runs
 import numpy as np
 import torch
 
@@ -67,24 +68,6 @@ def synthetic_batch(B: int, cfg, device, seed: int = 0) -> dict[str, torch.Tenso
         "action": torch.tensor(np.concatenate([pos, rot, grip], -1), **f),
         "action_is_pad": torch.zeros(B, T, dtype=torch.bool, device=device),
     }
-
-
-def profile_steps(step, n: int, cuda: bool, top: int = 12) -> tuple[list[dict], str]:
-    """Runs `step` n times under torch.profiler -> the `top` ops by self time [ms per step] and the full table."""
-    from torch.profiler import ProfilerActivity, profile
-
-    acts = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if cuda else [])
-    with profile(activities=acts) as prof:
-        for _ in range(n):
-            step()
-        if cuda:
-            torch.cuda.synchronize()
-    ev = prof.key_averages()
-    attr = "self_device_time_total" if cuda else "self_cpu_time_total"
-    sort = "self_cuda_time_total" if cuda else "self_cpu_time_total"
-    rows = sorted(ev, key=lambda e: getattr(e, attr), reverse=True)[:top]
-    ops = [{"op": e.key[:80], "ms": round(getattr(e, attr) / 1e3 / n, 3), "calls": e.count // n} for e in rows]
-    return ops, ev.table(sort_by=sort, row_limit=40)
 
 
 def policy_overrides(name: str, backend: str, grid: int | None = None) -> dict:
@@ -171,7 +154,7 @@ def _bench(name: str, B: int, backend: str, flags: list[str], device: torch.devi
     extra = {}
     if profile_n:
         pol.train()
-        extra["top_ops"], table = profile_steps(step, profile_n, cuda)
+        extra["top_ops"], table = benchlog.profile_steps(step, profile_n, cuda)
         if os.environ.get("OUT"):
             with open(os.path.join(os.environ["OUT"], f"profile-{name}-{backend}-b{B}.txt"), "w") as f:
                 f.write(table)

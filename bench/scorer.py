@@ -83,7 +83,7 @@ def rel(a: torch.Tensor, b: torch.Tensor) -> float:
     return float((a - b).norm() / b.norm().clamp_min(1e-300))
 
 
-def bench_shape(name, B, N, P, D, C, hw, device, timer, cases) -> None:
+def bench_shape(name, B, N, P, D, C, hw, device, timer, cases, profile_n: int = 0) -> None:
     gen = np.random.default_rng(0)
     torch.manual_seed(0)
     K, T = cameras(B, device, gen)
@@ -158,6 +158,8 @@ def bench_shape(name, B, N, P, D, C, hw, device, timer, cases) -> None:
                 with torch.no_grad():
                     t_f = timer(fwd)
             t_fb = timer(fb)
+            if profile_n and not graphed:  # where the time goes: the scorer's own kernels against the torch around them
+                acc["top_ops"], _ = benchlog.profile_steps(fb, profile_n, device.type == "cuda")
             if device.type == "cuda" and not graphed:
                 torch.cuda.synchronize()
                 base = torch.cuda.memory_allocated()
@@ -201,6 +203,9 @@ def main() -> None:
     ap.add_argument("--shapes", nargs="+", default=None, help=f"of {list(SHAPES) + list(CPU)}")
     ap.add_argument("--cases", nargs="+", default=list(CASES), choices=CASES)
     ap.add_argument("--iters", type=int, default=10)
+    ap.add_argument("--profile", type=int, default=0, metavar="N",
+                    help="also N forward + backward passes of each eager case under torch.profiler: its ops with the "
+                         "most self time (top_ops, ms per pass)")
     args = ap.parse_args()
     device = torch.device(args.device)
     known = {**SHAPES, **CPU}
@@ -208,7 +213,7 @@ def main() -> None:
     timer = Timer(device, warmup=2, iters=args.iters)
     t0 = time.perf_counter()
     for name, (B, N, P, D, C, hw) in shapes.items():
-        bench_shape(name, B, N, P, D, C, hw, device, timer, args.cases)
+        bench_shape(name, B, N, P, D, C, hw, device, timer, args.cases, args.profile)
     print(f"# {time.perf_counter() - t0:.1f} s", file=sys.stderr)
 
 

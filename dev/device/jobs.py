@@ -303,6 +303,11 @@ JOBS = [
      "cmd": "python3 -m pytest -q -rA -p no:cacheprovider --tb=short tests/test_triton_scorer.py "
             "tests/test_factored.py -k 'triton or autocast' > $Q/triton_tests_cuda2.log 2>&1; "
             "grep -e '^E ' -e PASSED -e FAILED -e SKIPPED $Q/triton_tests_cuda2.log | tail -20"},
+    # where the Triton scorer's time goes (its forward alone was as slow as the reference's whole forward, 2026-12-24):
+    # its two kernels against the torch around them, and the factored path's ops beside it, per pass (torch only)
+    {"name": "triton_profile_bare", "est_s": 90, "done": None,
+     "cmd": "OUT=$Q/profile python3 bench/scorer.py --iters 5 --profile 5 --shapes reference train_b64_p32 --cases "
+            "factored_bf16_keep triton_bf16"},
     # the tuned kernel (4 warps, the default since) and tiles of 128 graphed, beside the Warp sampler's graphed
     # scorer (the CUDA default; needs the staged site), then the training step with it, P32 and P56
     {"name": "triton17", "est_s": 300, "done": None,
