@@ -313,11 +313,12 @@ def _atomic_json(path: Path, obj) -> None:
     write_text_atomic(path, json.dumps(obj, indent=1, default=float))
 
 
-def run_cell(cell: Cell, root: Path, log, device: str = "") -> dict:
+def run_cell(cell: Cell, root: Path, log, device: str = "", commit: str | None = None) -> dict:
     """Trains and evaluates one cell unless its cell.json exists (then reads it back).
 
-    `device` (the card's name) is recorded with the cell, so a study whose cells were run on different
-    machines (its cells/*/cell.json carried from one to the next) says which card produced each.
+    `device` (the card's name) and `commit` (the code's version, `code_version`) are recorded with the cell, so a
+    study whose cells were run on different machines (its cells/*/cell.json carried from one to the next) says
+    which card and which code produced each.
 
     The timed evaluations run before the servo ones (a servo evaluation costs several timed ones), and
     `partial.json` (cell.json's fields so far, "partial": true) is rewritten after the training and after every
@@ -386,7 +387,7 @@ def run_cell(cell: Cell, root: Path, log, device: str = "") -> dict:
 
     def record() -> dict:
         rec = {"name": cell.name, "meta": cell.meta, "device": device if old is None else old.get("device", device),
-               "commands": commands, "results": results,
+               "commit": commit if old is None else old.get("commit"), "commands": commands, "results": results,
                "seconds": {"train": train_s, "total": time.perf_counter() - t0 + before}}
         if train_summary is not None:
             rec["train"] = train_summary
@@ -468,6 +469,19 @@ def _run(words: list[str], log_path: Path, name: str) -> None:
                           f"log {log_path}:\n{tail}")
 
 
+def code_version() -> str | None:
+    """The code a cell runs: $BINDGEN_COMMIT when set (a copy of a checkout without its .git, e.g. a lent machine:
+    the device queue sets it), else `git describe --always --dirty` of this checkout, else None."""
+    if os.environ.get("BINDGEN_COMMIT"):
+        return os.environ["BINDGEN_COMMIT"]
+    try:
+        out = subprocess.run(["git", "-C", str(Path(__file__).resolve().parents[1]), "describe", "--always", "--dirty",
+                              "--abbrev=12"], capture_output=True, text=True, timeout=20)
+    except (OSError, subprocess.TimeoutExpired):
+        return None
+    return (out.stdout.strip() or None) if out.returncode == 0 else None
+
+
 def _device_name(device: str) -> str:
     try:
         import torch
@@ -507,16 +521,19 @@ def cmd_study(words: list[str]) -> int:
         print(f"[study {kind} {time.perf_counter() - t0:7.0f} s] {msg}", flush=True)
 
     log(f"{len(cells)} cells, {v['jobs']} at a time, in {root}")
-    device = _device_name(v["device"])
+    device, commit = _device_name(v["device"]), code_version()
     from policy.train import StopSignal
 
     with StopSignal(on_signal=CHILDREN.forward), ThreadPoolExecutor(max_workers=v["jobs"]) as pool:
-        records = list(pool.map(lambda c: run_cell(c, root, log, device), cells))
+        records = list(pool.map(lambda c: run_cell(c, root, log, device, commit), cells))
     wall = time.perf_counter() - t0
     cards = Counter(r.get("device") or "unrecorded" for r in records)
     ran_on = "; ".join(f"{n} cells on {d}" for d, n in cards.most_common())
+    codes = Counter(r.get("commit") or "unrecorded" for r in records)
+    code = "; ".join(f"{n} cells at {c}" for c, n in codes.most_common())
     header = (f"# Study: {kind}\n\nThis invocation ran on {device}; {len(cells)} cells, {v['jobs']} at a time; "
-              f"it took {wall:.0f} s (cells finished earlier were read back, not recomputed). Cells: {ran_on}."
+              f"it took {wall:.0f} s (cells finished earlier were read back, not recomputed). Cells: {ran_on}. "
+              f"Code: {code}."
               f"\n\nReproduce: `{_shell('study', list(words))}`")
     aggregate = aggregate_data_scaling if kind == "data-scaling" else aggregate_viewpoint
     aggs = {p: aggregate(records, p) for p in v["protocols"]}

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from bindgen.errors import ConfigError, Interrupted
-from policy.study import _Children, cmd_study
+from policy.study import _Children, cmd_study, code_version
 
 TINY = ["steps=3", "batch=4", "res=16", "jobs=2", "device=cpu"]
 
@@ -33,6 +33,7 @@ def test_data_scaling_study_end_to_end_and_resume(tmp_path):
             assert 0 <= summary["mean_progress"] <= 100 and summary["n"] == (3 if name == "grid" else 2)
         assert c["commands"]["train"].startswith("just train policy=act source=stream pool=")
         assert c["seconds"]["train"] == c["train"]["train_seconds"] > 0  # the training's own, summed over resumes
+        assert c["commit"] == code_version() and c["commit"]  # the code that ran it (this checkout's git describe)
         # the run's own config, every default resolved (what a later study checks its words against)
         assert c["train_config"] == json.loads((out / "cells" / c["name"] / "run" / "config.json").read_text())["train"]
     assert "split=right" in cells["act-left-d1-s0"]["commands"]["eval_right"]
@@ -77,7 +78,7 @@ def test_data_scaling_study_end_to_end_and_resume(tmp_path):
     assert cmd_study([*words, "eval=episode_s=9"]) == 0
     assert not (carried / "run").exists()
     md = (out / "results.md").read_text()
-    assert "5 cells on CPU" in md and "1 cells on Carried card" in md
+    assert "5 cells on CPU" in md and "1 cells on Carried card" in md and f"Code: 6 cells at {code_version()}" in md
     # The servo protocol added to the finished cells: only its evaluations run; the timed ones are read back.
     timed = {c["name"]: c["results"] for c in res["cells"]}
     logs = {p: len(p.read_text()) for p in out.glob("cells/*/train.log")}
@@ -316,6 +317,15 @@ def test_finished_cell_with_other_options_is_refused(tmp_path):
     (cdir / "cell.json").write_text(json.dumps({"commands": {"train": "just train policy=bind grid=32"}}))
     with pytest.raises(ConfigError, match="(?s)trained with other options.*grid=32.*another out="):
         run_cell(cell, tmp_path, print)
+
+
+def test_code_version_is_the_environment_s_where_set(monkeypatch):
+    """A copy of the checkout without its .git (a lent machine) names its code through BINDGEN_COMMIT."""
+    monkeypatch.setenv("BINDGEN_COMMIT", "abc123-dirty")
+    assert code_version() == "abc123-dirty"
+    monkeypatch.delenv("BINDGEN_COMMIT")
+    monkeypatch.setattr("subprocess.run", lambda *a, **k: (_ for _ in ()).throw(FileNotFoundError("git")))
+    assert code_version() is None  # no git: unrecorded, not an error
 
 
 def test_finished_cell_trained_under_a_changed_default_is_refused(tmp_path):

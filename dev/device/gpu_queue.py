@@ -132,6 +132,10 @@ def main() -> int:
     out.mkdir(parents=True, exist_ok=True)
     runner = Runner(t0 + args.budget)
     status = []
+    if not os.environ.get("BINDGEN_COMMIT") and not Path(".git").exists():
+        # the machine's copy of the checkout has no .git: a study's cells would record no code version
+        status.append("code: unrecorded (start the command with BINDGEN_COMMIT=$(git describe --always --dirty) "
+                      "as run here)")
     try:
         by_name = {j["name"]: j for j in JOBS}
         unknown = [n for n in (args.only or []) + args.skip if n not in by_name]
