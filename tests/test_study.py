@@ -33,7 +33,7 @@ def test_data_scaling_study_end_to_end_and_resume(tmp_path):
             assert 0 <= summary["mean_progress"] <= 100 and summary["n"] == (3 if name == "grid" else 2)
         assert c["commands"]["train"].startswith("just train policy=act source=stream pool=")
         assert c["seconds"]["train"] == c["train"]["train_seconds"] > 0  # the training's own, summed over resumes
-        assert c["commit"] == code_version() and c["commit"]  # the code that ran it (this checkout's git describe)
+        assert c["commit"] == code_version()  # the code that ran it (this checkout's git describe)
         # the run's own config, every default resolved (what a later study checks its words against)
         assert c["train_config"] == json.loads((out / "cells" / c["name"] / "run" / "config.json").read_text())["train"]
     assert "split=right" in cells["act-left-d1-s0"]["commands"]["eval_right"]
