@@ -309,11 +309,12 @@ JOBS = [
      "cmd": "OUT=$Q/profile python3 bench/scorer.py --iters 5 --profile 5 --shapes reference train_b64_p32 --cases "
             "factored_bf16_keep triton_bf16"},
     # the tuned kernel (4 warps, the default since) and tiles of 128 graphed, beside the Warp sampler's graphed
-    # scorer (the CUDA default; needs the staged site), then the training step with it, P32 and P56
-    {"name": "triton17", "est_s": 300, "done": None,
+    # scorer (the CUDA default; needs the staged site); then (triton_step) the training step with it, P32 and P56
+    {"name": "triton17", "est_s": 170, "done": None,
      "cmd": _scorer_beside_ref("triton2", "factored_bf16_keep_wgather_graphed triton_bf16 triton_bf16_graphed "
-                                          "triton_bf16_b128_graphed triton_bf16_w2") + "; "
-            "python3 bench/policy_speed.py --policies bind --batch 64 --steps 20 --backend "
+                                          "triton_bf16_b128_graphed triton_bf16_w2")},
+    {"name": "triton_step", "est_s": 200, "done": None,
+     "cmd": "python3 bench/policy_speed.py --policies bind --batch 64 --steps 20 --backend "
             "factored+amp+keep+wgather+tf32+cgraph triton+amp+tf32 triton+amp+tf32+cgraph "
             "| tee $Q/policy_speed_triton.jsonl; "
             "python3 bench/policy_speed.py --policies bind --batch 64 --steps 20 --grid 56 --backend "
