@@ -265,7 +265,8 @@ class BindConfig(PolicyConfig):
             19.5x less memory than the reference's scorer but a 66.7 against 16.8 ms B64 step, docs/kernels.md),
             "triton" (the same part as one Triton kernel per direction, `policy.bind_ops.triton_scorer`:
             tiles in registers, GEMMs on tensor cores; 2 views, 2 hidden layers, widths powers of two >= 16;
-            CUDA only; not timed yet), or "auto" (default):
+            CUDA only; on an H200 19x less memory than the reference's scorer, its time level with the
+            default's at best, 9.92 against 9.98 ms graphed, docs/kernels.md), or "auto" (default):
             "factored" on CUDA, "torch" elsewhere, chosen per call from the tensors' device. All backends share
             one set of weights, so a checkpoint trained with one is evaluated with any. Why "factored" (with
             scorer_amp) on CUDA, H100 2026-12-21: with six cells sharing the card, as studies run, its cells
