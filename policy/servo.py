@@ -15,6 +15,11 @@ Per control tick and world (`WaypointServo`, host numpy):
      already reached costs no tick, as in the reference);
   2. the tick's IK target is the current waypoint; a world past its chunk's last waypoint keeps the last one.
 
+With `servo_speed` (m/s), the tick's IK target is not the waypoint itself but a setpoint that moves toward it
+by at most speed * control_dt a tick (`capped_step`; it starts at the episode's first TCP): the arm approaches
+at a bounded speed, as under the reference's OSC controller (at most 0.05 m a step), instead of being sent to
+the waypoint at once.
+
 With `settle` > 0 (`servo_settle`), a waypoint that closes the gripper (its command nearer the scene's closed
 value, the command in effect nearer the open one) is held for `settle` ticks once reached, before the next:
 otherwise a grasp waypoint the TCP already sits at costs no tick, and the arm lifts while the fingers close.
@@ -52,6 +57,10 @@ SERVO_TICKS = 25
 
 SERVO_MAX_S = 30.0
 """Episode length [s] of the servo protocol (the reference's 30 s)."""
+
+SERVO_SPEED = None
+"""Fastest the servo's IK target moves toward its waypoint [m/s] (None: the waypoint itself, at once, as today's
+protocol; the reference's OSC controller moves at most 0.05 m per 20 Hz step, 1 m/s)."""
 
 SERVO_SETTLE = 0
 """Control ticks a world holds still at a reached waypoint whose gripper command closes the gripper (the
@@ -153,6 +162,17 @@ class WaypointServo:
         np.maximum(self.hold - 1, 0, out=self.hold)
 
 
+def capped_step(setpoint: np.ndarray, target: np.ndarray, max_step: float) -> np.ndarray:
+    """The tick's IK target position: `target` (B, 3) [m], or the point `max_step` [m] from the last tick's
+    setpoint (B, 3) toward it where it lies farther (`servo_speed`: the IK target moves toward a waypoint at a
+    bounded speed, and the arm tracks it as it tracks a demo's trajectory, instead of being sent there at once).
+    Stepping from the setpoint, not from the measured TCP: the arm's lag behind its target would otherwise slow
+    it below the speed and leave it short of a waypoint it holds against gravity."""
+    d = target - setpoint
+    n = np.linalg.norm(d, axis=-1, keepdims=True)
+    return np.where(n > max_step, setpoint + d * (max_step / np.maximum(n, 1e-12)), target)
+
+
 def prefix(rollout: Rollout, n_frames: int) -> Rollout:
     """The first `n_frames` frames of a rollout (per-frame arrays cut, per-episode ones kept)."""
     T = rollout.tcp_pos.shape[1]
@@ -203,6 +223,7 @@ def run_servo_batch(ev, policy, params, chunk: int, cams: list[int], log_rows: l
     stop_outcome: Outcome | None = None  # per row, valid where stopped
     stop_flags = np.zeros((B, 2), bool)
     preds = []
+    setpoint = None  # servo_speed: each world's IK target of the last tick (B, 3) [m]
     f = 0
     for t in range(F * R):
         boundary = t % R == 0
@@ -256,6 +277,8 @@ def run_servo_batch(ev, policy, params, chunk: int, cams: list[int], log_rows: l
                 timing["policy"] += time.perf_counter() - t0
         t0 = time.perf_counter()
         p, q, g = servo.target()
+        if cfg.servo_speed is not None:  # a setpoint moving toward the waypoint at the speed, from the start's TCP
+            p = setpoint = capped_step(tcp if setpoint is None else setpoint, p, cfg.servo_speed * task.control_dt)
         plan = EEFPlan(pos=p[:, None], quat=q[:, None], gripper=g[:, None], phase=np.zeros((B, 1), np.int8))
         ik = ev.ik.solve(plan, q_cmd)  # one tick (solve, not solve_tick: mink's ik_workers apply)
         q_cmd = ik.qpos[:, -1]
@@ -342,3 +365,6 @@ def check_servo_config(cfg) -> None:
     v = cfg.servo_waypoints
     if v is not None and not is_int(v, 1):
         raise ConfigError(f"EvalConfig.servo_waypoints must be a positive integer or None, got {v!r}")
+    v = cfg.servo_speed
+    if v is not None and not (is_number(v, numpy=False) and v > 0):
+        raise ConfigError(f"EvalConfig.servo_speed must be a positive number of m/s or None, got {v!r}")

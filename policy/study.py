@@ -19,8 +19,8 @@ plate moves with the cube; `cube`, whose plate stays on the mirror line, is the 
 Every evaluation runs under each of `protocols` (default both): "timed" (`eval-NAME`, the words as before)
 and "servo" (`eval-NAME-servo`, the BIND reference's protocol, `policy.servo`); every table is written
 for each. Extra `eval=` words that belong to one protocol only (episode_s, n_action_steps, last_action,
-temporal_ensemble: timed; max_s, servo_tol, servo_ticks, servo_settle, servo_waypoints: servo) go to that
-protocol's evaluations. A finished cell whose record lacks an evaluation (e.g. one made before the servo
+temporal_ensemble: timed; max_s, servo_tol, servo_ticks, servo_settle, servo_waypoints, servo_speed: servo) go to
+that protocol's evaluations. A finished cell whose record lacks an evaluation (e.g. one made before the servo
 protocol existed) gets that evaluation alone.
 
 Viewpoint: for each policy x curriculum (fixed, wide, linear, adaptive), train from the endless stream
@@ -115,7 +115,7 @@ EVAL_CONTROLLED = ("ckpt", "out", "n", "seed", "split", "cameras", "device", "pr
 """Evaluation keys a study sets itself for every cell; `eval=` may not override them."""
 
 PROTOCOL_KEYS = {"timed": ("episode_s", "n_action_steps", "last_action", "temporal_ensemble"),
-                 "servo": ("max_s", "servo_tol", "servo_ticks", "servo_settle", "servo_waypoints")}
+                 "servo": ("max_s", "servo_tol", "servo_ticks", "servo_settle", "servo_waypoints", "servo_speed")}
 """`bindgen eval` keys that apply to one protocol only: an `eval=` word with one goes to that protocol's runs."""
 
 

@@ -12,7 +12,7 @@ import pytest
 from bindgen.errors import ConfigError
 from bindgen.expert import home_tcp
 from policy.evaluate import EvalConfig, Evaluator, ExpertPolicy, FrozenPolicy
-from policy.servo import SERVO_TICKS, SERVO_TOL, WaypointServo, prefix
+from policy.servo import SERVO_TICKS, SERVO_TOL, WaypointServo, capped_step, prefix
 from scenes import get_scene
 
 TASK = get_scene("cube")
@@ -118,6 +118,14 @@ def test_a_reached_gripper_closing_waypoint_is_held_for_settle_ticks():
     assert s.index[0] == 3
     with pytest.raises(ValueError, match="grip_open and grip_closed"):
         WaypointServo(1, 4, settle=2)
+
+
+def test_capped_step_moves_at_most_the_cap_toward_a_far_target_and_reaches_a_near_one():
+    setpoint = np.zeros((3, 3))
+    target = np.array([[0.1, 0.0, 0.0], [0.003, 0.004, 0.0], [0.0, 0.0, 0.0]])  # 100 mm, 5 mm, here
+    out = capped_step(setpoint, target, 0.01)
+    np.testing.assert_allclose(out[0], [0.01, 0.0, 0.0])  # 10 mm along the way
+    np.testing.assert_array_equal(out[1:], target[1:])  # within the cap: the target itself
 
 
 # --------------------------------------------------------------------------------------------
@@ -251,6 +259,26 @@ def test_servo_waypoints_replans_after_the_first_k_and_the_expert_still_succeeds
         EvalConfig(n=1, device="cpu", res=RES, protocol="servo", servo_waypoints=0)
     with pytest.raises(ConfigError, match="servo_waypoints is an option of protocol=servo"):
         EvalConfig(n=1, device="cpu", res=RES, servo_waypoints=4)
+
+
+def test_servo_speed_bounds_the_tcp_speed_and_the_expert_still_succeeds(ev, expert):
+    """servo_speed = 0.15 m/s: the TCP never moves faster than the cap between two recorded frames (a few mm of
+    the controller's lag aside), the expert's episodes still all succeed, later than uncapped; the summary names
+    it, and a bad value or the timed protocol is refused."""
+    cfg = dataclasses.replace(ev.cfg, servo_speed=0.15)
+    with Evaluator(cfg) as e:
+        r = e.run(ExpertPolicy(TASK, e.episodes()), keep_rollout=True)
+    assert r.outcome.success.all() and r.summary["servo_speed"] == 0.15 and expert.summary["servo_speed"] is None
+    assert (r.end_frame > expert.end_frame).all(), (r.end_frame, expert.end_frame)
+    step = max(float(np.linalg.norm(np.diff(r.rollout.tcp_pos[b, : r.end_frame[b] + 1], axis=0), axis=-1).max())
+               for b in range(N))
+    fast = max(float(np.linalg.norm(np.diff(expert.rollout.tcp_pos[b, : expert.end_frame[b] + 1], axis=0),
+                                    axis=-1).max()) for b in range(N))
+    assert step <= 0.15 * TASK.frame_dt + 2e-3 < fast, (step, fast)
+    with pytest.raises(ConfigError, match="servo_speed must be a positive number"):
+        EvalConfig(n=1, device="cpu", res=RES, protocol="servo", servo_speed=0.0)
+    with pytest.raises(ConfigError, match="servo_speed is an option of protocol=servo"):
+        EvalConfig(n=1, device="cpu", res=RES, servo_speed=0.2)
 
 
 def test_max_s_ends_the_episode():

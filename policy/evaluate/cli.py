@@ -64,6 +64,8 @@ def eval_options():
                                "that closes the gripper (the reference's grasp_settle; 0: none)"),
         "servo_waypoints": Option(positive_int("servo_waypoints"), None, "servo: waypoints tracked per chunk before "
                                   "the next is predicted (default: all, the reference's)"),
+        "servo_speed": Option(positive_float("servo_speed"), None, "servo: fastest the arm approaches a waypoint "
+                              "[m/s] (default: sent to it at once)"),
     }
 
 
@@ -135,7 +137,8 @@ def cmd_eval(words: list[str]) -> int:
                      last_action=v["last_action"], rerun=v["rerun"], max_rerun_episodes=v["rerun_episodes"],
                      episode_s=v["episode_s"], temporal_ensemble=v["temporal_ensemble"], protocol=v["protocol"],
                      max_s=v["max_s"], servo_tol=v["servo_tol"], servo_ticks=v["servo_ticks"],
-                     servo_settle=v["servo_settle"], servo_waypoints=v["servo_waypoints"])
+                     servo_settle=v["servo_settle"], servo_waypoints=v["servo_waypoints"],
+                     servo_speed=v["servo_speed"])
     run_dir = meta.get("run_dir")
     base = Path(run_dir) if isinstance(run_dir, str) and Path(run_dir).is_dir() else \
         (ckpt if ckpt.is_dir() else ckpt.parent)

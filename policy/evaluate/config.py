@@ -25,7 +25,7 @@ from bindgen.randomize import (
 )
 from bindgen.types import EpisodeParams, Outcome, Rollout, SceneTask
 from policy.evaluate.execution import LAST_ACTION, TemporalEnsemble
-from policy.servo import SERVO_MAX_S, SERVO_SETTLE, SERVO_TICKS, SERVO_TOL, check_servo_config
+from policy.servo import SERVO_MAX_S, SERVO_SETTLE, SERVO_SPEED, SERVO_TICKS, SERVO_TOL, check_servo_config
 
 DEFAULT_SEED = 10_000
 """Evaluation seed: held out from the training seeds (which start at 0)."""
@@ -88,6 +88,7 @@ class EvalConfig:
         servo_settle: Servo: control ticks a reached gripper-closing waypoint is held before the next (0: none).
         servo_waypoints: Servo: waypoints of each chunk tracked before the next chunk is predicted; None = all
             (the reference's). The servo counterpart of the timed protocol's re-plan horizon.
+        servo_speed: Servo: fastest the IK target approaches a waypoint [m/s]; None = sent to it at once.
     """
 
     scene: str = "cube"
@@ -113,6 +114,7 @@ class EvalConfig:
     servo_ticks: int = SERVO_TICKS
     servo_settle: int = SERVO_SETTLE
     servo_waypoints: int | None = None
+    servo_speed: float | None = SERVO_SPEED
 
     def __post_init__(self):
         from scenes import get_scene
@@ -152,6 +154,8 @@ class EvalConfig:
         elif self.servo_waypoints is not None:
             raise ConfigError(f"servo_waypoints is an option of protocol=servo (got protocol={self.protocol}); the "
                               f"timed protocol's re-plan horizon is n_action_steps")
+        elif self.servo_speed is not None:
+            raise ConfigError(f"servo_speed is an option of protocol=servo (got protocol={self.protocol})")
         if self.res is not None:
             ok = isinstance(self.res, tuple) and len(self.res) == 2 and all(is_int(r, 8) for r in self.res)
             if not ok:

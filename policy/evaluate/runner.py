@@ -412,7 +412,7 @@ def _summary(ev: Evaluator, policy, params, outcome, diverged, overflow, shortfa
     if servo:
         s.update(max_s=round(task.episode_ticks * task.control_dt, 6), servo_tol=cfg.servo_tol,
                  servo_ticks=cfg.servo_ticks, servo_settle=cfg.servo_settle,
-                 servo_waypoints=cfg.servo_waypoints or chunk,
+                 servo_waypoints=cfg.servo_waypoints or chunk, servo_speed=cfg.servo_speed,
                  end_median_s=round(float(np.median(end_frame)) * task.frame_dt, 3),
                  chunks_mean=round(float(np.mean(chunks)), 3), score_seconds=round(timing.get("score", 0.0), 3))
     return s
