@@ -58,9 +58,11 @@ SERVO_TICKS = 25
 SERVO_MAX_S = 30.0
 """Episode length [s] of the servo protocol (the reference's 30 s)."""
 
-SERVO_SPEED = None
-"""Fastest the servo's IK target moves toward its waypoint [m/s] (None: the waypoint itself, at once, as today's
-protocol; the reference's OSC controller moves at most 0.05 m per 20 Hz step, 1 m/s)."""
+SERVO_SPEED = 1.0
+"""Fastest the servo's IK target moves toward its waypoint [m/s]: the reference's OSC controller moves its
+setpoint at most 0.05 m per 20 Hz step (OSC_POS_SCALE, actions clipped to [-1, 1]), 1 m/s. None: the waypoint
+itself at once, the protocol until 2026-12-24 (its servo scores were 8-10 points lower in distribution, the
+misses nearly all placements off the plate's center; docs/results.md)."""
 
 SERVO_SETTLE = 0
 """Control ticks a world holds still at a reached waypoint whose gripper command closes the gripper (the
@@ -276,14 +278,15 @@ def run_servo_batch(ev, policy, params, chunk: int, cams: list[int], log_rows: l
                 servo.advance(tcp)
                 timing["policy"] += time.perf_counter() - t0
         t0 = time.perf_counter()
-        p, q, g = servo.target()
+        wp, q, g = servo.target()
+        p = wp
         if cfg.servo_speed is not None:  # a setpoint moving toward the waypoint at the speed, from the start's TCP
-            p = setpoint = capped_step(tcp if setpoint is None else setpoint, p, cfg.servo_speed * task.control_dt)
+            p = setpoint = capped_step(tcp if setpoint is None else setpoint, wp, cfg.servo_speed * task.control_dt)
         plan = EEFPlan(pos=p[:, None], quat=q[:, None], gripper=g[:, None], phase=np.zeros((B, 1), np.int8))
         ik = ev.ik.solve(plan, q_cmd)  # one tick (solve, not solve_tick: mink's ik_workers apply)
         q_cmd = ik.qpos[:, -1]
         last_err[:, 0], last_err[:, 1] = ik.pos_err[:, -1], ik.rot_err[:, -1]
-        last_target[:] = p
+        last_target[:] = wp  # a shortfall names the waypoint; its error is the IK's to the setpoint it was given
         ctrl = plan_to_ctrl(task, plan, ik, sim.mjm)
         timing["ik"] += time.perf_counter() - t0
         t0 = time.perf_counter()

@@ -217,7 +217,9 @@ def test_25_tick_cap_in_the_simulator(ev):
     lasts 2 x servo_ticks ticks and the next prediction comes at that frame."""
     far = home_tcp(TASK)[0] + np.array([1.5, 0, 0])
     for ticks in (SERVO_TICKS, 10):
-        ev.cfg, old = dataclasses.replace(ev.cfg, servo_ticks=ticks), ev.cfg
+        # no speed cap: the setpoint is the waypoint, so the shortfall's error is the waypoint's (under a cap it
+        # is the IK's error to the setpoint it was given)
+        ev.cfg, old = dataclasses.replace(ev.cfg, servo_ticks=ticks, servo_speed=None), ev.cfg
         try:
             pol = WaypointList(TASK, [far], chunk=2)
             r = ev.run(pol, ev.episodes().take([0]))
@@ -263,22 +265,25 @@ def test_servo_waypoints_replans_after_the_first_k_and_the_expert_still_succeeds
 
 def test_servo_speed_bounds_the_tcp_speed_and_the_expert_still_succeeds(ev, expert):
     """servo_speed = 0.15 m/s: the TCP never moves faster than the cap between two recorded frames (a few mm of
-    the controller's lag aside), the expert's episodes still all succeed, later than uncapped; the summary names
-    it, and a bad value or the timed protocol is refused."""
-    cfg = dataclasses.replace(ev.cfg, servo_speed=0.15)
-    with Evaluator(cfg) as e:
-        r = e.run(ExpertPolicy(TASK, e.episodes()), keep_rollout=True)
-    assert r.outcome.success.all() and r.summary["servo_speed"] == 0.15 and expert.summary["servo_speed"] is None
-    assert (r.end_frame > expert.end_frame).all(), (r.end_frame, expert.end_frame)
-    step = max(float(np.linalg.norm(np.diff(r.rollout.tcp_pos[b, : r.end_frame[b] + 1], axis=0), axis=-1).max())
-               for b in range(N))
-    fast = max(float(np.linalg.norm(np.diff(expert.rollout.tcp_pos[b, : expert.end_frame[b] + 1], axis=0),
-                                    axis=-1).max()) for b in range(N))
-    assert step <= 0.15 * TASK.frame_dt + 2e-3 < fast, (step, fast)
+    the controller's lag aside), the expert's episodes still all succeed, later than at the default 1 m/s and
+    than with no cap (None); the summary names it, and a bad value is refused."""
+    runs = {}
+    for speed in (0.15, None):
+        with Evaluator(dataclasses.replace(ev.cfg, servo_speed=speed)) as e:
+            runs[speed] = e.run(ExpertPolicy(TASK, e.episodes()), keep_rollout=True)
+    r, free = runs[0.15], runs[None]
+    assert r.outcome.success.all() and free.outcome.success.all()
+    assert r.summary["servo_speed"] == 0.15 and expert.summary["servo_speed"] == 1.0 and free.summary[
+        "servo_speed"] is None
+    assert (r.end_frame > expert.end_frame).all() and (r.end_frame > free.end_frame).all(), r.end_frame
+
+    def fastest(run):  # the TCP's largest move between two recorded frames [m]
+        return max(float(np.linalg.norm(np.diff(run.rollout.tcp_pos[b, : run.end_frame[b] + 1], axis=0),
+                                        axis=-1).max()) for b in range(N))
+
+    assert fastest(r) <= 0.15 * TASK.frame_dt + 2e-3 < fastest(free), (fastest(r), fastest(free))
     with pytest.raises(ConfigError, match="servo_speed must be a positive number"):
         EvalConfig(n=1, device="cpu", res=RES, protocol="servo", servo_speed=0.0)
-    with pytest.raises(ConfigError, match="servo_speed is an option of protocol=servo"):
-        EvalConfig(n=1, device="cpu", res=RES, servo_speed=0.2)
 
 
 def test_max_s_ends_the_episode():

@@ -14,7 +14,7 @@ from policy.evaluate.config import DEFAULT_N, DEFAULT_SEED, IK_CHOICES, PROTOCOL
 from policy.evaluate.execution import LAST_ACTION
 from policy.evaluate.report import write_summary
 from policy.evaluate.runner import evaluate
-from policy.servo import SERVO_MAX_S, SERVO_SETTLE, SERVO_TICKS, SERVO_TOL
+from policy.servo import SERVO_MAX_S, SERVO_SETTLE, SERVO_SPEED, SERVO_TICKS, SERVO_TOL
 
 log = logging.getLogger(__name__)
 
@@ -64,8 +64,8 @@ def eval_options():
                                "that closes the gripper (the reference's grasp_settle; 0: none)"),
         "servo_waypoints": Option(positive_int("servo_waypoints"), None, "servo: waypoints tracked per chunk before "
                                   "the next is predicted (default: all, the reference's)"),
-        "servo_speed": Option(positive_float("servo_speed"), None, "servo: fastest the arm approaches a waypoint "
-                              "[m/s] (default: sent to it at once)"),
+        "servo_speed": Option(nonneg_float("servo_speed"), SERVO_SPEED, "servo: fastest the IK target approaches "
+                              "a waypoint [m/s] (the reference's 1; 0: sent to it at once, as before 2026-12-24)"),
     }
 
 
@@ -138,7 +138,7 @@ def cmd_eval(words: list[str]) -> int:
                      episode_s=v["episode_s"], temporal_ensemble=v["temporal_ensemble"], protocol=v["protocol"],
                      max_s=v["max_s"], servo_tol=v["servo_tol"], servo_ticks=v["servo_ticks"],
                      servo_settle=v["servo_settle"], servo_waypoints=v["servo_waypoints"],
-                     servo_speed=v["servo_speed"])
+                     servo_speed=v["servo_speed"] or None)
     run_dir = meta.get("run_dir")
     base = Path(run_dir) if isinstance(run_dir, str) and Path(run_dir).is_dir() else \
         (ckpt if ckpt.is_dir() else ckpt.parent)

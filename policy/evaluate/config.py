@@ -88,7 +88,8 @@ class EvalConfig:
         servo_settle: Servo: control ticks a reached gripper-closing waypoint is held before the next (0: none).
         servo_waypoints: Servo: waypoints of each chunk tracked before the next chunk is predicted; None = all
             (the reference's). The servo counterpart of the timed protocol's re-plan horizon.
-        servo_speed: Servo: fastest the IK target approaches a waypoint [m/s]; None = sent to it at once.
+        servo_speed: Servo: fastest the IK target approaches a waypoint [m/s] (the reference's 1 m/s); None = sent
+            to it at once (the protocol until 2026-12-24).
     """
 
     scene: str = "cube"
@@ -154,8 +155,7 @@ class EvalConfig:
         elif self.servo_waypoints is not None:
             raise ConfigError(f"servo_waypoints is an option of protocol=servo (got protocol={self.protocol}); the "
                               f"timed protocol's re-plan horizon is n_action_steps")
-        elif self.servo_speed is not None:
-            raise ConfigError(f"servo_speed is an option of protocol=servo (got protocol={self.protocol})")
+
         if self.res is not None:
             ok = isinstance(self.res, tuple) and len(self.res) == 2 and all(is_int(r, 8) for r in self.res)
             if not ok:
