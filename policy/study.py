@@ -334,6 +334,16 @@ def run_cell(cell: Cell, root: Path, log, device: str = "", commit: str | None =
                   for name, words in sorted(cell.evals.items(), key=lambda kv: kv[0].endswith(eval_suffix("servo")))}
     commands.update({f"eval_{name}": _shell("eval", ew[1:]) for name, ew in eval_words.items()})
     old = json.loads(done.read_text()) if done.is_file() else None
+    if old is not None:
+        # The same words, an earlier protocol: a servo evaluation made before servo_speed (the IK sent to each
+        # waypoint at once) is made again, never mixed with the current protocol's
+        results = old.get("results", {})
+        stale = [n for n in eval_words if n in results and not same_servo(results[n], eval_words[n])]
+        if stale:
+            log(f"{cell.name}: {', '.join(stale)} ran under an earlier servo protocol (servo_speed): evaluating again")
+            drop = {f"eval_{n}" for n in stale}
+            old = {**old, "results": {k: v for k, v in old["results"].items() if k not in stale},
+                   "commands": {k: v for k, v in old["commands"].items() if k not in drop}}
     if old is not None and old["commands"]["train"] != commands["train"]:
         raise ConfigError(f"cell {cell.name} in {root} was trained with other options:\n  "
                           f"{old['commands']['train']}\nnot\n  {commands['train']}\n"
@@ -467,6 +477,18 @@ def _run(words: list[str], log_path: Path, name: str) -> None:
         tail = log_path.read_text()[-1500:]
         raise ConfigError(f"cell {name}: `bindgen {' '.join(words[:1])}` failed (exit {rc}); "
                           f"log {log_path}:\n{tail}")
+
+
+def same_servo(summary: dict, words: list[str]) -> bool:
+    """Whether an evaluation's summary was made with the servo speed its words (`bindgen eval` words) give now: a
+    timed one always; a servo one records `servo_speed` since it exists (a summary without it predates it: None)."""
+    if summary.get("protocol") != "servo":
+        return True
+    from policy.servo import SERVO_SPEED
+
+    given = [w.split("=", 1)[1] for w in words if w.startswith("servo_speed=")]
+    want = (float(given[-1]) or None) if given else SERVO_SPEED
+    return summary.get("servo_speed") == want
 
 
 def code_version() -> str | None:

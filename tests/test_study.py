@@ -105,6 +105,19 @@ def test_data_scaling_study_end_to_end_and_resume(tmp_path):
     md = (out / "results.md").read_text()
     assert md.count("## In distribution") == 2 and "servo protocol (the BIND reference's" in md
     assert md.count("### Where the episodes end") == 2 and "| act-d1 | full | 2 |" in md
+    # A servo evaluation recorded before servo_speed existed (no servo_speed in its summary): made again, the
+    # others read back.
+    old_cell = out / "cells" / "act-d2-s0"
+    rec = json.loads((old_cell / "cell.json").read_text())
+    assert rec["results"]["full-servo"]["servo_speed"] == 1.0
+    del rec["results"]["full-servo"]["servo_speed"]
+    (old_cell / "cell.json").write_text(json.dumps(rec))
+    logs = {p: p.stat().st_mtime_ns for p in out.glob("cells/*/eval-*.log")}
+    assert cmd_study(both) == 0
+    again = {p for p in out.glob("cells/*/eval-*.log") if p.stat().st_mtime_ns != logs.get(p)}
+    assert again == {old_cell / "eval-full-servo.log"}, again
+    rec = json.loads((old_cell / "cell.json").read_text())
+    assert rec["results"]["full-servo"]["servo_speed"] == 1.0
 
 
 def test_stage_table_pools_seeds_per_cell_and_keeps_protocols_apart():
@@ -317,6 +330,16 @@ def test_finished_cell_with_other_options_is_refused(tmp_path):
     (cdir / "cell.json").write_text(json.dumps({"commands": {"train": "just train policy=bind grid=32"}}))
     with pytest.raises(ConfigError, match="(?s)trained with other options.*grid=32.*another out="):
         run_cell(cell, tmp_path, print)
+
+
+def test_same_servo_compares_the_recorded_servo_speed_with_the_words():
+    from policy.study import same_servo
+
+    assert same_servo({"protocol": "timed"}, ["eval", "protocol=timed"])
+    assert same_servo({"protocol": "servo", "servo_speed": 1.0}, ["eval", "protocol=servo"])  # the default
+    assert not same_servo({"protocol": "servo"}, ["eval", "protocol=servo"])  # before servo_speed: at once
+    assert same_servo({"protocol": "servo", "servo_speed": None}, ["eval", "protocol=servo", "servo_speed=0"])
+    assert not same_servo({"protocol": "servo", "servo_speed": 1.0}, ["eval", "protocol=servo", "servo_speed=0.3"])
 
 
 def test_code_version_is_the_environment_s_where_set(monkeypatch):
