@@ -337,12 +337,12 @@ def run_cell(cell: Cell, root: Path, log, device: str = "", commit: str | None =
     if old is not None:
         # The same words, an earlier protocol: a servo evaluation made before servo_speed (the IK sent to each
         # waypoint at once) is made again, never mixed with the current protocol's
-        results = old.get("results", {})
-        stale = [n for n in eval_words if n in results and not same_servo(results[n], eval_words[n])]
+        made = old.get("results", {})
+        stale = [n for n in eval_words if n in made and not same_servo(made[n], eval_words[n])]
         if stale:
             log(f"{cell.name}: {', '.join(stale)} ran under an earlier servo protocol (servo_speed): evaluating again")
             drop = {f"eval_{n}" for n in stale}
-            old = {**old, "results": {k: v for k, v in old["results"].items() if k not in stale},
+            old = {**old, "results": {k: v for k, v in made.items() if k not in stale},
                    "commands": {k: v for k, v in old["commands"].items() if k not in drop}}
     if old is not None and old["commands"]["train"] != commands["train"]:
         raise ConfigError(f"cell {cell.name} in {root} was trained with other options:\n  "
@@ -484,10 +484,9 @@ def same_servo(summary: dict, words: list[str]) -> bool:
     timed one always; a servo one records `servo_speed` since it exists (a summary without it predates it: None)."""
     if summary.get("protocol") != "servo":
         return True
-    from policy.servo import SERVO_SPEED
+    from policy.evaluate.cli import eval_options
 
-    given = [w.split("=", 1)[1] for w in words if w.startswith("servo_speed=")]
-    want = (float(given[-1]) or None) if given else SERVO_SPEED
+    want = parse_kv("eval", words[1:], eval_options())["servo_speed"] or None  # 0: at once, as `bindgen eval`
     return summary.get("servo_speed") == want
 
 

@@ -307,7 +307,7 @@ def check_resumable(saved: dict[str, Any] | None, cfg: TrainConfig, ckpt_path: P
 
 
 def config_changes(saved: dict[str, Any], cfg: TrainConfig) -> list[str]:
-    """"FIELD: checkpoint A vs now B" for every field (but RESUMABLE_CHANGES) where a run's saved train config
+    """`FIELD: checkpoint A vs now B` for every field (but RESUMABLE_CHANGES) where a run's saved train config
     (its checkpoint's, or a study cell's record of it) differs from `cfg`: what the run trained with, against what
     the same words mean now (a default may have changed since)."""
     from bindgen.randomize import OLD_CAMERA_NAMES
